@@ -1,0 +1,32 @@
+"""torch_msql: model-free optimal output-feedback tracking by multistep Q-learning, in PyTorch.
+
+A small public API over the modules underneath:
+
+    >>> import torch_msql as tm
+    >>> plant = tm.LinearPlant.ups_inverter(Ro=[40.0, 50.0, 60.0])      # 3 episodes
+    >>> ref = tm.Exosystem.sinusoid(freq_hz=50.0, amplitude=1.0, phase=0.0, T=1e-4)
+    >>> problem = tm.TrackingProblem(plant, ref, Q=0.1, R=1e-3, gamma=0.009, window=2)
+    >>> truth = problem.ground_truth()                                   # H*, K* (model-based)
+    >>> learner = tm.MultistepQLearner(problem, tm.LearnerSettings(), tm.Probing("gaussian", 0.05,
+    ...                                problem.batch, 1, seed=0))
+    >>> while not learner.done:
+    ...     info = learner.step()
+"""
+
+from .errors import ConfigError, MsqlInputError, NumericalError, PlantError, RiccatiError
+from .exosystem import Exosystem
+from .learner import IterationInfo, LearnerSettings, MultistepQLearner, step_size
+from .plant import LinearPlant, zero_order_hold
+from .probing import Probing
+from .problem import LoopState, TrackingProblem
+from .reconstruction import Window, WindowedReconstruction, observability_index, reconstruction_matrices
+from .riccati import GroundTruth, ground_truth
+
+__all__ = [
+    "ConfigError", "MsqlInputError", "NumericalError", "PlantError", "RiccatiError",
+    "Exosystem", "LinearPlant", "zero_order_hold", "TrackingProblem", "LoopState",
+    "Window", "WindowedReconstruction", "observability_index", "reconstruction_matrices",
+    "GroundTruth", "ground_truth", "Probing",
+    "LearnerSettings", "IterationInfo", "MultistepQLearner", "step_size",
+]
+__version__ = "0.1.0"

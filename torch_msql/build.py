@@ -1,0 +1,186 @@
+"""From a resolved config to torch objects, with the checks that need the plant itself.
+
+Every failure is a :class:`MsqlInputError` whose message starts with the config key to change.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .errors import ConfigError, PlantError
+from .exosystem import Exosystem
+from .features import num_features
+from .learner import LearnerSettings, MultistepQLearner
+from .plant import LinearPlant
+from .problem import TrackingProblem
+from .probing import Probing
+from .reconstruction import observability_index
+from .riccati import GroundTruth
+
+__all__ = ["resolve_device", "build_problem", "build_learner", "build_ground_truth", "DTYPES"]
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device: 'cuda' was asked for but no CUDA device is available; use cpu or auto")
+    return torch.device(name)
+
+
+def _batched(value, ndim: int, key: str, like) -> torch.Tensor:
+    """A config matrix (ndim 2) or vector (ndim 1), with an optional leading episode list."""
+    t = torch.as_tensor(np.array(value, dtype=float), **like)
+    return t if t.dim() == ndim + 1 else t.unsqueeze(0)
+
+
+def _common_batch(sizes: dict[str, int]) -> int:
+    batch = max(sizes.values())
+    for key, size in sizes.items():
+        if size not in (1, batch):
+            others = ", ".join(f"{k}: {v}" for k, v in sizes.items() if v > 1)
+            raise ConfigError(f"{key}: gives {size} episodes but others give {batch} ({others}); "
+                              "lists must have one entry per episode or a single entry")
+    return batch
+
+
+def _check_shape(t: torch.Tensor, expected: tuple, key: str, meaning: str):
+    if tuple(t.shape[1:]) != expected:
+        raise ConfigError(f"{key}: expected shape {expected} ({meaning}), got {tuple(t.shape[1:])}")
+
+
+def _build_plant(cfg: dict, like) -> tuple[LinearPlant, torch.Tensor | None]:
+    kind = cfg["kind"]
+    if kind == "ups_inverter":
+        sizes = {f"plant.{k}": len(cfg[k]) if isinstance(cfg[k], list) else 1
+                 for k in ("Lf", "Cf", "r", "Ro", "T")}
+        _common_batch(sizes)
+        plant = LinearPlant.ups_inverter(cfg["Lf"], cfg["Cf"], cfg["r"], cfg["Ro"], cfg["T"], **like)
+        T = torch.as_tensor(cfg["T"], **like).reshape(-1)
+        return plant, T
+    if kind == "state_space":
+        A, B, C = (_batched(cfg[k], 2, f"plant.{k}", like) for k in ("A", "B", "C"))
+        prefix, T = "plant.", None
+    else:
+        A, B, C = (_batched(cfg[k], 2, f"plant.{k}", like) for k in ("Ac", "Bc", "C"))
+        prefix, T = "plant.", torch.as_tensor([cfg["T"]], **like)
+    names = ("A", "B", "C") if kind == "state_space" else ("Ac", "Bc", "C")
+    n = A.shape[-1]
+    _check_shape(A, (n, n), prefix + names[0], "square, n x n")
+    m, p = B.shape[-1], C.shape[-2]
+    _check_shape(B, (n, m), prefix + names[1], f"n rows, n = {n} from {names[0]}")
+    _check_shape(C, (p, n), prefix + names[2], f"n columns, n = {n} from {names[0]}")
+    _common_batch({prefix + k: t.shape[0] for k, t in zip(names, (A, B, C))})
+    plant = LinearPlant(A, B, C) if kind == "state_space" else LinearPlant.from_continuous(A, B, C, T)
+    return plant, T
+
+
+def _build_reference(cfg: dict, T_plant, like) -> Exosystem:
+    if cfg["kind"] == "sinusoid":
+        T = cfg["T"] if cfg["T"] is not None else T_plant
+        if T is None:
+            raise ConfigError("reference.T: a sinusoid needs the sampling period; set reference.T "
+                              "(a state_space plant does not carry one)")
+        sizes = {f"reference.{k}": len(cfg[k]) if isinstance(cfg[k], list) else 1
+                 for k in ("freq_hz", "amplitude", "phase")}
+        _common_batch(sizes)
+        T = torch.as_tensor(T, **like).reshape(-1)
+        return Exosystem.sinusoid(cfg["freq_hz"], cfg["amplitude"], cfg["phase"], T, **like)
+    F = _batched(cfg["F"], 2, "reference.F", like)
+    w0 = _batched(cfg["w0"], 1, "reference.w0", like)
+    Cr = _batched(cfg["Cr"], 2, "reference.Cr", like)
+    q = F.shape[-1]
+    _check_shape(F, (q, q), "reference.F", "square, q x q")
+    _check_shape(w0, (q,), "reference.w0", f"q = {q} from F")
+    _check_shape(Cr, (Cr.shape[-2], q), "reference.Cr", f"q = {q} columns from F")
+    _common_batch({"reference.F": F.shape[0], "reference.w0": w0.shape[0], "reference.Cr": Cr.shape[0]})
+    return Exosystem(F, w0, Cr)
+
+
+def _weight(value, size: int, key: str, like) -> torch.Tensor:
+    W = torch.as_tensor(np.array(value, dtype=float), **like)
+    if W.dim() == 0:
+        return W * torch.eye(size, **like)
+    if tuple(W.shape) != (size, size):
+        raise ConfigError(f"{key}: expected a scalar or a ({size}, {size}) matrix, got {tuple(W.shape)}")
+    return W
+
+
+def _spectral_radius(M: torch.Tensor) -> torch.Tensor:
+    return torch.linalg.eigvals(M).abs().amax(-1)
+
+
+def build_problem(config: dict, device: torch.device | None = None) -> TrackingProblem:
+    """The tracking problem of a resolved config, checked against the method's assumptions."""
+    device = device or resolve_device(config["device"])
+    like = dict(dtype=DTYPES[config["dtype"]], device=device)
+    plant, T = _build_plant(config["plant"], like)
+    exo = _build_reference(config["reference"], T, like)
+    n, m, p = plant.nstates, plant.ninputs, plant.noutputs
+    if exo.Cr.shape[-2] != p:
+        raise ConfigError(f"reference.Cr: gives a reference of size {exo.Cr.shape[-2]} but the plant "
+                          f"has p = {p} outputs")
+    cost = config["cost"]
+    Q = _weight(cost["Q"], p, "cost.Q", like)
+    R = _weight(cost["R"], m, "cost.R", like)
+    gamma = torch.as_tensor(cost["gamma"], **like).reshape(-1)
+    x0 = config["plant"]["x0"]
+    if x0 is not None:
+        x0 = _batched(x0, 1, "plant.x0", like)
+        _check_shape(x0, (n,), "plant.x0", f"n = {n}")
+    batch = _common_batch({"plant": plant.batch, "reference": exo.batch, "cost.gamma": gamma.shape[0],
+                           **({"plant.x0": x0.shape[0]} if x0 is not None else {})})
+    window = config["learner"]["window"]
+
+    index = observability_index(plant.A.expand(batch, n, n), plant.C.expand(batch, p, n))
+    if (index == 0).any():
+        b = int(torch.nonzero(index == 0)[0])
+        raise PlantError(f"plant: (A, C) is not observable (episode {b}); the state cannot be "
+                         "reconstructed from input/output data, so output feedback cannot learn it")
+    if window < int(index.max()):
+        raise ConfigError(f"learner.window: {window} is shorter than the observability index "
+                          f"{int(index.max())} of (A, C); set learner.window >= {int(index.max())}")
+    rho = torch.sqrt(gamma.expand(batch)) * _spectral_radius(exo.F.expand(batch, -1, -1))
+    if (rho >= 1 - 1e-12).any():
+        b = int(torch.nonzero(rho >= 1 - 1e-12)[0])
+        raise PlantError(f"cost.gamma: sqrt(gamma) F is not stable (episode {b}: spectral radius "
+                         f"{float(rho[b]):.6f}); the discounted cost of tracking is infinite. Use "
+                         "gamma < 1 for a persistent reference such as a sinusoid")
+    problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0)
+    nf = num_features(problem.nz)
+    if config["learner"]["samples"] < nf:
+        raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
+                          f"the {nf} unknowns of H (l = {problem.nz}); set learner.samples >= {nf}")
+    return problem
+
+
+def build_ground_truth(problem: TrackingProblem) -> GroundTruth:
+    """H*, K* per episode (raises RiccatiError when no stabilizing solution exists)."""
+    return problem.ground_truth()
+
+
+def learner_settings(config: dict) -> LearnerSettings:
+    lc = config["learner"]
+    return LearnerSettings(beta=lc["beta"], samples=lc["samples"], max_iterations=lc["max_iterations"],
+                           tol=lc["tol"], schedule=lc["exploration"]["schedule"],
+                           rank_rtol=lc["rank_rtol"], cond_limit=lc["cond_limit"])
+
+
+def build_probing(config: dict, problem: TrackingProblem) -> Probing:
+    ex = config["learner"]["exploration"]
+    return Probing(ex["signal"], ex["scale"], problem.batch, problem.plant.ninputs,
+                   seed=config["seed"], dtype=problem.x0.dtype, device=problem.x0.device)
+
+
+def build_learner(config: dict, problem: TrackingProblem):
+    """The learner named by ``learner.method``."""
+    K0 = config["learner"]["initial_gain"]
+    if K0 is not None:
+        K0 = _batched(K0, 2, "learner.initial_gain", dict(dtype=problem.x0.dtype, device=problem.x0.device))
+        _check_shape(K0, (problem.plant.ninputs, problem.nzp), "learner.initial_gain",
+                     f"m x (mN + pN + q) = {problem.plant.ninputs} x {problem.nzp}")
+        _common_batch({"learner.initial_gain": K0.shape[0], "episodes": problem.batch})
+    return MultistepQLearner(problem, learner_settings(config), build_probing(config, problem), K0=K0)

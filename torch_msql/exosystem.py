@@ -1,0 +1,68 @@
+"""The reference generator (exosystem) w[k+1] = F w[k], r[k] = Cr w[k].
+
+Shapes, batch first: ``F (batch, q, q)``, ``Cr (batch, p, q)``, ``w0 (batch, q)``. The state w
+(dimension q) and the reference output r (dimension p) are different objects (SPEC section 1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .plant import batched_matvec
+
+__all__ = ["Exosystem"]
+
+
+class Exosystem(nn.Module):
+    """A batch of autonomous linear reference generators."""
+
+    def __init__(self, F: torch.Tensor, w0: torch.Tensor, Cr: torch.Tensor):
+        super().__init__()
+        F = F if F.dim() == 3 else F.unsqueeze(0)
+        w0 = w0 if w0.dim() == 2 else w0.unsqueeze(0)
+        Cr = Cr if Cr.dim() == 3 else Cr.unsqueeze(0)
+        batch = max(F.shape[0], w0.shape[0], Cr.shape[0])
+        q = F.shape[-1]
+        if F.shape[-2] != q or w0.shape[-1] != q or Cr.shape[-1] != q:
+            raise ValueError(
+                f"exosystem shapes do not fit: F {tuple(F.shape)}, w0 {tuple(w0.shape)}, Cr {tuple(Cr.shape)}"
+            )
+        self.register_buffer("F", F.expand(batch, q, q).clone())
+        self.register_buffer("w0", w0.expand(batch, q).clone())
+        self.register_buffer("Cr", Cr.expand(batch, Cr.shape[-2], q).clone())
+
+    @classmethod
+    def sinusoid(cls, freq_hz, amplitude, phase, T, dtype=torch.float64, device=None) -> "Exosystem":
+        """``r(t) = amplitude sin(2 pi f t + phase)`` sampled every ``T`` seconds.
+
+        ``F = expm([[0, w], [-w, 0]] T)`` (a rotation), ``w0 = amplitude [sin phase, cos phase]``,
+        ``Cr = [1, 0]``. Any argument may be a list (one episode per value).
+        """
+        args = [torch.as_tensor(v, dtype=dtype, device=device).reshape(-1)
+                for v in (freq_hz, amplitude, phase, T)]
+        f, amp, ph, T = torch.broadcast_tensors(*args)
+        angle = 2 * math.pi * f * T
+        c, s = torch.cos(angle), torch.sin(angle)
+        F = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)
+        w0 = amp.unsqueeze(-1) * torch.stack([torch.sin(ph), torch.cos(ph)], -1)
+        Cr = torch.tensor([[1.0, 0.0]], dtype=dtype, device=device).expand(f.shape[0], 1, 2)
+        return cls(F, w0, Cr)
+
+    @property
+    def batch(self) -> int:
+        return self.F.shape[0]
+
+    @property
+    def nstates(self) -> int:
+        return self.F.shape[-1]
+
+    def reference(self, w: torch.Tensor) -> torch.Tensor:
+        """``w (batch, *S, q)`` -> ``r (batch, *S, p)``."""
+        return batched_matvec(self.Cr, w)
+
+    def forward(self, w: torch.Tensor) -> torch.Tensor:
+        """``w (batch, *S, q)`` -> ``w_next (batch, *S, q)``."""
+        return batched_matvec(self.F, w)

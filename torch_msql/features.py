@@ -1,0 +1,57 @@
+"""Quadratic features of the Q-function ``Q(z) = z' H z`` and the gain it implies (eq. 29-33).
+
+``zbar = [z1^2, z1 z2, ..., z1 zl, z2^2, ..., zl^2]`` (upper triangle, row by row); the unknown
+vector ``theta`` holds ``H_ii`` on the diagonal and ``2 H_ik`` off it.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["num_features", "quadratic_features", "theta_to_kernel", "kernel_to_theta",
+           "quadratic_form", "greedy_gain"]
+
+
+def num_features(l: int) -> int:
+    return l * (l + 1) // 2
+
+
+def quadratic_features(z: torch.Tensor) -> torch.Tensor:
+    """``z (..., l)`` -> ``zbar (..., l(l+1)/2)``."""
+    i, k = torch.triu_indices(z.shape[-1], z.shape[-1], device=z.device)
+    return z[..., i] * z[..., k]
+
+
+def theta_to_kernel(theta: torch.Tensor, l: int) -> torch.Tensor:
+    """``theta (..., l(l+1)/2)`` -> symmetric ``H (..., l, l)``."""
+    i, k = torch.triu_indices(l, l, device=theta.device)
+    upper = torch.zeros(*theta.shape[:-1], l, l, dtype=theta.dtype, device=theta.device)
+    upper[..., i, k] = theta
+    # Off the diagonal theta holds 2 H_ik; on it, H_ii (counted twice by the sum).
+    return 0.5 * (upper + upper.transpose(-1, -2))
+
+
+def kernel_to_theta(H: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`theta_to_kernel` for symmetric ``H (..., l, l)``."""
+    l = H.shape[-1]
+    i, k = torch.triu_indices(l, l, device=H.device)
+    return torch.where(i == k, 1.0, 2.0).to(H.dtype) * H[..., i, k]
+
+
+def quadratic_form(H: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """``z' H z`` for ``H (batch, l, l)`` and ``z (batch, *S, l)`` -> ``(batch, *S)``."""
+    batch, *extra, l = z.shape
+    flat = z.reshape(batch, -1, l)
+    return torch.einsum("bsi,bij,bsj->bs", flat, H, flat).reshape(batch, *extra)
+
+
+def greedy_gain(H: torch.Tensor, ninputs: int) -> torch.Tensor:
+    """``K = Huu^-1 H_u,zp`` (eq. 29) for ``H (batch, l, l)`` -> ``K (batch, m, l - m)``.
+
+    Episodes whose ``Huu`` is singular get NaN rows (flagged downstream), not an exception that
+    would stop the whole batch.
+    """
+    m = ninputs
+    K, info = torch.linalg.solve_ex(H[..., -m:, -m:], H[..., -m:, :-m])
+    return torch.where((info == 0).reshape(-1, *([1] * (K.dim() - 1))), K,
+                       torch.full_like(K, float("nan")))

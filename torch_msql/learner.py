@@ -1,0 +1,170 @@
+"""Multistep Q-learning value iteration (eq. 28-33), batched over episodes.
+
+Iteration j, for every episode at once:
+
+    z[k]' H^(j+1) z[k] = sum_{i<N_j} gamma^i U[k+i] + gamma^N_j z'[k+N_j] H^j z[k+N_j]   (eq. 28)
+    K^(j+1) = (H^(j+1)_uu)^-1 H^(j+1)_u,zp                                           (eq. 29)
+    N_j = 1 + floor(beta sqrt(j))                                                     (eq. 30)
+
+where the last block of ``z[k+N_j]`` is the greedy action ``-K^j zp[k+N_j]``. Each episode stops
+when ``max|H^(j+1) - H^j| <= tol max|H^(j+1)|``; its H and K are frozen from then on while the
+others go on. beta = 0 is one-step value iteration. No model enters: only u, y, w.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .features import greedy_gain, quadratic_features, quadratic_form, theta_to_kernel
+from .lstsq import LstsqResult, solve_bellman_lstsq
+from .plant import batched_matvec
+from .problem import TrackingProblem
+from .probing import Probing
+from .rollouts import Transitions, collect, warm_up
+
+__all__ = ["LearnerSettings", "IterationInfo", "MultistepQLearner", "step_size"]
+
+
+def step_size(beta: float, j: int) -> int:
+    """N_j = 1 + floor(beta sqrt(j)) (eq. 30)."""
+    return 1 + int(math.floor(beta * math.sqrt(j) + 1e-12))
+
+
+@dataclass
+class LearnerSettings:
+    """Settings of the iterative learners (see the README's config reference)."""
+
+    beta: float = 4.0
+    samples: int = 30
+    max_iterations: int = 50
+    tol: float = 1e-10
+    schedule: str = "window_start"
+    rank_rtol: float = 1e-10
+    cond_limit: float = 1e12
+
+
+@dataclass
+class IterationInfo:
+    """What one iteration did: ``N_j`` and, per episode ``(batch,)``: ``dH`` = max|H^(j+1) - H^j|,
+    ``rank`` and ``cond`` of the scaled features, and ``active`` (still learning before it)."""
+
+    iteration: int
+    N_j: int
+    dH: torch.Tensor
+    rank: torch.Tensor
+    cond: torch.Tensor
+    active: torch.Tensor
+
+
+class MultistepQLearner:
+    """Value iteration on the Q-kernel from input/output data. Holds its whole state, so a run
+    can be stepped, inspected, saved (:meth:`state_dict`) and resumed."""
+
+    name = "value_iteration"
+
+    def __init__(self, problem: TrackingProblem, settings: LearnerSettings, probing: Probing,
+                 H0: torch.Tensor | None = None, K0: torch.Tensor | None = None):
+        self.problem, self.settings, self.probing = problem, settings, probing
+        B, l, m = problem.batch, problem.nz, problem.plant.ninputs
+        like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
+        self.H = torch.zeros(B, l, l, **like) if H0 is None else H0.to(**like).expand(B, l, l).clone()
+        self.K = torch.zeros(B, m, l - m, **like) if K0 is None else K0.to(**like).expand(B, m, l - m).clone()
+        self.iteration = 0
+        self.converged = torch.zeros(B, dtype=torch.bool, device=like["device"])
+        self.failed = torch.zeros(B, dtype=torch.bool, device=like["device"])   # non-finite data
+        self.iterations = torch.zeros(B, dtype=torch.long)
+        self.transitions = torch.zeros(B, dtype=torch.long)
+        self.last = None                                                         # IterationInfo
+        self.state, self.k = warm_up(problem, problem.initial_state(), 0, probing)
+        self.transitions += problem.window
+
+    # -- one iteration ------------------------------------------------------------------------
+    @property
+    def active(self) -> torch.Tensor:
+        return ~(self.converged | self.failed)
+
+    @property
+    def done(self) -> bool:
+        return bool(not self.active.any()) or self.iteration >= self.settings.max_iterations
+
+    def horizon(self) -> int:
+        return step_size(self.settings.beta, self.iteration)
+
+    def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
+        """``Phi (batch, rows, f)`` and ``Y (batch, rows)`` of eq. 31-33."""
+        u_end = -batched_matvec(self.K, data.zp_end)
+        z_end = torch.cat([data.zp_end, u_end], -1)
+        Y = data.cost + data.discount.unsqueeze(-1) * quadratic_form(self.H, z_end)
+        return quadratic_features(data.z), Y
+
+    def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
+        """The new kernel ``(batch, l, l)`` from one batched least squares."""
+        Phi, Y = self.targets(data)
+        res = solve_bellman_lstsq(Phi, Y, rank_rtol=self.settings.rank_rtol)
+        return theta_to_kernel(res.theta, self.problem.nz), res
+
+    def step(self) -> IterationInfo:
+        """Collect data under the current gain, solve, update the still-active episodes."""
+        N_j = self.horizon()
+        active = self.active.clone()
+        data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
+                                           self.K, self.probing, self.settings.samples, N_j)
+        self.transitions += active.cpu().long() * data.steps
+        H_new, res = self.solve(data)
+        K_new = greedy_gain(H_new, self.problem.plant.ninputs)
+        finite = res.finite & torch.isfinite(H_new).flatten(1).all(-1) \
+            & torch.isfinite(K_new).flatten(1).all(-1)
+        dH = (H_new - self.H).abs().flatten(1).amax(-1)
+        dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
+        update = active & finite
+        self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
+        self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
+        scale = H_new.abs().flatten(1).amax(-1)
+        self.converged |= update & (dH <= self.settings.tol * scale)
+        self.failed |= active & ~finite
+        self.iterations += active.cpu().long()
+        self.iteration += 1
+        self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
+        return self.last
+
+    # -- status -------------------------------------------------------------------------------
+    def status(self) -> list[str]:
+        """Per episode: ok, non_finite, rank_deficient, ill_conditioned or not_converged."""
+        nf = self.problem.nz * (self.problem.nz + 1) // 2
+        out = []
+        for b in range(self.problem.batch):
+            if self.failed[b]:
+                out.append("non_finite")
+            elif self.last is not None and int(self.last.rank[b]) < nf and not self.converged[b]:
+                out.append("rank_deficient")
+            elif self.last is not None and float(self.last.cond[b]) > self.settings.cond_limit:
+                out.append("ill_conditioned")
+            elif not self.converged[b]:
+                out.append("not_converged")
+            else:
+                out.append("ok")
+        return out
+
+    # -- persistence --------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        s = self.state
+        return {
+            "H": self.H, "K": self.K, "iteration": self.iteration, "converged": self.converged,
+            "failed": self.failed, "iterations": self.iterations, "transitions": self.transitions,
+            "x": s.x, "w": s.w, "window": tuple(s.window), "k": self.k,
+            "probing": self.probing.state_dict(),
+        }
+
+    def load_state_dict(self, sd: dict) -> None:
+        from .problem import LoopState
+        from .reconstruction import Window
+
+        self.H, self.K, self.iteration = sd["H"], sd["K"], int(sd["iteration"])
+        self.converged, self.failed = sd["converged"], sd["failed"]
+        self.iterations, self.transitions = sd["iterations"], sd["transitions"]
+        self.state = LoopState(sd["x"], sd["w"], Window(*sd["window"]))
+        self.k = int(sd["k"])
+        self.probing.load_state_dict(sd["probing"])

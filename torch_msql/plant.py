@@ -1,0 +1,126 @@
+"""The unknown plant: a batch of discrete-time linear systems x[k+1] = A x[k] + B u[k], y = C x.
+
+Each episode (batch element) has its own matrices. Shapes, batch first:
+``A (batch, n, n)``, ``B (batch, n, m)``, ``C (batch, p, n)``; states ``x (batch, *S, n)`` where
+``*S`` are extra parallel dimensions (for example the rows of a least-squares problem).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["LinearPlant", "zero_order_hold", "ups_inverter_continuous", "batched_matvec"]
+
+
+def batched_matvec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``M (batch, r, c)`` times ``v (batch, *S, c)`` -> ``(batch, *S, r)``, episode by episode."""
+    batch, *extra, c = v.shape
+    out = torch.einsum("brc,bsc->bsr", M, v.reshape(batch, -1, c))
+    return out.reshape(batch, *extra, M.shape[-2])
+
+
+def zero_order_hold(Ac: torch.Tensor, Bc: torch.Tensor, T: torch.Tensor | float):
+    """Exact discretization of ``dx/dt = Ac x + Bc u`` with the input held over each period.
+
+    ``Ac (batch, n, n)``, ``Bc (batch, n, m)``, ``T`` scalar or ``(batch,)``. Returns ``A, B`` with
+    ``A = expm(Ac T)`` and ``B = int_0^T expm(Ac s) ds Bc`` from one exponential of the block
+    matrix ``[[Ac, Bc], [0, 0]] T`` (Van Loan), so no inverse of Ac is needed.
+    """
+    batch, n, m = Bc.shape
+    T = torch.as_tensor(T, dtype=Ac.dtype, device=Ac.device).reshape(-1, 1, 1)
+    block = torch.zeros(batch, n + m, n + m, dtype=Ac.dtype, device=Ac.device)
+    block[:, :n, :n] = Ac
+    block[:, :n, n:] = Bc
+    E = torch.linalg.matrix_exp(block * T)
+    return E[:, :n, :n], E[:, :n, n:]
+
+
+def _as_batch(values, dtype, device) -> torch.Tensor:
+    return torch.as_tensor(values, dtype=dtype, device=device).reshape(-1)
+
+
+def ups_inverter_continuous(Lf, Cf, r, Ro, dtype=torch.float64, device=None):
+    """Continuous model of the paper's single-phase UPS inverter (states v_o, i_L; output v_o).
+
+    Any parameter may be a scalar or a sequence; sequences of length ``batch`` give one episode
+    per value and scalars are shared. Returns ``Ac (batch, 2, 2)``, ``Bc (batch, 2, 1)``,
+    ``C (batch, 1, 2)``.
+    """
+    params = [_as_batch(v, dtype, device) for v in (Lf, Cf, r, Ro)]
+    Lf, Cf, r, Ro = torch.broadcast_tensors(*params)
+    batch = Lf.shape[0]
+    Ac = torch.stack(
+        [torch.stack([-1.0 / (Ro * Cf), 1.0 / Cf], -1), torch.stack([-1.0 / Lf, -r / Lf], -1)], -2
+    )
+    Bc = torch.stack([torch.zeros_like(Lf), 1.0 / Lf], -1).unsqueeze(-1)
+    C = torch.tensor([[1.0, 0.0]], dtype=dtype, device=device).expand(batch, 1, 2).clone()
+    return Ac, Bc, C
+
+
+class LinearPlant(nn.Module):
+    """A batch of discrete LTI plants. Differentiable in the state, the input and the matrices.
+
+    Args:
+        A: ``(batch, n, n)`` or ``(n, n)`` (shared by a batch of one).
+        B: ``(batch, n, m)`` or ``(n, m)``.
+        C: ``(batch, p, n)`` or ``(p, n)``.
+    """
+
+    def __init__(self, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor):
+        super().__init__()
+        A, B, C = (M if M.dim() == 3 else M.unsqueeze(0) for M in (A, B, C))
+        batch = max(A.shape[0], B.shape[0], C.shape[0])
+        A, B, C = (M.expand(batch, *M.shape[1:]).clone() for M in (A, B, C))
+        n, m, p = A.shape[-1], B.shape[-1], C.shape[-2]
+        if A.shape[-2:] != (n, n) or B.shape[-2] != n or C.shape[-1] != n:
+            raise ValueError(
+                f"plant shapes do not fit: A {tuple(A.shape)}, B {tuple(B.shape)}, C {tuple(C.shape)}"
+            )
+        self.register_buffer("A", A)
+        self.register_buffer("B", B)
+        self.register_buffer("C", C)
+
+    @classmethod
+    def from_continuous(cls, Ac, Bc, C, T) -> "LinearPlant":
+        """Discretize ``(Ac, Bc)`` by zero-order hold with sampling period ``T`` (seconds)."""
+        Ac, Bc = (M if M.dim() == 3 else M.unsqueeze(0) for M in (Ac, Bc))
+        batch = max(Ac.shape[0], Bc.shape[0])
+        A, B = zero_order_hold(
+            Ac.expand(batch, *Ac.shape[1:]), Bc.expand(batch, *Bc.shape[1:]), T
+        )
+        return cls(A, B, C)
+
+    @classmethod
+    def ups_inverter(cls, Lf=3.56e-3, Cf=9.92e-6, r=0.4, Ro=50.0, T=1e-4,
+                     dtype=torch.float64, device=None) -> "LinearPlant":
+        """The paper's inverter; any parameter may be a list (one episode per value)."""
+        Ac, Bc, C = ups_inverter_continuous(Lf, Cf, r, Ro, dtype=dtype, device=device)
+        T = torch.broadcast_to(_as_batch(T, dtype, device), (Ac.shape[0],))
+        return cls.from_continuous(Ac, Bc, C, T)
+
+    @property
+    def batch(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def nstates(self) -> int:
+        return self.A.shape[-1]
+
+    @property
+    def ninputs(self) -> int:
+        return self.B.shape[-1]
+
+    @property
+    def noutputs(self) -> int:
+        return self.C.shape[-2]
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """``x (batch, *S, n)`` -> ``y (batch, *S, p)``."""
+        return batched_matvec(self.C, x)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One step: ``x (batch, *S, n)``, ``u (batch, *S, m)`` -> ``x_next (batch, *S, n)``."""
+        return batched_matvec(self.A, x) + batched_matvec(self.B, u)

@@ -1,0 +1,46 @@
+"""Probing (exploration) signals added to the policy's action while learning.
+
+Each signal maps the global step index k and a generator to an ``(batch, m)`` tensor.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["PROBING_SIGNALS", "Probing"]
+
+PROBING_SIGNALS = ("paper", "gaussian", "none")
+
+
+class Probing:
+    """``signal``: ``paper`` (eq. 47: ``7 sin k + 5 cos 2k + 9 sin 8k + 2 cos 6k``, times
+    ``scale``; the paper's own scale is 0.001), ``gaussian`` (``scale`` times N(0, 1), seeded), or
+    ``none``. Input channel c > 0 of ``paper`` runs at time ``k (1 + 0.37 c)`` so that channels
+    are not copies of each other (the paper's plant has one input)."""
+
+    def __init__(self, signal: str, scale: float, batch: int, ninputs: int, *, seed: int,
+                 dtype=torch.float64, device=None):
+        if signal not in PROBING_SIGNALS:
+            raise ValueError(f"unknown probing signal {signal!r}; choose one of {PROBING_SIGNALS}")
+        self.signal, self.scale = signal, float(scale)
+        self.batch, self.ninputs, self.dtype, self.device = batch, ninputs, dtype, device
+        # A CPU generator keeps the draws identical on every device.
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __call__(self, k: int) -> torch.Tensor:
+        """Probing at step ``k``: ``(batch, m)``."""
+        shape = (self.batch, self.ninputs)
+        if self.signal == "none" or self.scale == 0.0:
+            return torch.zeros(shape, dtype=self.dtype, device=self.device)
+        if self.signal == "gaussian":
+            draw = torch.randn(shape, generator=self.generator, dtype=self.dtype)
+            return (self.scale * draw).to(self.device)
+        t = k * (1.0 + 0.37 * torch.arange(self.ninputs, dtype=self.dtype))
+        value = 7 * torch.sin(t) + 5 * torch.cos(2 * t) + 9 * torch.sin(8 * t) + 2 * torch.cos(6 * t)
+        return (self.scale * value).expand(shape).to(self.device)
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])

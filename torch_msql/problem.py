@@ -1,0 +1,125 @@
+"""A tracking problem: plant, exosystem, window, weights and discount, as one torch module.
+
+It owns the closed loop's step (the utility U = e'Qe + u'Ru and the window update) so that the
+learners, the evaluation and the differentiable baselines all simulate the same thing.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .exosystem import Exosystem
+from .plant import LinearPlant, batched_matvec
+from .reconstruction import Window, WindowedReconstruction
+from .riccati import GroundTruth, ground_truth
+
+__all__ = ["LoopState", "TrackingProblem", "stack_states"]
+
+
+class LoopState(NamedTuple):
+    """The simulator's state at step k: ``x (batch, *S, n)``, ``w (batch, *S, q)`` and the window
+    of the last N samples. Only ``window`` and ``w`` are visible to a learner."""
+
+    x: torch.Tensor
+    w: torch.Tensor
+    window: Window
+
+
+def stack_states(states: list[LoopState], dim: int = 1) -> LoopState:
+    """Stack a list of states along a new dimension ``dim`` (for example time)."""
+    return LoopState(
+        torch.stack([s.x for s in states], dim),
+        torch.stack([s.w for s in states], dim),
+        Window(*(torch.stack([getattr(s.window, f) for s in states], dim) for f in Window._fields)),
+    )
+
+
+class TrackingProblem(nn.Module):
+    """Plant + exosystem + windowed reconstruction + cost.
+
+    Args:
+        plant: batch of plants (batch, ...).
+        exo: batch of exosystems with the same batch size.
+        Q: ``(batch, p, p)`` tracking-error weight. R: ``(batch, m, m)`` input weight.
+        gamma: ``(batch,)`` discount in (0, 1].
+        window: N, the length of the input/output window.
+        x0: ``(batch, n)`` initial plant state (zeros when omitted).
+    """
+
+    def __init__(self, plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, x0=None):
+        super().__init__()
+        batch = max(plant.batch, exo.batch)
+        if plant.batch != exo.batch and 1 not in (plant.batch, exo.batch):
+            raise ValueError(f"plant batch {plant.batch} and reference batch {exo.batch} differ")
+        if plant.batch != batch:
+            plant = LinearPlant(plant.A.expand(batch, -1, -1), plant.B.expand(batch, -1, -1),
+                                plant.C.expand(batch, -1, -1))
+        if exo.batch != batch:
+            exo = Exosystem(exo.F.expand(batch, -1, -1), exo.w0.expand(batch, -1),
+                            exo.Cr.expand(batch, -1, -1))
+        self.plant, self.exo = plant, exo
+        dtype, device = plant.A.dtype, plant.A.device
+        as_batch = lambda M: torch.as_tensor(M, dtype=dtype, device=device)  # noqa: E731
+        self.register_buffer("Q", as_batch(Q).expand(batch, plant.noutputs, plant.noutputs).clone())
+        self.register_buffer("R", as_batch(R).expand(batch, plant.ninputs, plant.ninputs).clone())
+        self.register_buffer("gamma", as_batch(gamma).reshape(-1).expand(batch).clone())
+        x0 = torch.zeros(batch, plant.nstates, dtype=dtype, device=device) if x0 is None else x0
+        self.register_buffer("x0", as_batch(x0).expand(batch, plant.nstates).clone())
+        self.recon = WindowedReconstruction(window, plant.ninputs, plant.noutputs, exo.nstates)
+
+    # -- sizes ---------------------------------------------------------------------------------
+    @property
+    def batch(self) -> int:
+        return self.plant.batch
+
+    @property
+    def window(self) -> int:
+        return self.recon.window
+
+    @property
+    def nzp(self) -> int:
+        return self.recon.nzp
+
+    @property
+    def nz(self) -> int:
+        """l = mN + pN + q + m, the length of z = [zp; u]."""
+        return self.recon.nzp + self.plant.ninputs
+
+    # -- simulation ----------------------------------------------------------------------------
+    def initial_state(self) -> LoopState:
+        """x0, w0 and an empty window. The window is valid only after N steps (see ``warm_up``)."""
+        dtype, device = self.x0.dtype, self.x0.device
+        return LoopState(self.x0.clone(), self.exo.w0.clone(),
+                         self.recon.empty(self.batch, dtype=dtype, device=device))
+
+    def zp(self, state: LoopState) -> torch.Tensor:
+        """``(batch, *S, mN + pN + q)``."""
+        return self.recon(state.window)
+
+    def policy(self, K: torch.Tensor, state: LoopState) -> torch.Tensor:
+        """``u = -K zp`` with ``K (batch, m, nzp)`` -> ``(batch, *S, m)``."""
+        return -batched_matvec(K, self.zp(state))
+
+    def step(self, state: LoopState, u: torch.Tensor):
+        """Apply ``u (batch, *S, m)``. Returns the next state, ``U (batch, *S)`` and the tracking
+        error ``e = y - r (batch, *S, p)`` of this step."""
+        y = self.plant.output(state.x)
+        e = y - self.exo.reference(state.w)
+        U = torch.einsum("bsi,bij,bsj->bs", *self._flat(e, self.Q)) \
+            + torch.einsum("bsi,bij,bsj->bs", *self._flat(u, self.R))
+        U = U.reshape(e.shape[:-1])
+        window = self.recon.push(state.window, u, y, state.w)
+        return LoopState(self.plant(state.x, u), self.exo(state.w), window), U, e
+
+    @staticmethod
+    def _flat(v, W):
+        flat = v.reshape(v.shape[0], -1, v.shape[-1])
+        return flat, W, flat
+
+    # -- ground truth --------------------------------------------------------------------------
+    def ground_truth(self) -> GroundTruth:
+        p, e = self.plant, self.exo
+        return ground_truth(p.A, p.B, p.C, e.F, e.Cr, self.Q, self.R, self.gamma, self.window)

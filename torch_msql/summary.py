@@ -1,0 +1,44 @@
+"""The printed summary of a run."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+__all__ = ["format_summary"]
+
+
+def _stats(values) -> tuple[float, float, float]:
+    finite = sorted(v for v in values if v is not None and math.isfinite(v))
+    if not finite:
+        return (math.nan,) * 3
+    mid = len(finite) // 2
+    median = finite[mid] if len(finite) % 2 else 0.5 * (finite[mid - 1] + finite[mid])
+    return finite[0], median, finite[-1]
+
+
+def format_summary(result: dict, run_dir) -> str:
+    """A small fixed-width table: one row per figure, min / median / max over episodes."""
+    n = result["episodes"]
+    rows = [
+        ("max|H - H*|", result["H_error"], "{:.3e}"),
+        ("max|K - K*|", result["K_error"], "{:.3e}"),
+        ("iterations", result["iterations"], "{:.0f}"),
+        ("transitions / episode", result["transitions"], "{:.0f}"),
+        ("tracking RMS, learned K", result["evaluation"]["tracking_rms"], "{:.4e}"),
+        ("tracking RMS, K*", result["evaluation"]["tracking_rms_star"], "{:.4e}"),
+    ]
+    status = Counter(result["status"])
+    lines = [
+        f"run        {run_dir}",
+        f"method     {result['method']} (schedule {result['schedule']}), {n} episode(s), "
+        f"{sum(result['converged'])}/{n} converged",
+        f"status     " + ", ".join(f"{k}: {v}" for k, v in sorted(status.items())),
+        "",
+        f"{'':26s}{'min':>12s}{'median':>12s}{'max':>12s}",
+    ]
+    for label, values, fmt in rows:
+        cells = [fmt.format(v) if math.isfinite(v) else "n/a" for v in _stats(values)]
+        lines.append(f"{label:26s}" + "".join(f"{c:>12s}" for c in cells))
+    lines += ["", f"wall time  {result['wall_time_s']:.2f} s"]
+    return "\n".join(lines)
