@@ -166,7 +166,8 @@ def learner_settings(config: dict) -> LearnerSettings:
     lc = config["learner"]
     return LearnerSettings(beta=lc["beta"], samples=lc["samples"], max_iterations=lc["max_iterations"],
                            tol=lc["tol"], schedule=lc["exploration"]["schedule"],
-                           rank_rtol=lc["rank_rtol"], cond_limit=lc["cond_limit"])
+                           rank_rtol=lc["rank_rtol"], cond_limit=lc["cond_limit"],
+                           restart=lc["restart"])
 
 
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:

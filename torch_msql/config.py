@@ -208,6 +208,7 @@ SCHEMA = Section(doc="top level", fields={
         "initial_gain": Field(optional(as_matrix_or_batch), None, "K^0 (m, l - m); zeros if omitted"),
         "rank_rtol": Field(as_float, 1e-10, "singular values below rank_rtol s_max count as lost rank", bounds=POS),
         "cond_limit": Field(as_float, 1e12, "condition number above which an episode is flagged", bounds=POS),
+        "restart": Field(as_bool, True, "window_start: restart each iteration's behaviour trajectory from x0"),
         "exploration": Section(doc="probing", fields={
             "schedule": Field(as_str, "window_start", "where probing enters",
                               choices=("window_start", "every_step")),
@@ -313,3 +314,15 @@ def describe_schema(section: Section = SCHEMA, prefix: str = "") -> list[tuple[s
             doc = spec.doc + (f" ({' | '.join(spec.choices)})" if spec.choices else "")
             rows.append((f"{prefix}{key}", default, doc))
     return rows
+
+
+def reference_markdown() -> str:
+    """The README's config reference table, generated from the schema."""
+    lines = ["| key | default | meaning |", "| --- | --- | --- |"]
+    for key, default, doc in describe_schema():
+        lines.append(f"| `{key}` | `{default}` | {doc.replace('|', '/')} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # python -m torch_msql.config  prints the reference table
+    print(reference_markdown())

@@ -44,6 +44,10 @@ class LearnerSettings:
     schedule: str = "window_start"
     rank_rtol: float = 1e-10
     cond_limit: float = 1e12
+    # window_start only: start each iteration's behaviour trajectory afresh from x0 (the
+    # reference runs on). The rows are rollouts of their own anyway; restarting keeps an
+    # intermediate destabilizing policy from compounding over iterations (SPEC section 6).
+    restart: bool = True
 
 
 @dataclass
@@ -110,6 +114,8 @@ class MultistepQLearner:
         """Collect data under the current gain, solve, update the still-active episodes."""
         N_j = self.horizon()
         active = self.active.clone()
+        if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
+            self.restart_behaviour()
         data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
                                            self.K, self.probing, self.settings.samples, N_j)
         self.transitions += active.cpu().long() * data.steps
@@ -129,6 +135,13 @@ class MultistepQLearner:
         self.iteration += 1
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
+
+    def restart_behaviour(self) -> None:
+        """x back to x0 and a fresh window (N probed steps); w keeps running."""
+        fresh = self.problem.initial_state()
+        fresh = fresh._replace(w=self.state.w)
+        self.state, self.k = warm_up(self.problem, fresh, self.k, self.probing)
+        self.transitions += self.active.cpu().long() * self.problem.window
 
     # -- status -------------------------------------------------------------------------------
     def status(self) -> list[str]:

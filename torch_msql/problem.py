@@ -63,12 +63,19 @@ class TrackingProblem(nn.Module):
         self.plant, self.exo = plant, exo
         dtype, device = plant.A.dtype, plant.A.device
         as_batch = lambda M: torch.as_tensor(M, dtype=dtype, device=device)  # noqa: E731
-        self.register_buffer("Q", as_batch(Q).expand(batch, plant.noutputs, plant.noutputs).clone())
-        self.register_buffer("R", as_batch(R).expand(batch, plant.ninputs, plant.ninputs).clone())
+        self.register_buffer("Q", self._weight(as_batch(Q), plant.noutputs, batch))
+        self.register_buffer("R", self._weight(as_batch(R), plant.ninputs, batch))
         self.register_buffer("gamma", as_batch(gamma).reshape(-1).expand(batch).clone())
         x0 = torch.zeros(batch, plant.nstates, dtype=dtype, device=device) if x0 is None else x0
         self.register_buffer("x0", as_batch(x0).expand(batch, plant.nstates).clone())
         self.recon = WindowedReconstruction(window, plant.ninputs, plant.noutputs, exo.nstates)
+
+    @staticmethod
+    def _weight(W: torch.Tensor, size: int, batch: int) -> torch.Tensor:
+        """A scalar means that scalar times the identity; a matrix is shared or per episode."""
+        if W.dim() == 0:
+            W = W * torch.eye(size, dtype=W.dtype, device=W.device)
+        return W.expand(batch, size, size).clone()
 
     # -- sizes ---------------------------------------------------------------------------------
     @property

@@ -1,0 +1,51 @@
+"""Shared fixtures: random plants with known ground truth, and the paper's problem."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torch_msql as tm
+
+DT = torch.float64
+
+
+def random_plants(batch: int, n: int, m: int, p: int, radius: float, seed: int) -> tm.LinearPlant:
+    """``batch`` random plants with spectral radius ``radius`` (above 1: open-loop unstable)."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(batch, n, n, generator=g, dtype=DT)
+    A = A / torch.linalg.eigvals(A).abs().amax(-1).reshape(-1, 1, 1) * radius
+    B = torch.randn(batch, n, m, generator=g, dtype=DT)
+    C = torch.randn(batch, p, n, generator=g, dtype=DT)
+    return tm.LinearPlant(A, B, C)
+
+
+def sinusoid_reference(p: int, T: float = 1e-3) -> tm.Exosystem:
+    """A 50 Hz sinusoid; with p = 2 both its components are references (sin and cos)."""
+    exo = tm.Exosystem.sinusoid(50.0, 1.0, 0.0, T)
+    if p == 1:
+        return exo
+    return tm.Exosystem(exo.F, exo.w0, torch.eye(2, dtype=DT))
+
+
+def learn(problem: tm.TrackingProblem, *, beta=4.0, samples=None, max_iterations=100,
+          schedule="window_start", signal="gaussian", scale=0.5, seed=0, tol=1e-10):
+    nf = problem.nz * (problem.nz + 1) // 2
+    settings = tm.LearnerSettings(beta=beta, samples=samples or nf + 10,
+                                  max_iterations=max_iterations, tol=tol, schedule=schedule)
+    probing = tm.Probing(signal, scale, problem.batch, problem.plant.ninputs, seed=seed)
+    learner = tm.MultistepQLearner(problem, settings, probing)
+    while not learner.done:
+        learner.step()
+    return learner
+
+
+def max_abs(a, b):
+    return (a - b).abs().flatten(1).amax(-1)
+
+
+@pytest.fixture
+def paper_problem() -> tm.TrackingProblem:
+    plant = tm.LinearPlant.ups_inverter()
+    ref = tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4)
+    return tm.TrackingProblem(plant, ref, 0.1, 0.001, 0.009, 2)
