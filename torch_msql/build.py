@@ -176,12 +176,31 @@ def build_probing(config: dict, problem: TrackingProblem) -> Probing:
                    seed=config["seed"], dtype=problem.x0.dtype, device=problem.x0.device)
 
 
-def build_learner(config: dict, problem: TrackingProblem):
-    """The learner named by ``learner.method``."""
+def initial_guess(config: dict, problem: TrackingProblem):
+    """``H0 (batch, l, l)`` or None (zeros) and ``K0 (batch, m, nzp)`` or None (zeros)."""
+    like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
+    l, m = problem.nz, problem.plant.ninputs
     K0 = config["learner"]["initial_gain"]
     if K0 is not None:
-        K0 = _batched(K0, 2, "learner.initial_gain", dict(dtype=problem.x0.dtype, device=problem.x0.device))
-        _check_shape(K0, (problem.plant.ninputs, problem.nzp), "learner.initial_gain",
-                     f"m x (mN + pN + q) = {problem.plant.ninputs} x {problem.nzp}")
+        K0 = _batched(K0, 2, "learner.initial_gain", like)
+        _check_shape(K0, (m, problem.nzp), "learner.initial_gain",
+                     f"m x (mN + pN + q) = {m} x {problem.nzp}")
         _common_batch({"learner.initial_gain": K0.shape[0], "episodes": problem.batch})
-    return MultistepQLearner(problem, learner_settings(config), build_probing(config, problem), K0=K0)
+    H0 = config["learner"]["initial_kernel"]
+    if H0 is not None:
+        H0 = torch.as_tensor(np.array(H0, dtype=float), **like)
+        if H0.dim() == 0:
+            H0 = H0 * torch.eye(l, **like)
+        H0 = H0 if H0.dim() == 3 else H0.unsqueeze(0)
+        _check_shape(H0, (l, l), "learner.initial_kernel", f"l x l with l = mN + pN + q + m = {l}")
+        if not torch.allclose(H0, H0.transpose(-1, -2)):
+            raise ConfigError("learner.initial_kernel: must be symmetric")
+        _common_batch({"learner.initial_kernel": H0.shape[0], "episodes": problem.batch})
+    return H0, K0
+
+
+def build_learner(config: dict, problem: TrackingProblem):
+    """The learner named by ``learner.method``."""
+    H0, K0 = initial_guess(config, problem)
+    return MultistepQLearner(problem, learner_settings(config), build_probing(config, problem),
+                             H0=H0, K0=K0)

@@ -112,6 +112,13 @@ def as_weight(value, where):
     return arr.tolist()
 
 
+def as_number_or_matrix(value, where):
+    """A number, a matrix, or a list of matrices."""
+    if isinstance(value, (int, float, str)) and not isinstance(value, bool):
+        return _number(value, where)
+    return as_matrix_or_batch(value, where)
+
+
 def as_number_or_list(value, where):
     """A number or a list of numbers (one episode per value)."""
     if isinstance(value, list):
@@ -206,8 +213,13 @@ SCHEMA = Section(doc="top level", fields={
         "max_iterations": Field(as_int, 50, "iteration limit", bounds=(1, math.inf, False, True)),
         "tol": Field(as_float, 1e-10, "stop when max|H^(j+1) - H^j| <= tol max|H^(j+1)|", bounds=POS),
         "initial_gain": Field(optional(as_matrix_or_batch), None, "K^0 (m, l - m); zeros if omitted"),
+        "initial_kernel": Field(optional(as_number_or_matrix), None,
+                                "H^0: a number (times identity) or an (l, l) matrix; zeros if omitted"),
         "rank_rtol": Field(as_float, 1e-10, "singular values below rank_rtol s_max count as lost rank", bounds=POS),
         "cond_limit": Field(as_float, 1e12, "condition number above which an episode is flagged", bounds=POS),
+        "divergence_limit": Field(as_float, 1e6, "an episode whose measured signals exceed this many times "
+                                  "their size after the warm-up is flagged diverged and frozen",
+                                  bounds=(1.0, math.inf, True, True)),
         "restart": Field(as_bool, True, "window_start: restart each iteration's behaviour trajectory from x0"),
         "exploration": Section(doc="probing", fields={
             "schedule": Field(as_str, "window_start", "where probing enters",
@@ -216,6 +228,13 @@ SCHEMA = Section(doc="top level", fields={
             "scale": Field(as_float, 0.05, "probing scale (paper signal: 0.001 is eq. 47)",
                            bounds=(0.0, math.inf, False, True)),
         }),
+    }),
+    "noise": Section(doc="noise in the learner's data only (the evaluation stays noise-free)", fields={
+        "measurement": Field(as_number_or_list, 0.0, "std of the Gaussian noise on each measured y, in "
+                             "units of y; a list gives one episode per value", bounds=(0.0, math.inf, False, True)),
+        "process": Field(as_number_or_list, 0.0, "std of the Gaussian disturbance added to each state "
+                         "x[k+1]; a list gives one episode per value", bounds=(0.0, math.inf, False, True)),
+        "seed": Field(optional(as_int), None, "seed of the noise draws (default: seed + 1)"),
     }),
     "evaluation": Section(doc="noise-free rollout after learning", fields={
         "steps": Field(as_int, 2000, "rollout length in samples", bounds=(1, math.inf, False, True)),

@@ -32,7 +32,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         Phi: ``(batch, rows, f)`` features; row r of episode b uses only episode b's data.
         Y: ``(batch, rows)`` targets.
         rank_rtol: singular values below ``rank_rtol * s_max`` count as lost rank in the report.
-        rcond: cut-off of the minimum-norm solve (CPU driver ``gelsd``); None: LAPACK's default.
+        rcond: cut-off of the minimum-norm solve (CPU driver ``gelsy``); None: LAPACK's default.
     """
     finite = torch.isfinite(Phi).all(-1).all(-1) & torch.isfinite(Y).all(-1)
     keep = finite.reshape(-1, 1, 1)
@@ -43,8 +43,9 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     y_scale = Y.abs().amax(dim=1, keepdim=True).clamp_min(tiny)           # (batch, 1)
     Phi_s = Phi / col_scale.unsqueeze(1)
     Y_s = Y / y_scale
-    # gelsd (SVD, minimum norm) also answers rank-deficient systems sensibly; CUDA offers gels.
-    driver = "gelsd" if Phi.device.type == "cpu" else "gels"
+    # gelsy (complete orthogonal factorization) returns the minimum-norm solution of a
+    # rank-deficient system too, at a quarter of gelsd's cost here; CUDA offers only gels.
+    driver = "gelsy" if Phi.device.type == "cpu" else "gels"
     sol = torch.linalg.lstsq(Phi_s, Y_s.unsqueeze(-1), rcond=rcond, driver=driver).solution[..., 0]
     theta = sol * y_scale / col_scale
     s = torch.linalg.svdvals(Phi_s)
