@@ -3,7 +3,7 @@
 import torch
 
 import torch_msql as tm
-from conftest import DT, sinusoid_reference
+from conftest import DT
 from torch_msql.evaluation import discounted_cost
 
 

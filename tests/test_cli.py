@@ -84,3 +84,21 @@ def test_readme_config_reference_is_current():
     readme = (ROOT / "README.md").read_text()
     block = readme.split("<!-- config-reference:start -->\n")[1].split("\n<!-- config-reference:end -->")[0]
     assert block == reference_markdown()
+
+
+def test_summary_notes_when_the_discounted_optimum_does_not_stabilize(tmp_path, capsys):
+    """a = 1.2, heavy R and gamma 0.5: sqrt(gamma) a < 1, so the discounted optimum barely acts
+    and leaves the plant unstable (radius close to 1.2 by the scalar Riccati equation)."""
+    from torch_msql.config import resolve_config
+    cfg = resolve_config({
+        "name": "unstable_optimum",
+        "plant": {"kind": "state_space", "A": [[1.2]], "B": [[1.0]], "C": [[1.0]]},
+        "reference": {"kind": "sinusoid", "freq_hz": 1.0, "T": 0.01},
+        "cost": {"Q": 1.0, "R": 100.0, "gamma": 0.5},
+        "learner": {"window": 1, "samples": 20, "max_iterations": 5},
+        "evaluation": {"steps": 20},
+    })
+    result = train.run_experiment(cfg, tmp_path / "run")
+    radius = result["closed_loop_radius"]["optimal"][0]
+    assert 1.0 < radius < 1.2
+    assert "K* itself does not stabilize the plant" in capsys.readouterr().out

@@ -13,10 +13,14 @@ A small public API over the modules underneath:
     ...     info = learner.step()
 """
 
+from .bptt import BPTTLearner, BPTTSettings
 from .errors import ConfigError, MsqlInputError, NumericalError, PlantError, RiccatiError
+from .evaluation import discounted_cost, rollout, tracking_rms
 from .exosystem import Exosystem
+from .identify import IdentifyLearner
 from .learner import IterationInfo, LearnerSettings, MultistepQLearner, step_size
 from .plant import LinearPlant, zero_order_hold
+from .policy_iteration import PolicyIterationLearner
 from .probing import Probing
 from .problem import LoopState, TrackingProblem
 from .reconstruction import Window, WindowedReconstruction, observability_index, reconstruction_matrices
@@ -28,5 +32,15 @@ __all__ = [
     "Window", "WindowedReconstruction", "observability_index", "reconstruction_matrices",
     "GroundTruth", "ground_truth", "Probing",
     "LearnerSettings", "IterationInfo", "MultistepQLearner", "step_size",
+    "PolicyIterationLearner", "IdentifyLearner", "BPTTLearner", "BPTTSettings", "CriticLearner",
+    "rollout", "tracking_rms", "discounted_cost",
 ]
 __version__ = "0.1.0"
+
+
+def __getattr__(name):
+    # The critic needs Lightning, whose import takes seconds: load it only when asked for.
+    if name == "CriticLearner":
+        from .critic import CriticLearner
+        return CriticLearner
+    raise AttributeError(f"module 'torch_msql' has no attribute {name!r}")

@@ -12,6 +12,7 @@ from .errors import ConfigError, PlantError
 from .exosystem import Exosystem
 from .features import num_features
 from .learner import LearnerSettings, MultistepQLearner
+from .noise import Noise
 from .plant import LinearPlant
 from .problem import TrackingProblem
 from .probing import Probing
@@ -113,6 +114,33 @@ def _spectral_radius(M: torch.Tensor) -> torch.Tensor:
     return torch.linalg.eigvals(M).abs().amax(-1)
 
 
+def _check_stabilizable(A: torch.Tensor, B: torch.Tensor, gamma: torch.Tensor) -> None:
+    """PBH test of (sqrt(gamma) A, B): every mode with sqrt(gamma)|lambda| >= 1 must be reachable
+    from u, else no gain has a finite discounted cost (and the ARE has no stabilizing solution)."""
+    for b in range(A.shape[0]):
+        a, bb, g = A[b].detach().cpu().numpy(), B[b].detach().cpu().numpy(), float(gamma[b])
+        n = a.shape[0]
+        for lam in np.linalg.eigvals(a):
+            if np.sqrt(g) * abs(lam) < 1 - 1e-12:
+                continue
+            M = np.concatenate([a - lam * np.eye(n), bb.astype(complex)], axis=1)
+            s = np.linalg.svd(M, compute_uv=False)
+            if s[-1] <= 1e-9 * max(s[0], 1e-300) or s.shape[0] < n:
+                raise PlantError(
+                    f"plant: (A, B) is not stabilizable under the discount (episode {b}): the mode "
+                    f"lambda = {lam:.6g} of A has sqrt(gamma)|lambda| = {np.sqrt(g) * abs(lam):.4g} >= 1 and "
+                    "u cannot move it (rank [A - lambda I, B] < n); check plant.B, or make "
+                    f"cost.gamma < {1 / abs(lam) ** 2:.4g}".replace("\n", " "))
+
+
+def build_noise(config: dict, batch: int, like) -> Noise | None:
+    """The learner's measurement noise and process disturbance (None when both are zero)."""
+    nc = config["noise"]
+    seed = nc["seed"] if nc["seed"] is not None else config["seed"] + 1
+    noise = Noise(nc["measurement"], nc["process"], batch, seed=seed, **like)
+    return noise if noise.enabled else None
+
+
 def build_problem(config: dict, device: torch.device | None = None) -> TrackingProblem:
     """The tracking problem of a resolved config, checked against the method's assumptions."""
     device = device or resolve_device(config["device"])
@@ -131,8 +159,13 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     if x0 is not None:
         x0 = _batched(x0, 1, "plant.x0", like)
         _check_shape(x0, (n,), "plant.x0", f"n = {n}")
+    noise_sizes = {f"noise.{k}": len(v) for k, v in config["noise"].items() if isinstance(v, list)}
     batch = _common_batch({"plant": plant.batch, "reference": exo.batch, "cost.gamma": gamma.shape[0],
-                           **({"plant.x0": x0.shape[0]} if x0 is not None else {})})
+                           **({"plant.x0": x0.shape[0]} if x0 is not None else {}), **noise_sizes})
+    if plant.batch != batch:       # the episodes come from cost.gamma, plant.x0 or noise lists
+        plant = LinearPlant(plant.A.expand(batch, n, n), plant.B, plant.C)
+    if exo.batch != batch:
+        exo = Exosystem(exo.F.expand(batch, -1, -1), exo.w0, exo.Cr)
     window = config["learner"]["window"]
 
     index = observability_index(plant.A.expand(batch, n, n), plant.C.expand(batch, p, n))
@@ -149,7 +182,9 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
         raise PlantError(f"cost.gamma: sqrt(gamma) F is not stable (episode {b}: spectral radius "
                          f"{float(rho[b]):.6f}); the discounted cost of tracking is infinite. Use "
                          "gamma < 1 for a persistent reference such as a sinusoid")
+    _check_stabilizable(plant.A, plant.B, gamma.expand(batch))
     problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0)
+    problem.noise = build_noise(config, batch, like)
     nf = num_features(problem.nz)
     if config["learner"]["samples"] < nf:
         raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
@@ -167,7 +202,8 @@ def learner_settings(config: dict) -> LearnerSettings:
     return LearnerSettings(beta=lc["beta"], samples=lc["samples"], max_iterations=lc["max_iterations"],
                            tol=lc["tol"], schedule=lc["exploration"]["schedule"],
                            rank_rtol=lc["rank_rtol"], cond_limit=lc["cond_limit"],
-                           restart=lc["restart"])
+                           restart=lc["restart"], divergence_limit=lc["divergence_limit"],
+                           lead=lc["exploration"]["lead"])
 
 
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:
@@ -199,8 +235,31 @@ def initial_guess(config: dict, problem: TrackingProblem):
     return H0, K0
 
 
-def build_learner(config: dict, problem: TrackingProblem):
-    """The learner named by ``learner.method``."""
+def build_learner(config: dict, problem: TrackingProblem, probing: Probing | None = None):
+    """The learner named by ``learner.method``; guarded (:mod:`.guard`) under the ``bursts``
+    schedule. ``probing``: use this instead of the config's (for instance one that records)."""
+    from .guard import guarded, output_bound
+    from .identify import IdentifyLearner
+    from .policy_iteration import PolicyIterationLearner, check_stabilizing
+
     H0, K0 = initial_guess(config, problem)
-    return MultistepQLearner(problem, learner_settings(config), build_probing(config, problem),
-                             H0=H0, K0=K0)
+    lc = config["learner"]
+    if lc["method"] == "critic":              # issue 5's baselines (lazy: Lightning loads slowly)
+        from .critic import build_critic
+        probing = probing if probing is not None else build_probing(config, problem)
+        return build_critic(config, problem, probing, K0)
+    if lc["method"] == "bptt":
+        from .bptt import BPTTLearner, settings_from_config
+        return BPTTLearner(problem, settings_from_config(config), K0=K0)
+    cls = {"value_iteration": MultistepQLearner, "policy_iteration": PolicyIterationLearner,
+           "identify": IdentifyLearner}[lc["method"]]
+    if lc["method"] == "policy_iteration":    # on the model side, like the observability check
+        m, like = problem.plant.ninputs, dict(dtype=problem.x0.dtype, device=problem.x0.device)
+        K_start = K0 if K0 is not None else torch.zeros(1, m, problem.nzp, **like)
+        check_stabilizing(problem, K_start.expand(problem.batch, m, problem.nzp))
+    extra = {}
+    if lc["exploration"]["schedule"] == "bursts":
+        cls = guarded(cls)
+        extra["guard_bound"] = output_bound(problem, lc["guard"]["max_output"], lc["guard"]["factor"])
+    probing = probing if probing is not None else build_probing(config, problem)
+    return cls(problem, learner_settings(config), probing, H0=H0, K0=K0, **extra)

@@ -22,7 +22,10 @@ from .errors import ConfigError
 __all__ = ["load_config", "resolve_config", "SCHEMA", "describe_schema", "METHODS"]
 
 REQUIRED = object()
-METHODS = ("value_iteration",)
+# value_iteration: eq. 28-30 (beta 0: one-step VI); policy_iteration: Algorithm 1 from one-step
+# data (needs a stabilizing initial_gain); identify: ARX identification, then the same ARE.
+# critic: MLP actor-critic (Lightning) on the same data; bptt: gradient descent through the model.
+METHODS = ("value_iteration", "policy_iteration", "identify", "critic", "bptt")
 
 
 # -- value checkers: each returns the normalized value or raises ConfigError ------------------
@@ -67,14 +70,28 @@ def as_bool(value, where):
     return value
 
 
+def _short(value, limit: int = 120) -> str:
+    """repr of a config value, cut so that a message stays one readable line."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _has_bool(value) -> bool:
+    if isinstance(value, (list, tuple)):
+        return any(_has_bool(v) for v in value)
+    return isinstance(value, bool)
+
+
 def _array(value, where) -> np.ndarray:
+    if _has_bool(value):            # numpy would read true as 1.0
+        raise ConfigError(f"{where}: expected numbers, got a boolean in {_short(value)}")
     try:
         arr = np.array(value, dtype=float)
     except (ValueError, TypeError):
         raise ConfigError(f"{where}: expected numbers in nested lists of equal length, got "
-                          f"{value!r}") from None
+                          f"{_short(value)}") from None
     if arr.dtype == object or not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{where}: expected finite numbers, got {value!r}")
+        raise ConfigError(f"{where}: expected finite numbers, got {_short(value)}")
     return arr
 
 
@@ -126,6 +143,24 @@ def as_number_or_list(value, where):
             raise ConfigError(f"{where}: the list is empty")
         return [_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
     return _number(value, where)
+
+
+def as_mapping(value, where):
+    if not isinstance(value, dict) or not value:
+        raise ConfigError(f"{where}: expected a non-empty mapping of keys, got {_type_name(value)} "
+                          f"({value!r})")
+    return dict(value)
+
+
+def as_sizes(value, where):
+    """A non-empty list of positive integers (hidden layer sizes)."""
+    if not isinstance(value, list) or not value:
+        raise ConfigError(f"{where}: expected a non-empty list of layer sizes such as [64, 64], got "
+                          f"{_type_name(value)} ({value!r})")
+    for i, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{where}[{i}]: expected a positive integer, got {v!r}")
+    return list(value)
 
 
 def optional(checker):
@@ -206,7 +241,10 @@ SCHEMA = Section(doc="top level", fields={
                        bounds=(0.0, 1.0, True, False)),
     }),
     "learner": Section(doc="the learning algorithm", fields={
-        "method": Field(as_str, "value_iteration", "learning algorithm", choices=METHODS),
+        "method": Field(as_str, "value_iteration", "learning algorithm: value_iteration (beta 0: one-step), "
+                        "policy_iteration (needs a stabilizing initial_gain), identify (ARX model + ARE), "
+                        "critic (MLP actor-critic, Lightning), bptt (gradient descent through the model)",
+                        choices=METHODS),
         "window": Field(as_int, 2, "N, the input/output window (>= observability index)", bounds=(1, math.inf, False, True)),
         "beta": Field(as_float, 4.0, "step-size rule N_j = 1 + floor(beta sqrt(j)); 0: one-step VI", bounds=(0.0, math.inf, False, True)),
         "samples": Field(as_int, 30, "least-squares rows per iteration per episode", bounds=(1, math.inf, False, True)),
@@ -222,11 +260,53 @@ SCHEMA = Section(doc="top level", fields={
                                   bounds=(1.0, math.inf, True, True)),
         "restart": Field(as_bool, True, "window_start: restart each iteration's behaviour trajectory from x0"),
         "exploration": Section(doc="probing", fields={
-            "schedule": Field(as_str, "window_start", "where probing enters",
-                              choices=("window_start", "every_step")),
+            "schedule": Field(as_str, "window_start", "where probing enters (bursts: one physical "
+                              "trajectory, guarded)", choices=("window_start", "every_step", "bursts")),
             "signal": Field(as_str, "gaussian", "probing signal", choices=("paper", "gaussian", "none")),
             "scale": Field(as_float, 0.05, "probing scale (paper signal: 0.001 is eq. 47)",
                            bounds=(0.0, math.inf, False, True)),
+            "lead": Field(optional(as_int), None, "bursts: probed steps before each window's first "
+                          "action (null: N; 2N also excites the state x[k-N])", bounds=(1, math.inf, False, True)),
+        }),
+        "guard": Section(doc="bursts schedule: the bound the one physical trajectory must stay in", fields={
+            "max_output": Field(optional(as_float), None, "trip when |y| exceeds this (output units, V); "
+                                "null: factor times the reference size ||Cr|| ||w0||", bounds=POS),
+            "factor": Field(as_float, 10.0, "bound in multiples of the reference size (when max_output "
+                            "is null)", bounds=POS),
+        }),
+        "critic": Section(doc="method critic: MLP Q-function and actor, trained with Lightning", fields={
+            "hidden": Field(as_sizes, [64, 64], "critic MLP hidden layer sizes"),
+            "activation": Field(as_str, "tanh", "hidden activation", choices=("tanh", "silu", "softplus")),
+            "linear_actor": Field(as_bool, True, "actor u = -K zp; false: an MLP actor (K = its "
+                                  "linearization at zp = 0)"),
+            "actor_hidden": Field(as_sizes, [32], "MLP actor hidden layer sizes (linear_actor: false)"),
+            "critic_lr": Field(as_float, 3e-3, "Adam learning rate of the critic", bounds=POS),
+            "actor_lr": Field(as_float, 1e-3, "Adam learning rate of the actor", bounds=POS),
+            "epochs": Field(as_int, 200, "epochs per iteration (one Trainer.fit)", bounds=(1, math.inf, False, True)),
+            "actor_start": Field(as_float, 0.5, "fraction of each iteration's epochs before the actor "
+                                 "trains too", bounds=(0.0, 1.0, False, True)),
+            "batch_size": Field(as_int, 0, "rows per batch; 0: all rows", bounds=(0, math.inf, False, True)),
+            "val_fraction": Field(as_float, 0.2, "fraction of the rows held out for validation",
+                                  bounds=(0.0, 1.0, False, True)),
+            "replay": Field(as_int, 1, "iterations of rows the critic fits (targets recomputed); 1: the "
+                            "newest only, like value_iteration", bounds=(1, math.inf, False, True)),
+            "gain_tol": Field(as_float, 1e-4, "stop when max|K^(j+1) - K^j| <= gain_tol max|K^(j+1)|", bounds=POS),
+            "accelerator": Field(as_str, "cpu", "Lightning accelerator (auto: a GPU when there is one)",
+                                 choices=("cpu", "auto")),
+            "threads": Field(as_int, 1, "torch intra-op threads while fitting (tiny matrices); 0: leave "
+                             "torch's setting", bounds=(0, math.inf, False, True)),
+        }),
+        "bptt": Section(doc="method bptt: gradient descent on K through the torch plant (knows the model)", fields={
+            "optimizer": Field(as_str, "lbfgs", "optimizer", choices=("lbfgs", "adam")),
+            "lr": Field(optional(as_float), None, "step size; null: 1.0 (lbfgs) or 0.01 (adam)", bounds=POS),
+            "horizon": Field(as_int, 0, "rollout length; 0: the T with gamma^T <= 1e-12",
+                             bounds=(0, math.inf, False, True)),
+            "windows": Field(as_int, 64, "excited initial windows per episode", bounds=(1, math.inf, False, True)),
+            "state_scale": Field(as_float, 1.0, "spread of their plant states, in reference amplitudes", bounds=POS),
+            "input_scale": Field(as_float, 1.0, "spread of their inputs, in reference amplitudes", bounds=POS),
+            "evaluations_per_step": Field(as_int, 20, "lbfgs: rollouts (max_iter) per optimizer step",
+                                          bounds=(1, math.inf, False, True)),
+            "tol": Field(as_float, 1e-9, "stop when a step changes K by at most tol max|K|", bounds=POS),
         }),
     }),
     "noise": Section(doc="noise in the learner's data only (the evaluation stays noise-free)", fields={
@@ -240,6 +320,15 @@ SCHEMA = Section(doc="top level", fields={
         "steps": Field(as_int, 2000, "rollout length in samples", bounds=(1, math.inf, False, True)),
         "tail": Field(as_float, 0.5, "fraction of the rollout, at its end, for the tracking RMS",
                       bounds=(0.0, 1.0, True, False)),
+    }),
+    "online": Section(doc="python -m torch_msql.online: the load step (one trajectory, bursts)", fields={
+        "plant_after": Field(optional(as_mapping), None, "plant keys that change at the step, e.g. "
+                             "{Ro: 40.0}; required by the online mode"),
+        "steps": Field(as_int, 6000, "length of the run in samples", bounds=(1, math.inf, False, True)),
+        "step_at": Field(as_int, 3000, "sample at which the plant changes", bounds=(1, math.inf, False, True)),
+        "threshold": Field(as_float, 1e-6, "detection: re-learn when the relative Bellman residual of "
+                           "the running policy, averaged over `window` samples, exceeds this", bounds=POS),
+        "window": Field(as_int, 20, "samples averaged by the detector", bounds=(1, math.inf, False, True)),
     }),
     "logging": Section(doc="outputs", fields={
         "tensorboard": Field(as_bool, True, "write TensorBoard event files"),

@@ -10,8 +10,10 @@ from typing import NamedTuple
 import torch
 
 from .problem import LoopState, TrackingProblem
+from .reconstruction import Window
 
-__all__ = ["Rollout", "rollout", "tracking_rms", "discounted_cost", "warm_start"]
+__all__ = ["Rollout", "rollout", "tracking_rms", "discounted_cost", "warm_start",
+           "closed_loop_matrix", "closed_loop_radius"]
 
 
 class Rollout(NamedTuple):
@@ -64,3 +66,33 @@ def discounted_cost(problem: TrackingProblem, K: torch.Tensor, horizon: int,
         total = total + discount * U.reshape(problem.batch, -1).sum(-1)
         discount = discount * problem.gamma
     return total
+
+
+def closed_loop_matrix(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
+    """The linear map of one closed-loop step ``u = -K zp`` on the simulator's state.
+
+    The state is ``s = [x; ubar; ybar; wbar]`` (``d = n + N(m + p + q)``) with the reference
+    set to zero: the reference is an input of the loop, not part of what has to be stable. The
+    map is read off :meth:`TrackingProblem.step` itself, one basis vector per column, so it is
+    exact for any ``K (batch, m, nzp)``, not just for gains of the form ``K_X M``. Uses the
+    model: ground-truth side only. Returns ``(batch, d, d)``.
+    """
+    B = problem.batch
+    n, m, p = problem.plant.nstates, problem.plant.ninputs, problem.plant.noutputs
+    q, N = problem.exo.nstates, problem.window
+    sizes = (n, N * m, N * p, N * q)
+    d = sum(sizes)
+    like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
+    E = torch.eye(d, **like).expand(B, d, d)                        # (batch, S = d, d)
+    x, ub, yb, wb = torch.split(E, sizes, dim=-1)
+    state = LoopState(x, torch.zeros(B, d, q, **like),
+                      Window(ub.reshape(B, d, N, m), yb.reshape(B, d, N, p), wb.reshape(B, d, N, q)))
+    nxt, _, _ = problem.step(state, problem.policy(K, state))
+    w = nxt.window
+    image = torch.cat([nxt.x, w.ubar.flatten(-2), w.ybar.flatten(-2), w.wbar.flatten(-2)], -1)
+    return image.transpose(-1, -2)                                  # column i: image of e_i
+
+
+def closed_loop_radius(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
+    """Spectral radius of :func:`closed_loop_matrix` ``(batch,)``; below 1: ``K`` stabilizes."""
+    return torch.linalg.eigvals(closed_loop_matrix(problem, K)).abs().amax(-1)

@@ -18,12 +18,14 @@ from dataclasses import dataclass
 
 import torch
 
-from .features import greedy_gain, quadratic_features, quadratic_form, theta_to_kernel
+from .features import greedy_gain, num_features, quadratic_features, quadratic_form, theta_to_kernel
+from .identifiability import minimum_norm, z_labels
 from .lstsq import LstsqResult, solve_bellman_lstsq
 from .plant import batched_matvec
 from .problem import TrackingProblem
 from .probing import Probing
 from .rollouts import Transitions, collect, warm_up
+from .status import EpisodeMonitor
 
 __all__ = ["LearnerSettings", "IterationInfo", "MultistepQLearner", "step_size"]
 
@@ -44,10 +46,15 @@ class LearnerSettings:
     schedule: str = "window_start"
     rank_rtol: float = 1e-10
     cond_limit: float = 1e12
+    # An episode whose measured signals exceed divergence_limit times their size after the
+    # warm-up is flagged diverged and frozen (instead of running on to Inf).
+    divergence_limit: float = 1e6
     # window_start only: start each iteration's behaviour trajectory afresh from x0 (the
     # reference runs on). The rows are rollouts of their own anyway; restarting keeps an
     # intermediate destabilizing policy from compounding over iterations (SPEC section 6).
     restart: bool = True
+    # bursts only: probed steps before each window's first action (None: N, the window).
+    lead: int | None = None
 
 
 @dataclass
@@ -84,6 +91,11 @@ class MultistepQLearner:
         self.last = None                                                         # IterationInfo
         self.state, self.k = warm_up(problem, problem.initial_state(), 0, probing)
         self.transitions += problem.window
+        self.null = None                                # NullSpace of the last solve, if any
+        r = problem.recon
+        self.monitor = EpisodeMonitor(B, num_features(l), problem.zp(self.state).abs().flatten(1).amax(-1),
+                                      settings.divergence_limit,
+                                      z_labels(r.ninputs, r.noutputs, r.nexo, r.window))
 
     # -- one iteration ------------------------------------------------------------------------
     @property
@@ -107,7 +119,11 @@ class MultistepQLearner:
     def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
         """The new kernel ``(batch, l, l)`` from one batched least squares."""
         Phi, Y = self.targets(data)
-        res = solve_bellman_lstsq(Phi, Y, rank_rtol=self.settings.rank_rtol)
+        # What counts as lost rank is not solved for either (gelsd cut-off), and the directions
+        # the data cannot determine are removed (minimum norm), so H does not drift along them.
+        res = solve_bellman_lstsq(Phi, Y, rank_rtol=self.settings.rank_rtol,
+                                  rcond=self.settings.rank_rtol if Phi.device.type == "cpu" else None)
+        res, self.null = minimum_norm(Phi, res, self.problem.plant.ninputs, self.settings.rank_rtol)
         return theta_to_kernel(res.theta, self.problem.nz), res
 
     def step(self) -> IterationInfo:
@@ -117,12 +133,15 @@ class MultistepQLearner:
         if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
             self.restart_behaviour()
         data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
-                                           self.K, self.probing, self.settings.samples, N_j)
+                                           self.K, self.probing, self.settings.samples, N_j,
+                                           lead=self.settings.lead)
         self.transitions += active.cpu().long() * data.steps
+        grown = self.monitor.grown(data.z, active)     # behaviour beyond the divergence bound
         H_new, res = self.solve(data)
         K_new = greedy_gain(H_new, self.problem.plant.ninputs)
-        finite = res.finite & torch.isfinite(H_new).flatten(1).all(-1) \
-            & torch.isfinite(K_new).flatten(1).all(-1)
+        finite_H = torch.isfinite(H_new).flatten(1).all(-1)
+        finite_K = torch.isfinite(K_new).flatten(1).all(-1)
+        finite = res.finite & finite_H & finite_K & ~grown
         dH = (H_new - self.H).abs().flatten(1).amax(-1)
         dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
         update = active & finite
@@ -131,6 +150,8 @@ class MultistepQLearner:
         scale = H_new.abs().flatten(1).amax(-1)
         self.converged |= update & (dH <= self.settings.tol * scale)
         self.failed |= active & ~finite
+        self.monitor.record(self.iteration + 1, active, res, self.null, dH, scale, grown,
+                            res.finite, finite_H, finite_K)
         self.iterations += active.cpu().long()
         self.iteration += 1
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
@@ -145,21 +166,16 @@ class MultistepQLearner:
 
     # -- status -------------------------------------------------------------------------------
     def status(self) -> list[str]:
-        """Per episode: ok, non_finite, rank_deficient, ill_conditioned or not_converged."""
-        nf = self.problem.nz * (self.problem.nz + 1) // 2
-        out = []
-        for b in range(self.problem.batch):
-            if self.failed[b]:
-                out.append("non_finite")
-            elif self.last is not None and int(self.last.rank[b]) < nf and not self.converged[b]:
-                out.append("rank_deficient")
-            elif self.last is not None and float(self.last.cond[b]) > self.settings.cond_limit:
-                out.append("ill_conditioned")
-            elif not self.converged[b]:
-                out.append("not_converged")
-            else:
-                out.append("ok")
-        return out
+        """Per episode: ok, not_converged, rank_deficient, ill_conditioned, diverged or
+        non_finite (see :mod:`torch_msql.status`)."""
+        return self.monitor.status(self.converged, self.settings.cond_limit)
+
+    def status_details(self) -> list[dict]:
+        """Per episode: the status, a one-line message and the numbers behind it (rank,
+        condition number, last dH, signal growth, undetermined directions)."""
+        st = self.settings
+        return self.monitor.details(self.converged, tol=st.tol, cond_limit=st.cond_limit,
+                                    max_iterations=st.max_iterations)
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -168,7 +184,7 @@ class MultistepQLearner:
             "H": self.H, "K": self.K, "iteration": self.iteration, "converged": self.converged,
             "failed": self.failed, "iterations": self.iterations, "transitions": self.transitions,
             "x": s.x, "w": s.w, "window": tuple(s.window), "k": self.k,
-            "probing": self.probing.state_dict(),
+            "probing": self.probing.state_dict(), "monitor": self.monitor.state_dict(),
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -181,3 +197,5 @@ class MultistepQLearner:
         self.state = LoopState(sd["x"], sd["w"], Window(*sd["window"]))
         self.k = int(sd["k"])
         self.probing.load_state_dict(sd["probing"])
+        if "monitor" in sd:
+            self.monitor.load_state_dict(sd["monitor"])

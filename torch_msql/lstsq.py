@@ -32,7 +32,8 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         Phi: ``(batch, rows, f)`` features; row r of episode b uses only episode b's data.
         Y: ``(batch, rows)`` targets.
         rank_rtol: singular values below ``rank_rtol * s_max`` count as lost rank in the report.
-        rcond: cut-off of the minimum-norm solve (CPU driver ``gelsy``); None: LAPACK's default.
+        rcond: cut-off of the minimum-norm solve of rank-deficient episodes (CPU driver
+            ``gelsd``); None: LAPACK's default.
     """
     finite = torch.isfinite(Phi).all(-1).all(-1) & torch.isfinite(Y).all(-1)
     keep = finite.reshape(-1, 1, 1)
@@ -43,14 +44,24 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     y_scale = Y.abs().amax(dim=1, keepdim=True).clamp_min(tiny)           # (batch, 1)
     Phi_s = Phi / col_scale.unsqueeze(1)
     Y_s = Y / y_scale
-    # gelsy (complete orthogonal factorization) returns the minimum-norm solution of a
-    # rank-deficient system too, at a quarter of gelsd's cost here; CUDA offers only gels.
-    driver = "gelsy" if Phi.device.type == "cpu" else "gels"
-    sol = torch.linalg.lstsq(Phi_s, Y_s.unsqueeze(-1), rcond=rcond, driver=driver).solution[..., 0]
-    theta = sol * y_scale / col_scale
     s = torch.linalg.svdvals(Phi_s)
     s_max = s[..., :1].clamp_min(tiny)
     rank = (s > rank_rtol * s_max).sum(-1)
+    # Full-rank episodes: QR (gels), as fast as gelsy here. Rank-deficient ones: gelsd (SVD,
+    # minimum norm). Not gelsy: torch leaves its pivot array uninitialized, so its results
+    # (even its rank) depend on stale memory and differ from call to call (pytorch#187411).
+    # CUDA offers only gels.
+    full = (rank == Phi.shape[2]) & (Phi.shape[1] >= Phi.shape[2])
+    sol = torch.zeros_like(Phi_s[..., 0, :])
+    if Phi.device.type != "cpu":
+        sol = torch.linalg.lstsq(Phi_s, Y_s.unsqueeze(-1), rcond=rcond, driver="gels").solution[..., 0]
+    else:
+        for subset, driver in ((full, "gels"), (~full, "gelsd")):
+            if bool(subset.any()):
+                idx = torch.nonzero(subset).flatten()
+                sol[idx] = torch.linalg.lstsq(Phi_s[idx], Y_s[idx].unsqueeze(-1), rcond=rcond,
+                                              driver=driver).solution[..., 0]
+    theta = sol * y_scale / col_scale
     cond = s_max[..., 0] / s[..., -1].clamp_min(tiny)
     if Phi.shape[1] < Phi.shape[2]:        # fewer rows than unknowns: rank deficient by design
         cond = torch.full_like(cond, float("inf"))

@@ -7,7 +7,6 @@ Each episode (batch element) has its own matrices. Shapes, batch first:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -74,7 +73,7 @@ class LinearPlant(nn.Module):
         A, B, C = (M if M.dim() == 3 else M.unsqueeze(0) for M in (A, B, C))
         batch = max(A.shape[0], B.shape[0], C.shape[0])
         A, B, C = (M.expand(batch, *M.shape[1:]).clone() for M in (A, B, C))
-        n, m, p = A.shape[-1], B.shape[-1], C.shape[-2]
+        n = A.shape[-1]
         if A.shape[-2:] != (n, n) or B.shape[-2] != n or C.shape[-1] != n:
             raise ValueError(
                 f"plant shapes do not fit: A {tuple(A.shape)}, B {tuple(B.shape)}, C {tuple(C.shape)}"

@@ -110,16 +110,27 @@ class TrackingProblem(nn.Module):
         """``u = -K zp`` with ``K (batch, m, nzp)`` -> ``(batch, *S, m)``."""
         return -batched_matvec(K, self.zp(state))
 
-    def step(self, state: LoopState, u: torch.Tensor):
+    # Measurement noise and process disturbance of the learner's data (a .noise.Noise, set by
+    # build_problem); only steps asked for with noisy=True see them, so evaluation is clean.
+    noise = None
+
+    def step(self, state: LoopState, u: torch.Tensor, noisy: bool = False):
         """Apply ``u (batch, *S, m)``. Returns the next state, ``U (batch, *S)`` and the tracking
-        error ``e = y - r (batch, *S, p)`` of this step."""
+        error ``e = y - r (batch, *S, p)`` of this step (with ``noisy``: the measured y, and the
+        disturbed next state, when :attr:`noise` is set)."""
+        noisy = noisy and self.noise is not None
         y = self.plant.output(state.x)
+        if noisy:
+            y = self.noise.measure(y)
         e = y - self.exo.reference(state.w)
         U = torch.einsum("bsi,bij,bsj->bs", *self._flat(e, self.Q)) \
             + torch.einsum("bsi,bij,bsj->bs", *self._flat(u, self.R))
         U = U.reshape(e.shape[:-1])
         window = self.recon.push(state.window, u, y, state.w)
-        return LoopState(self.plant(state.x, u), self.exo(state.w), window), U, e
+        x_next = self.plant(state.x, u)
+        if noisy:
+            x_next = self.noise.disturb(x_next)
+        return LoopState(x_next, self.exo(state.w), window), U, e
 
     @staticmethod
     def _flat(v, W):

@@ -7,6 +7,7 @@ Used only to measure the learner, never by it. Shapes, batch first: ``A (batch, 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,23 +59,33 @@ def solve_discounted_are(Tm, B1, Pi, R, gamma, *, residual_tol: float = 1e-8):
         a = np.sqrt(g) * Tm[b].detach().cpu().numpy()
         bb = np.sqrt(g) * B1[b].detach().cpu().numpy()
         pi, r = Pi[b].detach().cpu().numpy(), R[b].detach().cpu().numpy()
-        try:
-            P = scipy.linalg.solve_discrete_are(a, bb, pi, r)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            raise RiccatiError(
-                f"episode {b}: the discounted ARE has no stabilizing solution ({exc}); check that "
-                "(A, B) is stabilizable and (A, C) detectable, or change gamma"
-            ) from None
-        P = 0.5 * (P + P.T)
-        G = r + bb.T @ P @ bb
-        residual = pi + a.T @ P @ a - a.T @ P @ bb @ np.linalg.solve(G, bb.T @ P @ a) - P
-        rel = np.abs(residual).max() / max(np.abs(P).max(), np.finfo(float).tiny)
-        closed = a - bb @ np.linalg.solve(G, bb.T @ P @ a)
-        radius = np.abs(np.linalg.eigvals(closed)).max()
+        # scipy balances the pencil first; with entries of very different sizes (a reference of
+        # nearly zero frequency: F = I + 1e-12) balancing itself breaks, so retry without it.
+        for balanced in (True, False):
+            try:
+                with np.errstate(all="ignore"), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    P = scipy.linalg.solve_discrete_are(a, bb, pi, r, balanced=balanced)
+            except (np.linalg.LinAlgError, ValueError) as exc:
+                if balanced:
+                    continue
+                raise RiccatiError(
+                    f"cost: the discounted ARE has no stabilizing solution for episode {b} ({exc}); "
+                    "check that (A, B) is stabilizable and (A, C) detectable, or change cost.gamma"
+                ) from None
+            P = 0.5 * (P + P.T)
+            G = r + bb.T @ P @ bb
+            residual = pi + a.T @ P @ a - a.T @ P @ bb @ np.linalg.solve(G, bb.T @ P @ a) - P
+            rel = np.abs(residual).max() / max(np.abs(P).max(), np.finfo(float).tiny)
+            closed = a - bb @ np.linalg.solve(G, bb.T @ P @ a)
+            radius = np.abs(np.linalg.eigvals(closed)).max()
+            if np.isfinite(rel) and rel <= residual_tol and radius < 1.0:
+                break
         if not np.isfinite(rel) or rel > residual_tol or radius >= 1.0:
             raise RiccatiError(
-                f"episode {b}: no stabilizing ARE solution (relative residual {rel:.2e}, "
-                f"closed-loop spectral radius of sqrt(gamma)(Tm - B1 K) {radius:.6f})"
+                f"cost: no stabilizing solution of the discounted ARE for episode {b} (relative "
+                f"residual {rel:.2e}, closed-loop spectral radius of sqrt(gamma)(Tm - B1 K) "
+                f"{radius:.6f}); check plant.A/plant.B, cost.Q, cost.R or cost.gamma"
             )
         P_list.append(P)
         res_list.append(rel)

@@ -11,7 +11,8 @@ from pathlib import Path
 
 from .errors import ConfigError
 
-__all__ = ["new_run_dir", "claim_run_dir", "atomic_write_text", "atomic_write_json", "safe_name"]
+__all__ = ["new_run_dir", "claim_run_dir", "atomic_write_text", "atomic_write_bytes", "atomic_write_json",
+           "safe_name"]
 
 
 def safe_name(name: str) -> str:
@@ -48,19 +49,32 @@ def claim_run_dir(path: str | Path) -> Path:
     return path
 
 
-def atomic_write_text(path: str | Path, text: str) -> None:
+def _atomic_write(path: str | Path, data: str | bytes) -> None:
     """Write to a temporary file beside ``path``, then rename it over: readers never see half."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        # mkstemp makes 0600 files; give results the permissions a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    _atomic_write(path, text)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """:func:`atomic_write_text` for bytes (checkpoints)."""
+    _atomic_write(path, data)
 
 
 def atomic_write_json(path: str | Path, obj) -> None:

@@ -7,6 +7,8 @@ from collections import Counter
 
 __all__ = ["format_summary"]
 
+MAX_FLAGGED = 5          # episodes whose status message is printed
+
 
 def _stats(values) -> tuple[float, float, float]:
     finite = sorted(v for v in values if v is not None and math.isfinite(v))
@@ -23,22 +25,39 @@ def format_summary(result: dict, run_dir) -> str:
     rows = [
         ("max|H - H*|", result["H_error"], "{:.3e}"),
         ("max|K - K*|", result["K_error"], "{:.3e}"),
+        *([("  ... determined part of H", result["H_error_determined"], "{:.3e}")]
+          if result.get("H_error_determined") and result["H_error_determined"] != result["H_error"] else []),
         ("iterations", result["iterations"], "{:.0f}"),
         ("transitions / episode", result["transitions"], "{:.0f}"),
         ("tracking RMS, learned K", result["evaluation"]["tracking_rms"], "{:.4e}"),
         ("tracking RMS, K*", result["evaluation"]["tracking_rms_star"], "{:.4e}"),
+        *([("closed-loop radius, K", result["closed_loop_radius"]["learned"], "{:.4f}"),
+           ("closed-loop radius, K*", result["closed_loop_radius"]["optimal"], "{:.4f}")]
+          if result.get("closed_loop_radius") else []),
     ]
     status = Counter(result["status"])
     lines = [
         f"run        {run_dir}",
         f"method     {result['method']} (schedule {result['schedule']}), {n} episode(s), "
         f"{sum(result['converged'])}/{n} converged",
-        f"status     " + ", ".join(f"{k}: {v}" for k, v in sorted(status.items())),
+        "status     " + ", ".join(f"{k}: {v}" for k, v in sorted(status.items())),
         "",
         f"{'':26s}{'min':>12s}{'median':>12s}{'max':>12s}",
     ]
     for label, values, fmt in rows:
         cells = [fmt.format(v) if math.isfinite(v) else "n/a" for v in _stats(values)]
         lines.append(f"{label:26s}" + "".join(f"{c:>12s}" for c in cells))
+    flagged = [(b, d) for b, d in enumerate(result.get("status_detail") or []) if d["status"] != "ok"]
+    if flagged:
+        lines.append("")
+        for b, d in flagged[:MAX_FLAGGED]:
+            lines.append(f"episode {b}: {d['status']}: {d['message']}")
+        if len(flagged) > MAX_FLAGGED:
+            lines.append(f"... and {len(flagged) - MAX_FLAGGED} more flagged episodes (result.json status_detail)")
+    radius = (result.get("closed_loop_radius") or {}).get("optimal") or []
+    unstable = [b for b, r in enumerate(radius) if r is not None and r >= 1.0]
+    if unstable:
+        lines += ["", f"note: K* itself does not stabilize the plant in episode(s) {unstable[:MAX_FLAGGED]}: "
+                  "a discounted optimum only needs sqrt(gamma) radius < 1; raise cost.gamma"]
     lines += ["", f"wall time  {result['wall_time_s']:.2f} s"]
     return "\n".join(lines)
