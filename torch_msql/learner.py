@@ -174,8 +174,15 @@ class MultistepQLearner:
         """Per episode: the status, a one-line message and the numbers behind it (rank,
         condition number, last dH, signal growth, undetermined directions)."""
         st = self.settings
-        return self.monitor.details(self.converged, tol=st.tol, cond_limit=st.cond_limit,
-                                    max_iterations=st.max_iterations)
+        details = self.monitor.details(self.converged, tol=st.tol, cond_limit=st.cond_limit,
+                                       max_iterations=st.max_iterations)
+        if st.schedule == "every_step" and st.beta > 0:
+            for d in details:
+                if d["status"] == "not_converged":
+                    d["message"] += ("; under the every_step schedule the multistep target is "
+                                     "biased (probing inside the windows), so dH need not reach "
+                                     "tol: use window_start or bursts")
+        return details
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
