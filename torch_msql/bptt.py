@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from .evaluation import discounted_cost
-from .learner import IterationInfo
+from .learner import IterationInfo, IterativeLearner
 from .policy_cost import cost_horizon, excited_windows
 from .problem import LoopState, TrackingProblem
 from .status import status_ladder
@@ -68,7 +68,7 @@ def settings_from_config(config: dict) -> BPTTSettings:
                         rank_rtol=config["learner"]["rank_rtol"])
 
 
-class BPTTLearner:
+class BPTTLearner(IterativeLearner):
     """Gradient descent on ``K (batch, m, nzp)`` through the simulator; the learner protocol of
     :class:`.learner.MultistepQLearner` (step, done, H, K, converged, failed, iterations,
     transitions, status, state_dict)."""
@@ -115,14 +115,6 @@ class BPTTLearner:
         self.last = None
 
     # -- protocol -----------------------------------------------------------------------------
-    @property
-    def active(self) -> torch.Tensor:
-        return ~(self.converged | self.failed)
-
-    @property
-    def done(self) -> bool:
-        return bool(not self.active.any()) or self.iteration >= self.settings.max_iterations
-
     def objective(self, K: torch.Tensor) -> torch.Tensor:
         """Normalized controllable cost per episode ``(batch,)``, differentiable in ``K``."""
         J = discounted_cost(self.problem, K, self.horizon, self.windows)

@@ -50,7 +50,7 @@ from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
 
 from .errors import ConfigError
-from .learner import IterationInfo, step_size
+from .learner import IterationInfo, IterativeLearner, step_size
 from .plant import batched_matvec
 from .policy_cost import cost_horizon, cost_ratio, excited_windows
 from .problem import TrackingProblem
@@ -303,7 +303,7 @@ def _quiet_and_contained(threads: int = 0):
         torch.set_num_threads(num_threads)
 
 
-class CriticLearner:
+class CriticLearner(IterativeLearner):
     """Actor-critic value iteration on the kernel learner's data stream; the learner protocol of
     :class:`.learner.MultistepQLearner` (step, done, H, K, converged, failed, iterations,
     transitions, status, state_dict). ``truth`` (optional) is used for logging only."""
@@ -371,14 +371,6 @@ class CriticLearner:
         return self._eval
 
     # -- one iteration ------------------------------------------------------------------------
-    @property
-    def active(self) -> torch.Tensor:
-        return ~(self.converged | self.failed)
-
-    @property
-    def done(self) -> bool:
-        return bool(not self.active.any()) or self.iteration >= self.settings.max_iterations
-
     def restart_behaviour(self) -> None:
         """x back to x0 and a fresh window (N probed steps); w keeps running (as value_iteration)."""
         fresh = self.problem.initial_state()._replace(w=self.state.w)

@@ -27,7 +27,7 @@ from .probing import Probing
 from .rollouts import Transitions, collect, warm_up
 from .status import EpisodeMonitor
 
-__all__ = ["LearnerSettings", "IterationInfo", "MultistepQLearner", "step_size"]
+__all__ = ["LearnerSettings", "IterationInfo", "IterativeLearner", "MultistepQLearner", "step_size"]
 
 
 def step_size(beta: float, j: int) -> int:
@@ -70,7 +70,34 @@ class IterationInfo:
     active: torch.Tensor
 
 
-class MultistepQLearner:
+class IterativeLearner:
+    """The contract every learner keeps, so that :func:`torch_msql.train.run_experiment` drives
+    all of them alike (value iteration, policy iteration, identify, critic, BPTT).
+
+    A subclass sets ``problem``, ``settings`` (with ``max_iterations``), ``H (batch, l, l)``
+    (NaN where it has none), ``K (batch, m, nzp)``, ``iteration`` (int), and the per-episode
+    ``converged``, ``failed`` (bool, ``(batch,)``), ``iterations``, ``transitions`` (long,
+    ``(batch,)``, plant steps used while active); it implements :meth:`step` (one iteration for
+    all still-active episodes, returning an :class:`IterationInfo`), ``status()`` (one of
+    :data:`torch_msql.status.STATUSES` per episode), ``state_dict()`` and
+    ``load_state_dict()`` (tensors and plain values only: checkpoints load with
+    ``weights_only=True``). Optional: ``status_details()`` and ``result_extras()``.
+    """
+
+    @property
+    def active(self) -> torch.Tensor:
+        """``(batch,)``: episodes still learning."""
+        return ~(self.converged | self.failed)
+
+    @property
+    def done(self) -> bool:
+        return bool(not self.active.any()) or self.iteration >= self.settings.max_iterations
+
+    def step(self) -> "IterationInfo":
+        raise NotImplementedError
+
+
+class MultistepQLearner(IterativeLearner):
     """Value iteration on the Q-kernel from input/output data. Holds its whole state, so a run
     can be stepped, inspected, saved (:meth:`state_dict`) and resumed."""
 
@@ -98,14 +125,6 @@ class MultistepQLearner:
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window))
 
     # -- one iteration ------------------------------------------------------------------------
-    @property
-    def active(self) -> torch.Tensor:
-        return ~(self.converged | self.failed)
-
-    @property
-    def done(self) -> bool:
-        return bool(not self.active.any()) or self.iteration >= self.settings.max_iterations
-
     def horizon(self) -> int:
         return step_size(self.settings.beta, self.iteration)
 
