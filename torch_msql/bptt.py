@@ -187,10 +187,8 @@ class BPTTLearner(IterativeLearner):
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
         w = self.windows
-        return {"param": self.param.detach().clone(), "K": self.K, "iteration": self.iteration,
-                "evaluations": self.evaluations, "converged": self.converged, "failed": self.failed,
-                "iterations": self.iterations, "transitions": self.transitions,
-                "optimizer": self.optimizer.state_dict(), "fixed": self.fixed, "scale": self.scale, "dK": self.dK,
+        return {"param": self.param.detach().clone(), **self.progress_state(),
+                "evaluations": self.evaluations, "optimizer": self.optimizer.state_dict(), "fixed": self.fixed, "scale": self.scale, "dK": self.dK,
                 "windows": {"x": w.x, "w": w.w, "window": tuple(w.window)}}
 
     def load_state_dict(self, sd: dict) -> None:
@@ -198,9 +196,8 @@ class BPTTLearner(IterativeLearner):
 
         with torch.no_grad():
             self.param.copy_(sd["param"])
-        self.K, self.iteration, self.evaluations = sd["K"], int(sd["iteration"]), int(sd["evaluations"])
-        self.converged, self.failed = sd["converged"], sd["failed"]
-        self.iterations, self.transitions = sd["iterations"], sd["transitions"]
+        self.load_progress(sd)
+        self.evaluations = int(sd["evaluations"])
         self.optimizer.load_state_dict(sd["optimizer"])
         self.fixed, self.scale, self.dK = sd["fixed"], sd["scale"], sd["dK"]
         ws = sd["windows"]

@@ -371,12 +371,6 @@ class CriticLearner(IterativeLearner):
         return self._eval
 
     # -- one iteration ------------------------------------------------------------------------
-    def restart_behaviour(self) -> None:
-        """x back to x0 and a fresh window (N probed steps); w keeps running (as value_iteration)."""
-        fresh = self.problem.initial_state()._replace(w=self.state.w)
-        self.state, self.k = warm_up(self.problem, fresh, self.k, self.probing)
-        self.transitions += self.active.cpu().long() * self.problem.window
-
     def targets(self, data: Transitions) -> torch.Tensor:
         """``Y (batch, rows)`` of eq. 28 with the frozen previous critic and actor."""
         Y = data.cost.clone()
@@ -520,34 +514,24 @@ class CriticLearner(IterativeLearner):
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        s = self.state
         return {
             "module": self.module.state_dict(), "updates": self.module.updates,
             "prev": None if self.prev is None else self.prev.state_dict(),
-            "H": self.H, "K": self.K, "iteration": self.iteration, "converged": self.converged,
-            "failed": self.failed, "iterations": self.iterations, "transitions": self.transitions,
-            "x": s.x, "w": s.w, "window": tuple(s.window), "k": self.k,
-            "probing": self.probing.state_dict(), "losses": self.losses,
+            "H": self.H, **self.progress_state(), **self.behaviour_state(), "losses": self.losses,
             "buffer": [tuple(d) for d in self.buffer], "diverged": self.diverged, "data_scale": self.data_scale,
             "dK": self.dK,
         }
 
     def load_state_dict(self, sd: dict) -> None:
-        from .problem import LoopState
-        from .reconstruction import Window
-
         self.module.load_state_dict(sd["module"])
         self.module.updates = int(sd["updates"])
         self.prev = None
         if sd["prev"] is not None:
             self.prev = self._snapshot()
             self.prev.load_state_dict(sd["prev"])
-        self.H, self.K, self.iteration = sd["H"], sd["K"], int(sd["iteration"])
-        self.converged, self.failed = sd["converged"], sd["failed"]
-        self.iterations, self.transitions = sd["iterations"], sd["transitions"]
-        self.state = LoopState(sd["x"], sd["w"], Window(*sd["window"]))
-        self.k = int(sd["k"])
-        self.probing.load_state_dict(sd["probing"])
+        self.H = sd["H"]
+        self.load_progress(sd)
+        self.load_behaviour(sd)
         self.losses = list(sd["losses"])
         self.buffer = [Transitions(*d) for d in sd["buffer"]]
         self.diverged, self.data_scale, self.dK = sd["diverged"], sd["data_scale"], sd["dK"]

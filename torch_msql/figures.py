@@ -62,13 +62,18 @@ def tracking_figure(t, y, r, learn_end=None, unit="V", title="Fig. 2: tracking o
     return fig
 
 
-def error_figure(t, e, learn_end=None, unit="V", title="Fig. 3: tracking error e = y - r"):
+def _time_figure(t, v, color, ylabel, learn_end, title):
+    """One signal against time (s), with the end of learning marked."""
     fig, ax = _figure(title)
-    ax.plot(_np(t), _np(e), color=COLORS[3], lw=1.0)
+    ax.plot(_np(t), _np(v), color=color, lw=1.0)
     _mark_learning(ax, learn_end)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel(f"tracking error ({unit})")
+    ax.set_ylabel(ylabel)
     return fig
+
+
+def error_figure(t, e, learn_end=None, unit="V", title="Fig. 3: tracking error e = y - r"):
+    return _time_figure(t, e, COLORS[3], f"tracking error ({unit})", learn_end, title)
 
 
 def dH_figure(curves: dict, marks: dict | None = None,
@@ -106,12 +111,7 @@ def gain_figure(K_history, K_star, labels=None, title="Fig. 6: components of K p
 
 
 def input_figure(t, u, learn_end=None, unit="V", title="Fig. 7: control input u (bridge voltage)"):
-    fig, ax = _figure(title)
-    ax.plot(_np(t), _np(u), color=COLORS[2], lw=1.0)
-    _mark_learning(ax, learn_end)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel(f"input u ({unit})")
-    return fig
+    return _time_figure(t, u, COLORS[2], f"input u ({unit})", learn_end, title)
 
 
 def probing_figure(t, probe, learn_end=None, paper_end=None, unit="V",

@@ -96,6 +96,39 @@ class IterativeLearner:
     def step(self) -> "IterationInfo":
         raise NotImplementedError
 
+    # -- shared pieces of state_dict / load_state_dict ------------------------------------------
+    _PROGRESS = ("K", "iteration", "converged", "failed", "iterations", "transitions")
+
+    def progress_state(self) -> dict:
+        """K and the per-episode progress counters, under their attribute names."""
+        return {name: getattr(self, name) for name in self._PROGRESS}
+
+    def load_progress(self, sd: dict) -> None:
+        for name in self._PROGRESS:
+            setattr(self, name, sd[name])
+        self.iteration = int(self.iteration)
+
+    # Learners that collect data from a behaviour trajectory (attributes problem, state, k,
+    # probing; value iteration and its subclasses, the critic) share the following.
+    def behaviour_state(self) -> dict:
+        s = self.state
+        return {"x": s.x, "w": s.w, "window": tuple(s.window), "k": self.k,
+                "probing": self.probing.state_dict()}
+
+    def load_behaviour(self, sd: dict) -> None:
+        from .problem import LoopState
+        from .reconstruction import Window
+
+        self.state = LoopState(sd["x"], sd["w"], Window(*sd["window"]))
+        self.k = int(sd["k"])
+        self.probing.load_state_dict(sd["probing"])
+
+    def restart_behaviour(self) -> None:
+        """x back to x0 and a fresh window (N probed steps); w keeps running."""
+        fresh = self.problem.initial_state()._replace(w=self.state.w)
+        self.state, self.k = warm_up(self.problem, fresh, self.k, self.probing)
+        self.transitions += self.active.cpu().long() * self.problem.window
+
 
 class MultistepQLearner(IterativeLearner):
     """Value iteration on the Q-kernel from input/output data. Holds its whole state, so a run
@@ -176,13 +209,6 @@ class MultistepQLearner(IterativeLearner):
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
 
-    def restart_behaviour(self) -> None:
-        """x back to x0 and a fresh window (N probed steps); w keeps running."""
-        fresh = self.problem.initial_state()
-        fresh = fresh._replace(w=self.state.w)
-        self.state, self.k = warm_up(self.problem, fresh, self.k, self.probing)
-        self.transitions += self.active.cpu().long() * self.problem.window
-
     # -- status -------------------------------------------------------------------------------
     def status(self) -> list[str]:
         """Per episode: ok, not_converged, rank_deficient, ill_conditioned, diverged or
@@ -205,23 +231,12 @@ class MultistepQLearner(IterativeLearner):
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        s = self.state
-        return {
-            "H": self.H, "K": self.K, "iteration": self.iteration, "converged": self.converged,
-            "failed": self.failed, "iterations": self.iterations, "transitions": self.transitions,
-            "x": s.x, "w": s.w, "window": tuple(s.window), "k": self.k,
-            "probing": self.probing.state_dict(), "monitor": self.monitor.state_dict(),
-        }
+        return {"H": self.H, **self.progress_state(), **self.behaviour_state(),
+                "monitor": self.monitor.state_dict()}
 
     def load_state_dict(self, sd: dict) -> None:
-        from .problem import LoopState
-        from .reconstruction import Window
-
-        self.H, self.K, self.iteration = sd["H"], sd["K"], int(sd["iteration"])
-        self.converged, self.failed = sd["converged"], sd["failed"]
-        self.iterations, self.transitions = sd["iterations"], sd["transitions"]
-        self.state = LoopState(sd["x"], sd["w"], Window(*sd["window"]))
-        self.k = int(sd["k"])
-        self.probing.load_state_dict(sd["probing"])
+        self.H = sd["H"]
+        self.load_progress(sd)
+        self.load_behaviour(sd)
         if "monitor" in sd:
             self.monitor.load_state_dict(sd["monitor"])
