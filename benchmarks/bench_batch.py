@@ -14,7 +14,7 @@ import time
 import torch
 
 import torch_msql as tm
-from torch_msql.lstsq import solve_bellman_lstsq
+from torch_msql.learning.lstsq import solve_bellman_lstsq
 
 
 def problem(batch: int, device) -> tm.TrackingProblem:

@@ -13,18 +13,18 @@ A small public API over the modules underneath:
     ...     info = learner.step()
 """
 
-from .bptt import BPTTLearner, BPTTSettings
+from .baselines.bptt import BPTTLearner, BPTTSettings
 from .errors import ConfigError, MsqlInputError, NumericalError, PlantError, RiccatiError
-from .evaluation import discounted_cost, rollout, tracking_rms
-from .exosystem import Exosystem
-from .identify import IdentifyLearner
-from .learner import IterationInfo, LearnerSettings, MultistepQLearner, step_size
-from .plant import LinearPlant, zero_order_hold
-from .policy_iteration import PolicyIterationLearner
-from .probing import Probing
-from .problem import LoopState, TrackingProblem
-from .reconstruction import Window, WindowedReconstruction, observability_index, reconstruction_matrices
-from .riccati import GroundTruth, ground_truth
+from .system.evaluation import discounted_cost, rollout, tracking_rms
+from .system.exosystem import Exosystem
+from .baselines.identify import IdentifyLearner
+from .learning.value_iteration import IterationInfo, LearnerSettings, MultistepQLearner, step_size
+from .system.plant import LinearPlant, zero_order_hold
+from .baselines.policy_iteration import PolicyIterationLearner
+from .learning.probing import Probing
+from .system.problem import LoopState, TrackingProblem
+from .system.reconstruction import Window, WindowedReconstruction, observability_index, reconstruction_matrices
+from .system.riccati import GroundTruth, ground_truth
 
 __all__ = [
     "ConfigError", "MsqlInputError", "NumericalError", "PlantError", "RiccatiError",
@@ -41,6 +41,6 @@ __version__ = "0.1.0"
 def __getattr__(name):
     # The critic needs Lightning, whose import takes seconds: load it only when asked for.
     if name == "CriticLearner":
-        from .critic import CriticLearner
+        from .baselines.critic import CriticLearner
         return CriticLearner
     raise AttributeError(f"module 'torch_msql' has no attribute {name!r}")

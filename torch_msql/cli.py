@@ -1,31 +1,65 @@
-"""What every command line of the package does with an exception: one line and an exit status.
+"""``torch-msql``: one command, one sub-command per job.
 
-Bad input (:class:`MsqlInputError`) is exit status 2 with ``error: <message>``; anything else is
-an internal error, exit status 1, with the traceback only under ``--debug``.
+    torch-msql train --config configs/paper.yaml      learn (also: python -m torch_msql.train)
+    torch-msql resume DIR                             continue an interrupted run
+    torch-msql online --config configs/online.yaml    learn, detect a plant change, relearn
+    torch-msql report --out docs                      regenerate docs/report.md and its figures
+    torch-msql compare --out docs                     the methods side by side
+    torch-msql noise-study --out docs                 learning under measurement noise
+    torch-msql config-reference                       the config keys, defaults and meanings
+
+Each sub-command is the ``main(argv)`` of its module, imported only when chosen (the critic's
+Lightning import takes seconds); exit statuses are shared: 0 done, 2 bad input, 1 internal
+error, 130/143 interrupted.
 """
 
 from __future__ import annotations
 
+import importlib
 import sys
-import traceback
 
-from .errors import MsqlInputError
+__all__ = ["COMMANDS", "main"]
 
-__all__ = ["one_line", "exit_status"]
+# name -> (module with main(argv), one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("torch_msql.run.experiment", "learn a tracking controller from a config"),
+    "resume": ("torch_msql.run.experiment", "continue an interrupted run: torch-msql resume DIR"),
+    "online": ("torch_msql.run.online", "learn, detect a plant change and relearn"),
+    "report": ("torch_msql.studies.report", "regenerate the reproduction report and figures"),
+    "compare": ("torch_msql.studies.compare", "compare the learners side by side"),
+    "noise-study": ("torch_msql.studies.noise_study", "learning under measurement noise"),
+    "config-reference": ("torch_msql.run.config", "print the config reference table"),
+}
 
 
-def one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split("\n"))
+def _usage() -> str:
+    width = max(map(len, COMMANDS))
+    rows = "\n".join(f"  {name:<{width}}  {doc}" for name, (_, doc) in COMMANDS.items())
+    return f"usage: torch-msql COMMAND [options]   (torch-msql COMMAND --help for its options)\n\n{rows}"
 
 
-def exit_status(exc: Exception, debug: bool) -> int:
-    """Print ``exc`` the way the CLIs do and return the exit status for it."""
-    if isinstance(exc, MsqlInputError):
-        print(f"error: {one_line(exc)}", file=sys.stderr)
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        import difflib
+
+        close = difflib.get_close_matches(name, COMMANDS, n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else f"; choose one of {', '.join(COMMANDS)}"
+        print(f"error: unknown command '{name}'{hint}", file=sys.stderr)
         return 2
-    if debug:
-        traceback.print_exc()
-    else:
-        print(f"internal error: {type(exc).__name__}: {one_line(exc)} (run with --debug for the "
-              "traceback)", file=sys.stderr)
-    return 1
+    if name == "resume":
+        rest = ["--resume", *rest] if rest and not rest[0].startswith("-") else rest
+    module = importlib.import_module(COMMANDS[name][0])
+    try:
+        return int(module.main(rest) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,210 @@
+"""Per-episode status: faults are flagged with their numbers, and never spoil the other episodes.
+
+Truth is the model-based H*, K* (riccati.py) and, for the two-harmonic reference, the relation
+w1^2 + w2^2 = c1, w3^2 + w4^2 = c2 that the exosystem implies in closed form.
+"""
+
+import copy
+import json
+import math
+
+import pytest
+import torch
+
+import torch_msql.learning.value_iteration as learner_module
+from torch_msql.run import experiment as train
+from torch_msql.run.build import build_ground_truth, build_learner, build_problem
+from torch_msql.run.config import resolve_config
+from torch_msql.learning.features import num_features
+from torch_msql.learning.identifiability import describe_direction, z_labels
+from torch_msql.learning.status import STATUSES, flag_unstable_evaluation
+
+PAPER = {
+    "name": "status",
+    "plant": {"kind": "ups_inverter"},
+    "reference": {"kind": "sinusoid", "freq_hz": 50.0},
+    "cost": {"Q": 0.1, "R": 0.001, "gamma": 0.009},
+    "learner": {"samples": 30, "max_iterations": 12,
+                "exploration": {"schedule": "window_start", "signal": "paper", "scale": 0.001}},
+    "evaluation": {"steps": 200},
+    "logging": {"tensorboard": False},
+}
+
+
+def _config(**changes) -> dict:
+    cfg = copy.deepcopy(PAPER)
+    for dotted, value in changes.items():
+        *path, last = dotted.split("__")
+        node = cfg
+        for key in path:
+            node = node.setdefault(key, {})
+        node[last] = value
+    return resolve_config(cfg)
+
+
+def _learn(config):
+    problem = build_problem(config)
+    truth = build_ground_truth(problem)
+    learner = build_learner(config, problem)
+    while not learner.done:
+        learner.step()
+    return learner, truth
+
+
+def _max_abs(a, b):
+    return (a - b).abs().flatten(1).amax(-1)
+
+
+def test_nan_in_one_episode_spares_the_others(tmp_path, monkeypatch):
+    """A NaN injected into episode 1's data at iteration 2: that episode is non_finite with the
+    H and K of iteration 1, the two others converge to K* as if nothing happened."""
+    config = _config(plant__Ro=[40.0, 50.0, 60.0])
+    calls = {"n": 0}
+    real = learner_module.collect
+
+    def faulty(*args, **kwargs):
+        data, state, k = real(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            cost = data.cost.clone()
+            cost[1, 3] = math.nan
+            data = data._replace(cost=cost)
+        return data, state, k
+
+    seen = {}
+    monkeypatch.setattr(learner_module, "collect", faulty)
+    result = train.run_experiment(config, tmp_path / "run", echo=False,
+                                  on_iteration=lambda lr, rec: seen.setdefault(rec["iteration"], (lr.H.clone(), lr.K.clone())))
+    assert result["status"] == ["ok", "non_finite", "ok"]
+    detail = result["status_detail"][1]
+    assert detail["iteration"] == 2 and "those of iteration 1" in detail["message"]
+    H1, K1 = seen[1]
+    f64 = dict(dtype=torch.float64)
+    assert torch.equal(torch.tensor(result["H"][1], **f64), H1[1])
+    assert torch.equal(torch.tensor(result["K"][1], **f64), K1[1])
+    assert max(result["K_error"][0], result["K_error"][2]) < 1e-8
+    assert max(result["H_error"][0], result["H_error"][2]) < 1e-10
+    assert all(v is not None and math.isfinite(v) for v in result["K"][1][0])
+    on_disk = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert on_disk["status"] == ["ok", "non_finite", "ok"]
+
+
+def test_destabilizing_intermediate_policy_is_diverged_early():
+    """Paper protocol (one trajectory, probing at every step) at gamma 0.9: an intermediate policy
+    destabilizes the inverter. Flagged diverged long before Inf (it used to run to H ~ 1e289 and
+    be reported non_finite at iteration 11); the gamma 0.009 episode beside it is unharmed."""
+    config = _config(cost__gamma=[0.009, 0.9], learner__max_iterations=10,
+                     learner__exploration={"schedule": "every_step", "signal": "paper", "scale": 0.001})
+    learner, truth = _learn(config)
+    status = learner.status()
+    detail = learner.status_details()[1]
+    assert status[1] == "diverged"
+    assert detail["iteration"] <= 6
+    assert detail["growth"] > 1e6 and "learner.divergence_limit" in detail["message"]
+    assert torch.isfinite(learner.H[1]).all() and torch.isfinite(learner.K[1]).all()
+    assert status[0] in ("ok", "not_converged")
+    assert float(_max_abs(learner.K, truth.K)[0]) < 0.05      # the every_step bias, SPEC 6
+
+
+def test_unstable_plant_with_long_first_iteration_is_diverged():
+    """Open loop unstable (eigenvalue 1.1) under K^0 = 0 for 400 steps: the signals grow ~1e16
+    times within iteration 1; flagged, with the initial H and K kept."""
+    config = resolve_config({
+        "plant": {"kind": "state_space", "A": [[1.1, 0.2], [0.0, 0.9]], "B": [[0.0], [1.0]],
+                  "C": [[1.0, 0.0]]},
+        "reference": {"kind": "sinusoid", "freq_hz": 5.0, "T": 0.01},
+        "cost": {"Q": 1.0, "R": 0.1, "gamma": 0.8},
+        "learner": {"samples": 400, "max_iterations": 5,
+                    "exploration": {"schedule": "window_start", "signal": "gaussian", "scale": 0.5}},
+    })
+    learner, _ = _learn(config)
+    detail = learner.status_details()[0]
+    assert detail["status"] == "diverged" and detail["iteration"] == 1
+    assert "the initial ones" in detail["message"]
+    assert torch.equal(learner.K, torch.zeros_like(learner.K))
+
+
+def test_zero_probing_is_rank_deficient():
+    """No probing, x0 = 0, K^0 = 0: u and y stay zero; only w is excited. K is undetermined."""
+    learner, _ = _learn(_config(learner__exploration={"signal": "none"}))
+    detail = learner.status_details()[0]
+    assert detail["status"] == "rank_deficient"
+    assert detail["rank"] < detail["features"] == 28
+    assert "learner.exploration.scale" in detail["message"] and "u(k)" in detail["message"]
+    assert torch.isfinite(learner.H).all() and torch.isfinite(learner.K).all()
+
+
+def test_cond_limit_flags_ill_conditioned():
+    learner, truth = _learn(_config(learner__cond_limit=10.0))
+    detail = learner.status_details()[0]
+    assert detail["status"] == "ill_conditioned" and detail["cond"] > 10.0
+    assert "learner.cond_limit" in detail["message"]
+
+
+def test_iteration_limit_is_not_converged_with_last_dH():
+    learner, _ = _learn(_config(learner__max_iterations=2))
+    detail = learner.status_details()[0]
+    assert detail["status"] == "not_converged" and detail["last_dH"] > 0
+    assert "learner.max_iterations" in detail["message"]
+
+
+def _two_harmonics(a1=0.3, a2=0.7, r1=1.0, r2=0.5):
+    rot = lambda a: [[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]]  # noqa: E731
+    A, B = rot(a1), rot(a2)
+    F = [A[0] + [0.0, 0.0], A[1] + [0.0, 0.0], [0.0, 0.0] + B[0], [0.0, 0.0] + B[1]]
+    return {"kind": "exosystem", "F": F, "w0": [0.0, r1, 0.0, r2], "Cr": [[1.0, 0.0, 1.0, 0.0]]}
+
+
+def test_two_harmonics_undetermined_direction_and_K_matches_K_star():
+    """q = 4: w1^2 + w2^2 = r1^2 and w3^2 + w4^2 = r2^2 on all data, so one direction of H is
+    undetermined. It is reported, removed (minimum norm), and K still converges to K*."""
+    r1, r2 = 1.0, 0.5
+    config = _config(reference=_two_harmonics(r1=r1, r2=r2), learner__samples=60)
+    learner, truth = _learn(config)
+    detail = learner.status_details()[0]
+    assert detail["status"] == "ok" and detail["undetermined"] == 1
+    assert float(_max_abs(learner.K, truth.K)) < 1e-8
+    # the reported direction is the exosystem's relation r2^2 (w1^2 + w2^2) - r1^2 (w3^2 + w4^2)
+    l = learner.problem.nz
+    i, k = torch.triu_indices(l, l)
+    expected = torch.zeros(num_features(l), dtype=torch.float64)
+    w = l - 1 - 4                                   # index of w1(k-N) in z
+    for c, coef in zip(range(4), (r2**2, r2**2, -r1**2, -r1**2)):
+        expected[(i == w + c) & (k == w + c)] = coef
+    basis = learner.monitor.basis[0]
+    v = basis[:, basis.abs().sum(0) > 0][:, 0]
+    cos = float((v @ expected).abs() / (v.norm() * expected.norm()))
+    assert cos > 1 - 1e-8
+    labels = z_labels(1, 1, 4, 2)
+    assert describe_direction(expected, labels) == detail["undetermined_directions"][0]
+    # H differs from H* only along that direction
+    H_det = learner.monitor.determined_error(learner.H, truth.H)
+    assert float(H_det) < 1e-9 < 1e-3 < float(_max_abs(learner.H, truth.H))
+
+
+def test_statuses_are_known_and_summary_lists_flagged(tmp_path):
+    config = _config(plant__Ro=[45.0, 55.0], learner__max_iterations=2)
+    result = train.run_experiment(config, tmp_path / "run", echo=False)
+    assert set(result["status"]) <= set(STATUSES)
+    from torch_msql.run.summary import format_summary
+    text = format_summary(result, tmp_path / "run")
+    assert "episode 0: not_converged: not converged in 2 iterations" in text
+
+
+def test_unstable_evaluation_is_never_ok():
+    details = [{"status": "ok", "message": "converged"}, {"status": "not_converged", "message": "x"},
+               {"status": "ok", "message": "converged"}]
+    out = flag_unstable_evaluation(copy.deepcopy(details), [None, math.inf, 0.5], 1e6)
+    assert [d["status"] for d in out] == ["diverged", "not_converged", "ok"]
+    assert "does not stabilize" in out[0]["message"] and "does not stabilize" in out[1]["message"]
+
+
+@pytest.mark.parametrize("name", ["paper.yaml", "ro_sweep.yaml"])
+def test_shipped_configs_ok(name):
+    from pathlib import Path
+    from torch_msql.run.config import load_config
+    config = load_config(Path(__file__).resolve().parents[2] / "configs" / name)
+    config["learner"]["max_iterations"] = 6
+    learner, truth = _learn(config)
+    assert set(learner.status()) == {"ok"}
+    assert float(_max_abs(learner.K, truth.K).max()) < 1e-8

@@ -1,0 +1,85 @@
+"""The load step: detection by the Bellman residual, model-free re-learning, the new optimum."""
+
+import pytest
+import torch
+
+import torch_msql as tm
+from torch_msql.run.config import resolve_config
+from torch_msql.errors import ConfigError
+from torch_msql.run.online import LoadStep, after_config, run_online
+
+
+def _config(steps=2600, step_at=1200, Ro_after=40.0, **learner):
+    return resolve_config({
+        "plant": {"kind": "ups_inverter"}, "cost": {"gamma": 0.009},
+        "learner": {"max_iterations": 20, "exploration": {"schedule": "bursts", "lead": 4,
+                                                          "signal": "gaussian", "scale": 0.009}, **learner},
+        "online": {"plant_after": {"Ro": Ro_after}, "steps": steps, "step_at": step_at},
+        "logging": {"tensorboard": False}})
+
+
+def _truth(Ro):
+    """K* of the inverter at this load, computed independently of the online run."""
+    plant = tm.LinearPlant.ups_inverter(Ro=Ro)
+    problem = tm.TrackingProblem(plant, tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4), 0.1, 1e-3, 0.009, 2)
+    return problem.ground_truth()
+
+
+def test_load_step_is_detected_and_relearned_to_the_new_optimum(tmp_path):
+    result = run_online(_config(), tmp_path / "run", echo=False)
+    assert result["false_alarms"] == 0
+    assert result["step_at"] <= result["detected_at"] <= result["step_at"] + 20
+    assert result["recovered_at"] is not None and result["status"] == ["ok"]
+    K = torch.tensor(result["K"], dtype=torch.float64).reshape(_truth(40.0).K.shape)
+    assert (K - _truth(40.0).K).abs().max() <= 1e-6           # the issue's bar
+    assert (K - _truth(40.0).K).abs().max() < 1e-8            # what it reaches here
+    assert (K - _truth(50.0).K).abs().max() > 1e-3            # it did move
+    assert result["recovery_s"] == pytest.approx((result["recovered_at"] - result["step_at"]) * 1e-4)
+    assert (tmp_path / "run" / "online.png").is_file() and (tmp_path / "run" / "result.json").is_file()
+    s = result["_series"]
+    before = s["stat"][0, result["events"][0]["sample"] + 20:result["step_at"]]
+    assert before.max() < 1e-3 * result["threshold"]          # the detector's margin before the step
+    # the probing is off outside the learning phases
+    assert s["probe"][0, result["recovered_at"]:].abs().max() == 0
+
+
+def test_no_change_no_alarm(tmp_path):
+    result = run_online(_config(Ro_after=50.0), tmp_path / "run", echo=False)
+    assert result["false_alarms"] == 0 and result["detected_at"] is None
+    assert result["recovered_at"] is None
+
+
+def test_load_step_switches_the_plant_at_the_sample():
+    cfg = _config()
+    from torch_msql.run.build import build_problem
+    before, after = build_problem(cfg), build_problem(after_config(cfg))
+    state = before.initial_state()
+    u = torch.ones(1, 1, dtype=torch.float64)
+    x = state.x.clone()
+    with LoadStep(before, after, 3):
+        for k in range(5):
+            plant = before.plant if k < 3 else after.plant
+            x = plant(x, u)
+            state, _, _ = before.step(state, u)
+            torch.testing.assert_close(state.x, x, rtol=0, atol=0)
+    assert "step" not in vars(before)
+
+
+@pytest.mark.parametrize("change, key", [
+    ({"learner": {"exploration": {"schedule": "window_start"}}}, "learner.exploration.schedule"),
+    ({"online": {"plant_after": None}}, "online.plant_after"),
+    ({"online": {"plant_after": {"Rx": 40.0}}}, "online.plant_after: plant.Rx"),
+    ({"online": {"step_at": 5000, "steps": 100}}, "online.step_at"),
+    ({"learner": {"method": "identify"}}, "learner.method"),
+])
+def test_online_config_errors(tmp_path, change, key):
+    cfg = _config()
+    for section, values in change.items():
+        for k, v in values.items():
+            if isinstance(v, dict) and isinstance(cfg[section].get(k), dict) and k != "plant_after":
+                cfg[section][k].update(v)
+            else:
+                cfg[section][k] = v
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        run_online(cfg, tmp_path / "run", echo=False)
+    assert not (tmp_path / "run").exists()                    # nothing written

@@ -1,0 +1,163 @@
+"""The guard of one physical trajectory (the ``bursts`` schedule).
+
+Value iteration needs no stabilizing policy to converge, but on a plant that cannot be reset the
+plant has to survive every intermediate policy it runs, and some of them destabilize it (SPEC
+section 6: gamma 0.5, beta 4). The guard is a protection layer between the controller and the
+plant, like the over-voltage protection of an inverter: while the learner collects data it
+watches the measured output after every step, and once ``|y|`` exceeds the bound in an episode
+it *trips*: from that step on the plant of that episode receives ``u = -K_safe zp`` (the last
+gain that ran a whole iteration within the bound; K^0 at first) instead of the learner's
+command, and the episode stops learning, frozen with the H it had before that iteration and
+``K = K_safe``. The others go on. Its report goes into result.json under ``guard``.
+
+The bound is ``learner.guard.max_output`` (output units, volts for the inverter) or, when that
+is null, ``learner.guard.factor`` times the size of the reference, ``||Cr|| ||w[0]||`` (the
+amplitude, for a sinusoid).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import torch
+
+from ..errors import ConfigError
+from .base import IterationInfo
+from ..system.problem import TrackingProblem
+
+__all__ = ["output_bound", "GuardedLearner", "guarded"]
+
+
+def output_bound(problem: TrackingProblem, max_output: float | None, factor: float) -> torch.Tensor:
+    """The guard's bound on ``max|y|`` per episode ``(batch,)``."""
+    like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
+    if max_output is not None:
+        return torch.full((problem.batch,), float(max_output), **like)
+    exo = problem.exo
+    size = torch.linalg.matrix_norm(exo.Cr, ord=2) * exo.w0.norm(dim=-1)
+    if bool((size <= 0).any()):
+        raise ConfigError("learner.guard.max_output: the reference is zero, so factor times its size "
+                          "is no bound; set learner.guard.max_output (output units)")
+    return factor * size
+
+
+class GuardedLearner:
+    """Mixin for any learner class: ``guarded(MultistepQLearner)(..., guard_bound=...)``.
+
+    Adds per episode ``guard_tripped (batch,)`` bool, ``guard_iteration`` (the iteration in
+    which it tripped, 0: never), ``guard_peak`` (largest |y| seen while learning), ``K_safe``
+    and ``K_tripped`` (the gain that was running when it tripped; NaN: never); tripped
+    episodes are inactive and reported ``guard_tripped``.
+    """
+
+    def __init__(self, *args, guard_bound: torch.Tensor, **kwargs):
+        super().__init__(*args, **kwargs)
+        B = self.problem.batch
+        self.guard_bound = guard_bound.to(self.K.dtype).reshape(-1).expand(B).clone()
+        self.guard_tripped = torch.zeros(B, dtype=torch.bool, device=self.K.device)
+        self.guard_iteration = torch.zeros(B, dtype=torch.long)
+        self.guard_peak = torch.zeros(B, dtype=torch.float64)
+        self.K_safe = self.K.clone()
+        self.K_tripped = torch.full_like(self.K, math.nan)   # the gain running when it tripped
+
+    @property
+    def active(self) -> torch.Tensor:
+        return super().active & ~self.guard_tripped
+
+    @contextlib.contextmanager
+    def _watching(self, problem: TrackingProblem):
+        """Interpose the guard on ``problem.step`` (the plant's input and measured output)."""
+        plain = problem.step
+        view = lambda t, like: t.reshape(-1, *([1] * (like.dim() - 1)))  # noqa: E731
+
+        def step(state, u, *args, **kwargs):
+            if bool(self.guard_tripped.any()):
+                safe = problem.policy(self.K_safe, state)
+                u = torch.where(view(self.guard_tripped, u), safe, u)
+            out = plain(state, u, *args, **kwargs)
+            y = out[0].window.ybar[..., 0, :]                     # the output measured now
+            size = y.detach().abs().flatten(1).amax(-1)
+            size = torch.where(torch.isnan(size), torch.full_like(size, math.inf), size)
+            self.guard_peak = torch.maximum(self.guard_peak, size.cpu().double())
+            self.guard_tripped = self.guard_tripped | ~(size <= self.guard_bound)
+            return out
+
+        own = "step" in vars(problem)            # another wrapper (a recorder) stays in place
+        problem.step = step
+        try:
+            yield
+        finally:
+            if own:
+                problem.step = plain
+            else:
+                del problem.step                              # the class's own step again
+
+    def step(self) -> IterationInfo:
+        H, K_ran, converged = self.H.clone(), self.K.clone(), self.converged.clone()
+        active, tripped = self.active.clone(), self.guard_tripped.clone()
+        with self._watching(self.problem):
+            info = super().step()
+        new = self.guard_tripped & ~tripped
+        survived = active & ~self.guard_tripped
+        self.K_safe = torch.where(survived.reshape(-1, 1, 1), K_ran, self.K_safe)
+        if bool(new.any()):
+            self.H = torch.where(new.reshape(-1, 1, 1), H, self.H)
+            self.converged = torch.where(new, converged, self.converged)
+            self.guard_iteration[new.cpu()] = info.iteration
+            self.K_tripped = torch.where(new.reshape(-1, 1, 1), K_ran, self.K_tripped)
+        self.K = torch.where(self.guard_tripped.reshape(-1, 1, 1), self.K_safe, self.K)
+        return info
+
+    def status(self) -> list[str]:
+        out = super().status()
+        return ["guard_tripped" if bool(self.guard_tripped[b]) else s for b, s in enumerate(out)]
+
+    def status_details(self) -> list[dict]:
+        out = super().status_details()
+        for b, d in enumerate(out):
+            if bool(self.guard_tripped[b]):
+                j = int(self.guard_iteration[b])
+                d["status"] = "guard_tripped"
+                d["message"] = (f"the guard tripped in iteration {j}: |y| reached "
+                                f"{float(self.guard_peak[b]):.3g} > bound {float(self.guard_bound[b]):.3g} "
+                                f"(learner.guard) under the policy of iteration {j - 1}; learning "
+                                "stopped and K fell back to the last gain that ran a whole iteration "
+                                "within the bound. Use a smaller learner.beta, or a stabilizing "
+                                "learner.initial_gain")
+        return out
+
+    def result_extras(self) -> dict:
+        """The guard's report for result.json."""
+        def floats(t):
+            return [v if math.isfinite(v) else None for v in t.cpu().double().tolist()]
+        return {"guard": {
+            "bound": floats(self.guard_bound), "tripped": self.guard_tripped.cpu().tolist(),
+            "tripped_at_iteration": self.guard_iteration.tolist(), "peak_output": floats(self.guard_peak),
+            "K_safe": self.K_safe.cpu().tolist(),
+            "K_tripped": [[[v if math.isfinite(v) else None for v in row] for row in K]
+                          for K in self.K_tripped.cpu().double().tolist()],
+        }}
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "guard_tripped": self.guard_tripped,
+                "guard_iteration": self.guard_iteration, "guard_peak": self.guard_peak,
+                "guard_bound": self.guard_bound, "K_safe": self.K_safe, "K_tripped": self.K_tripped}
+
+    def load_state_dict(self, sd: dict) -> None:
+        super().load_state_dict(sd)
+        for key in ("guard_tripped", "guard_iteration", "guard_peak", "guard_bound", "K_safe",
+                    "K_tripped"):
+            if key in sd:
+                setattr(self, key, sd[key])
+
+
+_GUARDED: dict[type, type] = {}
+
+
+def guarded(cls: type) -> type:
+    """``cls`` with the guard mixed in (one class per learner class)."""
+    if cls not in _GUARDED:
+        _GUARDED[cls] = type(f"Guarded{cls.__name__}", (GuardedLearner, cls),
+                             {"__doc__": f"{cls.__name__} on one physical trajectory, guarded."})
+    return _GUARDED[cls]

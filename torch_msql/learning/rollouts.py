@@ -1,0 +1,134 @@
+"""Data collection for the Bellman equations: windows of N_j steps of closed-loop data.
+
+Every collector returns :class:`Transitions`, the pieces of eq. 28 that do not depend on the
+Q-kernel being evaluated: ``z[k] = [zp[k]; u[k]]``, the discounted cost of the next N_j steps,
+and ``zp[k + N_j]``. A learner adds its own target on top (value iteration: the greedy action
+of the current gain at ``zp[k + N_j]``; policy iteration: the same with the unknown kernel).
+Only u, y and w enter these tensors: the plant state x stays inside the simulator. Every step
+here is a measured one (``noisy=True``: measurement noise and process disturbance, if any).
+
+Two probing schedules:
+  * ``window_start`` (bias-free): a behaviour trajectory runs the current policy plus probing;
+    every row is a short rollout of its own, branching off the behaviour after its (probed)
+    action at step k and following the current policy without probing for N_j - 1 more steps;
+  * ``every_step`` (the paper's protocol): one trajectory, probing at every step, rows at
+    consecutive steps. The actions inside each window are not the policy's, which biases the
+    multistep target (SPEC section 6);
+  * ``bursts`` (one physical trajectory that cannot be reset, bias-free): per row, ``lead``
+    probed steps (default N: they excite ubar and ybar), the probed first action (the row's
+    z[k]), then N_j - 1 steps of the policy alone; lead + N_j steps a row. With lead = N the
+    state x[k-N] is excited only by what is left of earlier probing, which a fast closed loop
+    erases within the clean steps (rank loss); lead = 2N excites it too. Its guard is
+    :mod:`torch_msql.guard`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from ..system.problem import LoopState, TrackingProblem, stack_states
+from .probing import Probing
+
+__all__ = ["Transitions", "SCHEDULES", "warm_up", "run_behaviour", "collect"]
+
+SCHEDULES = ("window_start", "every_step", "bursts")
+
+
+class Transitions(NamedTuple):
+    """``z (batch, rows, l)``, ``cost (batch, rows)`` = sum_{i<N_j} gamma^i U[k+i],
+    ``zp_end (batch, rows, nzp)`` = zp[k + N_j], ``discount (batch,)`` = gamma^N_j,
+    ``steps``: plant steps simulated per episode to collect them."""
+
+    z: torch.Tensor
+    cost: torch.Tensor
+    zp_end: torch.Tensor
+    discount: torch.Tensor
+    steps: int
+
+
+class Trajectory(NamedTuple):
+    """``zp (batch, T, nzp)`` before each action, ``u (batch, T, m)``, ``U (batch, T)``,
+    ``after``: the states after each step, stacked ``(batch, T, ...)`` (None unless asked)."""
+
+    zp: torch.Tensor
+    u: torch.Tensor
+    U: torch.Tensor
+    after: LoopState | None
+
+
+def warm_up(problem: TrackingProblem, state: LoopState, k: int, probing: Probing):
+    """N probed steps from an empty window, after which the window is a true history."""
+    for _ in range(problem.window):
+        state, _, _ = problem.step(state, probing(k), noisy=True)
+        k += 1
+    return state, k
+
+
+def run_behaviour(problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,
+                  probing: Probing, steps: int, record_states: bool = False):
+    """``steps`` steps of ``u = -K zp + probing``. Returns (Trajectory, final state, k)."""
+    zps, us, Us, after = [], [], [], []
+    for _ in range(steps):
+        zp = problem.zp(state)
+        u = problem.policy(K, state) + probing(k)
+        state, U, _ = problem.step(state, u, noisy=True)
+        zps.append(zp), us.append(u), Us.append(U)
+        if record_states:
+            after.append(state)
+        k += 1
+    traj = Trajectory(torch.stack(zps, 1), torch.stack(us, 1), torch.stack(Us, 1),
+                      stack_states(after) if record_states else None)
+    return traj, state, k
+
+
+def _discounts(gamma: torch.Tensor, horizon: int) -> torch.Tensor:
+    """``(batch, horizon)``: gamma^0 ... gamma^(horizon-1)."""
+    powers = torch.arange(horizon, dtype=gamma.dtype, device=gamma.device)
+    return gamma.unsqueeze(-1) ** powers
+
+
+def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,
+            probing: Probing, rows: int, horizon: int, lead: int | None = None):
+    """Collect ``rows`` Bellman rows of ``horizon`` (= N_j) steps under gain ``K (batch, m, nzp)``.
+
+    ``lead`` (bursts only): probed steps before each row's first action; None: N.
+
+    Returns (Transitions, the behaviour's final state, its step index k).
+    """
+    gamma = problem.gamma
+    if schedule == "every_step":
+        traj, state, k = run_behaviour(problem, state, k, K, probing, rows + horizon - 1)
+        zps = torch.cat([traj.zp, problem.zp(state).unsqueeze(1)], 1)         # (batch, T+1, nzp)
+        windows = traj.U.unfold(1, horizon, 1)                               # (batch, rows, horizon)
+        cost = (windows * _discounts(gamma, horizon).unsqueeze(1)).sum(-1)
+        z = torch.cat([zps[:, :rows], traj.u[:, :rows]], -1)
+        zp_end = zps[:, horizon:horizon + rows]
+        steps = rows + horizon - 1
+    elif schedule == "window_start":
+        traj, state, k = run_behaviour(problem, state, k, K, probing, rows, record_states=True)
+        branch, cost = traj.after, traj.U.clone()
+        for i in range(1, horizon):                    # all rows of all episodes at once
+            branch, U, _ = problem.step(branch, problem.policy(K, branch), noisy=True)
+            cost = cost + gamma.unsqueeze(-1) ** i * U
+        z = torch.cat([traj.zp, traj.u], -1)
+        zp_end = problem.zp(branch)
+        steps = rows + rows * (horizon - 1)
+    elif schedule == "bursts":
+        zs, costs, ends = [], [], []
+        lead = problem.window if lead is None else lead
+        for _ in range(rows):
+            _, state, k = run_behaviour(problem, state, k, K, probing, lead)
+            head, state, k = run_behaviour(problem, state, k, K, probing, 1)
+            cost = head.U[:, 0]
+            for i in range(1, horizon):
+                state, U, _ = problem.step(state, problem.policy(K, state), noisy=True)
+                cost, k = cost + gamma ** i * U, k + 1
+            zs.append(torch.cat([head.zp[:, 0], head.u[:, 0]], -1))
+            costs.append(cost), ends.append(problem.zp(state))
+        z, cost, zp_end = torch.stack(zs, 1), torch.stack(costs, 1), torch.stack(ends, 1)
+        steps = rows * (lead + horizon)
+    else:
+        raise ValueError(f"unknown probing schedule {schedule!r}; choose one of {SCHEDULES}")
+    return Transitions(z, cost, zp_end, gamma ** horizon, steps), state, k

@@ -1,0 +1,265 @@
+"""From a resolved config to torch objects, with the checks that need the plant itself.
+
+Every failure is a :class:`MsqlInputError` whose message starts with the config key to change.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError, PlantError
+from ..system.exosystem import Exosystem
+from ..learning.features import num_features
+from ..learning.value_iteration import LearnerSettings, MultistepQLearner
+from ..system.noise import Noise
+from ..system.plant import LinearPlant
+from ..system.problem import TrackingProblem
+from ..learning.probing import Probing
+from ..system.reconstruction import observability_index
+from ..system.riccati import GroundTruth
+
+__all__ = ["resolve_device", "build_problem", "build_learner", "build_ground_truth", "DTYPES"]
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device: 'cuda' was asked for but no CUDA device is available; use cpu or auto")
+    return torch.device(name)
+
+
+def _batched(value, ndim: int, key: str, like) -> torch.Tensor:
+    """A config matrix (ndim 2) or vector (ndim 1), with an optional leading episode list."""
+    t = torch.as_tensor(np.array(value, dtype=float), **like)
+    return t if t.dim() == ndim + 1 else t.unsqueeze(0)
+
+
+def _common_batch(sizes: dict[str, int]) -> int:
+    batch = max(sizes.values())
+    for key, size in sizes.items():
+        if size not in (1, batch):
+            others = ", ".join(f"{k}: {v}" for k, v in sizes.items() if v > 1)
+            raise ConfigError(f"{key}: gives {size} episodes but others give {batch} ({others}); "
+                              "lists must have one entry per episode or a single entry")
+    return batch
+
+
+def _check_shape(t: torch.Tensor, expected: tuple, key: str, meaning: str):
+    if tuple(t.shape[1:]) != expected:
+        raise ConfigError(f"{key}: expected shape {expected} ({meaning}), got {tuple(t.shape[1:])}")
+
+
+def _build_plant(cfg: dict, like) -> tuple[LinearPlant, torch.Tensor | None]:
+    kind = cfg["kind"]
+    if kind == "ups_inverter":
+        sizes = {f"plant.{k}": len(cfg[k]) if isinstance(cfg[k], list) else 1
+                 for k in ("Lf", "Cf", "r", "Ro", "T")}
+        _common_batch(sizes)
+        plant = LinearPlant.ups_inverter(cfg["Lf"], cfg["Cf"], cfg["r"], cfg["Ro"], cfg["T"], **like)
+        T = torch.as_tensor(cfg["T"], **like).reshape(-1)
+        return plant, T
+    if kind == "state_space":
+        A, B, C = (_batched(cfg[k], 2, f"plant.{k}", like) for k in ("A", "B", "C"))
+        prefix, T = "plant.", None
+    else:
+        A, B, C = (_batched(cfg[k], 2, f"plant.{k}", like) for k in ("Ac", "Bc", "C"))
+        prefix, T = "plant.", torch.as_tensor([cfg["T"]], **like)
+    names = ("A", "B", "C") if kind == "state_space" else ("Ac", "Bc", "C")
+    n = A.shape[-1]
+    _check_shape(A, (n, n), prefix + names[0], "square, n x n")
+    m, p = B.shape[-1], C.shape[-2]
+    _check_shape(B, (n, m), prefix + names[1], f"n rows, n = {n} from {names[0]}")
+    _check_shape(C, (p, n), prefix + names[2], f"n columns, n = {n} from {names[0]}")
+    _common_batch({prefix + k: t.shape[0] for k, t in zip(names, (A, B, C))})
+    plant = LinearPlant(A, B, C) if kind == "state_space" else LinearPlant.from_continuous(A, B, C, T)
+    return plant, T
+
+
+def _build_reference(cfg: dict, T_plant, like) -> Exosystem:
+    if cfg["kind"] == "sinusoid":
+        T = cfg["T"] if cfg["T"] is not None else T_plant
+        if T is None:
+            raise ConfigError("reference.T: a sinusoid needs the sampling period; set reference.T "
+                              "(a state_space plant does not carry one)")
+        sizes = {f"reference.{k}": len(cfg[k]) if isinstance(cfg[k], list) else 1
+                 for k in ("freq_hz", "amplitude", "phase")}
+        _common_batch(sizes)
+        T = torch.as_tensor(T, **like).reshape(-1)
+        return Exosystem.sinusoid(cfg["freq_hz"], cfg["amplitude"], cfg["phase"], T, **like)
+    F = _batched(cfg["F"], 2, "reference.F", like)
+    w0 = _batched(cfg["w0"], 1, "reference.w0", like)
+    Cr = _batched(cfg["Cr"], 2, "reference.Cr", like)
+    q = F.shape[-1]
+    _check_shape(F, (q, q), "reference.F", "square, q x q")
+    _check_shape(w0, (q,), "reference.w0", f"q = {q} from F")
+    _check_shape(Cr, (Cr.shape[-2], q), "reference.Cr", f"q = {q} columns from F")
+    _common_batch({"reference.F": F.shape[0], "reference.w0": w0.shape[0], "reference.Cr": Cr.shape[0]})
+    return Exosystem(F, w0, Cr)
+
+
+def _weight(value, size: int, key: str, like) -> torch.Tensor:
+    W = torch.as_tensor(np.array(value, dtype=float), **like)
+    if W.dim() == 0:
+        return W * torch.eye(size, **like)
+    if tuple(W.shape) != (size, size):
+        raise ConfigError(f"{key}: expected a scalar or a ({size}, {size}) matrix, got {tuple(W.shape)}")
+    return W
+
+
+def _spectral_radius(M: torch.Tensor) -> torch.Tensor:
+    return torch.linalg.eigvals(M).abs().amax(-1)
+
+
+def _check_stabilizable(A: torch.Tensor, B: torch.Tensor, gamma: torch.Tensor) -> None:
+    """PBH test of (sqrt(gamma) A, B): every mode with sqrt(gamma)|lambda| >= 1 must be reachable
+    from u, else no gain has a finite discounted cost (and the ARE has no stabilizing solution)."""
+    for b in range(A.shape[0]):
+        a, bb, g = A[b].detach().cpu().numpy(), B[b].detach().cpu().numpy(), float(gamma[b])
+        n = a.shape[0]
+        for lam in np.linalg.eigvals(a):
+            if np.sqrt(g) * abs(lam) < 1 - 1e-12:
+                continue
+            M = np.concatenate([a - lam * np.eye(n), bb.astype(complex)], axis=1)
+            s = np.linalg.svd(M, compute_uv=False)
+            if s[-1] <= 1e-9 * max(s[0], 1e-300) or s.shape[0] < n:
+                raise PlantError(
+                    f"plant: (A, B) is not stabilizable under the discount (episode {b}): the mode "
+                    f"lambda = {lam:.6g} of A has sqrt(gamma)|lambda| = {np.sqrt(g) * abs(lam):.4g} >= 1 and "
+                    "u cannot move it (rank [A - lambda I, B] < n); check plant.B, or make "
+                    f"cost.gamma < {1 / abs(lam) ** 2:.4g}".replace("\n", " "))
+
+
+def build_noise(config: dict, batch: int, like) -> Noise | None:
+    """The learner's measurement noise and process disturbance (None when both are zero)."""
+    nc = config["noise"]
+    seed = nc["seed"] if nc["seed"] is not None else config["seed"] + 1
+    noise = Noise(nc["measurement"], nc["process"], batch, seed=seed, **like)
+    return noise if noise.enabled else None
+
+
+def build_problem(config: dict, device: torch.device | None = None) -> TrackingProblem:
+    """The tracking problem of a resolved config, checked against the method's assumptions."""
+    device = device or resolve_device(config["device"])
+    like = dict(dtype=DTYPES[config["dtype"]], device=device)
+    plant, T = _build_plant(config["plant"], like)
+    exo = _build_reference(config["reference"], T, like)
+    n, m, p = plant.nstates, plant.ninputs, plant.noutputs
+    if exo.Cr.shape[-2] != p:
+        raise ConfigError(f"reference.Cr: gives a reference of size {exo.Cr.shape[-2]} but the plant "
+                          f"has p = {p} outputs")
+    cost = config["cost"]
+    Q = _weight(cost["Q"], p, "cost.Q", like)
+    R = _weight(cost["R"], m, "cost.R", like)
+    gamma = torch.as_tensor(cost["gamma"], **like).reshape(-1)
+    x0 = config["plant"]["x0"]
+    if x0 is not None:
+        x0 = _batched(x0, 1, "plant.x0", like)
+        _check_shape(x0, (n,), "plant.x0", f"n = {n}")
+    noise_sizes = {f"noise.{k}": len(v) for k, v in config["noise"].items() if isinstance(v, list)}
+    batch = _common_batch({"plant": plant.batch, "reference": exo.batch, "cost.gamma": gamma.shape[0],
+                           **({"plant.x0": x0.shape[0]} if x0 is not None else {}), **noise_sizes})
+    if plant.batch != batch:       # the episodes come from cost.gamma, plant.x0 or noise lists
+        plant = LinearPlant(plant.A.expand(batch, n, n), plant.B, plant.C)
+    if exo.batch != batch:
+        exo = Exosystem(exo.F.expand(batch, -1, -1), exo.w0, exo.Cr)
+    window = config["learner"]["window"]
+
+    index = observability_index(plant.A.expand(batch, n, n), plant.C.expand(batch, p, n))
+    if (index == 0).any():
+        b = int(torch.nonzero(index == 0)[0])
+        raise PlantError(f"plant: (A, C) is not observable (episode {b}); the state cannot be "
+                         "reconstructed from input/output data, so output feedback cannot learn it")
+    if window < int(index.max()):
+        raise ConfigError(f"learner.window: {window} is shorter than the observability index "
+                          f"{int(index.max())} of (A, C); set learner.window >= {int(index.max())}")
+    rho = torch.sqrt(gamma.expand(batch)) * _spectral_radius(exo.F.expand(batch, -1, -1))
+    if (rho >= 1 - 1e-12).any():
+        b = int(torch.nonzero(rho >= 1 - 1e-12)[0])
+        raise PlantError(f"cost.gamma: sqrt(gamma) F is not stable (episode {b}: spectral radius "
+                         f"{float(rho[b]):.6f}); the discounted cost of tracking is infinite. Use "
+                         "gamma < 1 for a persistent reference such as a sinusoid")
+    _check_stabilizable(plant.A, plant.B, gamma.expand(batch))
+    problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0)
+    problem.noise = build_noise(config, batch, like)
+    nf = num_features(problem.nz)
+    if config["learner"]["samples"] < nf:
+        raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
+                          f"the {nf} unknowns of H (l = {problem.nz}); set learner.samples >= {nf}")
+    return problem
+
+
+def build_ground_truth(problem: TrackingProblem) -> GroundTruth:
+    """H*, K* per episode (raises RiccatiError when no stabilizing solution exists)."""
+    return problem.ground_truth()
+
+
+def learner_settings(config: dict) -> LearnerSettings:
+    lc = config["learner"]
+    return LearnerSettings(beta=lc["beta"], samples=lc["samples"], max_iterations=lc["max_iterations"],
+                           tol=lc["tol"], schedule=lc["exploration"]["schedule"],
+                           rank_rtol=lc["rank_rtol"], cond_limit=lc["cond_limit"],
+                           restart=lc["restart"], divergence_limit=lc["divergence_limit"],
+                           lead=lc["exploration"]["lead"])
+
+
+def build_probing(config: dict, problem: TrackingProblem) -> Probing:
+    ex = config["learner"]["exploration"]
+    return Probing(ex["signal"], ex["scale"], problem.batch, problem.plant.ninputs,
+                   seed=config["seed"], dtype=problem.x0.dtype, device=problem.x0.device)
+
+
+def initial_guess(config: dict, problem: TrackingProblem):
+    """``H0 (batch, l, l)`` or None (zeros) and ``K0 (batch, m, nzp)`` or None (zeros)."""
+    like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
+    l, m = problem.nz, problem.plant.ninputs
+    K0 = config["learner"]["initial_gain"]
+    if K0 is not None:
+        K0 = _batched(K0, 2, "learner.initial_gain", like)
+        _check_shape(K0, (m, problem.nzp), "learner.initial_gain",
+                     f"m x (mN + pN + q) = {m} x {problem.nzp}")
+        _common_batch({"learner.initial_gain": K0.shape[0], "episodes": problem.batch})
+    H0 = config["learner"]["initial_kernel"]
+    if H0 is not None:
+        H0 = torch.as_tensor(np.array(H0, dtype=float), **like)
+        if H0.dim() == 0:
+            H0 = H0 * torch.eye(l, **like)
+        H0 = H0 if H0.dim() == 3 else H0.unsqueeze(0)
+        _check_shape(H0, (l, l), "learner.initial_kernel", f"l x l with l = mN + pN + q + m = {l}")
+        if not torch.allclose(H0, H0.transpose(-1, -2)):
+            raise ConfigError("learner.initial_kernel: must be symmetric")
+        _common_batch({"learner.initial_kernel": H0.shape[0], "episodes": problem.batch})
+    return H0, K0
+
+
+def build_learner(config: dict, problem: TrackingProblem, probing: Probing | None = None):
+    """The learner named by ``learner.method``; guarded (:mod:`.guard`) under the ``bursts``
+    schedule. ``probing``: use this instead of the config's (for instance one that records)."""
+    from ..learning.guard import guarded, output_bound
+    from ..baselines.identify import IdentifyLearner
+    from ..baselines.policy_iteration import PolicyIterationLearner, check_stabilizing
+
+    H0, K0 = initial_guess(config, problem)
+    lc = config["learner"]
+    if lc["method"] == "critic":              # issue 5's baselines (lazy: Lightning loads slowly)
+        from ..baselines.critic import build_critic
+        probing = probing if probing is not None else build_probing(config, problem)
+        return build_critic(config, problem, probing, K0)
+    if lc["method"] == "bptt":
+        from ..baselines.bptt import BPTTLearner, settings_from_config
+        return BPTTLearner(problem, settings_from_config(config), K0=K0)
+    cls = {"value_iteration": MultistepQLearner, "policy_iteration": PolicyIterationLearner,
+           "identify": IdentifyLearner}[lc["method"]]
+    if lc["method"] == "policy_iteration":    # on the model side, like the observability check
+        m, like = problem.plant.ninputs, dict(dtype=problem.x0.dtype, device=problem.x0.device)
+        K_start = K0 if K0 is not None else torch.zeros(1, m, problem.nzp, **like)
+        check_stabilizing(problem, K_start.expand(problem.batch, m, problem.nzp))
+    extra = {}
+    if lc["exploration"]["schedule"] == "bursts":
+        cls = guarded(cls)
+        extra["guard_bound"] = output_bound(problem, lc["guard"]["max_output"], lc["guard"]["factor"])
+    probing = probing if probing is not None else build_probing(config, problem)
+    return cls(problem, learner_settings(config), probing, H0=H0, K0=K0, **extra)

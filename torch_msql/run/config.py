@@ -1,0 +1,442 @@
+"""The config file: schema, defaults and validation of every key, at the boundary, once.
+
+:func:`load_config` reads YAML with the safe loader and returns the resolved config (a plain
+dict with every default filled in), or raises :class:`ConfigError` naming the key and the fix.
+Checks that need the plant (observability, stability, the ARE) live in :mod:`.build`.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import yaml
+
+from ..errors import ConfigError
+
+__all__ = ["load_config", "resolve_config", "SCHEMA", "describe_schema", "METHODS"]
+
+REQUIRED = object()
+# value_iteration: eq. 28-30 (beta 0: one-step VI); policy_iteration: Algorithm 1 from one-step
+# data (needs a stabilizing initial_gain); identify: ARX identification, then the same ARE.
+# critic: MLP actor-critic (Lightning) on the same data; bptt: gradient descent through the model.
+METHODS = ("value_iteration", "policy_iteration", "identify", "critic", "bptt")
+
+
+# -- value checkers: each returns the normalized value or raises ConfigError ------------------
+def _type_name(value) -> str:
+    return type(value).__name__
+
+
+def _number(value, where):
+    if isinstance(value, bool):
+        raise ConfigError(f"{where}: expected a number, got a boolean ({value!r})")
+    if isinstance(value, str):
+        try:                        # PyYAML reads 1e-10 (no dot) as a string
+            value = float(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected a number, got the string {value!r}") from None
+    if not isinstance(value, (int, float)):
+        raise ConfigError(f"{where}: expected a number, got {_type_name(value)} ({value!r})")
+    if not math.isfinite(value):
+        raise ConfigError(f"{where}: must be finite, got {value!r}")
+    return float(value)
+
+
+def as_float(value, where):
+    return _number(value, where)
+
+
+def as_int(value, where):
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{where}: expected an integer, got {_type_name(value)} ({value!r})")
+    return int(value)
+
+
+def as_str(value, where):
+    if not isinstance(value, str):
+        raise ConfigError(f"{where}: expected a string, got {_type_name(value)} ({value!r})")
+    return value
+
+
+def as_bool(value, where):
+    if not isinstance(value, bool):
+        raise ConfigError(f"{where}: expected true or false, got {_type_name(value)} ({value!r})")
+    return value
+
+
+def _short(value, limit: int = 120) -> str:
+    """repr of a config value, cut so that a message stays one readable line."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _has_bool(value) -> bool:
+    if isinstance(value, (list, tuple)):
+        return any(_has_bool(v) for v in value)
+    return isinstance(value, bool)
+
+
+def _array(value, where) -> np.ndarray:
+    if _has_bool(value):            # numpy would read true as 1.0
+        raise ConfigError(f"{where}: expected numbers, got a boolean in {_short(value)}")
+    try:
+        arr = np.array(value, dtype=float)
+    except (ValueError, TypeError):
+        raise ConfigError(f"{where}: expected numbers in nested lists of equal length, got "
+                          f"{_short(value)}") from None
+    if arr.dtype == object or not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{where}: expected finite numbers, got {_short(value)}")
+    return arr
+
+
+def as_matrix_or_batch(value, where):
+    """A matrix ``[[...]]`` or a list of matrices (one per episode)."""
+    arr = _array(value, where)
+    if arr.ndim not in (2, 3) or 0 in arr.shape:
+        raise ConfigError(f"{where}: expected a matrix [[...], ...] or a list of matrices, got an "
+                          f"array of shape {arr.shape}")
+    return arr.tolist()
+
+
+def as_vector_or_batch(value, where):
+    arr = _array(value, where)
+    if arr.ndim not in (1, 2) or 0 in arr.shape:
+        raise ConfigError(f"{where}: expected a vector [...] or a list of vectors, got an array of "
+                          f"shape {arr.shape}")
+    return arr.tolist()
+
+
+def as_weight(value, where):
+    """A positive scalar (times identity) or a symmetric positive definite matrix."""
+    arr = _array(value, where)
+    if arr.ndim == 0:
+        if arr <= 0:
+            raise ConfigError(f"{where}: must be positive definite, got {float(arr)!r}")
+        return float(arr)
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise ConfigError(f"{where}: expected a scalar or a square matrix, got shape {arr.shape}")
+    if not np.allclose(arr, arr.T, rtol=1e-12, atol=1e-14):
+        raise ConfigError(f"{where}: must be symmetric")
+    eig = np.linalg.eigvalsh(arr)
+    if eig.min() <= 0:
+        raise ConfigError(f"{where}: must be positive definite (smallest eigenvalue {eig.min():.3g})")
+    return arr.tolist()
+
+
+def as_number_or_matrix(value, where):
+    """A number, a matrix, or a list of matrices."""
+    if isinstance(value, (int, float, str)) and not isinstance(value, bool):
+        return _number(value, where)
+    return as_matrix_or_batch(value, where)
+
+
+def as_number_or_list(value, where):
+    """A number or a list of numbers (one episode per value)."""
+    if isinstance(value, list):
+        if not value:
+            raise ConfigError(f"{where}: the list is empty")
+        return [_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return _number(value, where)
+
+
+def as_mapping(value, where):
+    if not isinstance(value, dict) or not value:
+        raise ConfigError(f"{where}: expected a non-empty mapping of keys, got {_type_name(value)} "
+                          f"({value!r})")
+    return dict(value)
+
+
+def as_sizes(value, where):
+    """A non-empty list of positive integers (hidden layer sizes)."""
+    if not isinstance(value, list) or not value:
+        raise ConfigError(f"{where}: expected a non-empty list of layer sizes such as [64, 64], got "
+                          f"{_type_name(value)} ({value!r})")
+    for i, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{where}[{i}]: expected a positive integer, got {v!r}")
+    return list(value)
+
+
+def optional(checker):
+    def check(value, where):
+        return None if value is None else checker(value, where)
+    return check
+
+
+@dataclass
+class Field:
+    check: Callable[[Any, str], Any]
+    default: Any = REQUIRED
+    doc: str = ""
+    choices: tuple | None = None
+    bounds: tuple | None = None          # (low, high, low_open, high_open)
+
+
+@dataclass
+class Section:
+    fields: dict[str, Any]
+    doc: str = ""
+    kinds: dict[str, dict[str, Field]] = field(default_factory=dict)   # keyed by `kind`
+
+
+PLANT_X0 = Field(optional(as_vector_or_batch), None, "initial plant state x[0] (zeros if omitted)")
+POS = (0.0, math.inf, True, True)
+
+SCHEMA = Section(doc="top level", fields={
+    "name": Field(as_str, "run", "run name; the run folder is runs/<name>-<time>"),
+    "seed": Field(as_int, 0, "seed of every random draw (probing noise)"),
+    "device": Field(as_str, "cpu", "where tensors live", choices=("cpu", "cuda", "auto")),
+    "dtype": Field(as_str, "float64", "floating point type", choices=("float64", "float32")),
+    "plant": Section(doc="the unknown plant", fields={
+        "kind": Field(as_str, "state_space", "how the plant is given",
+                      choices=("state_space", "continuous", "ups_inverter")),
+    }, kinds={
+        "state_space": {
+            "A": Field(as_matrix_or_batch, doc="discrete A (n, n), or a list of them"),
+            "B": Field(as_matrix_or_batch, doc="discrete B (n, m), or a list of them"),
+            "C": Field(as_matrix_or_batch, doc="C (p, n), or a list of them"),
+            "x0": PLANT_X0,
+        },
+        "continuous": {
+            "Ac": Field(as_matrix_or_batch, doc="continuous A (n, n), or a list"),
+            "Bc": Field(as_matrix_or_batch, doc="continuous B (n, m), or a list"),
+            "C": Field(as_matrix_or_batch, doc="C (p, n), or a list"),
+            "T": Field(as_float, doc="sampling period in seconds (zero-order hold)", bounds=POS),
+            "x0": PLANT_X0,
+        },
+        "ups_inverter": {
+            "Lf": Field(as_number_or_list, 3.56e-3, "filter inductance, H", bounds=POS),
+            "Cf": Field(as_number_or_list, 9.92e-6, "filter capacitance, F", bounds=POS),
+            "r": Field(as_number_or_list, 0.4, "inductor resistance, ohm", bounds=(0.0, math.inf, False, True)),
+            "Ro": Field(as_number_or_list, 50.0, "load resistance, ohm", bounds=POS),
+            "T": Field(as_number_or_list, 1e-4, "sampling period, s", bounds=POS),
+            "x0": PLANT_X0,
+        },
+    }),
+    "reference": Section(doc="the reference generator (exosystem)", fields={
+        "kind": Field(as_str, "sinusoid", "how the reference is given", choices=("exosystem", "sinusoid")),
+    }, kinds={
+        "exosystem": {
+            "F": Field(as_matrix_or_batch, doc="F (q, q), or a list"),
+            "w0": Field(as_vector_or_batch, doc="w[0] (q,), or a list"),
+            "Cr": Field(as_matrix_or_batch, doc="Cr (p, q), or a list"),
+        },
+        "sinusoid": {
+            "freq_hz": Field(as_number_or_list, 50.0, "frequency, Hz", bounds=(0.0, math.inf, False, True)),
+            "amplitude": Field(as_number_or_list, 1.0, "amplitude (w0 = amplitude [sin phase, cos phase])"),
+            "phase": Field(as_number_or_list, 0.0, "phase, rad"),
+            "T": Field(optional(as_float), None, "sampling period, s (default: the plant's T)", bounds=POS),
+        },
+    }),
+    "cost": Section(doc="utility e'Qe + u'Ru and discount", fields={
+        "Q": Field(as_weight, 0.1, "tracking-error weight: positive scalar or SPD (p, p) matrix"),
+        "R": Field(as_weight, 0.001, "input weight: positive scalar or SPD (m, m) matrix"),
+        "gamma": Field(as_number_or_list, 0.009, "discount in (0, 1]; a list gives one episode per value",
+                       bounds=(0.0, 1.0, True, False)),
+    }),
+    "learner": Section(doc="the learning algorithm", fields={
+        "method": Field(as_str, "value_iteration", "learning algorithm: value_iteration (beta 0: one-step), "
+                        "policy_iteration (needs a stabilizing initial_gain), identify (ARX model + ARE), "
+                        "critic (MLP actor-critic, Lightning), bptt (gradient descent through the model)",
+                        choices=METHODS),
+        "window": Field(as_int, 2, "N, the input/output window (>= observability index)", bounds=(1, math.inf, False, True)),
+        "beta": Field(as_float, 4.0, "step-size rule N_j = 1 + floor(beta sqrt(j)); 0: one-step VI", bounds=(0.0, math.inf, False, True)),
+        "samples": Field(as_int, 30, "least-squares rows per iteration per episode", bounds=(1, math.inf, False, True)),
+        "max_iterations": Field(as_int, 50, "iteration limit", bounds=(1, math.inf, False, True)),
+        "tol": Field(as_float, 1e-10, "stop when max|H^(j+1) - H^j| <= tol max|H^(j+1)|", bounds=POS),
+        "initial_gain": Field(optional(as_matrix_or_batch), None, "K^0 (m, l - m); zeros if omitted"),
+        "initial_kernel": Field(optional(as_number_or_matrix), None,
+                                "H^0: a number (times identity) or an (l, l) matrix; zeros if omitted"),
+        "rank_rtol": Field(as_float, 1e-10, "singular values below rank_rtol s_max count as lost rank", bounds=POS),
+        "cond_limit": Field(as_float, 1e12, "condition number above which an episode is flagged", bounds=POS),
+        "divergence_limit": Field(as_float, 1e6, "an episode whose measured signals exceed this many times "
+                                  "their size after the warm-up is flagged diverged and frozen",
+                                  bounds=(1.0, math.inf, True, True)),
+        "restart": Field(as_bool, True, "window_start: restart each iteration's behaviour trajectory from x0"),
+        "exploration": Section(doc="probing", fields={
+            "schedule": Field(as_str, "window_start", "where probing enters (bursts: one physical "
+                              "trajectory, guarded)", choices=("window_start", "every_step", "bursts")),
+            "signal": Field(as_str, "gaussian", "probing signal", choices=("paper", "gaussian", "none")),
+            "scale": Field(as_float, 0.05, "probing scale (paper signal: 0.001 is eq. 47)",
+                           bounds=(0.0, math.inf, False, True)),
+            "lead": Field(optional(as_int), None, "bursts: probed steps before each window's first "
+                          "action (null: N; 2N also excites the state x[k-N])", bounds=(1, math.inf, False, True)),
+        }),
+        "guard": Section(doc="bursts schedule: the bound the one physical trajectory must stay in", fields={
+            "max_output": Field(optional(as_float), None, "trip when |y| exceeds this (output units, V); "
+                                "null: factor times the reference size ||Cr|| ||w0||", bounds=POS),
+            "factor": Field(as_float, 10.0, "bound in multiples of the reference size (when max_output "
+                            "is null)", bounds=POS),
+        }),
+        "critic": Section(doc="method critic: MLP Q-function and actor, trained with Lightning", fields={
+            "hidden": Field(as_sizes, [64, 64], "critic MLP hidden layer sizes"),
+            "activation": Field(as_str, "tanh", "hidden activation", choices=("tanh", "silu", "softplus")),
+            "linear_actor": Field(as_bool, True, "actor u = -K zp; false: an MLP actor (K = its "
+                                  "linearization at zp = 0)"),
+            "actor_hidden": Field(as_sizes, [32], "MLP actor hidden layer sizes (linear_actor: false)"),
+            "critic_lr": Field(as_float, 3e-3, "Adam learning rate of the critic", bounds=POS),
+            "actor_lr": Field(as_float, 1e-3, "Adam learning rate of the actor", bounds=POS),
+            "epochs": Field(as_int, 200, "epochs per iteration (one Trainer.fit)", bounds=(1, math.inf, False, True)),
+            "actor_start": Field(as_float, 0.5, "fraction of each iteration's epochs before the actor "
+                                 "trains too", bounds=(0.0, 1.0, False, True)),
+            "batch_size": Field(as_int, 0, "rows per batch; 0: all rows", bounds=(0, math.inf, False, True)),
+            "val_fraction": Field(as_float, 0.2, "fraction of the rows held out for validation",
+                                  bounds=(0.0, 1.0, False, True)),
+            "replay": Field(as_int, 1, "iterations of rows the critic fits (targets recomputed); 1: the "
+                            "newest only, like value_iteration", bounds=(1, math.inf, False, True)),
+            "gain_tol": Field(as_float, 1e-4, "stop when max|K^(j+1) - K^j| <= gain_tol max|K^(j+1)|", bounds=POS),
+            "accelerator": Field(as_str, "cpu", "Lightning accelerator (auto: a GPU when there is one)",
+                                 choices=("cpu", "auto")),
+            "threads": Field(as_int, 1, "torch intra-op threads while fitting (tiny matrices); 0: leave "
+                             "torch's setting", bounds=(0, math.inf, False, True)),
+        }),
+        "bptt": Section(doc="method bptt: gradient descent on K through the torch plant (knows the model)", fields={
+            "optimizer": Field(as_str, "lbfgs", "optimizer", choices=("lbfgs", "adam")),
+            "lr": Field(optional(as_float), None, "step size; null: 1.0 (lbfgs) or 0.01 (adam)", bounds=POS),
+            "horizon": Field(as_int, 0, "rollout length; 0: the T with gamma^T <= 1e-12",
+                             bounds=(0, math.inf, False, True)),
+            "windows": Field(as_int, 64, "excited initial windows per episode", bounds=(1, math.inf, False, True)),
+            "state_scale": Field(as_float, 1.0, "spread of their plant states, in reference amplitudes", bounds=POS),
+            "input_scale": Field(as_float, 1.0, "spread of their inputs, in reference amplitudes", bounds=POS),
+            "evaluations_per_step": Field(as_int, 20, "lbfgs: rollouts (max_iter) per optimizer step",
+                                          bounds=(1, math.inf, False, True)),
+            "tol": Field(as_float, 1e-9, "stop when a step changes K by at most tol max|K|", bounds=POS),
+        }),
+    }),
+    "noise": Section(doc="noise in the learner's data only (the evaluation stays noise-free)", fields={
+        "measurement": Field(as_number_or_list, 0.0, "std of the Gaussian noise on each measured y, in "
+                             "units of y; a list gives one episode per value", bounds=(0.0, math.inf, False, True)),
+        "process": Field(as_number_or_list, 0.0, "std of the Gaussian disturbance added to each state "
+                         "x[k+1]; a list gives one episode per value", bounds=(0.0, math.inf, False, True)),
+        "seed": Field(optional(as_int), None, "seed of the noise draws (default: seed + 1)"),
+    }),
+    "evaluation": Section(doc="noise-free rollout after learning", fields={
+        "steps": Field(as_int, 2000, "rollout length in samples", bounds=(1, math.inf, False, True)),
+        "tail": Field(as_float, 0.5, "fraction of the rollout, at its end, for the tracking RMS",
+                      bounds=(0.0, 1.0, True, False)),
+    }),
+    "online": Section(doc="torch-msql online: the load step (one trajectory, bursts)", fields={
+        "plant_after": Field(optional(as_mapping), None, "plant keys that change at the step, e.g. "
+                             "{Ro: 40.0}; required by the online mode"),
+        "steps": Field(as_int, 6000, "length of the run in samples", bounds=(1, math.inf, False, True)),
+        "step_at": Field(as_int, 3000, "sample at which the plant changes", bounds=(1, math.inf, False, True)),
+        "threshold": Field(as_float, 1e-6, "detection: re-learn when the relative Bellman residual of "
+                           "the running policy, averaged over `window` samples, exceeds this", bounds=POS),
+        "window": Field(as_int, 20, "samples averaged by the detector", bounds=(1, math.inf, False, True)),
+    }),
+    "logging": Section(doc="outputs", fields={
+        "tensorboard": Field(as_bool, True, "write TensorBoard event files"),
+        "progress": Field(as_str, "auto", "progress bar", choices=("auto", "always", "never")),
+    }),
+})
+
+
+def _unknown_key(key, allowed, where):
+    hint = difflib.get_close_matches(str(key), list(allowed), n=1)
+    did_you_mean = f"; did you mean {hint[0]!r}?" if hint else ""
+    raise ConfigError(f"{where}{key}: unknown key{did_you_mean} (valid keys: {', '.join(allowed)})")
+
+
+def _check_bounds(value, f: Field, where):
+    if f.bounds is None or value is None:
+        return
+    low, high, low_open, high_open = f.bounds
+    for v in value if isinstance(value, list) else [value]:
+        if (v < low or (low_open and v == low)) or (v > high or (high_open and v == high)):
+            lo = "(" if low_open else "["
+            hi = ")" if high_open else "]"
+            raise ConfigError(f"{where}: {v!r} is outside {lo}{low:g}, {high:g}{hi}")
+
+
+def _resolve_section(section: Section, raw, where: str) -> dict:
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where or 'config'}: expected a mapping of keys, got {_type_name(raw)}")
+    fields = dict(section.fields)
+    if section.kinds:
+        kind_field = fields["kind"]
+        kind = raw.get("kind", kind_field.default)
+        kind = as_str(kind, f"{where}kind")
+        if kind not in section.kinds:
+            raise ConfigError(f"{where}kind: {kind!r} is not one of {', '.join(section.kinds)}")
+        fields.update(section.kinds[kind])
+    out = {}
+    for key in raw:
+        if key not in fields:
+            _unknown_key(key, fields, where)
+    for key, spec in fields.items():
+        here = f"{where}{key}"
+        if isinstance(spec, Section):
+            out[key] = _resolve_section(spec, raw.get(key), here + ".")
+            continue
+        if key not in raw:
+            if spec.default is REQUIRED:
+                raise ConfigError(f"{here}: required key is missing ({spec.doc})")
+            out[key] = copy.deepcopy(spec.default)
+            continue
+        value = spec.check(raw[key], here)
+        if spec.choices and value not in spec.choices:
+            hint = difflib.get_close_matches(str(value), spec.choices, n=1)
+            extra = f"; did you mean {hint[0]!r}?" if hint else ""
+            raise ConfigError(f"{here}: {value!r} is not one of {', '.join(spec.choices)}{extra}")
+        _check_bounds(value, spec, here)
+        out[key] = value
+    return out
+
+
+def resolve_config(raw: dict) -> dict:
+    """Check every key of a parsed config and fill in the defaults."""
+    return _resolve_section(SCHEMA, raw, "")
+
+
+def load_config(path: str | Path) -> dict:
+    """Read and resolve a YAML config (safe loader only)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})".replace("\n", " ")) from None
+    return resolve_config(raw)
+
+
+def describe_schema(section: Section = SCHEMA, prefix: str = "") -> list[tuple[str, str, str]]:
+    """(key, default, doc) rows for the README's config reference."""
+    rows = []
+    items = list(section.fields.items())
+    for kind, fields in section.kinds.items():
+        items += [(f"{k} ({kind})", v) for k, v in fields.items()]
+    for key, spec in items:
+        if isinstance(spec, Section):
+            rows += describe_schema(spec, f"{prefix}{key}.")
+        else:
+            default = "required" if spec.default is REQUIRED else repr(spec.default)
+            doc = spec.doc + (f" ({' | '.join(spec.choices)})" if spec.choices else "")
+            rows.append((f"{prefix}{key}", default, doc))
+    return rows
+
+
+def reference_markdown() -> str:
+    """The README's config reference table, generated from the schema."""
+    lines = ["| key | default | meaning |", "| --- | --- | --- |"]
+    for key, default, doc in describe_schema():
+        lines.append(f"| `{key}` | `{default}` | {doc.replace('|', '/')} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``torch-msql config-reference``: print the README's config reference table."""
+    print(reference_markdown())
+    return 0
+
+
+if __name__ == "__main__":  # python -m torch_msql.run.config  prints the reference table
+    raise SystemExit(main())

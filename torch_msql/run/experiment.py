@@ -1,0 +1,314 @@
+"""Command line: learn a tracking controller from a YAML config.
+
+    python -m torch_msql.train --config configs/paper.yaml [--run-dir DIR]
+    python -m torch_msql.train --resume DIR
+
+Reads and checks the config (exit 2 with one message if anything is wrong, nothing written),
+computes the model-based optimum H*, K* to measure against, runs the learner (batched over
+episodes), logs each iteration to TensorBoard, evaluates the learned gain in a noise-free
+rollout and writes ``config.yaml`` and ``result.json`` into a fresh run folder.
+
+No run is lost: after every iteration ``checkpoint.pt`` is written (atomically); on SIGINT or
+SIGTERM the run stops after the iteration in progress, ``result.json`` says ``"run_state":
+"interrupted"`` with that iteration's H and K, and ``--resume DIR`` continues it to the same
+result as an uninterrupted run. Exit status: 0 done, 1 internal error (traceback with --debug),
+2 bad input (one line), 130 / 143 interrupted by SIGINT / SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+import yaml
+
+from .build import build_ground_truth, build_learner, build_problem, resolve_device
+from .checkpoint import (EXIT_CODES, GracefulStop, config_fingerprint, load_checkpoint, restore,
+                         save_checkpoint, snapshot)
+from .exits import exit_status
+from .config import load_config
+from ..errors import ConfigError
+from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
+from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
+from ..learning.status import flag_unstable_evaluation
+from .summary import format_summary
+
+__all__ = ["main", "run_experiment", "RunInterrupted"]
+
+# result.json fields that measure time; everything else is bit-identical for the same config
+TIMING_FIELDS = ("learn_time_s", "wall_time_s")
+
+
+class RunInterrupted(Exception):
+    """A signal stopped the run; its folder holds the last completed iteration (resumable)."""
+
+    def __init__(self, signal_name: str, run_dir: Path, iteration: int):
+        super().__init__(f"interrupted by {signal_name} after iteration {iteration}")
+        self.signal_name, self.run_dir, self.iteration = signal_name, Path(run_dir), iteration
+
+
+def _max_abs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """max|a - b| per episode: ``(batch, ...)`` -> ``(batch,)``."""
+    return (a - b).abs().flatten(1).amax(-1)
+
+
+def _floats(t: torch.Tensor) -> list:
+    """A tensor as nested lists with NaN and Inf written as null (strict JSON)."""
+    values = t.detach().cpu().double().tolist()
+
+    def clean(v):
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v if math.isfinite(v) else None
+    return clean(values)
+
+
+class _Logger:
+    """TensorBoard scalars grouped by phase (convergence/, error/, data/, schedule/, eval/)."""
+
+    def __init__(self, run_dir: Path, enabled: bool, config: dict):
+        self.writer = None
+        if enabled:
+            from torch.utils.tensorboard import SummaryWriter
+            self.writer = SummaryWriter(log_dir=str(run_dir))
+            self.writer.add_text("config", "```yaml\n" + yaml.safe_dump(config, sort_keys=False) + "\n```")
+
+    def iteration(self, j: int, record: dict):
+        if self.writer is None:
+            return
+        w = self.writer
+        for key, tag in (("dH", "convergence/dH"), ("H_error", "error/H"), ("K_error", "error/K")):
+            values = torch.tensor([v for v in record[key] if v is not None] or [math.nan])
+            w.add_scalar(f"{tag}_max", values.max().item(), j)
+            w.add_scalar(f"{tag}_median", values.median().item(), j)
+        w.add_scalar("schedule/N_j", record["N_j"], j)
+        w.add_scalar("data/rank_min", min(record["rank"]), j)
+        conds = [c for c in record["cond"] if c is not None]
+        w.add_scalar("data/log10_cond_max", math.log10(max(conds)) if conds else math.inf, j)
+
+    def close(self, result: dict):
+        if self.writer is None:
+            return
+        for key in ("tracking_rms", "tracking_rms_star") if result.get("evaluation") else ():
+            values = [v for v in result["evaluation"][key] if v is not None]
+            if values:
+                self.writer.add_scalar(f"eval/{key}_max", max(values), 0)
+        self.writer.flush()
+        self.writer.close()
+
+
+def _progress(config: dict, total: int):
+    mode = config["logging"]["progress"]
+    show = mode == "always" or (mode == "auto" and sys.stderr.isatty() and total > 20)
+    if not show:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, desc="iterations", unit="it", leave=False)
+
+
+def _record(info, learner, truth) -> dict:
+    """One iteration's line of the history."""
+    return {
+        "iteration": info.iteration, "N_j": info.N_j, "dH": _floats(info.dH),
+        "H_error": _floats(_max_abs(learner.H, truth.H)),
+        "K_error": _floats(_max_abs(learner.K, truth.K)),
+        "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond),
+    }
+
+
+def _details(learner) -> list[dict]:
+    if hasattr(learner, "status_details"):
+        return learner.status_details()
+    return [{"status": s, "message": ""} for s in learner.status()]
+
+
+def _result(config, problem, truth, learner, history, run_state: str, learn_time: float,
+            evaluate: bool) -> dict:
+    """The content of result.json; ``evaluate``: run the noise-free evaluation rollouts."""
+    ev = config["evaluation"]
+    details = _details(learner)
+    evaluation = None
+    if evaluate:
+        rms = _floats(tracking_rms(rollout(problem, learner.K, ev["steps"]).e, ev["tail"]))
+        rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"]))
+        evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms,
+                      "tracking_rms_star": rms_star}
+        monitor = getattr(learner, "monitor", None)
+        if monitor is not None:         # a learned gain that blows up the rollout is never ok
+            limits = (monitor.scale * monitor.divergence_limit).tolist()
+            details = [flag_unstable_evaluation([d], [r], lim)[0]
+                       for d, r, lim in zip(details, rms, limits)]
+    monitor = getattr(learner, "monitor", None)
+    H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None else None
+    result = {
+        "name": config["name"],
+        "method": config["learner"]["method"],
+        "schedule": config["learner"]["exploration"]["schedule"],
+        "run_state": run_state,
+        "episodes": problem.batch,
+        "iteration": int(learner.iteration),
+        "H": _floats(learner.H), "K": _floats(learner.K),
+        "H_star": _floats(truth.H), "K_star": _floats(truth.K),
+        "H_error": _floats(_max_abs(learner.H, truth.H)),
+        "H_error_determined": _floats(H_det) if H_det is not None else None,
+        "K_error": _floats(_max_abs(learner.K, truth.K)),
+        "converged": learner.converged.cpu().tolist(),
+        "status": [d["status"] for d in details],
+        "status_detail": details,
+        "iterations": learner.iterations.tolist(),
+        "transitions": learner.transitions.tolist(),
+        "riccati_residual": _floats(truth.residual),
+        # Spectral radius of the undiscounted closed loop: a discounted optimum need not be
+        # below 1 (the cost only asks sqrt(gamma) radius < 1), so it is reported, not assumed.
+        "closed_loop_radius": {"learned": _floats(closed_loop_radius(problem, learner.K)),
+                               "optimal": _floats(closed_loop_radius(problem, truth.K))},
+        "history": history,
+        "evaluation": evaluation,
+        "learn_time_s": learn_time,
+    }
+    if hasattr(learner, "result_extras"):
+        result.update(learner.result_extras())
+    return result
+
+
+def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str | Path = "runs",
+                   echo: bool = True, resume: bool = False, on_iteration=None) -> dict:
+    """Run one resolved config end to end; returns the result dict written to result.json.
+
+    ``resume``: ``run_dir`` is an interrupted run of this config; go on from its checkpoint.
+    ``on_iteration(learner, record)`` is called after each completed (and checkpointed)
+    iteration. Raises :class:`RunInterrupted` after writing an interrupted run's result.json.
+    """
+    torch.manual_seed(config["seed"])
+    device = resolve_device(config["device"])
+    problem = build_problem(config, device)
+    truth = build_ground_truth(problem)       # raises before anything is written
+    learner = build_learner(config, problem)
+    history, elapsed, snap = [], 0.0, None
+    fingerprint = config_fingerprint(config)
+    if resume:
+        run_dir = Path(run_dir)
+        snap = load_checkpoint(run_dir, config)
+        if snap is not None:
+            history, elapsed = restore(snap, learner, problem)
+    else:
+        run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
+        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+    if snap is None:                          # iteration 0: the run is resumable from the start
+        snap = snapshot(fingerprint, learner, problem, history, elapsed)
+        save_checkpoint(run_dir, snap)
+    logger = _Logger(run_dir, config["logging"]["tensorboard"], config)
+    if hasattr(learner, "attach_run_dir"):    # learners with a logger of their own (critic: Lightning)
+        learner.attach_run_dir(run_dir, config["logging"]["tensorboard"])
+
+    start = time.perf_counter()
+    wall = lambda: time.perf_counter() - start  # noqa: E731
+    bar = _progress(config, learner.settings.max_iterations)
+    stop = GracefulStop(echo=echo)
+    try:
+        with stop:
+            while not learner.done and stop.requested is None:
+                info = learner.step()
+                record = _record(info, learner, truth)
+                history.append(record)
+                snap = snapshot(fingerprint, learner, problem, history, elapsed + wall())
+                save_checkpoint(run_dir, snap)
+                logger.iteration(info.iteration, record)
+                if bar is not None:
+                    bar.update(1)
+                if on_iteration is not None:
+                    on_iteration(learner, record)
+    except KeyboardInterrupt:                 # a second signal, inside an iteration
+        stop.requested = stop.requested or "SIGINT"
+        history, _ = restore(snap, learner, problem)        # back to the last completed one
+        save_checkpoint(run_dir, snap)
+    except Exception as exc:                  # an internal error: keep what was completed
+        history, _ = restore(snap, learner, problem)
+        result = _result(config, problem, truth, learner, history, "failed", snap["elapsed"], False)
+        result["error"] = f"{type(exc).__name__}: {exc}"
+        atomic_write_json(run_dir / "result.json", result)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    learn_time = elapsed + wall()
+
+    if stop.requested is not None:
+        result = _result(config, problem, truth, learner, history, "interrupted", snap["elapsed"], False)
+        result["interrupted_by"] = stop.requested
+        result["wall_time_s"] = wall()
+        atomic_write_json(run_dir / "result.json", result)
+        logger.close(result)
+        raise RunInterrupted(stop.requested, run_dir, learner.iteration)
+    result = _result(config, problem, truth, learner, history, "completed", learn_time, True)
+    result["wall_time_s"] = wall()
+    atomic_write_json(run_dir / "result.json", result)
+    logger.close(result)
+    if echo:
+        print(format_summary(result, run_dir))
+    return result
+
+
+def _resume_config(run_dir: str) -> dict:
+    """The resolved config of an interrupted run folder (checked again)."""
+    path = Path(run_dir)
+    if not path.is_dir():
+        raise ConfigError(f"--resume: {run_dir!r} is not a folder")
+    if not (path / "config.yaml").is_file():
+        raise ConfigError(f"--resume: {run_dir!r} holds no config.yaml, so it is not a run folder")
+    result = path / "result.json"
+    if result.is_file():
+        try:
+            state = json.loads(result.read_text()).get("run_state")
+        except (ValueError, AttributeError):
+            state = None
+        if state == "completed":
+            raise ConfigError(f"--resume: {run_dir!r} is complete (result.json says completed); "
+                              "nothing to resume")
+    return load_config(path / "config.yaml")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m torch_msql.train", description=__doc__.split("\n\n")[0])
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--config", help="YAML config file")
+    what.add_argument("--resume", metavar="DIR", help="continue an interrupted run in DIR")
+    p.add_argument("--run-dir", default=None, help="output folder (new or empty); default: a fresh "
+                   "folder under runs/")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.resume is not None and args.run_dir is not None:
+        parser.error("--run-dir cannot be used with --resume (the run folder is DIR)")
+    try:
+        with warnings.catch_warnings():
+            if not args.debug:      # overflow and the like: the per-episode status reports them
+                warnings.simplefilter("ignore", RuntimeWarning)
+            if args.resume is not None:
+                run_experiment(_resume_config(args.resume), args.resume, resume=True)
+            else:
+                run_experiment(load_config(args.config), args.run_dir)
+    except RunInterrupted as exc:
+        print(f"{exc}; {exc.run_dir} holds its H and K; continue with: python -m torch_msql.train "
+              f"--resume {exc.run_dir}", file=sys.stderr)
+        return EXIT_CODES.get(exc.signal_name, 130)
+    except KeyboardInterrupt:
+        print("interrupted before the run started; nothing was written", file=sys.stderr)
+        return 130
+    except Exception as exc:  # bad input: exit 2; internal errors: exit 1, traceback under --debug
+        return exit_status(exc, args.debug)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,297 @@
+"""The load step: a controller that runs continuously, notices a plant change and re-learns.
+
+    torch-msql online --config configs/online.yaml [--run-dir DIR]
+
+One physical trajectory (the ``bursts`` schedule; window_start's side rollouts need a resettable
+plant). The run alternates two modes:
+
+  * learn: the learner's iterations (probing in bursts) until it converges;
+  * run: the learned policy ``u = -K zp`` alone, no probing, watched by a detector.
+
+At sample ``online.step_at`` the plant changes (``online.plant_after``, e.g. ``{Ro: 40.0}``: the
+paper's load step 50 -> 40 ohm); the state x carries over. Nothing tells the controller. The
+detector uses only measured data: the Bellman residual of the running policy under its own
+learned kernel, ``res[k] = z[k]'H z[k] - U[k] - gamma z[k+1]'H z[k+1]`` (``z[k+1]`` with the
+policy's next action). On the plant H was learned on it is zero up to the learning error; on
+another plant it is not. The statistic is ``sum |res| / sum z'Hz`` over the last
+``online.window`` samples; above ``online.threshold`` the learner re-learns from the current H
+and K (value iteration needs no model and no stabilizing start, and its iteration count starts
+afresh), then the policy runs again. A learning phase that does not converge (the guard
+tripped, or ``learner.max_iterations``) leaves its last (safe) gain running and disarms the
+detector for that episode (``detector_armed`` in result.json). If the plant changes while the
+controller is learning, that iteration mixes data of both plants. Writes ``config.yaml``, ``result.json`` (events, times,
+gain errors against K* of the plant before and after), ``online.png`` and TensorBoard events.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+import yaml
+
+from .build import build_learner, build_probing, build_problem
+from .config import load_config, resolve_config
+from .exits import exit_status
+from ..errors import ConfigError
+from ..learning.features import quadratic_form
+from ..system.problem import TrackingProblem
+from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
+from ..system.trace import Trace
+
+__all__ = ["run_online", "main", "after_config", "LoadStep"]
+
+
+def after_config(config: dict) -> dict:
+    """The resolved config of the plant after the step (``online.plant_after`` merged in)."""
+    change = config["online"]["plant_after"]
+    if change is None:
+        raise ConfigError("online.plant_after: required by the online mode: the plant keys that change "
+                          "at the step, e.g. {Ro: 40.0}")
+    raw = copy.deepcopy(config)
+    raw["plant"] = {**raw["plant"], **change}
+    try:
+        return resolve_config(raw)
+    except ConfigError as exc:
+        raise ConfigError(f"online.plant_after: {exc}") from None
+
+
+class LoadStep:
+    """The world: ``before``'s plant until ``at`` trajectory steps, then ``after``'s.
+
+    Installed on ``before.step`` (``with LoadStep(before, after, at):``); counts the steps of the
+    trajectory itself (``x (batch, n)``), so whatever drives the plant sees the change at the
+    same sample. Both problems share the reference, the cost and the window.
+    """
+
+    def __init__(self, before: TrackingProblem, after: TrackingProblem, at: int):
+        self.before, self.after, self.at, self.count = before, after, at, 0
+
+    def __enter__(self):
+        plain_before, plain_after = self.before.step, self.after.step
+
+        def step(state, u, *args, **kwargs):
+            top = state.x.dim() == 2
+            plain = plain_after if top and self.count >= self.at else plain_before
+            if top:
+                self.count += 1
+            return plain(state, u, *args, **kwargs)
+        self.before.step = step
+        return self
+
+    def __exit__(self, *exc):
+        del self.before.step
+
+
+class _Detector:
+    """Running ``sum |res| / sum z'Hz`` over the last ``window`` samples, per episode."""
+
+    def __init__(self, batch: int, window: int):
+        self.window = window
+        self.res = torch.zeros(batch, window, dtype=torch.float64)
+        self.size = torch.zeros(batch, window, dtype=torch.float64)
+        self.count = 0
+
+    def reset(self):
+        self.res.zero_(), self.size.zero_()
+        self.count = 0
+
+    def push(self, res: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+        i = self.count % self.window
+        self.res[:, i], self.size[:, i] = res.abs().cpu().double(), size.abs().cpu().double()
+        self.count += 1
+        stat = self.res.sum(-1) / self.size.sum(-1).clamp_min(torch.finfo(torch.float64).tiny)
+        full = self.count >= self.window
+        return stat if full else torch.zeros_like(stat)
+
+
+def _check(config: dict) -> None:
+    oc, lc = config["online"], config["learner"]
+    if lc["exploration"]["schedule"] != "bursts":
+        raise ConfigError("learner.exploration.schedule: the online mode runs one physical trajectory, "
+                          f"so it needs bursts (got {lc['exploration']['schedule']!r}; window_start's "
+                          "side rollouts need a plant that can be reset)")
+    if lc["method"] != "value_iteration":
+        raise ConfigError("learner.method: the online mode re-learns by value_iteration (it needs no "
+                          f"stabilizing start on the changed plant); got {lc['method']!r}")
+    if oc["step_at"] >= oc["steps"]:
+        raise ConfigError(f"online.step_at: {oc['step_at']} is not before the end of the run "
+                          f"(online.steps {oc['steps']})")
+
+
+def _max_abs(a, b):
+    return (a - b).abs().flatten(1).amax(-1)
+
+
+def _floats(t: torch.Tensor) -> list:
+    return [v if math.isfinite(v) else None for v in t.detach().cpu().double().reshape(-1).tolist()]
+
+
+def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | Path = "runs",
+               echo: bool = True) -> dict:
+    """Run the online mode of a resolved config; returns the result written to result.json
+    (plus the ``trace`` tensors and per-step records under ``_series``, not written)."""
+    _check(config)
+    torch.manual_seed(config["seed"])
+    cfg_after = after_config(config)
+    before, after = build_problem(config), build_problem(cfg_after)
+    if (before.batch, before.nz) != (after.batch, after.nz):
+        raise ConfigError("online.plant_after: the plant after the step must have the same sizes and "
+                          "episodes as before")
+    truth_before, truth_after = before.ground_truth(), after.ground_truth()
+    oc = config["online"]
+    run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
+    atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+
+    start = time.perf_counter()
+    world = LoadStep(before, after, oc["step_at"])
+    trace = Trace(before)
+    events, phases, history = [], [], []   # phases: (mode, first sample, last sample + 1)
+    series = {"stat": [], "K_err_before": [], "K_err_after": []}    # one entry per sample
+    with world, trace:
+        learner = build_learner(config, before, probing=trace.tap(build_probing(config, before)))
+        detector = _Detector(before.batch, oc["window"])
+        mode, mode_start, relearn_count = "learn", 0, 0
+        armed = torch.ones(before.batch, dtype=torch.bool)      # the detector watches these
+        H, K = learner.H, learner.K
+
+        def note(kind, **extra):
+            events.append({"event": kind, "sample": learner.k, **extra})
+
+        def record(K_ran, stat, upto):
+            """Per sample up to ``upto``: detector statistic, errors of the gain that ran."""
+            errs = _max_abs(K_ran, truth_before.K).cpu(), _max_abs(K_ran, truth_after.K).cpu()
+            while len(series["stat"]) < upto:
+                series["stat"].append(stat)
+                series["K_err_before"].append(errs[0]), series["K_err_after"].append(errs[1])
+
+        nan = torch.full((before.batch,), math.nan, dtype=torch.float64)
+        while learner.k < oc["steps"]:
+            if mode == "learn":
+                K_ran = learner.K.clone()
+                info = learner.step()
+                record(K_ran, nan, len(trace))
+                history.append({"sample": learner.k, "iteration": info.iteration, "N_j": info.N_j,
+                                "dH": _floats(info.dH),
+                                "K_error_before": _floats(_max_abs(learner.K, truth_before.K)),
+                                "K_error_after": _floats(_max_abs(learner.K, truth_after.K))})
+                if learner.done:
+                    phases.append(("learn", mode_start, learner.k))
+                    ok = bool(learner.converged.all())
+                    armed &= learner.converged.cpu()     # a failed phase: keep its gain, stop watching
+                    note("learned" if ok else "learning_stopped", iterations=info.iteration,
+                         status=learner.status(), K_error_before=_floats(_max_abs(learner.K, truth_before.K)),
+                         K_error_after=_floats(_max_abs(learner.K, truth_after.K)))
+                    mode, mode_start = "run", learner.k
+                    H, K = learner.H.clone(), learner.K.clone()
+                    detector.reset()
+                continue
+            # run: one noise-free step of the policy, and the Bellman residual of the last one
+            state = learner.state
+            zp, u = before.zp(state), before.policy(K, state)
+            nxt, U, _ = before.step(state, u, noisy=True)
+            learner.state, learner.k = nxt, learner.k + 1
+            z, z1 = torch.cat([zp, u], -1), torch.cat([before.zp(nxt), before.policy(K, nxt)], -1)
+            q, q1 = quadratic_form(H, z.unsqueeze(1))[:, 0], quadratic_form(H, z1.unsqueeze(1))[:, 0]
+            stat = detector.push(q - U - before.gamma * q1, q)
+            record(K, stat, len(trace))
+            fired = (stat > oc["threshold"]) & armed
+            if bool(fired.any()):
+                phases.append(("run", mode_start, learner.k))
+                note("detected", statistic=_floats(stat), episodes=torch.nonzero(fired).flatten().tolist())
+                learner.converged = learner.converged & ~fired.to(learner.converged.device)
+                learner.iteration = 0                 # a new learning phase: N_j starts afresh
+                mode, mode_start, relearn_count = "learn", learner.k, relearn_count + 1
+        phases.append((mode, mode_start, learner.k))
+    wall = time.perf_counter() - start
+
+    T = config["plant"].get("T") if config["plant"]["kind"] != "state_space" else config["reference"].get("T")
+    T = T if isinstance(T, float) else None
+    at = oc["step_at"]
+    detected = [e for e in events if e["event"] == "detected" and e["sample"] >= at]
+    false_alarms = [e for e in events if e["event"] == "detected" and e["sample"] < at]
+    relearned = [e for e in events if e["event"] in ("learned", "learning_stopped") and e["sample"] > at]
+    recover = relearned[0]["sample"] if relearned and detected else None
+    result = {
+        "name": config["name"], "method": config["learner"]["method"],
+        "schedule": config["learner"]["exploration"]["schedule"], "episodes": before.batch,
+        "plant_after": oc["plant_after"], "step_at": at, "steps": oc["steps"],
+        "sampling_period_s": T, "threshold": oc["threshold"], "detector_window": oc["window"],
+        "events": events, "phases": [list(p) for p in phases],
+        "false_alarms": len(false_alarms),
+        "detected_at": detected[0]["sample"] if detected else None,
+        "recovered_at": recover,
+        "detection_delay_samples": detected[0]["sample"] - at if detected else None,
+        "recovery_samples": recover - at if recover is not None else None,
+        "recovery_s": (recover - at) * T if recover is not None and T else None,
+        "K": _floats(learner.K), "K_star_before": _floats(truth_before.K),
+        "K_star_after": _floats(truth_after.K),
+        "K_error_after": _floats(_max_abs(learner.K, truth_after.K)),
+        "H_error_after": _floats(_max_abs(learner.H, truth_after.H)),
+        "status": learner.status(), "history": history,
+        "detector_armed": armed.tolist(),
+        **(learner.result_extras() if hasattr(learner, "result_extras") else {}),
+        "wall_time_s": wall,
+    }
+    atomic_write_json(run_dir / "result.json", result)
+    arrays = trace.arrays()
+    T_run = arrays["e"].shape[1]
+    result["_series"] = {**arrays, **{k: torch.stack(v[:T_run], 1) for k, v in series.items()}}
+    _figure(result, run_dir, config)
+    if echo:
+        print(format_online(result, run_dir))
+    return result
+
+
+def _figure(result: dict, run_dir: Path, config: dict) -> None:
+    from ..studies.figures import load_step_figure, save, to_tensorboard
+    path = save(load_step_figure(result), run_dir / "online.png")
+    if config["logging"]["tensorboard"]:
+        to_tensorboard(run_dir, {"online/load_step": path})
+    result["figure"] = str(path)
+
+
+def format_online(result: dict, run_dir) -> str:
+    def g(v, fmt="{:.3g}"):
+        return "n/a" if v is None else fmt.format(v)
+    T = result["sampling_period_s"]
+    at = result["step_at"]
+    lines = [
+        f"run        {run_dir}",
+        f"load step  at sample {at}" + (f" ({at * T:.4f} s)" if T else "") + f": plant {result['plant_after']}",
+        f"detector   relative Bellman residual over {result['detector_window']} samples > "
+        f"{result['threshold']:g}; false alarms before the step: {result['false_alarms']}",
+        f"detected   at sample {g(result['detected_at'], '{}')} (delay {g(result['detection_delay_samples'], '{}')} samples)",
+        f"recovered  at sample {g(result['recovered_at'], '{}')}: {g(result['recovery_samples'], '{}')} samples"
+        + (f" = {result['recovery_s']:.4f} s after the step" if result["recovery_s"] is not None else ""),
+        f"max|K - K*(after)| {', '.join(g(v) for v in result['K_error_after'])}   status "
+        f"{', '.join(result['status'])}",
+        f"wall time  {result['wall_time_s']:.2f} s",
+    ]
+    return "\n".join(lines)
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="torch-msql online", description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", required=True, help="YAML config with an online section")
+    p.add_argument("--run-dir", default=None, help="output folder (new or empty)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        run_online(load_config(args.config), args.run_dir)
+    except Exception as exc:
+        return exit_status(exc, args.debug)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""Run directories under runs/: fresh names, no overwriting, atomic writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+import time
+from pathlib import Path
+
+from ..errors import ConfigError
+
+__all__ = ["new_run_dir", "claim_run_dir", "atomic_write_text", "atomic_write_bytes", "atomic_write_json",
+           "safe_name"]
+
+
+def safe_name(name: str) -> str:
+    """A run name that cannot leave runs/: letters, digits, '.', '_' and '-' only."""
+    cleaned = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "run"
+    return cleaned[:80]
+
+
+def new_run_dir(name: str, root: str | Path = "runs") -> Path:
+    """``root/<name>-<YYYYmmdd-HHMMSS>[-i]``, created empty and never an existing folder."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = f"{safe_name(name)}-{stamp}"
+    for i in range(1000):
+        path = root / (base if i == 0 else f"{base}-{i}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"could not find a free run folder name under {root}")
+
+
+def claim_run_dir(path: str | Path) -> Path:
+    """Use ``path`` as the run folder: it may not exist yet or be empty, never hold files."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--run-dir: {str(path)!r} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()):
+        raise ConfigError(f"--run-dir: {str(path)!r} is not empty; nothing was written. Choose a new "
+                          "folder, or leave --run-dir out for a fresh one under runs/")
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _atomic_write(path: str | Path, data: str | bytes) -> None:
+    """Write to a temporary file beside ``path``, then rename it over: readers never see half."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        # mkstemp makes 0600 files; give results the permissions a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    _atomic_write(path, text)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """:func:`atomic_write_text` for bytes (checkpoints)."""
+    _atomic_write(path, data)
+
+
+def atomic_write_json(path: str | Path, obj) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=1, allow_nan=True) + "\n")

@@ -1,0 +1,146 @@
+"""Closed-loop evaluation of a gain: noise-free tracking and the discounted cost.
+
+Both are plain torch code through :class:`TrackingProblem`, hence differentiable in K.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from .problem import LoopState, TrackingProblem
+from .reconstruction import Window
+
+__all__ = ["Rollout", "rollout", "tracking_rms", "discounted_cost", "warm_start",
+           "closed_loop_matrix", "closed_loop_radius", "excited_windows", "cost_horizon", "cost_ratio"]
+
+
+class Rollout(NamedTuple):
+    """``y (batch, T, p)``, ``r (batch, T, p)``, ``e = y - r``, ``u (batch, T, m)``, ``U (batch, T)``."""
+
+    y: torch.Tensor
+    r: torch.Tensor
+    e: torch.Tensor
+    u: torch.Tensor
+    U: torch.Tensor
+
+
+def warm_start(problem: TrackingProblem, state: LoopState | None = None) -> LoopState:
+    """N steps of zero input from x0, so that the window holds a true history."""
+    state = problem.initial_state() if state is None else state
+    zero = torch.zeros(problem.batch, problem.plant.ninputs, dtype=state.x.dtype, device=state.x.device)
+    for _ in range(problem.window):
+        state, _, _ = problem.step(state, zero)
+    return state
+
+
+def rollout(problem: TrackingProblem, K: torch.Tensor, steps: int,
+            state: LoopState | None = None) -> Rollout:
+    """``steps`` steps of ``u = -K zp`` (``K (batch, m, nzp)``), no probing."""
+    state = warm_start(problem) if state is None else state
+    ys, rs, es, us, Us = [], [], [], [], []
+    for _ in range(steps):
+        u = problem.policy(K, state)
+        y, r = problem.plant.output(state.x), problem.exo.reference(state.w)
+        state, U, e = problem.step(state, u)
+        ys.append(y), rs.append(r), es.append(e), us.append(u), Us.append(U)
+    return Rollout(*(torch.stack(v, 1) for v in (ys, rs, es, us, Us)))
+
+
+def tracking_rms(e: torch.Tensor, tail: float = 0.5) -> torch.Tensor:
+    """RMS of ``e (batch, T, p)`` over the last ``tail`` fraction of the samples -> ``(batch,)``."""
+    T = e.shape[1]
+    start = min(T - 1, int(round(T * (1.0 - tail))))
+    return e[:, start:].pow(2).sum(-1).mean(-1).sqrt()
+
+
+def discounted_cost(problem: TrackingProblem, K: torch.Tensor, horizon: int,
+                    state: LoopState | None = None) -> torch.Tensor:
+    """``sum_{k<horizon} gamma^k U[k]`` under ``u = -K zp`` from ``state`` -> ``(batch,)``."""
+    state = warm_start(problem) if state is None else state
+    total = torch.zeros(problem.batch, dtype=state.x.dtype, device=state.x.device)
+    discount = torch.ones_like(total)
+    for _ in range(horizon):
+        state, U, _ = problem.step(state, problem.policy(K, state))
+        total = total + discount * U.reshape(problem.batch, -1).sum(-1)
+        discount = discount * problem.gamma
+    return total
+
+
+def closed_loop_matrix(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
+    """The linear map of one closed-loop step ``u = -K zp`` on the simulator's state.
+
+    The state is ``s = [x; ubar; ybar; wbar]`` (``d = n + N(m + p + q)``) with the reference
+    set to zero: the reference is an input of the loop, not part of what has to be stable. The
+    map is read off :meth:`TrackingProblem.step` itself, one basis vector per column, so it is
+    exact for any ``K (batch, m, nzp)``, not just for gains of the form ``K_X M``. Uses the
+    model: ground-truth side only. Returns ``(batch, d, d)``.
+    """
+    B = problem.batch
+    n, m, p = problem.plant.nstates, problem.plant.ninputs, problem.plant.noutputs
+    q, N = problem.exo.nstates, problem.window
+    sizes = (n, N * m, N * p, N * q)
+    d = sum(sizes)
+    like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
+    E = torch.eye(d, **like).expand(B, d, d)                        # (batch, S = d, d)
+    x, ub, yb, wb = torch.split(E, sizes, dim=-1)
+    state = LoopState(x, torch.zeros(B, d, q, **like),
+                      Window(ub.reshape(B, d, N, m), yb.reshape(B, d, N, p), wb.reshape(B, d, N, q)))
+    nxt, _, _ = problem.step(state, problem.policy(K, state))
+    w = nxt.window
+    image = torch.cat([nxt.x, w.ubar.flatten(-2), w.ybar.flatten(-2), w.wbar.flatten(-2)], -1)
+    return image.transpose(-1, -2)                                  # column i: image of e_i
+
+
+def closed_loop_radius(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
+    """Spectral radius of :func:`closed_loop_matrix` ``(batch,)``; below 1: ``K`` stabilizes."""
+    return torch.linalg.eigvals(closed_loop_matrix(problem, K)).abs().amax(-1)
+
+
+# -- closed-loop cost of a gain from excited, consistent initial windows (policy cost) --
+
+
+
+def excited_windows(problem: TrackingProblem, count: int, *, seed: int, state_scale: float = 1.0,
+                    input_scale: float = 1.0) -> LoopState:
+    """``count`` consistent windows per episode: a state with ``x (batch, count, n)``,
+    ``w (batch, count, q)`` and a window of N samples each.
+
+    ``x``, ``w`` and the N inputs are Gaussian with standard deviations ``state_scale |w0|``,
+    ``|w0|`` and ``input_scale |w0|`` (``|w0|``: the reference amplitude, per episode). Drawn
+    from a CPU generator seeded with ``seed``, so identical on every device.
+    """
+    B, S, N = problem.batch, count, problem.window
+    n, m, q = problem.plant.nstates, problem.plant.ninputs, problem.exo.nstates
+    dtype, device = problem.x0.dtype, problem.x0.device
+    gen = torch.Generator().manual_seed(seed)
+    draw = lambda *shape: torch.randn(*shape, generator=gen, dtype=dtype).to(device)  # noqa: E731
+    amp = problem.exo.w0.norm(dim=-1).clamp_min(torch.finfo(dtype).tiny).reshape(B, 1, 1)
+    x, w = state_scale * amp * draw(B, S, n), amp * draw(B, S, q)
+    u = input_scale * amp.unsqueeze(-1) * draw(B, S, N, m)
+    state = LoopState(x, w, problem.recon.empty(B, S, dtype=dtype, device=device))
+    for i in range(N):
+        state, _, _ = problem.step(state, u[:, :, i])
+    return state
+
+
+def cost_horizon(gamma: torch.Tensor, rel: float = 1e-12, cap: int = 2000) -> int:
+    """Steps T with ``gamma^T <= rel`` for the largest gamma, at most ``cap``."""
+    g = float(gamma.max())
+    if g <= 0.0:
+        return 1
+    if g >= 1.0:
+        return cap
+    return int(min(cap, max(1, math.ceil(math.log(rel) / math.log(g)))))
+
+
+def cost_ratio(problem: TrackingProblem, K: torch.Tensor, K_star: torch.Tensor, state: LoopState,
+               horizon: int) -> torch.Tensor:
+    """``J(K) / J(K*)`` from the windows ``state`` (each episode's windows summed) -> ``(batch,)``.
+
+    ``K``, ``K_star (batch, m, nzp)``. At least 1 up to truncation; inf or NaN where K diverges.
+    """
+    with torch.no_grad():
+        return discounted_cost(problem, K, horizon, state) / discounted_cost(problem, K_star, horizon, state)

@@ -1,0 +1,115 @@
+"""Model-based ground truth (SPEC section 2-3): the discounted augmented ARE and H*, K*.
+
+Used only to measure the learner, never by it. Shapes, batch first: ``A (batch, n, n)``,
+``B (batch, n, m)``, ``C (batch, p, n)``, ``F (batch, q, q)``, ``Cr (batch, p, q)``,
+``Q (batch, p, p)``, ``R (batch, m, m)``, ``gamma (batch,)``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from ..errors import RiccatiError
+from .reconstruction import reconstruction_matrices
+
+__all__ = ["GroundTruth", "augmented_system", "solve_discounted_are", "ground_truth"]
+
+
+@dataclass
+class GroundTruth:
+    """``P (batch, n+q, n+q)``, ``Ht (batch, n+q+m, n+q+m)``, ``K_X (batch, m, n+q)``,
+    ``M (batch, n+q, l-m)``, ``H (batch, l, l)``, ``K (batch, m, l-m)``, ``residual (batch,)``."""
+
+    P: torch.Tensor
+    Ht: torch.Tensor
+    K_X: torch.Tensor
+    M: torch.Tensor
+    H: torch.Tensor
+    K: torch.Tensor
+    residual: torch.Tensor
+
+
+def augmented_system(A, B, C, F, Cr, Q):
+    """``Tm = blkdiag(A, F)``, ``B1 = [B; 0]``, ``C1 = [C, -Cr]``, ``Pi = C1' Q C1`` (eq. 5-9)."""
+    batch, n, m = B.shape
+    q = F.shape[-1]
+    Tm = torch.zeros(batch, n + q, n + q, dtype=A.dtype, device=A.device)
+    Tm[:, :n, :n], Tm[:, n:, n:] = A, F
+    B1 = torch.cat([B, torch.zeros(batch, q, m, dtype=B.dtype, device=B.device)], dim=-2)
+    C1 = torch.cat([C, -Cr], dim=-1)
+    Pi = C1.transpose(-1, -2) @ Q @ C1
+    return Tm, B1, C1, Pi
+
+
+def solve_discounted_are(Tm, B1, Pi, R, gamma, *, residual_tol: float = 1e-8):
+    """Stabilizing P of ``P = Pi + g Tm'P Tm - g^2 Tm'P B1 (R + g B1'P B1)^-1 B1'P Tm``.
+
+    Solved as the standard DARE of ``(sqrt(g) Tm, sqrt(g) B1, Pi, R)`` per episode with scipy.
+    Raises :class:`RiccatiError` naming the episode when no stabilizing solution exists or the
+    residual is too large. Returns ``P (batch, n+q, n+q)`` and the relative residual ``(batch,)``.
+    """
+    P_list, res_list = [], []
+    for b in range(Tm.shape[0]):
+        g = float(gamma[b])
+        a = np.sqrt(g) * Tm[b].detach().cpu().numpy()
+        bb = np.sqrt(g) * B1[b].detach().cpu().numpy()
+        pi, r = Pi[b].detach().cpu().numpy(), R[b].detach().cpu().numpy()
+        # scipy balances the pencil first; with entries of very different sizes (a reference of
+        # nearly zero frequency: F = I + 1e-12) balancing itself breaks, so retry without it.
+        for balanced in (True, False):
+            try:
+                with np.errstate(all="ignore"), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    P = scipy.linalg.solve_discrete_are(a, bb, pi, r, balanced=balanced)
+            except (np.linalg.LinAlgError, ValueError) as exc:
+                if balanced:
+                    continue
+                raise RiccatiError(
+                    f"cost: the discounted ARE has no stabilizing solution for episode {b} ({exc}); "
+                    "check that (A, B) is stabilizable and (A, C) detectable, or change cost.gamma"
+                ) from None
+            P = 0.5 * (P + P.T)
+            G = r + bb.T @ P @ bb
+            residual = pi + a.T @ P @ a - a.T @ P @ bb @ np.linalg.solve(G, bb.T @ P @ a) - P
+            rel = np.abs(residual).max() / max(np.abs(P).max(), np.finfo(float).tiny)
+            closed = a - bb @ np.linalg.solve(G, bb.T @ P @ a)
+            radius = np.abs(np.linalg.eigvals(closed)).max()
+            if np.isfinite(rel) and rel <= residual_tol and radius < 1.0:
+                break
+        if not np.isfinite(rel) or rel > residual_tol or radius >= 1.0:
+            raise RiccatiError(
+                f"cost: no stabilizing solution of the discounted ARE for episode {b} (relative "
+                f"residual {rel:.2e}, closed-loop spectral radius of sqrt(gamma)(Tm - B1 K) "
+                f"{radius:.6f}); check plant.A/plant.B, cost.Q, cost.R or cost.gamma"
+            )
+        P_list.append(P)
+        res_list.append(rel)
+    P = torch.as_tensor(np.stack(P_list), dtype=Tm.dtype, device=Tm.device)
+    return P, torch.as_tensor(res_list, dtype=Tm.dtype)
+
+
+def ground_truth(A, B, C, F, Cr, Q, R, gamma, window: int) -> GroundTruth:
+    """H*, K* of the output-feedback Q-function in the SPEC's z order (eq. 17, 22)."""
+    gamma = torch.as_tensor(gamma, dtype=A.dtype, device=A.device).reshape(-1).expand(A.shape[0])
+    Tm, B1, _, Pi = augmented_system(A, B, C, F, Cr, Q)
+    P, residual = solve_discounted_are(Tm, B1, Pi, R, gamma)
+    g = gamma.reshape(-1, 1, 1)
+    TmT, B1T = Tm.transpose(-1, -2), B1.transpose(-1, -2)
+    Ht = torch.cat([
+        torch.cat([Pi + g * TmT @ P @ Tm, g * TmT @ P @ B1], dim=-1),
+        torch.cat([g * B1T @ P @ Tm, R + g * B1T @ P @ B1], dim=-1),
+    ], dim=-2)
+    K_X = torch.linalg.solve(R + g * B1T @ P @ B1, g * B1T @ P @ Tm)
+    M = torch.cat(reconstruction_matrices(A, B, C, F, window), dim=-1)
+    nX = Tm.shape[-1]
+    HXX, HXu, HuX, Huu = Ht[:, :nX, :nX], Ht[:, :nX, nX:], Ht[:, nX:, :nX], Ht[:, nX:, nX:]
+    MT = M.transpose(-1, -2)
+    H = torch.cat([torch.cat([MT @ HXX @ M, MT @ HXu], -1), torch.cat([HuX @ M, Huu], -1)], -2)
+    H = 0.5 * (H + H.transpose(-1, -2))
+    K = K_X @ M
+    return GroundTruth(P=P, Ht=Ht, K_X=K_X, M=M, H=H, K=K, residual=residual)
