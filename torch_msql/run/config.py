@@ -19,7 +19,8 @@ import yaml
 
 from ..errors import ConfigError
 
-__all__ = ["load_config", "resolve_config", "SCHEMA", "describe_schema", "METHODS"]
+__all__ = ["load_config", "resolve_config", "apply_overrides", "parse_override", "SCHEMA",
+           "describe_schema", "METHODS"]
 
 REQUIRED = object()
 # value_iteration: eq. 28-30 (beta 0: one-step VI); policy_iteration: Algorithm 1 from one-step
@@ -406,6 +407,42 @@ def load_config(path: str | Path) -> dict:
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})".replace("\n", " ")) from None
     return resolve_config(raw)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"learner.beta=0"`` -> ``("learner.beta", 0)``; the value is read as YAML (numbers, lists,
+    ``null``, ``true``), so ``cost.Q=[[1, 0], [0, 2]]`` works as it would in the file."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {text!r}: expected KEY=VALUE with a dotted key, for example "
+                          "learner.beta=0")
+    try:
+        parsed = yaml.safe_load(value) if value.strip() else None
+    except yaml.YAMLError:
+        raise ConfigError(f"override {text!r}: the value is not valid YAML") from None
+    return key, parsed
+
+
+def apply_overrides(config: dict, overrides: dict[str, Any] | list[str] | None) -> dict:
+    """A resolved copy of ``config`` with dotted keys set: ``{"learner.beta": 0}`` or
+    ``["learner.beta=0"]``. ``config`` may be raw or resolved; it is not modified. Every key is
+    checked by the schema afterwards (an unknown key gets its "did you mean")."""
+    out = copy.deepcopy(config)
+    items = [parse_override(o) for o in overrides] if isinstance(overrides, list) else \
+        list((overrides or {}).items())
+    for key, value in items:
+        node, parts = out, key.split(".")
+        for depth, part in enumerate(parts[:-1]):
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            elif not isinstance(child, dict):
+                raise ConfigError(f"override {key}: {'.'.join(parts[:depth + 1])} is "
+                                  f"{_type_name(child)}, not a section")
+            node = child
+        node[parts[-1]] = copy.deepcopy(value)
+    return resolve_config(out)
 
 
 def describe_schema(section: Section = SCHEMA, prefix: str = "") -> list[tuple[str, str, str]]:

@@ -1,0 +1,31 @@
+"""Dotted-key overrides: one function for the CLI, the report, compare, online and noise study."""
+
+from pathlib import Path
+
+import pytest
+
+from torch_msql.errors import ConfigError
+from torch_msql.run.config import apply_overrides, load_config
+
+PAPER = Path(__file__).resolve().parents[2] / "configs" / "paper.yaml"
+
+
+def test_override_sets_nested_keys_and_leaves_the_input_alone():
+    base = load_config(PAPER)
+    out = apply_overrides(base, ["learner.beta=0", "cost.gamma=0.5", "learner.exploration.signal=gaussian"])
+    assert (out["learner"]["beta"], out["cost"]["gamma"]) == (0.0, 0.5)
+    assert out["learner"]["exploration"]["signal"] == "gaussian"
+    assert base["learner"]["beta"] == 4.0 and base["cost"]["gamma"] == 0.009
+    assert apply_overrides(base, {"cost.Q": [[0.2]]})["cost"]["Q"] is not None
+
+
+@pytest.mark.parametrize("override, message", [
+    ("learner.betta=1", "did you mean 'beta'"),
+    ("learner.beta", "expected KEY=VALUE"),
+    ("cost.gamma=2", "outside (0, 1]"),
+    ("learner.beta.x=1", "not a section"),
+    ("learner.beta=[1", "not valid YAML"),
+])
+def test_bad_override_is_one_clear_config_error(override, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):
+        apply_overrides(load_config(PAPER), [override])
