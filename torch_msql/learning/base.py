@@ -3,8 +3,10 @@ critic, BPTT) provides so that one driver runs all of them alike, and the pieces
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -33,19 +35,23 @@ class IterationInfo:
     active: torch.Tensor
 
 
-class IterativeLearner:
-    """The contract every learner keeps, so that :func:`torch_msql.train.run_experiment` drives
-    all of them alike (value iteration, policy iteration, identify, critic, BPTT).
+class IterativeLearner(abc.ABC):
+    """The contract every learner keeps, so that :func:`torch_msql.run.experiment.run_experiment`
+    drives all of them alike (value iteration, policy iteration, identify, critic, BPTT).
 
     A subclass sets ``problem``, ``settings`` (with ``max_iterations``), ``H (batch, l, l)``
     (NaN where it has none), ``K (batch, m, nzp)``, ``iteration`` (int), and the per-episode
     ``converged``, ``failed`` (bool, ``(batch,)``), ``iterations``, ``transitions`` (long,
-    ``(batch,)``, plant steps used while active); it implements :meth:`step` (one iteration for
-    all still-active episodes, returning an :class:`IterationInfo`), ``status()`` (one of
-    :data:`torch_msql.status.STATUSES` per episode), ``state_dict()`` and
-    ``load_state_dict()`` (tensors and plain values only: checkpoints load with
-    ``weights_only=True``). Optional: ``status_details()`` and ``result_extras()``.
+    ``(batch,)``, plant steps used while active); it implements :meth:`step`, :meth:`status`,
+    :meth:`state_dict` and :meth:`load_state_dict`. The rest has defaults to override.
     """
+
+    # An EpisodeMonitor (learning.status) where the learner keeps one: its signal scale bounds
+    # the evaluation rollout, and it knows which directions of H the data determined.
+    monitor = None
+    # Model rollouts (forward and backward passes) used, for learners that simulate the model
+    # (BPTT); None for those that learn from data only.
+    evaluations: int | None = None
 
     @property
     def active(self) -> torch.Tensor:
@@ -56,8 +62,39 @@ class IterativeLearner:
     def done(self) -> bool:
         return bool(not self.active.any()) or self.iteration >= self.settings.max_iterations
 
+    @abc.abstractmethod
     def step(self) -> "IterationInfo":
-        raise NotImplementedError
+        """One iteration for all still-active episodes."""
+
+    @abc.abstractmethod
+    def status(self) -> list[str]:
+        """One of :data:`torch_msql.learning.status.STATUSES` per episode."""
+
+    @abc.abstractmethod
+    def state_dict(self) -> dict:
+        """Tensors and plain values only: checkpoints load with ``weights_only=True``."""
+
+    @abc.abstractmethod
+    def load_state_dict(self, sd: dict) -> None:
+        """Restore what :meth:`state_dict` returned."""
+
+    def status_details(self) -> list[dict]:
+        """Per episode: the status, a one-line message and the numbers behind it."""
+        return [{"status": s, "message": ""} for s in self.status()]
+
+    def result_extras(self) -> dict:
+        """Entries of the learner's own for result.json (none by default)."""
+        return {}
+
+    def attach_run_dir(self, run_dir: str | Path, tensorboard: bool = True) -> None:
+        """The run folder, for learners that log on their own (the critic: Lightning); none here."""
+
+    def relearn(self, mask: torch.Tensor) -> None:
+        """Learn again from the current H and K in the episodes ``mask (batch,)`` bool (online
+        mode, after a plant change): they are no longer converged, and the iteration count starts
+        afresh so that ``N_j`` grows from 1 again (eq. 30)."""
+        self.converged = self.converged & ~mask.to(self.converged.device)
+        self.iteration = 0
 
     # -- shared pieces of state_dict / load_state_dict ------------------------------------------
     _PROGRESS = ("K", "iteration", "converged", "failed", "iterations", "transitions")

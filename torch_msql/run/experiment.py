@@ -122,29 +122,23 @@ def _record(info, learner, truth) -> dict:
     }
 
 
-def _details(learner) -> list[dict]:
-    if hasattr(learner, "status_details"):
-        return learner.status_details()
-    return [{"status": s, "message": ""} for s in learner.status()]
-
-
 def _result(config, problem, truth, learner, history, run_state: str, learn_time: float,
             evaluate: bool) -> dict:
     """The content of result.json; ``evaluate``: run the noise-free evaluation rollouts."""
     ev = config["evaluation"]
-    details = _details(learner)
+    details = learner.status_details()
     evaluation = None
     if evaluate:
         rms = _floats(tracking_rms(rollout(problem, learner.K, ev["steps"]).e, ev["tail"]))
         rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"]))
         evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms,
                       "tracking_rms_star": rms_star}
-        monitor = getattr(learner, "monitor", None)
+        monitor = learner.monitor
         if monitor is not None:         # a learned gain that blows up the rollout is never ok
             limits = (monitor.scale * monitor.divergence_limit).tolist()
             details = [flag_unstable_evaluation([d], [r], lim)[0]
                        for d, r, lim in zip(details, rms, limits)]
-    monitor = getattr(learner, "monitor", None)
+    monitor = learner.monitor
     H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None else None
     result = {
         "name": config["name"],
@@ -172,8 +166,7 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         "evaluation": evaluation,
         "learn_time_s": learn_time,
     }
-    if hasattr(learner, "result_extras"):
-        result.update(learner.result_extras())
+    result.update(learner.result_extras())
     return result
 
 
@@ -204,8 +197,7 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
         snap = snapshot(fingerprint, learner, problem, history, elapsed)
         save_checkpoint(run_dir, snap)
     logger = _Logger(run_dir, config["logging"]["tensorboard"], config)
-    if hasattr(learner, "attach_run_dir"):    # learners with a logger of their own (critic: Lightning)
-        learner.attach_run_dir(run_dir, config["logging"]["tensorboard"])
+    learner.attach_run_dir(run_dir, config["logging"]["tensorboard"])   # the critic's own logger
 
     start = time.perf_counter()
     wall = lambda: time.perf_counter() - start  # noqa: E731

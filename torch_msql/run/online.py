@@ -204,8 +204,7 @@ def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | P
             if bool(fired.any()):
                 phases.append(("run", mode_start, learner.k))
                 note("detected", statistic=_floats(stat), episodes=torch.nonzero(fired).flatten().tolist())
-                learner.converged = learner.converged & ~fired.to(learner.converged.device)
-                learner.iteration = 0                 # a new learning phase: N_j starts afresh
+                learner.relearn(fired)                # a new learning phase: N_j starts afresh
                 mode, mode_start, relearn_count = "learn", learner.k, relearn_count + 1
         phases.append((mode, mode_start, learner.k))
     wall = time.perf_counter() - start
@@ -235,7 +234,7 @@ def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | P
         "H_error_after": _floats(_max_abs(learner.H, truth_after.H)),
         "status": learner.status(), "history": history,
         "detector_armed": armed.tolist(),
-        **(learner.result_extras() if hasattr(learner, "result_extras") else {}),
+        **learner.result_extras(),
         "wall_time_s": wall,
     }
     atomic_write_json(run_dir / "result.json", result)

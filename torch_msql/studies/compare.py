@@ -108,7 +108,7 @@ def run_case(case: dict, reference: dict) -> dict:
     out = {**case, "raw": raw, "method": config["learner"]["method"], "transitions": curve[-1][0],
            "wall_s": wall, "status": learner.status()[0], "iterations": int(learner.iterations[0]),
            "curve": curve, **_evaluate(problem, config, learner.K, truth.K)}
-    if hasattr(learner, "evaluations"):
+    if learner.evaluations is not None:
         out["evaluations"] = learner.evaluations
     return out
 

@@ -1,0 +1,80 @@
+"""The learner contract (IterativeLearner): what it demands, its defaults, and relearn(mask)."""
+
+import inspect
+
+import pytest
+import torch
+
+import torch_msql as tm
+from conftest import learn, max_abs
+from torch_msql.learning.base import IterativeLearner
+
+
+def test_the_contract_names_what_every_learner_must_implement():
+    assert IterativeLearner.__abstractmethods__ == {"step", "status", "state_dict", "load_state_dict"}
+
+    class Partial(IterativeLearner):
+        def step(self):
+            return None
+
+    with pytest.raises(TypeError, match="abstract"):
+        Partial()
+
+
+def test_every_registered_learner_keeps_the_contract():
+    from torch_msql.baselines.critic import CriticLearner
+    from torch_msql.learning.guard import guarded
+
+    classes = [tm.MultistepQLearner, tm.PolicyIterationLearner, tm.IdentifyLearner, tm.BPTTLearner,
+               CriticLearner, guarded(tm.MultistepQLearner)]
+    for cls in classes:
+        assert issubclass(cls, IterativeLearner) and not inspect.isabstract(cls), cls
+
+
+def test_defaults_for_what_a_learner_need_not_say(paper_problem):
+    class Fixed(IterativeLearner):
+        def __init__(self):
+            self.converged = torch.tensor([True, False])
+            self.failed = torch.tensor([False, False])
+
+        def step(self):
+            raise AssertionError
+
+        def status(self):
+            return ["ok", "not_converged"]
+
+        def state_dict(self):
+            return {}
+
+        def load_state_dict(self, sd):
+            pass
+
+    learner = Fixed()
+    assert learner.status_details() == [{"status": "ok", "message": ""},
+                                        {"status": "not_converged", "message": ""}]
+    assert learner.result_extras() == {}
+    assert learner.monitor is None and learner.evaluations is None
+    assert learner.attach_run_dir("/nonexistent/run") is None      # writes nothing
+
+
+def test_relearn_restarts_only_the_masked_episodes(paper_problem):
+    """Two copies of the paper's episode learn to H*; relearning episode 0 restarts its iterations
+    (N_j from 1 again), it converges to H* again, and episode 1 is left exactly as it was."""
+    problem = tm.TrackingProblem(tm.LinearPlant.ups_inverter(Ro=[50.0, 50.0]),
+                                 tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4), 0.1, 1e-3, 0.009, 2)
+    truth = problem.ground_truth()
+    learner = learn(problem, samples=30, signal="paper", scale=0.001, max_iterations=50)
+    assert learner.converged.all()
+    H1, K1, iterations = learner.H[1].clone(), learner.K[1].clone(), learner.iterations.clone()
+
+    learner.relearn(torch.tensor([True, False]))
+    assert learner.active.tolist() == [True, False] and not learner.done
+    assert learner.iteration == 0 and learner.horizon() == 1
+    info = learner.step()
+    assert info.N_j == 1 and info.active.tolist() == [True, False]
+    while not learner.done:
+        learner.step()
+    assert learner.converged.all()
+    assert learner.iterations[0] > iterations[0] and learner.iterations[1] == iterations[1]
+    assert torch.equal(learner.H[1], H1) and torch.equal(learner.K[1], K1)
+    assert max_abs(learner.H, truth.H).max() < 1e-8          # as test_paper_experiment_reaches_the_optimum
