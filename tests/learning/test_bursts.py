@@ -47,7 +47,7 @@ def test_bursts_converge_on_the_paper_experiment(lead):
     assert not learner.guard_tripped.any()
     # one trajectory, never reset: every step of it was recorded and none jumped back to x0
     assert len(trace) == int(learner.transitions[0]) - problem.window
-    assert "step" not in vars(problem)                    # the guard is gone after each step
+    assert problem.step_hooks == []                       # the guard is gone after each step
 
 
 def test_guard_trips_where_an_intermediate_policy_destabilizes():

@@ -17,7 +17,6 @@ amplitude, for a sinusoid).
 
 from __future__ import annotations
 
-import contextlib
 import math
 
 import torch
@@ -65,38 +64,24 @@ class GuardedLearner:
     def active(self) -> torch.Tensor:
         return super().active & ~self.guard_tripped
 
-    @contextlib.contextmanager
-    def _watching(self, problem: TrackingProblem):
-        """Interpose the guard on ``problem.step`` (the plant's input and measured output)."""
-        plain = problem.step
-        view = lambda t, like: t.reshape(-1, *([1] * (like.dim() - 1)))  # noqa: E731
-
-        def step(state, u, *args, **kwargs):
-            if bool(self.guard_tripped.any()):
-                safe = problem.policy(self.K_safe, state)
-                u = torch.where(view(self.guard_tripped, u), safe, u)
-            out = plain(state, u, *args, **kwargs)
-            y = out[0].window.ybar[..., 0, :]                     # the output measured now
-            size = y.detach().abs().flatten(1).amax(-1)
-            size = torch.where(torch.isnan(size), torch.full_like(size, math.inf), size)
-            self.guard_peak = torch.maximum(self.guard_peak, size.cpu().double())
-            self.guard_tripped = self.guard_tripped | ~(size <= self.guard_bound)
-            return out
-
-        own = "step" in vars(problem)            # another wrapper (a recorder) stays in place
-        problem.step = step
-        try:
-            yield
-        finally:
-            if own:
-                problem.step = plain
-            else:
-                del problem.step                              # the class's own step again
+    def _watch(self, state, u, noisy, step):
+        """The guard as a step hook of ``problem``: the safe gain's input for tripped episodes,
+        and a trip once the measured output exceeds the bound."""
+        if bool(self.guard_tripped.any()):
+            safe = self.problem.policy(self.K_safe, state)
+            u = torch.where(self.guard_tripped.reshape(-1, *([1] * (u.dim() - 1))), safe, u)
+        out = step(state, u, noisy)
+        y = out[0].window.ybar[..., 0, :]                         # the output measured now
+        size = y.detach().abs().flatten(1).amax(-1)
+        size = torch.where(torch.isnan(size), torch.full_like(size, math.inf), size)
+        self.guard_peak = torch.maximum(self.guard_peak, size.cpu().double())
+        self.guard_tripped = self.guard_tripped | ~(size <= self.guard_bound)
+        return out
 
     def step(self) -> IterationInfo:
         H, K_ran, converged = self.H.clone(), self.K.clone(), self.converged.clone()
         active, tripped = self.active.clone(), self.guard_tripped.clone()
-        with self._watching(self.problem):
+        with self.problem.step_hook(self._watch):
             info = super().step()
         new = self.guard_tripped & ~tripped
         survived = active & ~self.guard_tripped

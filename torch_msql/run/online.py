@@ -40,7 +40,7 @@ from .config import load_config, resolve_config
 from .exits import exit_status
 from ..errors import ConfigError
 from ..learning.features import quadratic_form
-from ..system.problem import TrackingProblem
+from ..system.load_step import LoadStep
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from ..system.trace import Trace
 
@@ -59,33 +59,6 @@ def after_config(config: dict) -> dict:
         return resolve_config(raw)
     except ConfigError as exc:
         raise ConfigError(f"online.plant_after: {exc}") from None
-
-
-class LoadStep:
-    """The world: ``before``'s plant until ``at`` trajectory steps, then ``after``'s.
-
-    Installed on ``before.step`` (``with LoadStep(before, after, at):``); counts the steps of the
-    trajectory itself (``x (batch, n)``), so whatever drives the plant sees the change at the
-    same sample. Both problems share the reference, the cost and the window.
-    """
-
-    def __init__(self, before: TrackingProblem, after: TrackingProblem, at: int):
-        self.before, self.after, self.at, self.count = before, after, at, 0
-
-    def __enter__(self):
-        plain_before, plain_after = self.before.step, self.after.step
-
-        def step(state, u, *args, **kwargs):
-            top = state.x.dim() == 2
-            plain = plain_after if top and self.count >= self.at else plain_before
-            if top:
-                self.count += 1
-            return plain(state, u, *args, **kwargs)
-        self.before.step = step
-        return self
-
-    def __exit__(self, *exc):
-        del self.before.step
 
 
 class _Detector:

@@ -6,7 +6,8 @@ learners, the evaluation and the differentiable baselines all simulate the same 
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import contextlib
+from typing import Callable, NamedTuple
 
 import torch
 from torch import nn
@@ -16,7 +17,7 @@ from .plant import LinearPlant, batched_matvec
 from .reconstruction import Window, WindowedReconstruction
 from .riccati import GroundTruth, ground_truth
 
-__all__ = ["LoopState", "TrackingProblem", "stack_states"]
+__all__ = ["LoopState", "TrackingProblem", "StepHook", "stack_states"]
 
 
 class LoopState(NamedTuple):
@@ -37,6 +38,12 @@ def stack_states(states: list[LoopState], dim: int = 1) -> LoopState:
     )
 
 
+# A hook on TrackingProblem.step: hook(state, u, noisy, step) -> (next state, U, e), where
+# step(state, u, noisy) runs the rest of the chain (the hooks added before it, then the plant).
+# A hook may observe (the trace), change u (the guard) or run another plant (the load step).
+StepHook = Callable[..., tuple]
+
+
 class TrackingProblem(nn.Module):
     """Plant + exosystem + windowed reconstruction + cost.
 
@@ -47,6 +54,10 @@ class TrackingProblem(nn.Module):
         gamma: ``(batch,)`` discount in (0, 1].
         window: N, the length of the input/output window.
         x0: ``(batch, n)`` initial plant state (zeros when omitted).
+
+    ``step_hooks``: the :data:`StepHook` s between the caller and the plant, innermost first,
+    added and removed by :meth:`step_hook`; the one added last runs first (it sees the caller's
+    ``u``) unless it asked to be innermost.
     """
 
     def __init__(self, plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, x0=None):
@@ -69,6 +80,7 @@ class TrackingProblem(nn.Module):
         x0 = torch.zeros(batch, plant.nstates, dtype=dtype, device=device) if x0 is None else x0
         self.register_buffer("x0", as_batch(x0).expand(batch, plant.nstates).clone())
         self.recon = WindowedReconstruction(window, plant.ninputs, plant.noutputs, exo.nstates)
+        self.step_hooks: list[StepHook] = []
 
     @staticmethod
     def _weight(W: torch.Tensor, size: int, batch: int) -> torch.Tensor:
@@ -117,7 +129,32 @@ class TrackingProblem(nn.Module):
     def step(self, state: LoopState, u: torch.Tensor, noisy: bool = False):
         """Apply ``u (batch, *S, m)``. Returns the next state, ``U (batch, *S)`` and the tracking
         error ``e = y - r (batch, *S, p)`` of this step (with ``noisy``: the measured y, and the
-        disturbed next state, when :attr:`noise` is set)."""
+        disturbed next state, when :attr:`noise` is set), through the :attr:`step_hooks`."""
+        if not self.step_hooks:
+            return self.plant_step(state, u, noisy)
+        return self._through(len(self.step_hooks), state, u, noisy)
+
+    def _through(self, depth: int, state: LoopState, u: torch.Tensor, noisy: bool):
+        """The step as the hook ``depth - 1`` and those below it see it (0: the plant's own)."""
+        if depth == 0:
+            return self.plant_step(state, u, noisy)
+        rest = lambda s, v, n=noisy: self._through(depth - 1, s, v, n)  # noqa: E731
+        return self.step_hooks[depth - 1](state, u, noisy, rest)
+
+    @contextlib.contextmanager
+    def step_hook(self, hook: StepHook, innermost: bool = False):
+        """``with problem.step_hook(hook):`` the step runs through ``hook`` meanwhile; hooks may
+        leave in any order. ``innermost``: next to the plant, below the hooks there are (for a
+        hook that stands for the plant, such as the load step, so that the others see its steps)."""
+        self.step_hooks.insert(0 if innermost else len(self.step_hooks), hook)
+        try:
+            yield hook
+        finally:
+            last = max(i for i, h in enumerate(self.step_hooks) if h is hook)
+            del self.step_hooks[last]
+
+    def plant_step(self, state: LoopState, u: torch.Tensor, noisy: bool = False):
+        """:meth:`step` without the hooks: this problem's plant, cost and window update."""
         noisy = noisy and self.noise is not None
         y = self.plant.output(state.x)
         if noisy:

@@ -1,6 +1,6 @@
 """Recording the physical trajectory of a run, for the figures (time plots of y, r, e, u, probing).
 
-:class:`Trace` sits on a :class:`TrackingProblem` (``with Trace(problem) as trace:``) and keeps
+:class:`Trace` hooks onto a :class:`TrackingProblem`'s step (``with Trace(problem) as trace:``) and keeps
 every step of the trajectory the plant runs, whatever drives it (a learner's behaviour, the
 bursts schedule, a noise-free continuation). Side rollouts over extra dimensions (the
 ``window_start`` branches, which a real plant cannot run) are not recorded. Probing draws are
@@ -8,6 +8,8 @@ recorded by wrapping the :class:`Probing` (:meth:`Trace.tap`), keyed by the step
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import torch
 
@@ -38,38 +40,31 @@ class Trace:
         self.problems = problems
         self.y, self.r, self.e, self.u = [], [], [], []
         self.probes: dict[int, torch.Tensor] = {}
-        self._saved = []
+        self._hooks = contextlib.ExitStack()
 
     def tap(self, probing):
         """``probing`` wrapped so that its draws are recorded (by step index)."""
         return _Tap(probing, self.probes)
 
-    def _wrap(self, problem: TrackingProblem):
-        plain = problem.step
-
-        def step(state, u, *args, **kwargs):
-            out = plain(state, u, *args, **kwargs)
+    def _recorder(self, problem: TrackingProblem):
+        """The step hook that records ``problem``'s trajectory steps."""
+        def record(state, u, noisy, step):
+            out = step(state, u, noisy)
             if state.x.dim() == 2:                       # the trajectory itself, not a branch
                 self.y.append(out[0].window.ybar[:, 0].detach().clone())   # what was measured
                 self.r.append(problem.exo.reference(state.w).detach().clone())
                 self.e.append(out[2].detach().clone())
                 self.u.append(u.detach().clone())
             return out
-        return step
+        return record
 
     def __enter__(self) -> "Trace":
         for problem in self.problems:
-            self._saved.append(("step" in vars(problem), problem.step))
-            problem.step = self._wrap(problem)
+            self._hooks.enter_context(problem.step_hook(self._recorder(problem)))
         return self
 
     def __exit__(self, *exc) -> None:
-        for problem, (own, plain) in zip(self.problems, self._saved):
-            if own:
-                problem.step = plain
-            else:
-                del problem.step
-        self._saved = []
+        self._hooks.close()
 
     def __len__(self) -> int:
         return len(self.y)
