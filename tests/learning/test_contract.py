@@ -8,6 +8,7 @@ import torch
 import torch_msql as tm
 from conftest import learn, max_abs
 from torch_msql.learning.base import IterativeLearner
+from torch_msql.run.build import LEARNERS
 
 
 def test_the_contract_names_what_every_learner_must_implement():
@@ -29,6 +30,7 @@ def test_every_registered_learner_keeps_the_contract():
                CriticLearner, guarded(tm.MultistepQLearner)]
     for cls in classes:
         assert issubclass(cls, IterativeLearner) and not inspect.isabstract(cls), cls
+    assert {"value_iteration", "policy_iteration", "identify", "critic", "bptt"} <= set(LEARNERS)
 
 
 def test_defaults_for_what_a_learner_need_not_say(paper_problem):

@@ -31,7 +31,7 @@ from ..system.evaluation import cost_horizon, excited_windows
 from ..system.problem import LoopState, TrackingProblem
 from ..learning.status import status_ladder
 
-__all__ = ["BPTTSettings", "BPTTLearner", "OPTIMIZERS", "settings_from_config"]
+__all__ = ["BPTTSettings", "BPTTLearner", "OPTIMIZERS"]
 
 OPTIMIZERS = ("lbfgs", "adam")
 DEFAULT_LR = {"lbfgs": 1.0, "adam": 0.01}
@@ -56,16 +56,6 @@ class BPTTSettings:
     max_iterations: int = 50
     seed: int = 0
     rank_rtol: float = 1e-10
-
-
-def settings_from_config(config: dict) -> BPTTSettings:
-    """The settings of a resolved config (``learner.max_iterations``, ``learner.bptt``)."""
-    bc = config["learner"]["bptt"]
-    return BPTTSettings(optimizer=bc["optimizer"], lr=bc["lr"], horizon=bc["horizon"], windows=bc["windows"],
-                        state_scale=bc["state_scale"], input_scale=bc["input_scale"],
-                        evaluations_per_step=bc["evaluations_per_step"], tol=bc["tol"],
-                        max_iterations=config["learner"]["max_iterations"], seed=config["seed"],
-                        rank_rtol=config["learner"]["rank_rtol"])
 
 
 class BPTTLearner(IterativeLearner):

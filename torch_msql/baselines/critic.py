@@ -49,7 +49,6 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
 
-from ..errors import ConfigError
 from ..learning.base import IterationInfo, IterativeLearner, step_size
 from ..system.plant import batched_matvec
 from ..system.evaluation import cost_horizon, cost_ratio, excited_windows
@@ -59,8 +58,7 @@ from ..learning.status import status_ladder
 from ..system.riccati import GroundTruth
 from ..learning.rollouts import Transitions, collect, warm_up
 
-__all__ = ["CriticSettings", "BatchedMLP", "ActorCritic", "CriticLearner", "ACTIVATIONS",
-           "settings_from_config", "build_critic"]
+__all__ = ["CriticSettings", "BatchedMLP", "ActorCritic", "CriticLearner", "ACTIVATIONS"]
 
 ACTIVATIONS = {"tanh": nn.Tanh, "silu": nn.SiLU, "softplus": nn.Softplus}
 
@@ -76,7 +74,7 @@ class CriticSettings:
     fits, targets recomputed; 1: the newest only, like the kernel learner), ``divergence_limit``
     (max|z| growth over the first rows that flags the episode as diverged), ``accelerator``
     (cpu | auto), ``threads`` (torch's intra-op threads while fitting; 0: leave as is), ``seed``.
-    The defaults match the config schema's."""
+    The defaults are the config schema's (``run.build.critic_settings`` fills them from it)."""
 
     beta: float = 4.0
     samples: int = 30
@@ -100,32 +98,6 @@ class CriticSettings:
     threads: int = 1
     seed: int = 0
     rank_rtol: float = 1e-10
-
-
-def settings_from_config(config: dict) -> CriticSettings:
-    """The settings of a resolved config (``learner`` and ``learner.critic``)."""
-    lc, cc = config["learner"], config["learner"]["critic"]
-    if lc["exploration"]["schedule"] == "bursts":
-        raise ConfigError("learner.exploration.schedule: bursts is not supported by method critic; "
-                          "use window_start or every_step")
-    return CriticSettings(
-        beta=lc["beta"], samples=lc["samples"], max_iterations=lc["max_iterations"],
-        schedule=lc["exploration"]["schedule"], rank_rtol=lc["rank_rtol"],
-        divergence_limit=lc["divergence_limit"], restart=lc["restart"], seed=config["seed"],
-        hidden=tuple(cc["hidden"]), activation=cc["activation"], linear_actor=cc["linear_actor"],
-        actor_hidden=tuple(cc["actor_hidden"]), critic_lr=cc["critic_lr"], actor_lr=cc["actor_lr"],
-        epochs=cc["epochs"], actor_start=cc["actor_start"], batch_size=cc["batch_size"],
-        val_fraction=cc["val_fraction"], replay=cc["replay"], gain_tol=cc["gain_tol"],
-        accelerator=cc["accelerator"], threads=cc["threads"])
-
-
-def build_critic(config: dict, problem: TrackingProblem, probing: Probing, K0: torch.Tensor | None):
-    """The critic learner of a resolved config (K* from the model for its logs only)."""
-    settings = settings_from_config(config)
-    if K0 is not None and not settings.linear_actor:
-        raise ConfigError("learner.initial_gain: needs learner.critic.linear_actor: true (an MLP actor "
-                          "starts at mu = 0)")
-    return CriticLearner(problem, settings, probing, K0=K0, truth=problem.ground_truth())
 
 
 class BatchedMLP(nn.Module):
@@ -162,9 +134,10 @@ class ActorCritic(L.LightningModule):
     ``mu_phi(zp) (batch, rows, m)``. A Lightning batch is ``(z, Y)`` with rows first:
     ``z (rows, batch, l)``, ``Y (rows, batch)``."""
 
-    def __init__(self, episodes: int, nzp: int, ninputs: int, hidden: tuple = (64, 64),
-                 activation: str = "tanh", linear_actor: bool = True, actor_hidden: tuple = (32,),
-                 critic_lr: float = 3e-3, actor_lr: float = 3e-3, actor_start: float = 0.5):
+    def __init__(self, episodes: int, nzp: int, ninputs: int, hidden: tuple = CriticSettings.hidden,
+                 activation: str = CriticSettings.activation, linear_actor: bool = CriticSettings.linear_actor,
+                 actor_hidden: tuple = CriticSettings.actor_hidden, critic_lr: float = CriticSettings.critic_lr,
+                 actor_lr: float = CriticSettings.actor_lr, actor_start: float = CriticSettings.actor_start):
         super().__init__()
         self.save_hyperparameters()
         l = nzp + ninputs

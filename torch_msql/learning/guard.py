@@ -18,6 +18,7 @@ amplitude, for a sinusoid).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -25,7 +26,20 @@ from ..errors import ConfigError
 from .base import IterationInfo
 from ..system.problem import TrackingProblem
 
-__all__ = ["output_bound", "GuardedLearner", "guarded"]
+__all__ = ["GuardSettings", "output_bound", "GuardedLearner", "guarded"]
+
+
+@dataclass
+class GuardSettings:
+    """``learner.guard``: the bound ``max_output`` (output units; None: ``factor`` times the size
+    of the reference)."""
+
+    max_output: float | None = None
+    factor: float = 10.0
+
+    def bound(self, problem: TrackingProblem) -> torch.Tensor:
+        """The bound on ``max|y|`` per episode ``(batch,)``."""
+        return output_bound(problem, self.max_output, self.factor)
 
 
 def output_bound(problem: TrackingProblem, max_output: float | None, factor: float) -> torch.Tensor:

@@ -5,10 +5,19 @@ Every failure is a :class:`MsqlInputError` whose message starts with the config 
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable
+
 import numpy as np
 import torch
 
+from ..baselines.bptt import BPTTLearner, BPTTSettings
+from ..baselines.identify import IdentifyLearner
+from ..baselines.policy_iteration import PolicyIterationLearner, check_stabilizing
 from ..errors import ConfigError, PlantError
+from ..learning.base import IterativeLearner
+from ..learning.guard import GuardSettings, guarded
 from ..system.exosystem import Exosystem
 from ..learning.features import num_features
 from ..learning.value_iteration import LearnerSettings, MultistepQLearner
@@ -19,7 +28,9 @@ from ..learning.probing import Probing
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
 
-__all__ = ["resolve_device", "build_problem", "build_learner", "build_ground_truth", "DTYPES"]
+__all__ = ["resolve_device", "build_problem", "build_learner", "build_ground_truth", "DTYPES", "LEARNERS",
+           "register", "kernel_learner", "settings_from", "learner_settings", "guard_settings",
+           "critic_settings", "bptt_settings"]
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -197,13 +208,47 @@ def build_ground_truth(problem: TrackingProblem) -> GroundTruth:
     return problem.ground_truth()
 
 
+def settings_from(cls, *sections: dict, **values):
+    """The settings dataclass ``cls`` of a resolved config: each field from ``values`` or else the
+    first of ``sections`` (resolved config sections) that has a key of its name, so that every
+    default comes from the schema. A list becomes a tuple where the field's default is one."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in values:
+            value = values[f.name]
+        else:
+            section = next((sec for sec in sections if f.name in sec), None)
+            if section is None:
+                raise KeyError(f"{cls.__name__}.{f.name}: no config key of that name in the sections given")
+            value = section[f.name]
+        kwargs[f.name] = tuple(value) if isinstance(f.default, tuple) and isinstance(value, list) else value
+    return cls(**kwargs)
+
+
 def learner_settings(config: dict) -> LearnerSettings:
+    """``learner`` and ``learner.exploration``: the value-iteration family's settings."""
     lc = config["learner"]
-    return LearnerSettings(beta=lc["beta"], samples=lc["samples"], max_iterations=lc["max_iterations"],
-                           tol=lc["tol"], schedule=lc["exploration"]["schedule"],
-                           rank_rtol=lc["rank_rtol"], cond_limit=lc["cond_limit"],
-                           restart=lc["restart"], divergence_limit=lc["divergence_limit"],
-                           lead=lc["exploration"]["lead"])
+    return settings_from(LearnerSettings, lc, lc["exploration"])
+
+
+def guard_settings(config: dict) -> GuardSettings:
+    return settings_from(GuardSettings, config["learner"]["guard"])
+
+
+def critic_settings(config: dict):
+    """``learner.critic``, then ``learner`` and ``learner.exploration``, and the seed."""
+    from ..baselines.critic import CriticSettings          # Lightning loads slowly
+    lc = config["learner"]
+    if lc["exploration"]["schedule"] == "bursts":
+        raise ConfigError("learner.exploration.schedule: bursts is not supported by method critic; "
+                          "use window_start or every_step")
+    return settings_from(CriticSettings, lc["critic"], lc, lc["exploration"], seed=config["seed"])
+
+
+def bptt_settings(config: dict) -> BPTTSettings:
+    """``learner.bptt`` (its own ``tol``), then ``learner``, and the seed."""
+    lc = config["learner"]
+    return settings_from(BPTTSettings, lc["bptt"], lc, seed=config["seed"])
 
 
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:
@@ -235,31 +280,78 @@ def initial_guess(config: dict, problem: TrackingProblem):
     return H0, K0
 
 
-def build_learner(config: dict, problem: TrackingProblem, probing: Probing | None = None):
-    """The learner named by ``learner.method``; guarded (:mod:`.guard`) under the ``bursts``
-    schedule. ``probing``: use this instead of the config's (for instance one that records)."""
-    from ..learning.guard import guarded, output_bound
-    from ..baselines.identify import IdentifyLearner
-    from ..baselines.policy_iteration import PolicyIterationLearner, check_stabilizing
+# -- the learners, by learner.method ----------------------------------------------------------
+@dataclass(frozen=True)
+class LearnerEntry:
+    """``build(config, problem, probing)``: the learner of a resolved config (``probing``: None for
+    the config's own); ``doc``: a few words for the config reference."""
 
+    build: Callable[[dict, TrackingProblem, Probing | None], IterativeLearner]
+    doc: str
+
+
+# learner.method -> its entry; the schema's choices (config.METHODS) are these names, in order.
+LEARNERS: dict[str, LearnerEntry] = {}
+
+
+def register(name: str, doc: str):
+    """``@register("name", "what it is")`` on a ``build(config, problem, probing=None)``."""
+    def add(build):
+        LEARNERS[name] = LearnerEntry(build, doc)
+        return build
+    return add
+
+
+def kernel_learner(cls: type, config: dict, problem: TrackingProblem, probing: Probing | None = None):
+    """A learner of the value-iteration family, ``cls(problem, LearnerSettings, probing, H0=, K0=)``,
+    guarded (:mod:`..learning.guard`) under the ``bursts`` schedule."""
     H0, K0 = initial_guess(config, problem)
-    lc = config["learner"]
-    if lc["method"] == "critic":              # issue 5's baselines (lazy: Lightning loads slowly)
-        from ..baselines.critic import build_critic
-        probing = probing if probing is not None else build_probing(config, problem)
-        return build_critic(config, problem, probing, K0)
-    if lc["method"] == "bptt":
-        from ..baselines.bptt import BPTTLearner, settings_from_config
-        return BPTTLearner(problem, settings_from_config(config), K0=K0)
-    cls = {"value_iteration": MultistepQLearner, "policy_iteration": PolicyIterationLearner,
-           "identify": IdentifyLearner}[lc["method"]]
-    if lc["method"] == "policy_iteration":    # on the model side, like the observability check
-        m, like = problem.plant.ninputs, dict(dtype=problem.x0.dtype, device=problem.x0.device)
-        K_start = K0 if K0 is not None else torch.zeros(1, m, problem.nzp, **like)
-        check_stabilizing(problem, K_start.expand(problem.batch, m, problem.nzp))
     extra = {}
-    if lc["exploration"]["schedule"] == "bursts":
+    if config["learner"]["exploration"]["schedule"] == "bursts":
         cls = guarded(cls)
-        extra["guard_bound"] = output_bound(problem, lc["guard"]["max_output"], lc["guard"]["factor"])
+        extra["guard_bound"] = guard_settings(config).bound(problem)
     probing = probing if probing is not None else build_probing(config, problem)
     return cls(problem, learner_settings(config), probing, H0=H0, K0=K0, **extra)
+
+
+@register("value_iteration", "beta 0: one-step")
+def _value_iteration(config, problem, probing=None):
+    return kernel_learner(MultistepQLearner, config, problem, probing)
+
+
+@register("policy_iteration", "needs a stabilizing initial_gain")
+def _policy_iteration(config, problem, probing=None):
+    _, K0 = initial_guess(config, problem)    # on the model side, like the observability check
+    m, like = problem.plant.ninputs, dict(dtype=problem.x0.dtype, device=problem.x0.device)
+    K_start = K0 if K0 is not None else torch.zeros(1, m, problem.nzp, **like)
+    check_stabilizing(problem, K_start.expand(problem.batch, m, problem.nzp))
+    return kernel_learner(PolicyIterationLearner, config, problem, probing)
+
+
+@register("identify", "ARX model + ARE")
+def _identify(config, problem, probing=None):
+    return kernel_learner(IdentifyLearner, config, problem, probing)
+
+
+@register("critic", "MLP actor-critic, Lightning")
+def _critic(config, problem, probing=None):
+    from ..baselines.critic import CriticLearner           # Lightning loads slowly
+    _, K0 = initial_guess(config, problem)
+    settings = critic_settings(config)
+    if K0 is not None and not settings.linear_actor:
+        raise ConfigError("learner.initial_gain: needs learner.critic.linear_actor: true (an MLP actor "
+                          "starts at mu = 0)")
+    probing = probing if probing is not None else build_probing(config, problem)
+    return CriticLearner(problem, settings, probing, K0=K0, truth=problem.ground_truth())  # K*: logs only
+
+
+@register("bptt", "gradient descent through the model")
+def _bptt(config, problem, probing=None):
+    _, K0 = initial_guess(config, problem)
+    return BPTTLearner(problem, bptt_settings(config), K0=K0)
+
+
+def build_learner(config: dict, problem: TrackingProblem, probing: Probing | None = None) -> IterativeLearner:
+    """The learner named by ``learner.method`` (see :data:`LEARNERS`). ``probing``: use this
+    instead of the config's (for instance one that records)."""
+    return LEARNERS[config["learner"]["method"]].build(config, problem, probing)

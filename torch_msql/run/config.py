@@ -18,15 +18,17 @@ import numpy as np
 import yaml
 
 from ..errors import ConfigError
+from .build import LEARNERS
 
 __all__ = ["load_config", "resolve_config", "apply_overrides", "parse_override", "SCHEMA",
            "describe_schema", "METHODS"]
 
 REQUIRED = object()
-# value_iteration: eq. 28-30 (beta 0: one-step VI); policy_iteration: Algorithm 1 from one-step
-# data (needs a stabilizing initial_gain); identify: ARX identification, then the same ARE.
-# critic: MLP actor-critic (Lightning) on the same data; bptt: gradient descent through the model.
-METHODS = ("value_iteration", "policy_iteration", "identify", "critic", "bptt")
+# learner.method's choices: the registered learners (run.build.LEARNERS). value_iteration:
+# eq. 28-30; policy_iteration: Algorithm 1 from one-step data; identify: ARX identification, then
+# the same ARE; critic: MLP actor-critic (Lightning) on the same data; bptt: gradient descent
+# through the model.
+METHODS = tuple(LEARNERS)
 
 
 # -- value checkers: each returns the normalized value or raises ConfigError ------------------
@@ -242,10 +244,8 @@ SCHEMA = Section(doc="top level", fields={
                        bounds=(0.0, 1.0, True, False)),
     }),
     "learner": Section(doc="the learning algorithm", fields={
-        "method": Field(as_str, "value_iteration", "learning algorithm: value_iteration (beta 0: one-step), "
-                        "policy_iteration (needs a stabilizing initial_gain), identify (ARX model + ARE), "
-                        "critic (MLP actor-critic, Lightning), bptt (gradient descent through the model)",
-                        choices=METHODS),
+        "method": Field(as_str, "value_iteration", "learning algorithm: " + ", ".join(
+                        f"{name} ({entry.doc})" for name, entry in LEARNERS.items()), choices=METHODS),
         "window": Field(as_int, 2, "N, the input/output window (>= observability index)", bounds=(1, math.inf, False, True)),
         "beta": Field(as_float, 4.0, "step-size rule N_j = 1 + floor(beta sqrt(j)); 0: one-step VI", bounds=(0.0, math.inf, False, True)),
         "samples": Field(as_int, 30, "least-squares rows per iteration per episode", bounds=(1, math.inf, False, True)),
