@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from ..system.evaluation import discounted_cost
-from ..learning.base import IterationInfo, IterativeLearner
+from ..learning.base import IterationInfo, IterativeLearner, max_abs, max_abs_error
 from ..system.evaluation import cost_horizon, excited_windows
 from ..system.problem import LoopState, TrackingProblem
 from ..learning.status import status_ladder
@@ -69,12 +69,12 @@ class BPTTLearner(IterativeLearner):
         if settings.optimizer not in OPTIMIZERS:
             raise ValueError(f"unknown optimizer {settings.optimizer!r}; choose one of {OPTIMIZERS}")
         self.problem, self.settings = problem, settings
-        B, l, m = problem.batch, problem.nz, problem.plant.ninputs
+        batch, l, m = problem.batch, problem.nz, problem.plant.ninputs
         like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
-        K = torch.zeros(B, m, l - m, **like) if K0 is None else K0.to(**like).expand(B, m, l - m).clone()
+        K = torch.zeros(batch, m, l - m, **like) if K0 is None else K0.to(**like).expand(batch, m, l - m).clone()
         self.param = K.clone().requires_grad_(True)
         self.K = K.clone()
-        self.H = torch.full((B, l, l), float("nan"), **like)
+        self.H = torch.full((batch, l, l), float("nan"), **like)
         self.horizon = settings.horizon or cost_horizon(problem.gamma)
         self.windows = excited_windows(problem, settings.windows, seed=settings.seed,
                                        state_scale=settings.state_scale, input_scale=settings.input_scale)
@@ -83,7 +83,7 @@ class BPTTLearner(IterativeLearner):
         self.window_rank = (s > settings.rank_rtol * s[..., :1]).sum(-1).cpu()
         self.window_cond = s[..., 0] / s[..., -1].clamp_min(torch.finfo(s.dtype).tiny)
         with torch.no_grad():       # the part of J no gain changes: the first step's tracking error
-            zero = torch.zeros(B, settings.windows, m, **like)
+            zero = torch.zeros(batch, settings.windows, m, **like)
             self.fixed = problem.step(self.windows, zero)[1].sum(-1)           # (batch,)
             self.scale = (discounted_cost(problem, K, self.horizon, self.windows) - self.fixed) \
                 .clamp_min(torch.finfo(K.dtype).tiny)
@@ -96,11 +96,11 @@ class BPTTLearner(IterativeLearner):
             self.optimizer = torch.optim.Adam([self.param], lr=lr)
         self.iteration = 0
         self.evaluations = 0                                                  # forward + backward passes
-        self.converged = torch.zeros(B, dtype=torch.bool, device=like["device"])
-        self.failed = torch.zeros(B, dtype=torch.bool, device=like["device"])
-        self.iterations = torch.zeros(B, dtype=torch.long)
-        self.transitions = torch.full((B,), settings.windows * problem.window, dtype=torch.long)
-        self.loss = torch.full((B,), float("nan"), **like)                   # last normalized J - c
+        self.converged = torch.zeros(batch, dtype=torch.bool, device=like["device"])
+        self.failed = torch.zeros(batch, dtype=torch.bool, device=like["device"])
+        self.iterations = torch.zeros(batch, dtype=torch.long)
+        self.transitions = torch.full((batch,), settings.windows * problem.window, dtype=torch.long)
+        self.loss = torch.full((batch,), float("nan"), **like)                   # last normalized J - c
         self.dK = None                                                        # (batch,) last step
         self.last = None
 
@@ -136,11 +136,11 @@ class BPTTLearner(IterativeLearner):
         self.transitions += active.cpu().long() * steps
         K_new = self.param.detach()
         finite = torch.isfinite(K_new).flatten(1).all(-1) & torch.isfinite(self.loss)
-        dK = (K_new - before).abs().flatten(1).amax(-1)
+        dK = max_abs_error(K_new, before)
         self.dK = dK
         update = active & finite
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
-        self.converged |= update & (dK <= self.settings.tol * K_new.abs().flatten(1).amax(-1))
+        self.converged |= update & (dK <= self.settings.tol * max_abs(K_new))
         self.failed |= active & ~finite
         self.iterations += active.cpu().long()
         self.iteration += 1

@@ -49,7 +49,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
 
-from ..learning.base import IterationInfo, IterativeLearner, step_size
+from ..learning.base import IterationInfo, IterativeLearner, max_abs, max_abs_error, step_size
 from ..system.plant import batched_matvec
 from ..system.evaluation import cost_horizon, cost_ratio, excited_windows
 from ..system.problem import TrackingProblem
@@ -286,31 +286,31 @@ class CriticLearner(IterativeLearner):
     def __init__(self, problem: TrackingProblem, settings: CriticSettings, probing: Probing,
                  K0: torch.Tensor | None = None, truth: GroundTruth | None = None):
         self.problem, self.settings, self.probing, self.truth = problem, settings, probing, truth
-        B, l, m = problem.batch, problem.nz, problem.plant.ninputs
+        batch, l, m = problem.batch, problem.nz, problem.plant.ninputs
         like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
         L.seed_everything(settings.seed, verbose=False)
-        self.module = ActorCritic(B, problem.nzp, m, tuple(settings.hidden), settings.activation,
+        self.module = ActorCritic(batch, problem.nzp, m, tuple(settings.hidden), settings.activation,
                                   settings.linear_actor, tuple(settings.actor_hidden),
                                   settings.critic_lr, settings.actor_lr, settings.actor_start).to(**like)
         if K0 is not None:
             if not settings.linear_actor:
                 raise ValueError("an initial gain needs the linear actor")
             with torch.no_grad():
-                self.module.gain_param.copy_(K0.to(**like).expand(B, m, l - m))
+                self.module.gain_param.copy_(K0.to(**like).expand(batch, m, l - m))
         self.prev: ActorCritic | None = None                  # Q_j, mu_j of the targets
         self.K = self.module.gain()
-        self.H = torch.zeros(B, l, l, **like)
+        self.H = torch.zeros(batch, l, l, **like)
         self.iteration = 0
-        self.converged = torch.zeros(B, dtype=torch.bool, device=like["device"])
-        self.failed = torch.zeros(B, dtype=torch.bool, device=like["device"])
-        self.iterations = torch.zeros(B, dtype=torch.long)
-        self.transitions = torch.zeros(B, dtype=torch.long)
+        self.converged = torch.zeros(batch, dtype=torch.bool, device=like["device"])
+        self.failed = torch.zeros(batch, dtype=torch.bool, device=like["device"])
+        self.iterations = torch.zeros(batch, dtype=torch.long)
+        self.transitions = torch.zeros(batch, dtype=torch.long)
         self.last = None
         self.losses: list[dict] = []                           # per iteration: train/val losses
         self.state, self.k = warm_up(problem, problem.initial_state(), 0, probing)
         self.transitions += problem.window
         self.buffer: list[Transitions] = []                   # the last `replay` iterations' rows
-        self.diverged = torch.zeros(B, dtype=torch.bool, device=like["device"])
+        self.diverged = torch.zeros(batch, dtype=torch.bool, device=like["device"])
         self.data_scale = None                                 # max|z| of the first rows (batch,)
         self.tb_logger = None
         self._eval = None
@@ -414,7 +414,7 @@ class CriticLearner(IterativeLearner):
         Y = torch.cat([self.targets(d) for d in self.buffer], 1)
         # Data-based guard (no model): a behaviour that has grown by orders of magnitude means the
         # gain destabilized the loop; stop that episode instead of fitting exploding targets.
-        size = data.z.abs().flatten(1).amax(-1)
+        size = max_abs(data.z)
         self.data_scale = size if self.data_scale is None else self.data_scale
         self.diverged |= active & ~(size <= s.divergence_limit * self.data_scale)
         self.module.set_scales(z, Y)
@@ -422,14 +422,13 @@ class CriticLearner(IterativeLearner):
         K_new, H_new = self.module.gain(), self.module.quadratic_part()
         finite = torch.isfinite(K_new).flatten(1).all(-1) & torch.isfinite(H_new).flatten(1).all(-1) \
             & torch.isfinite(fit_losses["train"]) & ~self.diverged
-        dH = (H_new - self.H).abs().flatten(1).amax(-1)
-        dK = (K_new - self.K).abs().flatten(1).amax(-1)
+        dH, dK = max_abs_error(H_new, self.H), max_abs_error(K_new, self.K)
         self.dK = dK
         dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
         update = active & finite
         self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
-        self.converged |= update & (dK <= s.gain_tol * K_new.abs().flatten(1).amax(-1))
+        self.converged |= update & (dK <= s.gain_tol * max_abs(K_new))
         self.failed |= active & ~finite
         self.prev = self._snapshot()
         self.iterations += active.cpu().long()

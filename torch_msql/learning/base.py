@@ -14,7 +14,17 @@ from ..system.problem import LoopState
 from ..system.reconstruction import Window
 from .rollouts import warm_up
 
-__all__ = ["IterationInfo", "IterativeLearner", "step_size"]
+__all__ = ["IterationInfo", "IterativeLearner", "step_size", "max_abs", "max_abs_error"]
+
+
+def max_abs(t: torch.Tensor) -> torch.Tensor:
+    """max|t| per episode: ``(batch, ...)`` -> ``(batch,)`` (NaN where the episode has one)."""
+    return t.abs().flatten(1).amax(-1)
+
+
+def max_abs_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """max|a - b| per episode: ``(batch, ...)`` -> ``(batch,)``."""
+    return max_abs(a - b)
 
 
 def step_size(beta: float, j: int) -> int:

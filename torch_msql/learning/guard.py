@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ConfigError
-from .base import IterationInfo
+from ..formatting import json_floats
+from .base import IterationInfo, max_abs
 from ..system.problem import TrackingProblem
 
 __all__ = ["GuardSettings", "output_bound", "GuardedLearner", "guarded"]
@@ -66,11 +67,11 @@ class GuardedLearner:
 
     def __init__(self, *args, guard_bound: torch.Tensor, **kwargs):
         super().__init__(*args, **kwargs)
-        B = self.problem.batch
-        self.guard_bound = guard_bound.to(self.K.dtype).reshape(-1).expand(B).clone()
-        self.guard_tripped = torch.zeros(B, dtype=torch.bool, device=self.K.device)
-        self.guard_iteration = torch.zeros(B, dtype=torch.long)
-        self.guard_peak = torch.zeros(B, dtype=torch.float64)
+        batch = self.problem.batch
+        self.guard_bound = guard_bound.to(self.K.dtype).reshape(-1).expand(batch).clone()
+        self.guard_tripped = torch.zeros(batch, dtype=torch.bool, device=self.K.device)
+        self.guard_iteration = torch.zeros(batch, dtype=torch.long)
+        self.guard_peak = torch.zeros(batch, dtype=torch.float64)
         self.K_safe = self.K.clone()
         self.K_tripped = torch.full_like(self.K, math.nan)   # the gain running when it tripped
 
@@ -86,7 +87,7 @@ class GuardedLearner:
             u = torch.where(self.guard_tripped.reshape(-1, *([1] * (u.dim() - 1))), safe, u)
         out = step(state, u, noisy)
         y = out[0].window.ybar[..., 0, :]                         # the output measured now
-        size = y.detach().abs().flatten(1).amax(-1)
+        size = max_abs(y.detach())
         size = torch.where(torch.isnan(size), torch.full_like(size, math.inf), size)
         self.guard_peak = torch.maximum(self.guard_peak, size.cpu().double())
         self.guard_tripped = self.guard_tripped | ~(size <= self.guard_bound)
@@ -128,14 +129,11 @@ class GuardedLearner:
 
     def result_extras(self) -> dict:
         """The guard's report for result.json."""
-        def floats(t):
-            return [v if math.isfinite(v) else None for v in t.cpu().double().tolist()]
         return {"guard": {
-            "bound": floats(self.guard_bound), "tripped": self.guard_tripped.cpu().tolist(),
-            "tripped_at_iteration": self.guard_iteration.tolist(), "peak_output": floats(self.guard_peak),
-            "K_safe": self.K_safe.cpu().tolist(),
-            "K_tripped": [[[v if math.isfinite(v) else None for v in row] for row in K]
-                          for K in self.K_tripped.cpu().double().tolist()],
+            "bound": json_floats(self.guard_bound), "tripped": self.guard_tripped.cpu().tolist(),
+            "tripped_at_iteration": self.guard_iteration.tolist(),
+            "peak_output": json_floats(self.guard_peak), "K_safe": json_floats(self.K_safe),
+            "K_tripped": json_floats(self.K_tripped),
         }}
 
     def state_dict(self) -> dict:

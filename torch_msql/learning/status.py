@@ -20,6 +20,7 @@ import math
 
 import torch
 
+from ..formatting import fmt_number
 from .features import kernel_to_theta, theta_to_kernel
 from .identifiability import NullSpace, describe_direction, project_out
 
@@ -49,8 +50,7 @@ def status_ladder(converged, failed, rank_short, diverged=None) -> list[str]:
     return out
 
 
-def _g(x) -> str:
-    return "n/a" if x is None or not math.isfinite(x) else f"{x:.3g}"
+_g = fmt_number                # ".3g", n/a where not finite
 
 
 def _kept(j: int) -> str:

@@ -62,21 +62,21 @@ class MultistepQLearner(IterativeLearner):
     def __init__(self, problem: TrackingProblem, settings: LearnerSettings, probing: Probing,
                  H0: torch.Tensor | None = None, K0: torch.Tensor | None = None):
         self.problem, self.settings, self.probing = problem, settings, probing
-        B, l, m = problem.batch, problem.nz, problem.plant.ninputs
+        batch, l, m = problem.batch, problem.nz, problem.plant.ninputs
         like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
-        self.H = torch.zeros(B, l, l, **like) if H0 is None else H0.to(**like).expand(B, l, l).clone()
-        self.K = torch.zeros(B, m, l - m, **like) if K0 is None else K0.to(**like).expand(B, m, l - m).clone()
+        self.H = torch.zeros(batch, l, l, **like) if H0 is None else H0.to(**like).expand(batch, l, l).clone()
+        self.K = torch.zeros(batch, m, l - m, **like) if K0 is None else K0.to(**like).expand(batch, m, l - m).clone()
         self.iteration = 0
-        self.converged = torch.zeros(B, dtype=torch.bool, device=like["device"])
-        self.failed = torch.zeros(B, dtype=torch.bool, device=like["device"])   # non-finite data
-        self.iterations = torch.zeros(B, dtype=torch.long)
-        self.transitions = torch.zeros(B, dtype=torch.long)
+        self.converged = torch.zeros(batch, dtype=torch.bool, device=like["device"])
+        self.failed = torch.zeros(batch, dtype=torch.bool, device=like["device"])   # non-finite data
+        self.iterations = torch.zeros(batch, dtype=torch.long)
+        self.transitions = torch.zeros(batch, dtype=torch.long)
         self.last = None                                                         # IterationInfo
         self.state, self.k = warm_up(problem, problem.initial_state(), 0, probing)
         self.transitions += problem.window
         self.null = None                                # NullSpace of the last solve, if any
         r = problem.recon
-        self.monitor = EpisodeMonitor(B, num_features(l), problem.zp(self.state).abs().flatten(1).amax(-1),
+        self.monitor = EpisodeMonitor(batch, num_features(l), problem.zp(self.state).abs().flatten(1).amax(-1),
                                       settings.divergence_limit,
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window))
 

@@ -23,7 +23,7 @@ from ..learning.features import num_features
 from ..learning.value_iteration import LearnerSettings, MultistepQLearner
 from ..system.noise import Noise
 from ..system.plant import LinearPlant
-from ..system.problem import TrackingProblem
+from ..system.problem import TrackingProblem, weight_matrix
 from ..learning.probing import Probing
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
@@ -49,6 +49,11 @@ def _batched(value, ndim: int, key: str, like) -> torch.Tensor:
     return t if t.dim() == ndim + 1 else t.unsqueeze(0)
 
 
+def _list_sizes(section: dict, keys, prefix: str) -> dict[str, int]:
+    """The episodes each of ``keys`` of a config section gives: a list's length, else 1."""
+    return {f"{prefix}{k}": len(section[k]) if isinstance(section[k], list) else 1 for k in keys}
+
+
 def _common_batch(sizes: dict[str, int]) -> int:
     batch = max(sizes.values())
     for key, size in sizes.items():
@@ -67,9 +72,7 @@ def _check_shape(t: torch.Tensor, expected: tuple, key: str, meaning: str):
 def _build_plant(cfg: dict, like) -> tuple[LinearPlant, torch.Tensor | None]:
     kind = cfg["kind"]
     if kind == "ups_inverter":
-        sizes = {f"plant.{k}": len(cfg[k]) if isinstance(cfg[k], list) else 1
-                 for k in ("Lf", "Cf", "r", "Ro", "T")}
-        _common_batch(sizes)
+        _common_batch(_list_sizes(cfg, ("Lf", "Cf", "r", "Ro", "T"), "plant."))
         plant = LinearPlant.ups_inverter(cfg["Lf"], cfg["Cf"], cfg["r"], cfg["Ro"], cfg["T"], **like)
         T = torch.as_tensor(cfg["T"], **like).reshape(-1)
         return plant, T
@@ -96,9 +99,7 @@ def _build_reference(cfg: dict, T_plant, like) -> Exosystem:
         if T is None:
             raise ConfigError("reference.T: a sinusoid needs the sampling period; set reference.T "
                               "(a state_space plant does not carry one)")
-        sizes = {f"reference.{k}": len(cfg[k]) if isinstance(cfg[k], list) else 1
-                 for k in ("freq_hz", "amplitude", "phase")}
-        _common_batch(sizes)
+        _common_batch(_list_sizes(cfg, ("freq_hz", "amplitude", "phase"), "reference."))
         T = torch.as_tensor(T, **like).reshape(-1)
         return Exosystem.sinusoid(cfg["freq_hz"], cfg["amplitude"], cfg["phase"], T, **like)
     F = _batched(cfg["F"], 2, "reference.F", like)
@@ -113,10 +114,9 @@ def _build_reference(cfg: dict, T_plant, like) -> Exosystem:
 
 
 def _weight(value, size: int, key: str, like) -> torch.Tensor:
+    """A cost weight: a scalar (the problem makes it that times the identity) or ``(size, size)``."""
     W = torch.as_tensor(np.array(value, dtype=float), **like)
-    if W.dim() == 0:
-        return W * torch.eye(size, **like)
-    if tuple(W.shape) != (size, size):
+    if W.dim() != 0 and tuple(W.shape) != (size, size):
         raise ConfigError(f"{key}: expected a scalar or a ({size}, {size}) matrix, got {tuple(W.shape)}")
     return W
 
@@ -170,16 +170,15 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     if x0 is not None:
         x0 = _batched(x0, 1, "plant.x0", like)
         _check_shape(x0, (n,), "plant.x0", f"n = {n}")
-    noise_sizes = {f"noise.{k}": len(v) for k, v in config["noise"].items() if isinstance(v, list)}
+    noise_sizes = _list_sizes(config["noise"], ("measurement", "process"), "noise.")
     batch = _common_batch({"plant": plant.batch, "reference": exo.batch, "cost.gamma": gamma.shape[0],
                            **({"plant.x0": x0.shape[0]} if x0 is not None else {}), **noise_sizes})
-    if plant.batch != batch:       # the episodes come from cost.gamma, plant.x0 or noise lists
-        plant = LinearPlant(plant.A.expand(batch, n, n), plant.B, plant.C)
-    if exo.batch != batch:
-        exo = Exosystem(exo.F.expand(batch, -1, -1), exo.w0, exo.Cr)
     window = config["learner"]["window"]
+    # the episodes may come from cost.gamma, plant.x0 or noise lists: the problem broadcasts all
+    problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0, batch=batch)
+    plant, exo, gamma = problem.plant, problem.exo, problem.gamma
 
-    index = observability_index(plant.A.expand(batch, n, n), plant.C.expand(batch, p, n))
+    index = observability_index(plant.A, plant.C)
     if (index == 0).any():
         b = int(torch.nonzero(index == 0)[0])
         raise PlantError(f"plant: (A, C) is not observable (episode {b}); the state cannot be "
@@ -187,14 +186,13 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     if window < int(index.max()):
         raise ConfigError(f"learner.window: {window} is shorter than the observability index "
                           f"{int(index.max())} of (A, C); set learner.window >= {int(index.max())}")
-    rho = torch.sqrt(gamma.expand(batch)) * _spectral_radius(exo.F.expand(batch, -1, -1))
+    rho = torch.sqrt(gamma) * _spectral_radius(exo.F)
     if (rho >= 1 - 1e-12).any():
         b = int(torch.nonzero(rho >= 1 - 1e-12)[0])
         raise PlantError(f"cost.gamma: sqrt(gamma) F is not stable (episode {b}: spectral radius "
                          f"{float(rho[b]):.6f}); the discounted cost of tracking is infinite. Use "
                          "gamma < 1 for a persistent reference such as a sinusoid")
-    _check_stabilizable(plant.A, plant.B, gamma.expand(batch))
-    problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0)
+    _check_stabilizable(plant.A, plant.B, gamma)
     problem.noise = build_noise(config, batch, like)
     nf = num_features(problem.nz)
     if config["learner"]["samples"] < nf:
@@ -269,9 +267,7 @@ def initial_guess(config: dict, problem: TrackingProblem):
         _common_batch({"learner.initial_gain": K0.shape[0], "episodes": problem.batch})
     H0 = config["learner"]["initial_kernel"]
     if H0 is not None:
-        H0 = torch.as_tensor(np.array(H0, dtype=float), **like)
-        if H0.dim() == 0:
-            H0 = H0 * torch.eye(l, **like)
+        H0 = weight_matrix(torch.as_tensor(np.array(H0, dtype=float), **like), l)
         H0 = H0 if H0.dim() == 3 else H0.unsqueeze(0)
         _check_shape(H0, (l, l), "learner.initial_kernel", f"l x l with l = mN + pN + q + m = {l}")
         if not torch.allclose(H0, H0.transpose(-1, -2)):

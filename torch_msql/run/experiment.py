@@ -34,8 +34,10 @@ from .checkpoint import (EXIT_CODES, GracefulStop, config_fingerprint, load_chec
 from .exits import exit_status
 from .config import load_config
 from ..errors import ConfigError
+from ..formatting import json_floats as _floats
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
+from ..learning.base import max_abs_error as _max_abs
 from ..learning.status import flag_unstable_evaluation
 from .summary import format_summary
 
@@ -51,22 +53,6 @@ class RunInterrupted(Exception):
     def __init__(self, signal_name: str, run_dir: Path, iteration: int):
         super().__init__(f"interrupted by {signal_name} after iteration {iteration}")
         self.signal_name, self.run_dir, self.iteration = signal_name, Path(run_dir), iteration
-
-
-def _max_abs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """max|a - b| per episode: ``(batch, ...)`` -> ``(batch,)``."""
-    return (a - b).abs().flatten(1).amax(-1)
-
-
-def _floats(t: torch.Tensor) -> list:
-    """A tensor as nested lists with NaN and Inf written as null (strict JSON)."""
-    values = t.detach().cpu().double().tolist()
-
-    def clean(v):
-        if isinstance(v, list):
-            return [clean(x) for x in v]
-        return v if math.isfinite(v) else None
-    return clean(values)
 
 
 class _Logger:

@@ -39,6 +39,7 @@ from .build import build_learner, build_probing, build_problem
 from .config import load_config, resolve_config
 from .exits import exit_status
 from ..errors import ConfigError
+from ..learning.base import max_abs_error as _max_abs
 from ..learning.features import quadratic_form
 from ..system.load_step import LoadStep
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
@@ -95,10 +96,6 @@ def _check(config: dict) -> None:
     if oc["step_at"] >= oc["steps"]:
         raise ConfigError(f"online.step_at: {oc['step_at']} is not before the end of the run "
                           f"(online.steps {oc['steps']})")
-
-
-def _max_abs(a, b):
-    return (a - b).abs().flatten(1).amax(-1)
 
 
 def _floats(t: torch.Tensor) -> list:

@@ -78,16 +78,16 @@ def closed_loop_matrix(problem: TrackingProblem, K: torch.Tensor) -> torch.Tenso
     exact for any ``K (batch, m, nzp)``, not just for gains of the form ``K_X M``. Uses the
     model: ground-truth side only. Returns ``(batch, d, d)``.
     """
-    B = problem.batch
+    batch = problem.batch
     n, m, p = problem.plant.nstates, problem.plant.ninputs, problem.plant.noutputs
     q, N = problem.exo.nstates, problem.window
     sizes = (n, N * m, N * p, N * q)
     d = sum(sizes)
     like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
-    E = torch.eye(d, **like).expand(B, d, d)                        # (batch, S = d, d)
+    E = torch.eye(d, **like).expand(batch, d, d)                        # (batch, S = d, d)
     x, ub, yb, wb = torch.split(E, sizes, dim=-1)
-    state = LoopState(x, torch.zeros(B, d, q, **like),
-                      Window(ub.reshape(B, d, N, m), yb.reshape(B, d, N, p), wb.reshape(B, d, N, q)))
+    state = LoopState(x, torch.zeros(batch, d, q, **like),
+                      Window(ub.reshape(batch, d, N, m), yb.reshape(batch, d, N, p), wb.reshape(batch, d, N, q)))
     nxt, _, _ = problem.step(state, problem.policy(K, state))
     w = nxt.window
     image = torch.cat([nxt.x, w.ubar.flatten(-2), w.ybar.flatten(-2), w.wbar.flatten(-2)], -1)
@@ -112,15 +112,15 @@ def excited_windows(problem: TrackingProblem, count: int, *, seed: int, state_sc
     ``|w0|`` and ``input_scale |w0|`` (``|w0|``: the reference amplitude, per episode). Drawn
     from a CPU generator seeded with ``seed``, so identical on every device.
     """
-    B, S, N = problem.batch, count, problem.window
+    batch, S, N = problem.batch, count, problem.window
     n, m, q = problem.plant.nstates, problem.plant.ninputs, problem.exo.nstates
     dtype, device = problem.x0.dtype, problem.x0.device
     gen = torch.Generator().manual_seed(seed)
     draw = lambda *shape: torch.randn(*shape, generator=gen, dtype=dtype).to(device)  # noqa: E731
-    amp = problem.exo.w0.norm(dim=-1).clamp_min(torch.finfo(dtype).tiny).reshape(B, 1, 1)
-    x, w = state_scale * amp * draw(B, S, n), amp * draw(B, S, q)
-    u = input_scale * amp.unsqueeze(-1) * draw(B, S, N, m)
-    state = LoopState(x, w, problem.recon.empty(B, S, dtype=dtype, device=device))
+    amp = problem.exo.w0.norm(dim=-1).clamp_min(torch.finfo(dtype).tiny).reshape(batch, 1, 1)
+    x, w = state_scale * amp * draw(batch, S, n), amp * draw(batch, S, q)
+    u = input_scale * amp.unsqueeze(-1) * draw(batch, S, N, m)
+    state = LoopState(x, w, problem.recon.empty(batch, S, dtype=dtype, device=device))
     for i in range(N):
         state, _, _ = problem.step(state, u[:, :, i])
     return state

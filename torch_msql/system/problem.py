@@ -17,7 +17,7 @@ from .plant import LinearPlant, batched_matvec
 from .reconstruction import Window, WindowedReconstruction
 from .riccati import GroundTruth, ground_truth
 
-__all__ = ["LoopState", "TrackingProblem", "StepHook", "stack_states"]
+__all__ = ["LoopState", "TrackingProblem", "StepHook", "stack_states", "weight_matrix"]
 
 
 class LoopState(NamedTuple):
@@ -38,6 +38,12 @@ def stack_states(states: list[LoopState], dim: int = 1) -> LoopState:
     )
 
 
+def weight_matrix(W: torch.Tensor, size: int) -> torch.Tensor:
+    """A scalar ``W`` means ``W`` times the ``(size, size)`` identity; a matrix (or a batch of
+    them) stays as it is."""
+    return W * torch.eye(size, dtype=W.dtype, device=W.device) if W.dim() == 0 else W
+
+
 # A hook on TrackingProblem.step: hook(state, u, noisy, step) -> (next state, U, e), where
 # step(state, u, noisy) runs the rest of the chain (the hooks added before it, then the plant).
 # A hook may observe (the trace), change u (the guard) or run another plant (the load step).
@@ -54,17 +60,21 @@ class TrackingProblem(nn.Module):
         gamma: ``(batch,)`` discount in (0, 1].
         window: N, the length of the input/output window.
         x0: ``(batch, n)`` initial plant state (zeros when omitted).
+        batch: the number of episodes (default: the larger of the plant's and the reference's);
+            every argument above gives that many or one, shared.
 
     ``step_hooks``: the :data:`StepHook` s between the caller and the plant, innermost first,
     added and removed by :meth:`step_hook`; the one added last runs first (it sees the caller's
     ``u``) unless it asked to be innermost.
     """
 
-    def __init__(self, plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, x0=None):
+    def __init__(self, plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, x0=None,
+                 batch: int | None = None):
         super().__init__()
-        batch = max(plant.batch, exo.batch)
-        if plant.batch != exo.batch and 1 not in (plant.batch, exo.batch):
-            raise ValueError(f"plant batch {plant.batch} and reference batch {exo.batch} differ")
+        batch = batch or max(plant.batch, exo.batch)
+        if not {plant.batch, exo.batch} <= {1, batch}:
+            raise ValueError(f"plant batch {plant.batch} and reference batch {exo.batch} differ "
+                             f"({batch} episodes)")
         if plant.batch != batch:
             plant = LinearPlant(plant.A.expand(batch, -1, -1), plant.B.expand(batch, -1, -1),
                                 plant.C.expand(batch, -1, -1))
@@ -85,9 +95,7 @@ class TrackingProblem(nn.Module):
     @staticmethod
     def _weight(W: torch.Tensor, size: int, batch: int) -> torch.Tensor:
         """A scalar means that scalar times the identity; a matrix is shared or per episode."""
-        if W.dim() == 0:
-            W = W * torch.eye(size, dtype=W.dtype, device=W.device)
-        return W.expand(batch, size, size).clone()
+        return weight_matrix(W, size).expand(batch, size, size).clone()
 
     # -- sizes ---------------------------------------------------------------------------------
     @property
