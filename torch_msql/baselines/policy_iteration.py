@@ -10,7 +10,7 @@ needs an *admissible* (here: stabilizing) initial gain: evaluating a destabilizi
 no meaning, and on a physical plant the policy has to be survived as well. That is checked
 
   * from the model, on the ground-truth side, before anything runs (:func:`check_stabilizing`,
-    called by :func:`torch_msql.build.build_learner`): a :class:`PlantError` naming
+    called by :func:`torch_msql.run.build.build_learner`): a :class:`PlantError` naming
     ``learner.initial_gain``;
   * from the data, as it learns: the Q-kernel of a stabilizing policy is positive
     semidefinite, so an evaluated kernel with a clearly negative eigenvalue means the evaluated
