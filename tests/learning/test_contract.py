@@ -80,3 +80,20 @@ def test_relearn_restarts_only_the_masked_episodes(paper_problem):
     assert learner.iterations[0] > iterations[0] and learner.iterations[1] == iterations[1]
     assert torch.equal(learner.H[1], H1) and torch.equal(learner.K[1], K1)
     assert max_abs(learner.H, truth.H).max() < 1e-8          # as test_paper_experiment_reaches_the_optimum
+
+
+def test_advance_runs_the_behaviour_trajectory_under_the_given_gain(paper_problem):
+    """x[k+1] = A x[k] + B u[k] with u[k] = -K zp[k], from the plant matrices directly."""
+    truth = paper_problem.ground_truth()
+    learner = learn(paper_problem, samples=30, signal="paper", scale=0.001, max_iterations=50)
+    plant = paper_problem.plant
+    for _ in range(3):
+        k, x = learner.k, learner.state.x.clone()
+        zp = paper_problem.zp(learner.state)
+        state, u, nxt, U = learner.advance(truth.K)
+        u_expected = -torch.einsum("bij,bj->bi", truth.K, zp)
+        torch.testing.assert_close(u, u_expected, rtol=0, atol=0)
+        x_next = torch.einsum("bij,bj->bi", plant.A, x) + torch.einsum("bij,bj->bi", plant.B, u_expected)
+        torch.testing.assert_close(nxt.x, x_next, rtol=1e-12, atol=1e-15)
+        assert learner.k == k + 1 and learner.state is nxt and torch.equal(state.x, x)
+        assert U.shape == (1,) and bool((U >= 0).all())

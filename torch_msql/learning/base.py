@@ -131,6 +131,16 @@ class IterativeLearner(abc.ABC):
         self.k = int(sd["k"])
         self.probing.load_state_dict(sd["probing"])
 
+    def advance(self, K: torch.Tensor) -> tuple[LoopState, torch.Tensor, LoopState, torch.Tensor]:
+        """One step of the behaviour trajectory under ``u = -K zp`` without probing (online mode
+        between learning phases; the plant's own noise stays). Returns the state, ``u (batch, m)``,
+        the next state and ``U (batch,)``; the trajectory and ``k`` move on."""
+        state = self.state
+        u = self.problem.policy(K, state)
+        nxt, U, _ = self.problem.step(state, u, noisy=True)
+        self.state, self.k = nxt, self.k + 1
+        return state, u, nxt, U
+
     def restart_behaviour(self) -> None:
         """x back to x0 and a fresh window (N probed steps); w keeps running."""
         fresh = self.problem.initial_state()._replace(w=self.state.w)

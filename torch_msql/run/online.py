@@ -162,10 +162,8 @@ def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | P
                     detector.reset()
                 continue
             # run: one noise-free step of the policy, and the Bellman residual of the last one
-            state = learner.state
-            zp, u = before.zp(state), before.policy(K, state)
-            nxt, U, _ = before.step(state, u, noisy=True)
-            learner.state, learner.k = nxt, learner.k + 1
+            state, u, nxt, U = learner.advance(K)
+            zp = before.zp(state)
             z, z1 = torch.cat([zp, u], -1), torch.cat([before.zp(nxt), before.policy(K, nxt)], -1)
             q, q1 = quadratic_form(H, z.unsqueeze(1))[:, 0], quadratic_form(H, z1.unsqueeze(1))[:, 0]
             stat = detector.push(q - U - before.gamma * q1, q)
