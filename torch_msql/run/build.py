@@ -6,6 +6,7 @@ Every failure is a :class:`MsqlInputError` whose message starts with the config 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -29,7 +30,7 @@ from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
 
 __all__ = ["resolve_device", "build_problem", "build_learner", "build_ground_truth", "DTYPES", "LEARNERS",
-           "register", "kernel_learner", "settings_from", "learner_settings", "guard_settings",
+           "register", "kernel_learner", "kernel_builder", "settings_from", "learner_settings", "guard_settings",
            "critic_settings", "bptt_settings"]
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -290,12 +291,14 @@ class LearnerEntry:
 LEARNERS: dict[str, LearnerEntry] = {}
 
 
-def register(name: str, doc: str):
-    """``@register("name", "what it is")`` on a ``build(config, problem, probing=None)``."""
+def register(name: str, doc: str, build=None):
+    """``register("name", "what it is", build)``, or ``@register("name", "what it is")`` on a
+    ``build(config, problem, probing=None)``; a learner of the value-iteration family needs one
+    line: ``register("name", "what it is", kernel_builder(TheLearner))``."""
     def add(build):
         LEARNERS[name] = LearnerEntry(build, doc)
         return build
-    return add
+    return add if build is None else add(build)
 
 
 def kernel_learner(cls: type, config: dict, problem: TrackingProblem, probing: Probing | None = None):
@@ -310,9 +313,12 @@ def kernel_learner(cls: type, config: dict, problem: TrackingProblem, probing: P
     return cls(problem, learner_settings(config), probing, H0=H0, K0=K0, **extra)
 
 
-@register("value_iteration", "beta 0: one-step")
-def _value_iteration(config, problem, probing=None):
-    return kernel_learner(MultistepQLearner, config, problem, probing)
+def kernel_builder(cls: type):
+    """The builder of :func:`kernel_learner` for ``cls``."""
+    return functools.partial(kernel_learner, cls)
+
+
+register("value_iteration", "beta 0: one-step", kernel_builder(MultistepQLearner))
 
 
 @register("policy_iteration", "needs a stabilizing initial_gain")
@@ -324,9 +330,7 @@ def _policy_iteration(config, problem, probing=None):
     return kernel_learner(PolicyIterationLearner, config, problem, probing)
 
 
-@register("identify", "ARX model + ARE")
-def _identify(config, problem, probing=None):
-    return kernel_learner(IdentifyLearner, config, problem, probing)
+register("identify", "ARX model + ARE", kernel_builder(IdentifyLearner))
 
 
 @register("critic", "MLP actor-critic, Lightning")
