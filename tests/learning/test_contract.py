@@ -33,7 +33,7 @@ def test_every_registered_learner_keeps_the_contract():
     assert {"value_iteration", "policy_iteration", "identify", "critic", "bptt"} <= set(LEARNERS)
 
 
-def test_defaults_for_what_a_learner_need_not_say(paper_problem):
+def test_defaults_for_what_a_learner_need_not_say():
     class Fixed(IterativeLearner):
         def __init__(self):
             self.converged = torch.tensor([True, False])
@@ -59,7 +59,7 @@ def test_defaults_for_what_a_learner_need_not_say(paper_problem):
     assert learner.attach_run_dir("/nonexistent/run") is None      # writes nothing
 
 
-def test_relearn_restarts_only_the_masked_episodes(paper_problem):
+def test_relearn_restarts_only_the_masked_episodes():
     """Two copies of the paper's episode learn to H*; relearning episode 0 restarts its iterations
     (N_j from 1 again), it converges to H* again, and episode 1 is left exactly as it was."""
     problem = tm.TrackingProblem(tm.LinearPlant.ups_inverter(Ro=[50.0, 50.0]),
