@@ -24,11 +24,10 @@ __all__ = ["load_config", "resolve_config", "apply_overrides", "parse_override",
            "describe_schema", "METHODS"]
 
 REQUIRED = object()
-# learner.method's choices: the registered learners (run.build.LEARNERS; so build must not import
-# this module). value_iteration:
-# eq. 28-30; policy_iteration: Algorithm 1 from one-step data; identify: ARX identification, then
-# the same ARE; critic: MLP actor-critic (Lightning) on the same data; bptt: gradient descent
-# through the model.
+# learner.method's choices: the registered learners (run.build.LEARNERS, so build must not import
+# this module). value_iteration: eq. 28-30; policy_iteration: Algorithm 1 from one-step data;
+# identify: ARX identification, then the same ARE; critic: MLP actor-critic (Lightning) on the
+# same data; bptt: gradient descent through the model.
 METHODS = tuple(LEARNERS)
 
 
