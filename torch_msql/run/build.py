@@ -241,6 +241,7 @@ def build_learner(config: dict, problem: TrackingProblem, probing: Probing | Non
     from ..learning.guard import guarded, output_bound
     from ..baselines.identify import IdentifyLearner
     from ..baselines.policy_iteration import PolicyIterationLearner, check_stabilizing
+    from ..learning.hybrid import HybridLearner
 
     H0, K0 = initial_guess(config, problem)
     lc = config["learner"]
@@ -252,7 +253,7 @@ def build_learner(config: dict, problem: TrackingProblem, probing: Probing | Non
         from ..baselines.bptt import BPTTLearner, settings_from_config
         return BPTTLearner(problem, settings_from_config(config), K0=K0)
     cls = {"value_iteration": MultistepQLearner, "policy_iteration": PolicyIterationLearner,
-           "identify": IdentifyLearner}[lc["method"]]
+           "identify": IdentifyLearner, "hybrid": HybridLearner}[lc["method"]]
     if lc["method"] == "policy_iteration":    # on the model side, like the observability check
         m, like = problem.plant.ninputs, dict(dtype=problem.x0.dtype, device=problem.x0.device)
         K_start = K0 if K0 is not None else torch.zeros(1, m, problem.nzp, **like)

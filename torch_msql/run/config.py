@@ -26,7 +26,8 @@ REQUIRED = object()
 # value_iteration: eq. 28-30 (beta 0: one-step VI); policy_iteration: Algorithm 1 from one-step
 # data (needs a stabilizing initial_gain); identify: ARX identification, then the same ARE.
 # critic: MLP actor-critic (Lightning) on the same data; bptt: gradient descent through the model.
-METHODS = ("value_iteration", "policy_iteration", "identify", "critic", "bptt")
+# hybrid: value iteration until the data show the gain is admissible, then policy iteration.
+METHODS = ("value_iteration", "policy_iteration", "identify", "critic", "bptt", "hybrid")
 
 
 # -- value checkers: each returns the normalized value or raises ConfigError ------------------

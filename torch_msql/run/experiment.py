@@ -88,6 +88,9 @@ class _Logger:
             w.add_scalar(f"{tag}_max", values.max().item(), j)
             w.add_scalar(f"{tag}_median", values.median().item(), j)
         w.add_scalar("schedule/N_j", record["N_j"], j)
+        if "phase" in record:     # hybrid: fraction of the active episodes that took a PI step
+            taken = [p == "policy_iteration" for p in record["phase"] if p is not None]
+            w.add_scalar("schedule/phase", sum(taken) / max(len(taken), 1), j)
         w.add_scalar("data/rank_min", min(record["rank"]), j)
         conds = [c for c in record["cond"] if c is not None]
         w.add_scalar("data/log10_cond_max", math.log10(max(conds)) if conds else math.inf, j)
@@ -119,6 +122,7 @@ def _record(info, learner, truth) -> dict:
         "H_error": _floats(_max_abs(learner.H, truth.H)),
         "K_error": _floats(_max_abs(learner.K, truth.K)),
         "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond),
+        **(info.history() if hasattr(info, "history") else {}),    # hybrid: its phase decisions
     }
 
 

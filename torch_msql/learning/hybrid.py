@@ -1,0 +1,199 @@
+"""Hybrid learner: value iteration until the data say the current gain is admissible, then policy
+iteration from it (issue 11). Model-free, from any initial gain, batched over episodes.
+
+Every iteration j collects one data set under the current gain ``K^j`` (behaviour ``-K^j zp``
+plus probing; the branches of the ``window_start`` schedule follow ``K^j``) and solves two
+least squares on it, per episode:
+
+  * policy evaluation of ``K^j`` (the multistep Bellman equation of ``Q^(K^j)``; the unknown
+    kernel on both sides, as in :mod:`torch_msql.baselines.policy_iteration`), and
+  * the value-iteration update of eq. 28.
+
+The admissibility test reads only the evaluated kernel, never the model: ``K^j`` counts as
+admissible (``sqrt(gamma) (closed loop)`` stable) when the evaluation is finite, determines the
+gain, and its kernel is positive semidefinite with ``Huu`` positive definite. That is the
+Lyapunov test: the discounted Lyapunov equation of a policy that is not admissible has no
+positive semidefinite solution (the cost sees every mode, since R > 0 and (A, C) is
+observable), while an admissible policy's Q-kernel is. An episode whose ``K^j`` passes takes
+the evaluated kernel (a policy-iteration step, ``K^(j+1) = Huu^-1 Hu,zp``); one that fails
+takes the value-iteration update. So the first iterations on an open-loop unstable plant are
+value iteration, then, once the gain is admissible, policy iteration converges quadratically;
+a policy-iteration step whose evaluation fails the test (noise) falls back to value iteration.
+
+The horizon of an iteration is the step-size rule's ``N_j`` while any active episode is in
+value iteration, and 1 once all are in policy iteration (one-step rows are enough to evaluate a
+policy, and cheapest). Policy evaluation holds for any horizon, so an episode in policy
+iteration beside one in value iteration just evaluates with the longer rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..baselines.policy_iteration import ADMISSIBLE_RTOL, PolicyIterationLearner
+from .base import IterationInfo, step_size
+from .identifiability import NullSpace
+from .lstsq import LstsqResult
+from .rollouts import Transitions
+from .value_iteration import MultistepQLearner
+
+__all__ = ["HybridLearner", "HybridIterationInfo", "admissible_kernel", "PHASES"]
+
+VI, PI = 0, 1
+PHASES = ("value_iteration", "policy_iteration")   # indexed by the phase codes VI, PI
+
+
+@dataclass
+class HybridIterationInfo(IterationInfo):
+    """:class:`IterationInfo` plus, per episode ``(batch,)``: ``phase`` (the step it took: VI or
+    PI), ``admissible`` (the data-side test on the gain the data were collected under) and
+    ``margin`` (smallest over largest eigenvalue of its evaluated kernel: >= 0 admissible)."""
+
+    phase: torch.Tensor
+    admissible: torch.Tensor
+    margin: torch.Tensor
+
+    def history(self) -> dict:
+        """This iteration's entries of result.json's history (inactive episodes: None)."""
+        act = self.active.cpu().tolist()
+        margin = self.margin.detach().cpu().double().tolist()
+        return {
+            "phase": [PHASES[p] if a else None for p, a in zip(self.phase.cpu().tolist(), act)],
+            "admissible": [bool(v) if a else None for v, a in zip(self.admissible.cpu().tolist(), act)],
+            "admissibility_margin": [v if a and v == v and abs(v) != float("inf") else None
+                                     for v, a in zip(margin, act)],
+        }
+
+
+def admissible_kernel(H: torch.Tensor, res: LstsqResult, null: NullSpace | None,
+                      ninputs: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The data-side test on an evaluated kernel ``H (batch, l, l)`` and its least squares.
+
+    Returns ``admissible (batch,)`` bool and ``margin (batch,)`` = lambda_min(H) / lambda_max(H)
+    (NaN where H is not finite). Admissible: finite, the gain determined by the data, lambda_min
+    >= -ADMISSIBLE_RTOL lambda_max (rounding of the structural zero eigenvalues) and
+    lambda_min(Huu) > ADMISSIBLE_RTOL lambda_max.
+    """
+    finite = res.finite & torch.isfinite(H).flatten(1).all(-1)
+    Hs = torch.where(finite.reshape(-1, 1, 1), H, torch.eye(H.shape[-1], dtype=H.dtype, device=H.device))
+    eig = torch.linalg.eigvalsh(Hs)                                   # ascending, (batch, l)
+    top = eig[:, -1]
+    uu = torch.linalg.eigvalsh(Hs[:, -ninputs:, -ninputs:])[:, 0]
+    ok = finite & (top > 0) & (eig[:, 0] >= -ADMISSIBLE_RTOL * top) & (uu > ADMISSIBLE_RTOL * top)
+    if null is not None:
+        ok = ok & null.gain_determined.to(ok.device)
+    margin = torch.where(finite, eig[:, 0] / top, torch.full_like(top, float("nan")))
+    return ok, margin
+
+
+def _pick(take: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per episode ``a`` where ``take (batch,)`` else ``b`` (same shapes, batch first)."""
+    return torch.where(take.to(a.device).reshape(-1, *([1] * (a.dim() - 1))), a, b)
+
+
+def _full_null(res: LstsqResult, f: int) -> NullSpace:
+    """The :class:`NullSpace` of a solve in which every episode had full rank."""
+    B = res.theta.shape[0]
+    like = dict(dtype=res.theta.dtype, device=res.theta.device)
+    return NullSpace(torch.zeros(B, f, f, **like), torch.zeros(B, dtype=torch.long, device=like["device"]),
+                     torch.ones(B, dtype=torch.bool, device=like["device"]), res.cond)
+
+
+class HybridLearner(MultistepQLearner):
+    """Value iteration, then policy iteration once the data show the gain is admissible.
+
+    Same protocol as :class:`MultistepQLearner`. Adds per episode: ``phase (batch,)`` (the
+    step the last iteration took, VI or PI), ``switched_at`` (the first iteration that took a
+    policy-iteration step, 0: none yet) and ``fallbacks`` (policy-iteration steps whose
+    successor failed the test, so value iteration took over again).
+    """
+
+    name = "hybrid"
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        B = self.problem.batch
+        self.phase = torch.full((B,), VI, dtype=torch.long)
+        self.switched_at = torch.zeros(B, dtype=torch.long)
+        self.fallbacks = torch.zeros(B, dtype=torch.long)
+        self._evaluating = False
+        self._test = None                                  # (admissible, margin) of the last solve
+
+    # -- one iteration ------------------------------------------------------------------------
+    def horizon(self) -> int:
+        in_vi = self.active.cpu() & (self.phase == VI)
+        return step_size(self.settings.beta, self.iteration) if bool(in_vi.any()) else 1
+
+    def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._evaluating:                               # policy evaluation of K^j
+            return PolicyIterationLearner.targets(self, data)
+        return super().targets(data)
+
+    def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
+        """Evaluate K^j and take the value-iteration update, both from ``data``; per episode the
+        evaluated kernel where it passes the admissibility test, else the update."""
+        self._evaluating = True
+        try:
+            H_eval, res_eval = super().solve(data)
+            null_eval = self.null
+        finally:
+            self._evaluating = False
+        H_vi, res_vi = super().solve(data)
+        null_vi = self.null
+        ok, margin = admissible_kernel(H_eval, res_eval, null_eval, self.problem.plant.ninputs)
+        self._test = (ok, margin)
+        if null_eval is None and null_vi is None:
+            self.null = None
+        else:
+            f = res_vi.theta.shape[-1]
+            a = null_eval if null_eval is not None else _full_null(res_eval, f)
+            b = null_vi if null_vi is not None else _full_null(res_vi, f)
+            self.null = NullSpace(*(_pick(ok, x, y) for x, y in zip(a, b)))
+        res = LstsqResult(*(_pick(ok, x, y) for x, y in zip(res_eval, res_vi)))
+        return _pick(ok, H_eval, H_vi), res
+
+    def step(self) -> HybridIterationInfo:
+        active = self.active.cpu().clone()
+        info = super().step()
+        ok, margin = (t.cpu() for t in self._test)
+        took = torch.where(ok, PI, VI)
+        self.fallbacks += (active & (self.phase == PI) & ~ok).long()
+        first = active & ok & (self.switched_at == 0)
+        self.switched_at = torch.where(first, torch.full_like(self.switched_at, self.iteration),
+                                       self.switched_at)
+        self.phase = torch.where(active, took, self.phase)
+        self.last = HybridIterationInfo(**vars(info), phase=took, admissible=ok, margin=margin)
+        return self.last
+
+    # -- reporting ----------------------------------------------------------------------------
+    def status_details(self) -> list[dict]:
+        out = super().status_details()
+        for b, d in enumerate(out):
+            j0, falls = int(self.switched_at[b]), int(self.fallbacks[b])
+            if j0:
+                note = (f"value iteration for {j0 - 1} iteration(s), then policy iteration from "
+                        f"iteration {j0} (the evaluated kernel of K^{j0 - 1} passed the admissibility test)")
+            else:
+                note = "value iteration throughout (no gain passed the admissibility test)"
+            if falls:
+                note += f"; {falls} fallback(s) to value iteration"
+            d.update(phase=PHASES[int(self.phase[b])], switched_at=j0, fallbacks=falls)
+            d["message"] += "; " + note
+        return out
+
+    def result_extras(self) -> dict:
+        return {"hybrid": {"phase": [PHASES[p] for p in self.phase.tolist()],
+                           "switched_at": self.switched_at.tolist(),
+                           "fallbacks": self.fallbacks.tolist()}}
+
+    # -- persistence --------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "phase": self.phase, "switched_at": self.switched_at,
+                "fallbacks": self.fallbacks}
+
+    def load_state_dict(self, sd: dict) -> None:
+        super().load_state_dict(sd)
+        for key in ("phase", "switched_at", "fallbacks"):
+            setattr(self, key, sd[key])
