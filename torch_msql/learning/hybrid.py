@@ -28,6 +28,7 @@ iteration beside one in value iteration just evaluates with the longer rows.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -39,7 +40,7 @@ from .lstsq import LstsqResult
 from .rollouts import Transitions
 from .value_iteration import MultistepQLearner
 
-__all__ = ["HybridLearner", "HybridIterationInfo", "admissible_kernel", "PHASES"]
+__all__ = ["PHASES", "HybridIterationInfo", "HybridLearner", "admissible_kernel"]
 
 VI, PI = 0, 1
 PHASES = ("value_iteration", "policy_iteration")   # indexed by the phase codes VI, PI
@@ -62,8 +63,7 @@ class HybridIterationInfo(IterationInfo):
         return {
             "phase": [PHASES[p] if a else None for p, a in zip(self.phase.cpu().tolist(), act)],
             "admissible": [bool(v) if a else None for v, a in zip(self.admissible.cpu().tolist(), act)],
-            "admissibility_margin": [v if a and v == v and abs(v) != float("inf") else None
-                                     for v, a in zip(margin, act)],
+            "admissibility_margin": [v if a and math.isfinite(v) else None for v, a in zip(margin, act)],
         }
 
 
@@ -95,10 +95,10 @@ def _pick(take: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def _full_null(res: LstsqResult, f: int) -> NullSpace:
     """The :class:`NullSpace` of a solve in which every episode had full rank."""
-    B = res.theta.shape[0]
-    like = dict(dtype=res.theta.dtype, device=res.theta.device)
-    return NullSpace(torch.zeros(B, f, f, **like), torch.zeros(B, dtype=torch.long, device=like["device"]),
-                     torch.ones(B, dtype=torch.bool, device=like["device"]), res.cond)
+    B, device = res.theta.shape[0], res.theta.device
+    return NullSpace(torch.zeros(B, f, f, dtype=res.theta.dtype, device=device),
+                     torch.zeros(B, dtype=torch.long, device=device),
+                     torch.ones(B, dtype=torch.bool, device=device), res.cond)
 
 
 class HybridLearner(MultistepQLearner):
@@ -158,6 +158,7 @@ class HybridLearner(MultistepQLearner):
         active = self.active.cpu().clone()
         info = super().step()
         ok, margin = (t.cpu() for t in self._test)
+        ok = ok & ~self.failed.cpu()            # no policy-iteration step on data that diverged
         took = torch.where(ok, PI, VI)
         self.fallbacks += (active & (self.phase == PI) & ~ok).long()
         first = active & ok & (self.switched_at == 0)
