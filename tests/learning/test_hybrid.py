@@ -195,7 +195,7 @@ def test_config_run_records_the_phase(tmp_path):
     assert result["status"] == ["ok"] and result["method"] == "hybrid"
     phases = [h["phase"][0] for h in result["history"]]
     assert phases[0] == "value_iteration" and phases[-1] == "policy_iteration"
-    assert result["hybrid"]["switched_at"] == [phases.index("policy_iteration") + 1]
+    assert result["status_detail"][0]["switched_at"] == phases.index("policy_iteration") + 1
     assert json.loads((tmp_path / "run" / "result.json").read_text())["history"][0]["admissible"] == [False]
     assert "switch to PI at iteration" in format_summary(result, tmp_path / "run")
     events = EventAccumulator(str(tmp_path / "run"))

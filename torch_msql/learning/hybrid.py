@@ -170,6 +170,8 @@ class HybridLearner(MultistepQLearner):
 
     # -- reporting ----------------------------------------------------------------------------
     def status_details(self) -> list[dict]:
+        """Value iteration's, plus per episode ``phase`` (of the last step), ``switched_at`` and
+        ``fallbacks``, and a note on both in the message."""
         out = super().status_details()
         for b, d in enumerate(out):
             j0, falls = int(self.switched_at[b]), int(self.fallbacks[b])
@@ -183,11 +185,6 @@ class HybridLearner(MultistepQLearner):
             d.update(phase=PHASES[int(self.phase[b])], switched_at=j0, fallbacks=falls)
             d["message"] += "; " + note
         return out
-
-    def result_extras(self) -> dict:
-        return {"hybrid": {"phase": [PHASES[p] for p in self.phase.tolist()],
-                           "switched_at": self.switched_at.tolist(),
-                           "fallbacks": self.fallbacks.tolist()}}
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:

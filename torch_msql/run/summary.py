@@ -29,8 +29,8 @@ def format_summary(result: dict, run_dir) -> str:
           if result.get("H_error_determined") and result["H_error_determined"] != result["H_error"] else []),
         ("iterations", result["iterations"], "{:.0f}"),
         ("transitions / episode", result["transitions"], "{:.0f}"),
-        *([("switch to PI at iteration", [v or math.nan for v in result["hybrid"]["switched_at"]], "{:.0f}")]
-          if result.get("hybrid") else []),
+        *([("switch to PI at iteration", [d["switched_at"] or math.nan for d in result["status_detail"]], "{:.0f}")]
+          if result.get("status_detail") and "switched_at" in result["status_detail"][0] else []),
         ("tracking RMS, learned K", result["evaluation"]["tracking_rms"], "{:.4e}"),
         ("tracking RMS, K*", result["evaluation"]["tracking_rms_star"], "{:.4e}"),
         *([("closed-loop radius, K", result["closed_loop_radius"]["learned"], "{:.4f}"),
