@@ -20,7 +20,7 @@ from .system.exosystem import Exosystem
 from .baselines.identify import IdentifyLearner
 from .learning.value_iteration import IterationInfo, LearnerSettings, MultistepQLearner, step_size
 from .system.plant import LinearPlant, zero_order_hold
-from .baselines.policy_iteration import PolicyIterationLearner
+from .learning.policy_iteration import PolicyIterationLearner
 from .learning.probing import Probing
 from .system.problem import LoopState, TrackingProblem
 from .system.reconstruction import Window, WindowedReconstruction, observability_index, reconstruction_matrices

@@ -10,7 +10,7 @@ from torch_msql.run.build import build_learner, build_problem
 from torch_msql.run.config import resolve_config
 from torch_msql.errors import PlantError
 from torch_msql.baselines.identify import IdentifyLearner, certainty_equivalent_kernel
-from torch_msql.baselines.policy_iteration import PolicyIterationLearner, closed_loop_radius
+from torch_msql.learning.policy_iteration import PolicyIterationLearner, closed_loop_radius
 from torch_msql.system.reconstruction import reconstruction_matrices
 
 UNSTABLE = {"kind": "state_space", "A": [[1.05, 0.1], [0.0, 0.7]], "B": [[0.0], [1.0]], "C": [[1.0, 0.0]]}

@@ -9,7 +9,7 @@ from torch_msql.run.build import build_learner, build_problem
 from torch_msql.run.config import resolve_config
 from torch_msql.errors import ConfigError
 from torch_msql.learning.guard import guarded, output_bound
-from torch_msql.baselines.policy_iteration import closed_loop_radius
+from torch_msql.learning.policy_iteration import closed_loop_radius
 from torch_msql.learning.rollouts import collect
 from torch_msql.system.trace import Trace
 

@@ -15,17 +15,18 @@ import torch
 
 from ..baselines.bptt import BPTTLearner, BPTTSettings
 from ..baselines.identify import IdentifyLearner
-from ..baselines.policy_iteration import PolicyIterationLearner, check_stabilizing
 from ..errors import ConfigError, PlantError
 from ..learning.base import IterativeLearner
-from ..learning.guard import GuardSettings, guarded
-from ..system.exosystem import Exosystem
 from ..learning.features import num_features
+from ..learning.guard import GuardSettings, guarded
+from ..learning.hybrid import HybridLearner
+from ..learning.policy_iteration import PolicyIterationLearner, check_stabilizing
+from ..learning.probing import Probing
 from ..learning.value_iteration import LearnerSettings, MultistepQLearner
+from ..system.exosystem import Exosystem
 from ..system.noise import Noise
 from ..system.plant import LinearPlant
 from ..system.problem import TrackingProblem, weight_matrix
-from ..learning.probing import Probing
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
 
@@ -236,7 +237,7 @@ def guard_settings(config: dict) -> GuardSettings:
 
 def critic_settings(config: dict):
     """``learner.critic``, then ``learner`` and ``learner.exploration``, and the seed."""
-    from ..baselines.critic import CriticSettings          # Lightning loads slowly
+    from ..baselines.critic import CriticSettings  # Lightning loads slowly
     lc = config["learner"]
     if lc["exploration"]["schedule"] == "bursts":
         raise ConfigError("learner.exploration.schedule: bursts is not supported by method critic; "
@@ -335,7 +336,7 @@ register("identify", "ARX model + ARE", kernel_builder(IdentifyLearner))
 
 @register("critic", "MLP actor-critic, Lightning")
 def _critic(config, problem, probing=None):
-    from ..baselines.critic import CriticLearner           # Lightning loads slowly
+    from ..baselines.critic import CriticLearner  # Lightning loads slowly
     _, K0 = initial_guess(config, problem)
     settings = critic_settings(config)
     if K0 is not None and not settings.linear_actor:
@@ -349,6 +350,9 @@ def _critic(config, problem, probing=None):
 def _bptt(config, problem, probing=None):
     _, K0 = initial_guess(config, problem)
     return BPTTLearner(problem, bptt_settings(config), K0=K0)
+
+
+register("hybrid", "VI until the data show an admissible gain, then PI", kernel_builder(HybridLearner))
 
 
 def build_learner(config: dict, problem: TrackingProblem, probing: Probing | None = None) -> IterativeLearner:

@@ -27,7 +27,8 @@ REQUIRED = object()
 # learner.method's choices: the registered learners (run.build.LEARNERS, so build must not import
 # this module). value_iteration: eq. 28-30; policy_iteration: Algorithm 1 from one-step data;
 # identify: ARX identification, then the same ARE; critic: MLP actor-critic (Lightning) on the
-# same data; bptt: gradient descent through the model.
+# same data; bptt: gradient descent through the model; hybrid: value iteration until the data
+# show the gain is admissible, then policy iteration.
 METHODS = tuple(LEARNERS)
 
 

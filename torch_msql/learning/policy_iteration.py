@@ -23,12 +23,12 @@ import torch
 
 from ..errors import PlantError
 from ..system.evaluation import closed_loop_matrix, closed_loop_radius
-from ..learning.features import quadratic_features
-from ..learning.base import IterationInfo
-from ..learning.value_iteration import MultistepQLearner
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
-from ..learning.rollouts import Transitions
+from .base import IterationInfo
+from .features import quadratic_features
+from .rollouts import Transitions
+from .value_iteration import MultistepQLearner
 
 __all__ = ["PolicyIterationLearner", "closed_loop_matrix", "closed_loop_radius",
            "check_stabilizing", "ADMISSIBLE_RTOL"]
