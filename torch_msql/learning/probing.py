@@ -7,22 +7,42 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["PROBING_SIGNALS", "Probing"]
+__all__ = ["PROBING_SIGNALS", "Probing", "reference_size", "relative_scale"]
 
 PROBING_SIGNALS = ("paper", "gaussian", "none")
+
+
+def reference_size(exo) -> torch.Tensor:
+    """``(batch,)``: ``||Cr||_2 ||w0||``, the size of the reference an episode tracks (its
+    amplitude, for a sinusoid with ``Cr = [1, 0]``)."""
+    return torch.linalg.matrix_norm(exo.Cr, ord=2) * exo.w0.norm(dim=-1)
+
+
+def relative_scale(scale: float, exo) -> torch.Tensor:
+    """``(batch,)``: ``scale`` times each episode's reference size, so that the probing keeps the
+    same ratio to the signals it excites at 1 V and at 311 V (the ratio, not the absolute size,
+    sets the attainable accuracy: SPEC section 6). Where the reference is zero the scale stays
+    absolute (input units)."""
+    size = reference_size(exo)
+    return scale * torch.where(size > 0, size, torch.ones_like(size))
 
 
 class Probing:
     """``signal``: ``paper`` (eq. 47: ``7 sin k + 5 cos 2k + 9 sin 8k + 2 cos 6k``, times
     ``scale``; the paper's own scale is 0.001), ``gaussian`` (``scale`` times N(0, 1), seeded), or
     ``none``. Input channel c > 0 of ``paper`` runs at time ``k (1 + 0.37 c)`` so that channels
-    are not copies of each other (the paper's plant has one input)."""
+    are not copies of each other (the paper's plant has one input).
 
-    def __init__(self, signal: str, scale: float, batch: int, ninputs: int, *, seed: int,
+    ``scale``: a number, or ``(batch,)`` one per episode (:func:`relative_scale` makes it a
+    fraction of each episode's reference size)."""
+
+    def __init__(self, signal: str, scale, batch: int, ninputs: int, *, seed: int,
                  dtype=torch.float64, device=None):
         if signal not in PROBING_SIGNALS:
             raise ValueError(f"unknown probing signal {signal!r}; choose one of {PROBING_SIGNALS}")
-        self.signal, self.scale = signal, float(scale)
+        self.signal = signal
+        # (batch, 1), on the CPU beside the generator; the draws are scaled before moving
+        self.scale = torch.as_tensor(scale, dtype=dtype).reshape(-1, 1).expand(batch, 1).cpu()
         self.batch, self.ninputs, self.dtype, self.device = batch, ninputs, dtype, device
         # A CPU generator keeps the draws identical on every device.
         self.generator = torch.Generator().manual_seed(seed)
@@ -30,14 +50,14 @@ class Probing:
     def __call__(self, k: int) -> torch.Tensor:
         """Probing at step ``k``: ``(batch, m)``."""
         shape = (self.batch, self.ninputs)
-        if self.signal == "none" or self.scale == 0.0:
+        if self.signal == "none" or not bool(self.scale.any()):
             return torch.zeros(shape, dtype=self.dtype, device=self.device)
         if self.signal == "gaussian":
             draw = torch.randn(shape, generator=self.generator, dtype=self.dtype)
             return (self.scale * draw).to(self.device)
         t = k * (1.0 + 0.37 * torch.arange(self.ninputs, dtype=self.dtype))
         value = 7 * torch.sin(t) + 5 * torch.cos(2 * t) + 9 * torch.sin(8 * t) + 2 * torch.cos(6 * t)
-        return (self.scale * value).expand(shape).to(self.device)
+        return (self.scale * value).to(self.device)
 
     def state_dict(self) -> dict:
         return {"generator": self.generator.get_state()}

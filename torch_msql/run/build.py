@@ -15,7 +15,7 @@ from ..learning.value_iteration import LearnerSettings, MultistepQLearner
 from ..system.noise import Noise
 from ..system.plant import LinearPlant
 from ..system.problem import TrackingProblem
-from ..learning.probing import Probing
+from ..learning.probing import Probing, relative_scale
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
 
@@ -208,7 +208,8 @@ def learner_settings(config: dict) -> LearnerSettings:
 
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:
     ex = config["learner"]["exploration"]
-    return Probing(ex["signal"], ex["scale"], problem.batch, problem.plant.ninputs,
+    scale = relative_scale(ex["scale"], problem.exo) if ex["relative"] else ex["scale"]
+    return Probing(ex["signal"], scale, problem.batch, problem.plant.ninputs,
                    seed=config["seed"], dtype=problem.x0.dtype, device=problem.x0.device)
 
 

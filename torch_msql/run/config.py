@@ -264,8 +264,11 @@ SCHEMA = Section(doc="top level", fields={
             "schedule": Field(as_str, "window_start", "where probing enters (bursts: one physical "
                               "trajectory, guarded)", choices=("window_start", "every_step", "bursts")),
             "signal": Field(as_str, "gaussian", "probing signal", choices=("paper", "gaussian", "none")),
-            "scale": Field(as_float, 0.05, "probing scale (paper signal: 0.001 is eq. 47)",
-                           bounds=(0.0, math.inf, False, True)),
+            "scale": Field(as_float, 0.05, "probing scale (paper signal: 0.001 is eq. 47); with "
+                           "relative, a fraction of the reference size", bounds=(0.0, math.inf, False, True)),
+            "relative": Field(as_bool, True, "scale times the reference size ||Cr|| ||w0|| (its amplitude), "
+                              "so 1 V and 311 V learn alike; false: scale in input units (also where "
+                              "the reference is zero)"),
             "lead": Field(optional(as_int), None, "bursts: probed steps before each window's first "
                           "action (null: N; 2N also excites the state x[k-N])", bounds=(1, math.inf, False, True)),
         }),
