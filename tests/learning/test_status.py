@@ -115,7 +115,8 @@ def test_unstable_plant_with_long_first_iteration_is_diverged():
         "reference": {"kind": "sinusoid", "freq_hz": 5.0, "T": 0.01},
         "cost": {"Q": 1.0, "R": 0.1, "gamma": 0.8},
         "learner": {"samples": 400, "max_iterations": 5,
-                    "exploration": {"schedule": "window_start", "signal": "gaussian", "scale": 0.5}},
+                    "exploration": {"schedule": "window_start", "signal": "gaussian", "scale": 0.5,
+                                    "segment": 0}},     # one behaviour trajectory of 400 rows
     })
     learner, _ = _learn(config)
     detail = learner.status_details()[0]

@@ -10,7 +10,7 @@ import torch
 
 from ..system.problem import LoopState
 from ..system.reconstruction import Window
-from .rollouts import warm_up
+from .rollouts import restart
 
 __all__ = ["IterationInfo", "IterativeLearner", "step_size"]
 
@@ -85,7 +85,8 @@ class IterativeLearner:
         self.probing.load_state_dict(sd["probing"])
 
     def restart_behaviour(self) -> None:
-        """x back to x0 and a fresh window (N probed steps); w keeps running."""
-        fresh = self.problem.initial_state()._replace(w=self.state.w)
-        self.state, self.k = warm_up(self.problem, fresh, self.k, self.probing)
+        """x back to x0 and w back to w0, then a fresh window (N probed steps). Restarting the
+        reference with the plant keeps every iteration's data alike: a reference left running
+        decays (F = 0.9: w -> 0) until its scaled columns are rounding noise."""
+        self.state, self.k = restart(self.problem, self.state, self.k, self.probing, keep_w=False)
         self.transitions += self.active.cpu().long() * self.problem.window

@@ -7,10 +7,12 @@ of the current gain at ``zp[k + N_j]``; policy iteration: the same with the unkn
 Only u, y and w enter these tensors: the plant state x stays inside the simulator. Every step
 here is a measured one (``noisy=True``: measurement noise and process disturbance, if any).
 
-Two probing schedules:
+Three probing schedules:
   * ``window_start`` (bias-free): a behaviour trajectory runs the current policy plus probing;
     every row is a short rollout of its own, branching off the behaviour after its (probed)
-    action at step k and following the current policy without probing for N_j - 1 more steps;
+    action at step k and following the current policy without probing for N_j - 1 more steps.
+    The behaviour is cut into short pieces restarted from x0 (``segment`` rows each), so that
+    no row comes from a long run of a destabilizing gain (open-loop unstable plants, K = 0);
   * ``every_step`` (the paper's protocol): one trajectory, probing at every step, rows at
     consecutive steps. The actions inside each window are not the policy's, which biases the
     multistep target (SPEC section 6);
@@ -29,9 +31,10 @@ from typing import NamedTuple
 import torch
 
 from ..system.problem import LoopState, TrackingProblem, stack_states
+from ..system.reconstruction import Window
 from .probing import Probing
 
-__all__ = ["Transitions", "SCHEDULES", "warm_up", "run_behaviour", "collect"]
+__all__ = ["Transitions", "SCHEDULES", "warm_up", "restart", "run_behaviour", "collect"]
 
 SCHEDULES = ("window_start", "every_step", "bursts")
 
@@ -58,12 +61,23 @@ class Trajectory(NamedTuple):
     after: LoopState | None
 
 
-def warm_up(problem: TrackingProblem, state: LoopState, k: int, probing: Probing):
-    """N probed steps from an empty window, after which the window is a true history."""
-    for _ in range(problem.window):
+def warm_up(problem: TrackingProblem, state: LoopState, k: int, probing: Probing,
+            steps: int | None = None):
+    """``steps`` (None: N) probed steps from an empty window; after N the window is a true
+    history."""
+    for _ in range(problem.window if steps is None else steps):
         state, _, _ = problem.step(state, probing(k), noisy=True)
         k += 1
     return state, k
+
+
+def restart(problem: TrackingProblem, state: LoopState, k: int, probing: Probing, keep_w: bool,
+            steps: int | None = None):
+    """x back to x0 (and w back to w0 unless ``keep_w``), then :func:`warm_up` of ``steps``."""
+    fresh = problem.initial_state()
+    if keep_w:
+        fresh = fresh._replace(w=state.w)
+    return warm_up(problem, fresh, k, probing, steps)
 
 
 def run_behaviour(problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,
@@ -89,11 +103,47 @@ def _discounts(gamma: torch.Tensor, horizon: int) -> torch.Tensor:
     return gamma.unsqueeze(-1) ** powers
 
 
+def default_segment(problem: TrackingProblem) -> int:
+    """Rows per behaviour trajectory by default: l, the length of z. An open-loop unstable plant
+    under K = 0 then grows by about radius^(N + l) before the next restart (order 8, radius 1.15:
+    about 1e2, instead of 1e14 over one trajectory of all its rows), and so does a destabilizing
+    intermediate gain: with 2 l, one of four seeded order-8 plants diverged at iteration 5 after
+    a gain of closed-loop radius 1.47 (tests/learning/test_unstable_plants.py)."""
+    return problem.nz
+
+
+def _segmented_behaviour(problem, state, k, K, probing, rows: int, segment: int | None):
+    """The behaviour of ``rows`` steps in ceil(rows / segment) pieces of near-equal length, each
+    after the first restarted from x0 (w runs on) with N + 1 probed steps: the extra step
+    excites x[k-N] of the piece's first row, which would otherwise be x0 again in every piece
+    (ybar = W_N x0 + D_N ubar, the same linear relation repeated). Returns (Trajectory with the
+    states after each step, final state, k, number of restarts)."""
+    count = 1 if segment is None else -(-rows // segment)
+    lengths = [rows // count + (i < rows % count) for i in range(count)]
+    pieces = []
+    for i, length in enumerate(lengths):
+        if i > 0:
+            state, k = restart(problem, state, k, probing, keep_w=True, steps=problem.window + 1)
+        traj, state, k = run_behaviour(problem, state, k, K, probing, length, record_states=True)
+        pieces.append(traj)
+    if count == 1:
+        return pieces[0], state, k, 0
+    cat = lambda tensors: torch.cat(list(tensors), 1)  # noqa: E731  (along time)
+    after = LoopState(cat(p.after.x for p in pieces), cat(p.after.w for p in pieces),
+                      Window(*(cat(getattr(p.after.window, f) for p in pieces) for f in Window._fields)))
+    traj = Trajectory(cat(p.zp for p in pieces), cat(p.u for p in pieces), cat(p.U for p in pieces), after)
+    return traj, state, k, count - 1
+
+
 def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,
-            probing: Probing, rows: int, horizon: int, lead: int | None = None):
+            probing: Probing, rows: int, horizon: int, lead: int | None = None,
+            segment: int | None = None):
     """Collect ``rows`` Bellman rows of ``horizon`` (= N_j) steps under gain ``K (batch, m, nzp)``.
 
     ``lead`` (bursts only): probed steps before each row's first action; None: N.
+    ``segment`` (window_start only): rows per behaviour trajectory; the behaviour restarts from
+    x0 (a fresh window of N probed steps, w running on) every ``segment`` rows, so that no row
+    comes from a long run of a destabilizing gain. None: one trajectory.
 
     Returns (Transitions, the behaviour's final state, its step index k).
     """
@@ -107,14 +157,14 @@ def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K
         zp_end = zps[:, horizon:horizon + rows]
         steps = rows + horizon - 1
     elif schedule == "window_start":
-        traj, state, k = run_behaviour(problem, state, k, K, probing, rows, record_states=True)
+        traj, state, k, restarts = _segmented_behaviour(problem, state, k, K, probing, rows, segment)
         branch, cost = traj.after, traj.U.clone()
         for i in range(1, horizon):                    # all rows of all episodes at once
             branch, U, _ = problem.step(branch, problem.policy(K, branch), noisy=True)
             cost = cost + gamma.unsqueeze(-1) ** i * U
         z = torch.cat([traj.zp, traj.u], -1)
         zp_end = problem.zp(branch)
-        steps = rows + rows * (horizon - 1)
+        steps = rows + rows * (horizon - 1) + restarts * (problem.window + 1)
     elif schedule == "bursts":
         zs, costs, ends = [], [], []
         lead = problem.window if lead is None else lead

@@ -23,7 +23,7 @@ from .lstsq import LstsqResult, solve_bellman_lstsq
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
-from .rollouts import Transitions, collect, warm_up
+from .rollouts import Transitions, collect, default_segment, warm_up
 from .status import EpisodeMonitor
 
 from .base import IterationInfo, IterativeLearner, step_size
@@ -45,12 +45,16 @@ class LearnerSettings:
     # An episode whose measured signals exceed divergence_limit times their size after the
     # warm-up is flagged diverged and frozen (instead of running on to Inf).
     divergence_limit: float = 1e6
-    # window_start only: start each iteration's behaviour trajectory afresh from x0 (the
-    # reference runs on). The rows are rollouts of their own anyway; restarting keeps an
-    # intermediate destabilizing policy from compounding over iterations (SPEC section 6).
+    # window_start only: start each iteration's behaviour trajectory afresh from x0 and w0,
+    # and cut it into pieces of ``segment`` rows restarted from x0. The rows are rollouts of
+    # their own anyway; restarting keeps an intermediate destabilizing policy from compounding
+    # over iterations (SPEC section 6) and a decaying reference from dying out.
     restart: bool = True
     # bursts only: probed steps before each window's first action (None: N, the window).
     lead: int | None = None
+    # window_start with restart only: rows per behaviour trajectory, restarted from x0 between
+    # (None: automatic, see MultistepQLearner.segment; 0: one trajectory per iteration).
+    segment: int | None = None
 
 
 class MultistepQLearner(IterativeLearner):
@@ -84,6 +88,13 @@ class MultistepQLearner(IterativeLearner):
     def horizon(self) -> int:
         return step_size(self.settings.beta, self.iteration)
 
+    def segment(self) -> int | None:
+        """Rows per behaviour trajectory (None: all rows from one)."""
+        st = self.settings
+        if st.schedule != "window_start" or not st.restart or st.segment == 0:
+            return None
+        return st.segment if st.segment is not None else default_segment(self.problem)
+
     def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
         """``Phi (batch, rows, f)`` and ``Y (batch, rows)`` of eq. 31-33."""
         u_end = -batched_matvec(self.K, data.zp_end)
@@ -109,7 +120,7 @@ class MultistepQLearner(IterativeLearner):
             self.restart_behaviour()
         data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
                                            self.K, self.probing, self.settings.samples, N_j,
-                                           lead=self.settings.lead)
+                                           lead=self.settings.lead, segment=self.segment())
         self.transitions += active.cpu().long() * data.steps
         grown = self.monitor.grown(data.z, active)     # behaviour beyond the divergence bound
         H_new, res = self.solve(data)

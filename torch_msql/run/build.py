@@ -203,7 +203,7 @@ def learner_settings(config: dict) -> LearnerSettings:
                            tol=lc["tol"], schedule=lc["exploration"]["schedule"],
                            rank_rtol=lc["rank_rtol"], cond_limit=lc["cond_limit"],
                            restart=lc["restart"], divergence_limit=lc["divergence_limit"],
-                           lead=lc["exploration"]["lead"])
+                           lead=lc["exploration"]["lead"], segment=lc["exploration"]["segment"])
 
 
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:

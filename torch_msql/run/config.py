@@ -259,7 +259,8 @@ SCHEMA = Section(doc="top level", fields={
         "divergence_limit": Field(as_float, 1e6, "an episode whose measured signals exceed this many times "
                                   "their size after the warm-up is flagged diverged and frozen",
                                   bounds=(1.0, math.inf, True, True)),
-        "restart": Field(as_bool, True, "window_start: restart each iteration's behaviour trajectory from x0"),
+        "restart": Field(as_bool, True, "window_start: restart each iteration's behaviour trajectory from x0 and w0 (and every "
+                         "exploration.segment rows from x0)"),
         "exploration": Section(doc="probing", fields={
             "schedule": Field(as_str, "window_start", "where probing enters (bursts: one physical "
                               "trajectory, guarded)", choices=("window_start", "every_step", "bursts")),
@@ -269,6 +270,10 @@ SCHEMA = Section(doc="top level", fields={
             "relative": Field(as_bool, True, "scale times the reference size ||Cr|| ||w0|| (its amplitude), "
                               "so 1 V and 311 V learn alike; false: scale in input units (also where "
                               "the reference is zero)"),
+            "segment": Field(optional(as_int), None, "window_start with restart: rows per behaviour "
+                             "trajectory, restarted from x0 between (w runs on), so that unstable plants "
+                             "learn from K = 0; null: l, the length of z; 0: one trajectory",
+                             bounds=(0, math.inf, False, True)),
             "lead": Field(optional(as_int), None, "bursts: probed steps before each window's first "
                           "action (null: N; 2N also excites the state x[k-N])", bounds=(1, math.inf, False, True)),
         }),
