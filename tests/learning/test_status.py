@@ -126,8 +126,15 @@ def test_unstable_plant_with_long_first_iteration_is_diverged():
 
 
 def test_zero_probing_is_rank_deficient():
-    """No probing, x0 = 0, K^0 = 0: u and y stay zero; only w is excited. K is undetermined."""
-    learner, _ = _learn(_config(learner__exploration={"signal": "none"}))
+    """No probing, x0 = 0, K^0 = 0: u and y stay zero; only w is excited. K is undetermined.
+    (A config is refused before learning, tests/learning/test_excitation.py; the library's own
+    Probing is not, and the status still says why.)"""
+    from torch_msql.learning.probing import Probing
+    config = _config(learner__exploration={"signal": "none"})
+    problem = build_problem(config)
+    learner = build_learner(config, problem, probing=Probing("none", 0.0, 1, 1, seed=0))
+    while not learner.done:
+        learner.step()
     detail = learner.status_details()[0]
     assert detail["status"] == "rank_deficient"
     assert detail["rank"] < detail["features"] == 28

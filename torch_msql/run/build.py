@@ -15,6 +15,7 @@ from ..learning.value_iteration import LearnerSettings, MultistepQLearner
 from ..system.noise import Noise
 from ..system.plant import LinearPlant
 from ..system.problem import TrackingProblem
+from ..learning.excitation import check_excitation
 from ..learning.probing import Probing, relative_scale
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
@@ -207,8 +208,12 @@ def learner_settings(config: dict) -> LearnerSettings:
 
 
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:
+    """The config's probing, checked first for persistency of excitation (:mod:`excitation`)."""
     ex = config["learner"]["exploration"]
     scale = relative_scale(ex["scale"], problem.exo) if ex["relative"] else ex["scale"]
+    K0 = config["learner"]["initial_gain"]
+    check_excitation(ex["signal"], scale, problem.plant.ninputs, problem.exo, problem.window,
+                     zero_initial_gain=K0 is None or not np.any(np.array(K0, dtype=float)))
     return Probing(ex["signal"], scale, problem.batch, problem.plant.ninputs,
                    seed=config["seed"], dtype=problem.x0.dtype, device=problem.x0.device)
 
