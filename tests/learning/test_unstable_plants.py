@@ -1,7 +1,6 @@
 """Open-loop unstable plants of order 6 and 8 learn from K = 0 (short restarted behaviours)."""
 
 import pytest
-import torch
 
 import torch_msql as tm
 from conftest import random_plants, sinusoid_reference
