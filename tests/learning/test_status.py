@@ -115,7 +115,8 @@ def test_unstable_plant_with_long_first_iteration_is_diverged():
         "reference": {"kind": "sinusoid", "freq_hz": 5.0, "T": 0.01},
         "cost": {"Q": 1.0, "R": 0.1, "gamma": 0.8},
         "learner": {"samples": 400, "max_iterations": 5,
-                    "exploration": {"schedule": "window_start", "signal": "gaussian", "scale": 0.5}},
+                    "exploration": {"schedule": "window_start", "signal": "gaussian", "scale": 0.5,
+                                    "segment": 0}},     # one behaviour trajectory of 400 rows
     })
     learner, _ = _learn(config)
     detail = learner.status_details()[0]
@@ -125,8 +126,15 @@ def test_unstable_plant_with_long_first_iteration_is_diverged():
 
 
 def test_zero_probing_is_rank_deficient():
-    """No probing, x0 = 0, K^0 = 0: u and y stay zero; only w is excited. K is undetermined."""
-    learner, _ = _learn(_config(learner__exploration={"signal": "none"}))
+    """No probing, x0 = 0, K^0 = 0: u and y stay zero; only w is excited. K is undetermined.
+    (A config is refused before learning, tests/learning/test_excitation.py; the library's own
+    Probing is not, and the status still says why.)"""
+    from torch_msql.learning.probing import Probing
+    config = _config(learner__exploration={"signal": "none"})
+    problem = build_problem(config)
+    learner = build_learner(config, problem, probing=Probing("none", 0.0, 1, 1, seed=0))
+    while not learner.done:
+        learner.step()
     detail = learner.status_details()[0]
     assert detail["status"] == "rank_deficient"
     assert detail["rank"] < detail["features"] == 28

@@ -17,11 +17,12 @@ from ..baselines.bptt import BPTTLearner, BPTTSettings
 from ..baselines.identify import IdentifyLearner
 from ..errors import ConfigError, PlantError
 from ..learning.base import IterativeLearner
+from ..learning.excitation import check_excitation
 from ..learning.features import num_features
 from ..learning.guard import GuardSettings, guarded
 from ..learning.hybrid import HybridLearner
 from ..learning.policy_iteration import PolicyIterationLearner, check_stabilizing
-from ..learning.probing import Probing
+from ..learning.probing import Probing, relative_scale
 from ..learning.value_iteration import LearnerSettings, MultistepQLearner
 from ..system.exosystem import Exosystem
 from ..system.noise import Noise
@@ -252,8 +253,13 @@ def bptt_settings(config: dict) -> BPTTSettings:
 
 
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:
+    """The config's probing, checked first for persistency of excitation (:mod:`excitation`)."""
     ex = config["learner"]["exploration"]
-    return Probing(ex["signal"], ex["scale"], problem.batch, problem.plant.ninputs,
+    scale = relative_scale(ex["scale"], problem.exo) if ex["relative"] else ex["scale"]
+    K0 = config["learner"]["initial_gain"]
+    check_excitation(ex["signal"], scale, problem.plant.ninputs, problem.exo, problem.window,
+                     zero_initial_gain=K0 is None or not np.any(np.array(K0, dtype=float)))
+    return Probing(ex["signal"], scale, problem.batch, problem.plant.ninputs,
                    seed=config["seed"], dtype=problem.x0.dtype, device=problem.x0.device)
 
 
