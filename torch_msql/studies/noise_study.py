@@ -1,18 +1,20 @@
 """Noise study: the learned gain's error against the level of measurement noise and process
 disturbance, from real runs of the training pipeline, written as a markdown table.
 
-    torch-msql noise-study [--out docs/noise.md] [--replicas 5]
+    torch-msql noise-study --out DIR [--config PATH ...] [--replicas 5]
 
-For every (plant config, noise kind, sample count) one batched run holds all levels times all
-replicas as episodes (each episode draws its own noise), through :func:`train.run_experiment`
+For every (config, noise kind, sample count) one batched run holds all levels times all
+replicas as episodes (each episode draws its own noise), through :func:`run_experiment`
 exactly as the command line runs it. The evaluation stays noise-free. Reported per level:
-median and largest max|K - K*| over the replicas, and the statuses they ended with.
+median and largest max|K - K*| over the replicas, and the statuses they ended with. Default
+configs: the shipped presets ``paper`` and ``unstable`` (equal to configs/paper.yaml and
+configs/unstable.yaml). Writes ``noise.md`` and ``noise.json`` into DIR (which may be docs/:
+only the files of an earlier noise study are replaced).
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import statistics
 import sys
 import tempfile
@@ -20,35 +22,43 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from ..run.config import load_config
+import torch
+
+from ..errors import ConfigError
+from ..run.config import apply_overrides, load_config
+from ..run.exits import exit_status
 from ..run.experiment import run_experiment
+from ..run.rundir import atomic_write_json, atomic_write_text
+from .describe import describe
+from .outputs import claim_outputs
+from .presets import load_preset
 
-__all__ = ["study", "format_table", "main"]
+__all__ = ["PLANTS", "TITLE", "format_table", "main", "study"]
 
-ROOT = Path(__file__).resolve().parents[2]
+TITLE = "# Noise against the learned gain"
 LEVELS = (0.0, 1e-10, 1e-8, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
-# config, max_iterations (a noise floor keeps dH from reaching tol), row multiples to try (the
+# preset, max_iterations (a noise floor keeps dH from reaching tol), row multiples to try (the
 # unstable plant runs K^0 = 0 open loop in iteration 1: 3x its 40 rows is growth 1.1^120 ~ 1e5
 # and more, which intermediate policies push past the divergence bound even without noise)
-PLANTS = {
-    "paper": ("configs/paper.yaml", 20, (1, 4)),
-    "unstable": ("configs/unstable.yaml", 40, (1,)),
-}
+PLANTS = {"paper": (20, (1, 4)), "unstable": (40, (1,))}
 
 
-def study(plant: str, kind: str, levels, replicas: int, samples: int = 1, seed: int = 0,
+def study(plant: str | dict, kind: str, levels, replicas: int, samples: int = 1, seed: int = 0,
           max_iterations: int | None = None) -> list[dict]:
     """One batched run; a row per level: level, K errors over the replicas, statuses.
-    ``samples``: rows per iteration as a multiple of the config's."""
-    path, iterations, _ = PLANTS[plant]
-    config = load_config(ROOT / path)
-    config = copy.deepcopy(config)
-    config["name"] = f"noise-{plant}-{kind}"
-    config["seed"] = seed
-    config["noise"][kind] = [float(level) for level in levels for _ in range(replicas)]
-    config["learner"]["max_iterations"] = max_iterations or iterations
-    config["learner"]["samples"] *= samples
-    config["logging"]["tensorboard"] = False
+    ``plant``: a preset name of :data:`PLANTS` or a resolved config; ``samples``: rows per
+    iteration as a multiple of the config's; ``max_iterations``: default the preset's (for a
+    config: its own)."""
+    if isinstance(plant, str):
+        config, label, iterations = load_preset(plant), plant, PLANTS[plant][0]
+    else:
+        config, label, iterations = plant, plant["name"], plant["learner"]["max_iterations"]
+    config = apply_overrides(config, {
+        "name": f"noise-{label}-{kind}", "seed": seed,
+        f"noise.{kind}": [float(level) for level in levels for _ in range(replicas)],
+        "learner.max_iterations": max_iterations or iterations,
+        "learner.samples": config["learner"]["samples"] * samples,
+        "logging.tensorboard": False, "logging.progress": "never"})
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         result = run_experiment(config, Path(tmp) / "run", echo=False)
@@ -59,8 +69,9 @@ def study(plant: str, kind: str, levels, replicas: int, samples: int = 1, seed: 
         errors = [e if e is not None else float("inf") for e in result["K_error"][part]]
         conds = [d["cond"] if d["cond"] is not None else float("inf") for d in result["status_detail"][part]]
         rows.append({
-            "plant": plant, "kind": kind, "level": float(level),
+            "plant": label, "kind": kind, "level": float(level),
             "samples": config["learner"]["samples"], "replicas": replicas,
+            "max_iterations": config["learner"]["max_iterations"],
             "K_error_median": statistics.median(errors), "K_error_max": max(errors),
             "status": dict(Counter(result["status"][part])),
             "iterations_median": statistics.median(result["iterations"][part]),
@@ -87,21 +98,21 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-HEADER = """# Noise against the learned gain
+HEADER = """{title}
 
-Measurement noise (std of Gaussian noise added to every measured y) and process disturbance
-(std of Gaussian noise added to every state x[k+1]) in the learner's data only; the noise-free
-evaluation and the model-based K* are unchanged. Each row: {replicas} episodes with their own
-noise draws, in one batched run of the training pipeline (`train.run_experiment`), seed 0.
-Statuses are those the runs report (see README, statuses). Produced by
+Produced by
 
     {command}
 
-in {seconds:.0f} s on 2 CPU cores. Signal sizes: both references have amplitude 1; the
-`paper` plant (UPS inverter, T = 1e-4 s, eq. 47 probing of peak about 0.023, gamma 0.009) and
-the `unstable` plant (eigenvalues 1.1 and 0.9, T = 0.01 s, Gaussian probing of std 0.5,
-gamma 0.8), window_start schedule. "median cond": condition number of the (equilibrated)
-least-squares features in each episode's last active iteration.
+in {seconds:.0f} s ({threads} CPU threads, torch {torch}). Measurement noise (std of Gaussian noise added
+to every measured y) and process disturbance (std of Gaussian noise added to every state x[k+1]) in
+the learner's data only; the noise-free evaluation and the model-based K* are unchanged. Each row:
+{replicas} episodes with their own noise draws, in one batched run of the training pipeline
+(`run_experiment`), seed 0. Statuses are those the runs report (see README, statuses). "median
+cond": condition number of the (equilibrated) least-squares features in each episode's last
+active iteration. The configs:
+
+{configs}
 
 How to read it: value iteration on noisy data never meets its tolerance, so a noisy run ends
 `not_converged` (flagged, with the K it reached) unless the noise is so small that dH still
@@ -112,34 +123,67 @@ status's one-line message and numbers are in result.json (`status_detail`).
 """
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser():
     p = argparse.ArgumentParser(prog="torch-msql noise-study", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="docs/noise.md", help="markdown file to write")
+    p.add_argument("--out", required=True, help="folder for noise.md and noise.json (may be docs/)")
+    p.add_argument("--config", action="append", default=None, metavar="PATH",
+                   help="a config to study (repeatable); default: the presets paper and unstable")
     p.add_argument("--replicas", type=int, default=5)
     p.add_argument("--levels", default=",".join(f"{x:g}" for x in LEVELS))
-    p.add_argument("--plants", default=",".join(PLANTS))
     p.add_argument("--kinds", default="measurement,process")
     p.add_argument("--samples", default=None,
-                   help="rows per iteration, as multiples of the config's (comma separated); "
-                   "default: per plant (paper 1,4; unstable 1)")
-    args = p.parse_args(argv)
-    levels = [float(x) for x in args.levels.split(",")]
-    start = time.perf_counter()
-    rows = []
-    for plant in args.plants.split(","):
-        for kind in args.kinds.split(","):
-            multiples = args.samples.split(",") if args.samples else PLANTS[plant][2]
-            for samples in multiples:
-                rows += study(plant, kind, levels, args.replicas, int(samples))
-                print(format_table(rows[-len(levels):]).split("\n", 2)[-1], flush=True)
-    given = sys.argv[1:] if argv is None else argv
-    command = " ".join(["torch-msql noise-study", *given])
-    text = HEADER.format(replicas=args.replicas, command=command, seconds=time.perf_counter() - start)
-    text += format_table(rows) + "\n"
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    print(f"wrote {out}")
+                   help="rows per iteration, as multiples of the config's (comma separated); default: per "
+                   "preset (paper 1,4; unstable 1), 1 for a --config")
+    p.add_argument("--max-iterations", type=int, default=None,
+                   help="iteration limit; default: per preset (paper 20, unstable 40), a --config's own")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return p
+
+
+def _numbers(text: str, what: str, kind=float) -> list:
+    try:
+        values = [kind(x) for x in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"--{what}: {text!r} is not a comma-separated list of numbers") from None
+    if any(v < 0 for v in values) or (kind is int and any(v < 1 for v in values)):
+        raise ConfigError(f"--{what}: {text!r}: every value must be {'at least 1' if kind is int else '>= 0'}")
+    return values
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        levels = _numbers(args.levels, "levels")
+        kinds = args.kinds.split(",")
+        bad = [k for k in kinds if k not in ("measurement", "process")]
+        if bad:
+            raise ConfigError(f"--kinds: {bad[0]!r} is not a noise kind; choose measurement or process")
+        if args.replicas < 1 or (args.max_iterations is not None and args.max_iterations < 1):
+            raise ConfigError("--replicas and --max-iterations must be at least 1")
+        multiples = _numbers(args.samples, "samples", int) if args.samples else None
+        out = claim_outputs(args.out, "noise.md", TITLE, ("noise.json",))
+        plants = ([(path, load_config(path)) for path in args.config] if args.config else
+                  [(f"the preset {name}", name) for name in PLANTS])
+        start = time.perf_counter()
+        rows, described = [], []
+        for label, plant in plants:
+            config = load_preset(plant) if isinstance(plant, str) else plant
+            described.append(f"- `{config['name'] if isinstance(plant, dict) else plant}` ({label}): "
+                             f"{describe(config)}.")
+            for kind in kinds:
+                for samples in multiples or (PLANTS[plant][1] if isinstance(plant, str) else (1,)):
+                    rows += study(plant, kind, levels, args.replicas, samples, max_iterations=args.max_iterations)
+                    print(format_table(rows[-len(levels):]).split("\n", 2)[-1], flush=True)
+        given = sys.argv[1:] if argv is None else argv
+        seconds = time.perf_counter() - start
+        text = HEADER.format(title=TITLE, replicas=args.replicas, command=" ".join(["torch-msql noise-study", *given]),
+                             seconds=seconds, threads=torch.get_num_threads(), torch=torch.__version__,
+                             configs="\n".join(described))
+        atomic_write_text(out / "noise.md", text + format_table(rows) + "\n")
+        atomic_write_json(out / "noise.json", {"seconds": seconds, "rows": rows})
+        print(f"wrote {out / 'noise.md'}")
+    except Exception as exc:
+        return exit_status(exc, args.debug)
     return 0
 
 

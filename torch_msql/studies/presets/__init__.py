@@ -1,0 +1,21 @@
+"""The configs the studies run by default, shipped inside the package (copies of the files of
+the same name in the source tree's configs/, kept equal by tests/studies/test_presets.py), so
+that ``torch-msql compare`` and ``torch-msql noise-study`` work from an installed wheel."""
+
+from __future__ import annotations
+
+from importlib import resources
+
+from ...run.config import load_config
+
+__all__ = ["NAMES", "load_preset"]
+
+NAMES = ("paper", "unstable", "critic", "critic_gamma09", "bptt", "bptt_gamma09")
+
+
+def load_preset(name: str) -> dict:
+    """The resolved config ``presets/<name>.yaml``."""
+    if name not in NAMES:
+        raise KeyError(f"no preset {name!r}; the presets are {', '.join(NAMES)}")
+    with resources.as_file(resources.files(__name__) / f"{name}.yaml") as path:
+        return load_config(path)
