@@ -43,8 +43,9 @@ def describe(config: dict) -> str:
     reference = (f"{_list(ref['freq_hz'])} Hz sinusoid of amplitude {_list(ref['amplitude'])}"
                  if ref["kind"] == "sinusoid" else f"exosystem of {problem.exo.nstates} states")
     size = float((problem.exo.Cr[0] @ problem.exo.w0[0]).norm()) if ref["kind"] == "exosystem" else None
+    learner = (f"N = {c['learner']['window']}, beta {c['learner']['beta']:g}, {c['learner']['samples']} rows per "
+               f"iteration, {ex['schedule']} schedule, {ex['signal']} probing of scale {ex['scale']:g}"
+               + (f" (peak {probing_peak(c):.2g})" if ex["signal"] == "paper" else ""))
     return (f"{what}, open-loop |eig A| {', '.join(f'{v:.3g}' for v in eig)}; reference: {reference}"
             + (f" (|r[0]| {size:.3g})" if size is not None else "")
-            + f"; Q {_list(c['cost']['Q'])}, R {_list(c['cost']['R'])}, gamma {_list(c['cost']['gamma'])}; N = {c['learner']['window']}, beta {c['learner']['beta']:g}, "
-            f"{c['learner']['samples']} rows per iteration, {ex['schedule']} schedule, {ex['signal']} probing "
-            f"of scale {ex['scale']:g}" + (f" (peak {probing_peak(c):.2g})" if ex["signal"] == "paper" else ""))
+            + f"; Q {_list(c['cost']['Q'])}, R {_list(c['cost']['R'])}, gamma {_list(c['cost']['gamma'])}; {learner}")

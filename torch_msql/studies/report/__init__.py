@@ -61,6 +61,10 @@ def _figure_order(title: str) -> tuple:
     return (1, 0)
 
 
+def _at3(values: list):
+    return values[2] if len(values) >= 3 else None
+
+
 def summary(sections: dict[str, Section], budget: Budget, paper: bool) -> str:
     """What holds and what does not, read off the sections' numbers."""
     n = {k: s.numbers for k, s in sections.items() if s.skipped is None}
@@ -92,8 +96,8 @@ def summary(sections: dict[str, Section], budget: Budget, paper: bool) -> str:
                          f"H^j| at j = 3, multistep {curves[0][2]:.1e} against one-step {curves[1][2]:.1e}"
                          + (f" (paper {PAPER['dH3_multistep']:.2e} against {PAPER['dH3_one_step']:.2e})" if paper
                             else "")
-                         + (f"; under every_step, multistep {fmt(curves[2][2] if len(curves[2]) >= 3 else None, '{:.1e}')}"
-                            if len(curves) > 2 else "") + ".")
+                         + (f"; under every_step, multistep {fmt(_at3(curves[2]), '{:.1e}')}" if len(curves) > 2
+                            else "") + ".")
     methods = table.get("methods")
     if methods:
         def its(r):
