@@ -133,16 +133,18 @@ def dH_figure(curves: dict, marks: dict | None = None,
 def gain_figure(K_history, K_star, labels=None, title="Fig. 6: components of K per iteration (dashed: K*)"):
     """``K_history (iterations, c)`` (row 0: K^0), ``K_star (c,)``."""
     Kh, Ks = _np(K_history), _np(K_star).reshape(-1)
-    fig, ax = _figure(title)
+    names = labels or [f"K{c + 1}" for c in range(Kh.shape[1])]
+    ncol = 6 if max(map(len, names)) <= 8 else 4           # legend rows that fit the 7 in width
+    rows = -(-len(names) // ncol)
+    fig, ax = _figure(title, (SIZE[0], SIZE[1] + 0.25 * (rows - 1)))
     j = np.arange(Kh.shape[0])
-    for c in range(Kh.shape[1]):
-        name = labels[c] if labels else f"K{c + 1}"
-        ax.plot(j, Kh[:, c], marker="o", ms=3, lw=1.2, color=COLORS[c % 10], label=name)
+    for c, name in enumerate(names):
+        ax.plot(j, Kh[:, c], marker="o", ms=3, lw=1.2, color=COLORS[c % 10], ls=STYLES[(c // 10) % 4], label=name)
         ax.axhline(Ks[c], color=COLORS[c % 10], lw=0.9, ls="--")
     ax.set_xlabel("iteration j")
     ax.set_ylabel("gain component (input per signal)")
     ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
-    fig.legend(ncol=min(6, Kh.shape[1]), loc="outside lower center", title="gain on")
+    fig.legend(ncol=min(ncol, len(names)), loc="outside lower center", title="gain on")
     return fig
 
 
