@@ -210,7 +210,7 @@ def step_size_figure(N_j, used=None, beta=None, title=None):
 
 
 @_styled
-def error_per_iteration_figure(curves: dict, ylabel="max |H - H*|",
+def error_per_iteration_figure(curves: dict, ylabel="max|H - H*|",
                                title="Error against the Riccati optimum per iteration"):
     """``curves``: label -> per-iteration errors (iteration 1 first), on one log axis."""
     fig, ax = _figure(title, TALL)

@@ -53,7 +53,7 @@ def load_step(ctx: Context) -> Section:
         f"{oc['window']} samples, threshold {oc['threshold']:g}; on detection value iteration re-learns from the "
         "current H, K (no model), then the policy runs alone.", "",
         markdown_table(["gamma", "step at (sample)", "false alarms", "detection delay (samples)",
-                        "time to recover (s)", "max abs(K - K*(after))", "max abs(H - H*(after))", "status"], rows), "",
+                        "time to recover (s)", "max\\|K - K*(after)\\|", "max\\|H - H*(after)\\|", "status"], rows), "",
         "*time to recover*: from the load step to the end of re-learning (probing off, the new gain running).",
     ]
     return Section("load_step", "\n".join(lines), numbers, figs)

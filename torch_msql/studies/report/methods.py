@@ -59,7 +59,7 @@ def method_table(ctx: Context) -> Section:
         "convergence ('(no)': not within the limit); *transitions*: plant steps simulated; errors against the "
         f"Riccati optimum; *{rms}*: noise-free rollout of {b.eval_steps} samples, last "
         f"{c['evaluation']['tail']:g} of it, learned K and K*.", "",
-        markdown_table(["method", "gamma", "iterations", "transitions", "max abs(H - H*)", "max abs(K - K*)",
+        markdown_table(["method", "gamma", "iterations", "transitions", "max\\|H - H*\\|", "max\\|K - K*\\|",
                         rms, f"{rms} under K*", "status"], rows), "",
     ]
     text += [f"{label}: refused before it ran: {msg}" for label, msg in refused.items()]

@@ -47,7 +47,7 @@ def bias(ctx: Context) -> Section:
         f"{b.bias_iterations} iterations. every_step probes every step of one trajectory, so the actions inside "
         "each N_j-step window are not the evaluated policy's and the multistep target is biased; one-step rows "
         "(beta 0) have no such window and no bias.", "",
-        markdown_table(["schedule", "beta", "L", "iterations", "transitions", "max abs(H - H*)", "max abs(K - K*)"],
+        markdown_table(["schedule", "beta", "L", "iterations", "transitions", "max\\|H - H*\\|", "max\\|K - K*\\|"],
                        rows), "",
         f"With beta {beta:g}, max|H - H*| is {', '.join(fmt(v) for v in es)} under every_step for L = "
         f"{', '.join(str(L) for L in samples)} against {', '.join(fmt(v) for v in ws)} under window_start"
@@ -110,7 +110,7 @@ def bursts(ctx: Context) -> Section:
                               radius_of_tripping_gain=radius, min_rank=min_rank)
         bounds.update(float(v) for v in g["bound"])
         for e, gm in enumerate(gammas):
-            trip = (f"iteration {g['tripped_at_iteration'][e]} (|y| {g['peak_output'][e]:.3g} {u}; radius of the "
+            trip = (f"iteration {g['tripped_at_iteration'][e]} (\\|y\\| {g['peak_output'][e]:.3g} {u}; radius of the "
                     f"running gain {radius[e]:.2f})") if g["tripped"][e] else "no"
             rows.append([label, f"{gm:g}", f"{r['iterations'][e]}" + ("" if r["converged"][e] else " (no)"),
                          r["transitions"][e], fmt(r["H_error"][e]), fmt(r["K_error"][e]), min_rank[e], trip])
@@ -127,7 +127,7 @@ def bursts(ctx: Context) -> Section:
         + f", the guard at {where}. Compare transitions and accuracy with table (c). The radius is the "
         "closed-loop spectral radius of the gain that was running when the guard tripped, computed from the "
         "model afterwards (above 1: it did destabilize the plant).", "",
-        markdown_table(["bursts", "gamma", "iterations", "transitions", "max abs(H - H*)", "max abs(K - K*)",
+        markdown_table(["bursts", "gamma", "iterations", "transitions", "max\\|H - H*\\|", "max\\|K - K*\\|",
                         f"lowest rank (of {nfeat})", "guard tripped"], rows), "",
         _reading(numbers, len(gammas), nfeat, ex["signal"] == "paper"),
     ]
