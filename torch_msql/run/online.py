@@ -216,7 +216,7 @@ def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | P
 
 
 def _figure(result: dict, run_dir: Path, config: dict) -> None:
-    from ..studies.figures import load_step_figure, save, to_tensorboard
+    from ..figures import load_step_figure, save, to_tensorboard
     path = save(load_step_figure(result), run_dir / "online.png")
     if config["logging"]["tensorboard"]:
         to_tensorboard(run_dir, {"online/load_step": path})

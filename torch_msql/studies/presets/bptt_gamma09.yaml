@@ -1,0 +1,1 @@
+../../../configs/bptt_gamma09.yaml

@@ -1,0 +1,1 @@
+../../../configs/critic_gamma09.yaml
