@@ -58,7 +58,10 @@ def test_guard_trips_where_an_intermediate_policy_destabilizes():
     without the guard the same episodes leave the bound far behind."""
     gammas = [0.5, 0.9, 0.99, 0.9, 0.99]
     problem = _paper(gammas)
-    settings = tm.LearnerSettings(samples=30, schedule="bursts", max_iterations=8)
+    # The old fixed rank cut-off (1e-10) cuts weakly excited directions of the bursts data, and
+    # the iterates that result destabilize the plant: the case the guard exists for. (At the
+    # default cut-off from precision these episodes learn K without tripping it.)
+    settings = tm.LearnerSettings(samples=30, schedule="bursts", max_iterations=8, rank_rtol=1e-10)
     bound = output_bound(problem, None, 10.0)
     assert bound.tolist() == pytest.approx([10.0] * 5)           # 10 x the 1 V amplitude
 
@@ -99,8 +102,8 @@ def test_guard_report_in_result_json(tmp_path):
     from torch_msql.run.experiment import run_experiment
     config = resolve_config({
         "plant": {"kind": "ups_inverter"}, "cost": {"gamma": [0.009, 0.9]},
-        "learner": {"max_iterations": 8, "exploration": {"schedule": "bursts", "signal": "gaussian",
-                                                         "scale": 0.05}},
+        "learner": {"max_iterations": 8, "rank_rtol": 1e-10,      # a tripping case, as above
+                    "exploration": {"schedule": "bursts", "signal": "gaussian", "scale": 0.05}},
         "evaluation": {"steps": 100}, "logging": {"tensorboard": False, "progress": "never"}})
     result = run_experiment(config, tmp_path / "run", echo=False)
     guard = result["guard"]

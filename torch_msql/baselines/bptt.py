@@ -29,7 +29,8 @@ from ..system.evaluation import discounted_cost
 from ..learning.base import IterationInfo, IterativeLearner
 from ..system.evaluation import cost_horizon, excited_windows
 from ..system.problem import LoopState, TrackingProblem
-from ..learning.status import status_ladder
+from ..learning.lstsq import rank_cutoff
+from ..learning.status import Status, message, resolve
 
 __all__ = ["BPTTSettings", "BPTTLearner", "OPTIMIZERS", "settings_from_config"]
 
@@ -55,7 +56,7 @@ class BPTTSettings:
     tol: float = 1e-9
     max_iterations: int = 50
     seed: int = 0
-    rank_rtol: float = 1e-10
+    rank_rtol: float | None = None
 
 
 def settings_from_config(config: dict) -> BPTTSettings:
@@ -90,7 +91,7 @@ class BPTTLearner(IterativeLearner):
                                        state_scale=settings.state_scale, input_scale=settings.input_scale)
         zp0 = problem.zp(self.windows)                                        # (batch, S, nzp)
         s = torch.linalg.svdvals(zp0)
-        self.window_rank = (s > settings.rank_rtol * s[..., :1]).sum(-1).cpu()
+        self.window_rank = (s > rank_cutoff(s, zp0.shape[-2], zp0.shape[-1], settings.rank_rtol)).sum(-1).cpu()
         self.window_cond = s[..., 0] / s[..., -1].clamp_min(torch.finfo(s.dtype).tiny)
         with torch.no_grad():       # the part of J no gain changes: the first step's tracking error
             zero = torch.zeros(B, settings.windows, m, **like)
@@ -163,12 +164,17 @@ class BPTTLearner(IterativeLearner):
         out = []
         for b, status in enumerate(self.status()):
             dK = float(self.dK[b]) if self.dK is not None else math.nan
-            msg = {"ok": f"the last step changed K by {dK:.2e} <= tol max|K|",
-                   "not_converged": f"K still changed by {dK:.2e} in step {self.iteration} (tol "
-                                    f"{self.settings.tol:g}); raise learner.max_iterations",
-                   "rank_deficient": f"the initial windows span {int(self.window_rank[b])} < "
-                                     f"{self.problem.nzp} directions, so K* is not the unique minimizer",
-                   "non_finite": "the rollout cost or K went non-finite (a destabilizing step?)"}[status]
+            j = int(self.iterations[b])
+            msg = {Status.OK: dict(detail=f"the last step changed K by {dK:.2e} <= tol max|K|"),
+                   Status.NOT_CONVERGED: dict(detail=f"K still changed by {dK:.2e} in the last step (tol "
+                                                     f"{self.settings.tol:g})",
+                                              advice="raise learner.max_iterations"),
+                   Status.RANK_DEFICIENT: dict(detail=f"the initial windows span {int(self.window_rank[b])} < "
+                                                      f"{self.problem.nzp} directions, so K* is not the unique "
+                                                      "minimizer"),
+                   Status.NON_FINITE: dict(detail="the rollout cost or K",
+                                           advice="a destabilizing step?")}[status]
+            msg = message(status, **{"iteration": j, "detail": "", "advice": "", **msg})
             out.append({"status": status, "message": msg, "iteration": int(self.iterations[b]), "dK": dK,
                         "evaluations": self.evaluations})
         return out
@@ -182,7 +188,9 @@ class BPTTLearner(IterativeLearner):
 
     def status(self) -> list[str]:
         """Per episode: ok, non_finite, rank_deficient (windows) or not_converged."""
-        return status_ladder(self.converged, self.failed, self.window_rank < self.problem.nzp)
+        return resolve(self.problem.batch, {Status.NON_FINITE: self.failed, Status.NOT_CONVERGED: ~self.converged,
+                                            Status.RANK_DEFICIENT: (self.window_rank < self.problem.nzp)
+                                            & ~self.converged.cpu()})
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:

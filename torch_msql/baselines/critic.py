@@ -55,7 +55,8 @@ from ..system.plant import batched_matvec
 from ..system.evaluation import cost_horizon, cost_ratio, excited_windows
 from ..system.problem import TrackingProblem
 from ..learning.probing import Probing
-from ..learning.status import status_ladder
+from ..learning.lstsq import rank_cutoff
+from ..learning.status import Status, message, resolve
 from ..system.riccati import GroundTruth
 from ..learning.rollouts import Transitions, collect, warm_up
 
@@ -99,7 +100,7 @@ class CriticSettings:
     accelerator: str = "cpu"
     threads: int = 1
     seed: int = 0
-    rank_rtol: float = 1e-10
+    rank_rtol: float | None = None
 
 
 def settings_from_config(config: dict) -> CriticSettings:
@@ -462,7 +463,7 @@ class CriticLearner(IterativeLearner):
         self.iterations += active.cpu().long()
         self.iteration += 1
         sv = torch.linalg.svdvals(data.z / data.z.abs().amax(1, keepdim=True).clamp_min(1e-300))
-        rank = (sv > s.rank_rtol * sv[..., :1]).sum(-1)
+        rank = (sv > rank_cutoff(sv, data.z.shape[1], data.z.shape[2], s.rank_rtol)).sum(-1)
         cond = sv[..., 0] / sv[..., -1].clamp_min(torch.finfo(sv.dtype).tiny)
         self.losses.append({k: v.tolist() for k, v in fit_losses.items()})
         self._log_iteration(self._iteration_metrics(dH, dK, fit_losses))
@@ -486,14 +487,21 @@ class CriticLearner(IterativeLearner):
         s, out = self.settings, []
         for b, status in enumerate(self.status()):
             dK = float(self.dK[b]) if self.dK is not None else math.nan
-            msg = {"ok": f"the gain changed by {dK:.2e} <= gain_tol max|K| in the last iteration",
-                   "not_converged": f"the gain still changed by {dK:.2e} in iteration {self.iteration} "
-                                    f"(gain_tol {s.gain_tol:g}); an MLP critic rarely settles, raise "
-                                    "max_iterations or read the cost, not this flag",
-                   "diverged": "the behaviour's signals grew past divergence_limit times their first "
-                               "size: the actor's gain destabilized the loop (try a smaller actor_lr)",
-                   "non_finite": "the networks or their losses went non-finite",
-                   "rank_deficient": "the rows span fewer than l directions (more probing?)"}[status]
+            j = int(self.iterations[b])
+            msg = {Status.OK: dict(detail=f"the gain changed by {dK:.2e} <= gain_tol max|K| in the last "
+                                          "iteration"),
+                   Status.NOT_CONVERGED: dict(detail=f"the gain still changed by {dK:.2e} (gain_tol "
+                                                     f"{s.gain_tol:g})",
+                                              advice="an MLP critic rarely settles, raise max_iterations or "
+                                                     "read the cost, not this flag"),
+                   Status.DIVERGED: dict(detail="the behaviour's signals grew past divergence_limit times "
+                                                "their first size",
+                                         advice="The actor's gain destabilized the loop (try a smaller "
+                                                "actor_lr)"),
+                   Status.NON_FINITE: dict(detail="the networks or their losses"),
+                   Status.RANK_DEFICIENT: dict(detail="the rows span fewer than l directions",
+                                               advice="More probing (learner.exploration.scale)")}[status]
+            msg = message(status, **{"iteration": j, "detail": "", "advice": "", **msg})
             out.append({"status": status, "message": msg, "iteration": int(self.iterations[b]),
                         "dK": dK})
         return out
@@ -510,7 +518,9 @@ class CriticLearner(IterativeLearner):
         """Per episode: ok, diverged (see ``divergence_limit``), non_finite, rank_deficient (rows
         span fewer than l directions) or not_converged."""
         rank = self.last.rank if self.last is not None else torch.full_like(self.iterations, self.problem.nz)
-        return status_ladder(self.converged, self.failed, rank < self.problem.nz, self.diverged)
+        return resolve(self.problem.batch, {Status.DIVERGED: self.diverged, Status.NON_FINITE: self.failed,
+                                            Status.RANK_DEFICIENT: (rank < self.problem.nz).cpu() & ~self.converged.cpu(),
+                                            Status.NOT_CONVERGED: ~self.converged})
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:

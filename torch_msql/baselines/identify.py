@@ -29,6 +29,7 @@ from ..learning.lstsq import LstsqResult, solve_bellman_lstsq
 from ..system.problem import TrackingProblem
 from ..system.riccati import solve_discounted_are
 from ..learning.rollouts import Transitions
+from ..learning.status import Status, worst
 
 __all__ = ["IdentifyLearner", "arx_data", "window_model", "certainty_equivalent_kernel"]
 
@@ -137,7 +138,7 @@ class IdentifyLearner(MultistepQLearner):
         out = super().status()
         if self.arx_full is None:
             return out
-        return ["rank_deficient" if not bool(self.arx_full[b]) and s != "ok" else s
+        return [worst(s, Status.RANK_DEFICIENT) if not bool(self.arx_full[b]) and s != Status.OK else s
                 for b, s in enumerate(out)]
 
     def state_dict(self) -> dict:

@@ -29,6 +29,7 @@ from ..learning.value_iteration import MultistepQLearner
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from ..learning.rollouts import Transitions
+from ..learning.status import Status, message
 
 __all__ = ["PolicyIterationLearner", "closed_loop_matrix", "closed_loop_radius",
            "check_stabilizing", "ADMISSIBLE_RTOL"]
@@ -105,16 +106,15 @@ class PolicyIterationLearner(MultistepQLearner):
 
     def status(self) -> list[str]:
         out = super().status()
-        return ["not_admissible" if bool(self.inadmissible[b]) else s for b, s in enumerate(out)]
+        return [Status.NOT_ADMISSIBLE if bool(self.inadmissible[b]) else s for b, s in enumerate(out)]
 
     def status_details(self) -> list[dict]:
         out = super().status_details()
         for b, d in enumerate(out):
             if bool(self.inadmissible[b]):
-                d["status"] = "not_admissible"
-                d["message"] = ("the evaluated Q-kernel is indefinite, so the policy being evaluated "
-                                "was not admissible (not stabilizing); H and K are those before it. "
-                                "Give a stabilizing learner.initial_gain")
+                d["status"] = Status.NOT_ADMISSIBLE
+                d["message"] = message(Status.NOT_ADMISSIBLE, detail="H and K are those before it",
+                                       advice="Give a stabilizing learner.initial_gain")
         return out
 
     def state_dict(self) -> dict:

@@ -25,6 +25,7 @@ import torch
 from ..errors import ConfigError
 from .base import IterationInfo
 from ..system.problem import TrackingProblem
+from .status import Status, message
 
 __all__ = ["output_bound", "GuardedLearner", "guarded"]
 
@@ -111,20 +112,20 @@ class GuardedLearner:
 
     def status(self) -> list[str]:
         out = super().status()
-        return ["guard_tripped" if bool(self.guard_tripped[b]) else s for b, s in enumerate(out)]
+        return [Status.GUARD_TRIPPED if bool(self.guard_tripped[b]) else s for b, s in enumerate(out)]
 
     def status_details(self) -> list[dict]:
         out = super().status_details()
         for b, d in enumerate(out):
             if bool(self.guard_tripped[b]):
                 j = int(self.guard_iteration[b])
-                d["status"] = "guard_tripped"
-                d["message"] = (f"the guard tripped in iteration {j}: |y| reached "
-                                f"{float(self.guard_peak[b]):.3g} > bound {float(self.guard_bound[b]):.3g} "
-                                f"(learner.guard) under the policy of iteration {j - 1}; learning "
-                                "stopped and K fell back to the last gain that ran a whole iteration "
-                                "within the bound. Use a smaller learner.beta, or a stabilizing "
-                                "learner.initial_gain")
+                d["status"] = Status.GUARD_TRIPPED
+                d["message"] = message(
+                    Status.GUARD_TRIPPED, iteration=j,
+                    detail=f"|y| reached {float(self.guard_peak[b]):.3g} > bound {float(self.guard_bound[b]):.3g} "
+                           f"(learner.guard) under the policy of iteration {j - 1}; learning stopped and K "
+                           "fell back to the last gain that ran a whole iteration within the bound",
+                    advice="Use a smaller learner.beta, or a stabilizing learner.initial_gain")
         return out
 
     def result_extras(self) -> dict:

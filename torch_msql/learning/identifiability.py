@@ -1,13 +1,22 @@
-"""What the data cannot determine: the null directions of the Bellman least squares.
+"""What the data cannot determine: exact invariants and lost rank of the Bellman least squares.
 
 A direction ``v`` in feature space with ``Phi v = 0`` is a quadratic relation among the entries
-of z that holds on every row of the data (for a reference of two harmonics, q = 4, the relation
-``(w1^2 + w2^2) / c1 - (w3^2 + w4^2) / c2 = 0``). Along such a direction H is not determined:
-all of ``theta + a v`` fit the data equally well. This module finds those directions, removes
-them from the solution (the minimum-norm least-squares solution in the unscaled coordinates of
-``theta``, the same from one iteration to the next, so that ``max|H^(j+1) - H^j|`` measures
-only what the data determine) and says whether they reach K: K = Huu^-1 H_u,zp uses only the
-features that contain u[k], so directions without them leave K determined.
+of z that holds on every row of the data. Two kinds are told apart:
+
+* **exact invariants**, identically zero on every possible trajectory, found from the structure:
+  (1) the exosystem's quadratic invariants, from ``(F, w0)`` alone (for two harmonics, q = 4,
+  ``(w1^2 + w2^2) / c1 - (w3^2 + w4^2) / c2 = 0``: each harmonic keeps its amplitude); (2) every
+  product ``(n'z) z_j`` of a linear relation ``n'z = 0`` that holds to rounding on every row and
+  does not involve u[k] (a redundant window with pN > n: the outputs are a linear function of
+  x[k-N] and the inputs; a reference state confined to a subspace). Linear relations are far
+  better conditioned than quadratic ones (their singular values are the square roots), so a
+  cut-off at rounding level separates them from weak excitation. Along an invariant H is not
+  determined; the solve removes it (minimum norm in the unscaled theta coordinates, the same in
+  every iteration), and no invariant reaches the policy on the data it can meet: a relation
+  without u[k] changes ``K zp`` only by multiples of ``n'zp = 0``.
+* **lost rank** beyond those: singular values below what the working precision resolves
+  (:func:`torch_msql.learning.lstsq.rank_cutoff`). These are missing excitation; when they
+  reach K (the features that contain u[k]) K is not determined (``rank_deficient``).
 """
 
 from __future__ import annotations
@@ -16,25 +25,40 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["NullSpace", "null_space", "minimum_norm", "project_out", "z_labels", "describe_direction",
-           "gain_features"]
+from .features import kernel_to_theta
+
+__all__ = ["NullSpace", "Invariants", "exosystem_invariants", "exact_invariants", "lost_directions",
+           "project_out", "z_labels", "describe_direction", "gain_features", "GAIN_TOL"]
 
 # A null direction whose part on the u[k] features (unit vector in the equilibrated coordinates
 # that the solver sees) is above this reaches K. Structural directions measured here sit at
 # 1e-14..1e-12; directions of genuinely missing excitation (no probing) are of order one.
 GAIN_TOL = 1e-6
+# Generators of the invariant subspace are linearly dependent by construction (the product of two
+# relations arises twice); singular values of the generator matrix below this, relative, are
+# those dependencies (about 1e-16) and not directions of their own.
+GENERATOR_RTOL = 1e-8
+
+
+class Invariants(NamedTuple):
+    """``basis (batch, f, e)``: orthonormal exact invariants in unscaled theta coordinates (zero
+    columns beyond ``count (batch,)``); ``linear (batch,)``: how many linear relations of z
+    they come from; ``exo (batch,)``: how many are quadratic invariants of the exosystem."""
+
+    basis: torch.Tensor
+    count: torch.Tensor
+    linear: torch.Tensor
+    exo: torch.Tensor
 
 
 class NullSpace(NamedTuple):
-    """``basis (batch, f, f)``: unit null directions in unscaled theta coordinates, zero columns
-    where the direction is determined; ``count (batch,)`` of undetermined directions;
-    ``gain_determined (batch,)``: no null direction reaches K; ``cond (batch,)``: condition number
-    of the determined part of the equilibrated features (s_max over the smallest kept value)."""
+    """Lost rank beyond the invariants: ``basis (batch, f, f)`` unit directions in unscaled theta
+    coordinates (zero columns where determined); ``count (batch,)``; ``gain_determined
+    (batch,)``: no lost direction reaches K."""
 
     basis: torch.Tensor
     count: torch.Tensor
     gain_determined: torch.Tensor
-    cond: torch.Tensor
 
 
 def gain_features(l: int, ninputs: int, device=None) -> torch.Tensor:
@@ -43,32 +67,100 @@ def gain_features(l: int, ninputs: int, device=None) -> torch.Tensor:
     return k >= l - ninputs
 
 
-def null_space(Phi: torch.Tensor, rank: torch.Tensor, ninputs: int,
-               rank_rtol: float = 1e-10) -> NullSpace:
-    """Null directions of ``Phi (batch, rows, f)`` beyond ``rank (batch,)`` (as the solver
-    counted it: singular values above ``rank_rtol s_max`` of the column-equilibrated matrix)."""
-    batch, rows, f = Phi.shape
-    tiny = torch.finfo(Phi.dtype).tiny
-    Phi = torch.where(torch.isfinite(Phi), Phi, torch.zeros_like(Phi))
-    col_scale = Phi.abs().amax(dim=1)                                       # (batch, f)
-    col_scale = torch.where(col_scale > 0, col_scale, torch.ones_like(col_scale))   # zero columns
-    _, s, Vh = torch.linalg.svd(Phi / col_scale.unsqueeze(1), full_matrices=True)
-    V = Vh.transpose(-1, -2)                                                # (batch, f, f)
-    rank = rank.to(Phi.device).reshape(-1, 1)
-    undetermined = torch.arange(f, device=Phi.device).unsqueeze(0) >= rank  # (batch, f)
-    l = int(round((-1 + (1 + 8 * f) ** 0.5) / 2))
-    on_gain = gain_features(l, ninputs, Phi.device)
-    reach = (V[:, on_gain, :].norm(dim=1) > GAIN_TOL) & undetermined         # (batch, f)
-    basis = V / col_scale.unsqueeze(-1)                                     # Phi (V / cs) = 0
-    basis = basis / basis.norm(dim=1, keepdim=True).clamp_min(tiny)
-    basis = basis * undetermined.unsqueeze(1)
-    kept = torch.gather(s, -1, (rank - 1).clamp(0, s.shape[-1] - 1))[:, 0]
-    cond = s[:, 0] / kept.clamp_min(tiny)
-    return NullSpace(basis, undetermined.sum(-1), ~reach.any(-1), cond)
+def _orthonormal(generators: torch.Tensor, rtol: float = GENERATOR_RTOL):
+    """Orthonormal basis ``(batch, f, g)`` of the span of ``generators (batch, f, g)`` (zero
+    columns beyond the rank) and the rank ``(batch,)``."""
+    if generators.shape[-1] == 0:
+        return generators, torch.zeros(generators.shape[0], dtype=torch.long, device=generators.device)
+    U, s, _ = torch.linalg.svd(generators, full_matrices=False)
+    keep = s > rtol * s[..., :1].clamp_min(torch.finfo(s.dtype).tiny)
+    return U * keep.unsqueeze(-2), keep.sum(-1)
+
+
+def exosystem_invariants(F: torch.Tensor, w0: torch.Tensor, l: int, offset: int) -> torch.Tensor:
+    """Quadratic invariants of the reference generator as theta directions ``(batch, f, d)``,
+    ``d = q(q+1)/2`` (zero columns where there are fewer).
+
+    The quadratic features of w evolve linearly, so the span of their orbit from ``w0`` is the
+    span of its first ``d`` iterates; a vector orthogonal to all of them is a quadratic form of
+    w that vanishes at every step, on every row the learner can see. ``offset``: index of w's
+    first entry in z (``F (batch, q, q)``, ``w0 (batch, q)``).
+    """
+    batch, q = w0.shape
+    d = q * (q + 1) // 2
+    iq, kq = torch.triu_indices(q, q, device=w0.device)
+    w, cols = w0, []
+    for _ in range(d + 1):
+        wq = w[..., iq] * w[..., kq]
+        cols.append(wq / wq.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny))
+        w = (F @ w.unsqueeze(-1))[..., 0]
+    krylov = torch.stack(cols, -1)                                          # (batch, d, d + 1)
+    U, s, _ = torch.linalg.svd(krylov, full_matrices=True)
+    size = torch.cat([s, torch.zeros(batch, max(0, d - s.shape[-1]), dtype=s.dtype, device=s.device)], -1)[..., :d]
+    eps = torch.finfo(w0.dtype).eps
+    null = size <= eps * (d + 1) * s[..., :1] * 10                          # (batch, d)
+    P = U * null.unsqueeze(-2)                                              # (batch, d, d) forms in wq
+    # a form sum_(i<=k) P_ik w_i w_k is the theta direction with those entries at the w-w features
+    i, k = torch.triu_indices(l, l, device=w0.device)
+    index = {(int(a), int(b)): j for j, (a, b) in enumerate(zip(i.tolist(), k.tolist()))}
+    rows = torch.tensor([index[(offset + a, offset + b)] for a, b in zip(iq.tolist(), kq.tolist())],
+                        device=w0.device)
+    out = torch.zeros(batch, l * (l + 1) // 2, d, dtype=w0.dtype, device=w0.device)
+    out[:, rows, :] = P
+    return out
+
+
+def exact_invariants(z: torch.Tensor, exo: torch.Tensor, ninputs: int) -> Invariants:
+    """The exact invariants of one iteration's rows ``z (batch, rows, l)`` together with the
+    exosystem's ``exo (batch, f, d)`` (:func:`exosystem_invariants`)."""
+    batch, rows, l = z.shape
+    eps = torch.finfo(z.dtype).eps
+    tiny = torch.finfo(z.dtype).tiny
+    z = torch.where(torch.isfinite(z), z, torch.zeros_like(z))
+    scale = z.abs().amax(1)                                                 # (batch, l)
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    _, s, Vh = torch.linalg.svd(z / scale.unsqueeze(1), full_matrices=True)
+    size = torch.cat([s, torch.zeros(batch, max(0, l - s.shape[-1]), dtype=s.dtype, device=s.device)], -1)
+    # rounding of the entries of z: relative eps each, times the number of terms in a row or
+    # column of the SVD (the rank cut-off of numpy and LAPACK's drivers)
+    null = size <= eps * max(rows, l) * s[..., :1]
+    V = Vh.transpose(-1, -2)                                                # (batch, l, l)
+    linear = null & (V[:, l - ninputs:, :].abs().amax(1) <= GAIN_TOL)       # no u[k] in it
+    n = V / scale.unsqueeze(-1)                                             # unscaled relations
+    n = n / n.norm(dim=1, keepdim=True).clamp_min(tiny)
+    # products (n'z) z_j: S = (n e_j' + e_j n') / 2 for every j, for the relations of any episode
+    used = torch.nonzero(linear.any(0)).flatten()
+    eye = torch.eye(l, dtype=z.dtype, device=z.device)
+    nl = (n * linear.unsqueeze(1))[..., used]                               # (batch, l, c)
+    prod = torch.einsum("bic,jk->bcjik", nl, eye)                           # n_i [j == k] -> S_ik
+    prod = 0.5 * (prod + prod.transpose(-1, -2))                            # (batch, c, j, l, l)
+    gens = kernel_to_theta(prod).reshape(batch, -1, l * (l + 1) // 2).transpose(1, 2)   # (batch, f, c l)
+    gens = torch.cat([gens, exo.to(gens.dtype)], -1)
+    if gens.shape[-1] == 0 or not bool((gens != 0).any()):
+        empty = torch.zeros(batch, gens.shape[1], 0, dtype=z.dtype, device=z.device)
+        zero = torch.zeros(batch, dtype=torch.long, device=z.device)
+        return Invariants(empty, zero, linear.sum(-1), zero)
+    basis, count = _orthonormal(gens)
+    exo_count = _orthonormal(exo)[1] if exo.shape[-1] else torch.zeros_like(count)
+    return Invariants(basis, count, linear.sum(-1), exo_count)
+
+
+def lost_directions(Vh: torch.Tensor, col_scale: torch.Tensor, rank: torch.Tensor, ninputs: int,
+                    l: int) -> NullSpace:
+    """The right singular vectors ``Vh (batch, f, f)`` of the equilibrated system beyond
+    ``rank (batch,)``, unscaled with ``col_scale (batch, f)``."""
+    batch, f, _ = Vh.shape
+    V = Vh.transpose(-1, -2)
+    lost = torch.arange(f, device=V.device).unsqueeze(0) >= rank.to(V.device).reshape(-1, 1)
+    on_gain = gain_features(l, ninputs, V.device)
+    reach = (V[:, on_gain, :].norm(dim=1) > GAIN_TOL) & lost
+    basis = V / col_scale.unsqueeze(-1)
+    basis = basis / basis.norm(dim=1, keepdim=True).clamp_min(torch.finfo(V.dtype).tiny)
+    return NullSpace(basis * lost.unsqueeze(1), lost.sum(-1), ~reach.any(-1))
 
 
 def project_out(theta: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
-    """``theta (batch, f)`` without its component in the span of ``basis (batch, f, f)``."""
+    """``theta (batch, f)`` without its component in the span of ``basis (batch, f, e)``."""
     coef = torch.linalg.pinv(basis) @ theta.unsqueeze(-1)
     return theta - (basis @ coef)[..., 0]
 
@@ -107,21 +199,3 @@ def describe_direction(v: torch.Tensor, labels: list[str], max_terms: int = 6) -
         terms.append(f"{sign} {mag}{mono}".strip() if n else f"{sign}{mag}{mono}")
     more = " + ..." if int((v.abs() > 1e-3).sum()) > len(order) else ""
     return " ".join(terms) + more + " = 0"
-
-
-def minimum_norm(Phi: torch.Tensor, res, ninputs: int, rank_rtol: float = 1e-10):
-    """``res`` (an :class:`~torch_msql.lstsq.LstsqResult` for ``Phi (batch, rows, f)``) with the
-    undetermined directions of each rank-deficient episode removed from ``theta``, and the
-    :class:`NullSpace` (None when every episode has full rank: then nothing is computed)."""
-    f = Phi.shape[-1]
-    deficient = res.finite & (res.rank.to(Phi.device) < f)
-    if not bool(deficient.any()):
-        return res, None
-    rank = torch.where(deficient, res.rank.to(Phi.device), torch.full_like(res.rank, f).to(Phi.device))
-    null = null_space(Phi, rank, ninputs, rank_rtol)
-    # A feature that is zero on all rows says nothing: its coefficient is 0 in the minimum-norm
-    # solution (the solver's rounding there, unscaled by a zero column, would be astronomic).
-    zero = torch.where(torch.isfinite(Phi), Phi, torch.zeros_like(Phi)).abs().amax(dim=1) == 0
-    theta = torch.where(zero, torch.zeros_like(res.theta), res.theta)
-    theta = torch.where(deficient.unsqueeze(-1), project_out(theta, null.basis), res.theta)
-    return res._replace(theta=theta), null

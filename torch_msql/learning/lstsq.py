@@ -3,6 +3,15 @@
 The feature columns are equilibrated (divided by their largest magnitude) and the targets
 scaled before solving, so that signals of very different sizes (a 311 V reference beside
 millivolt probing) do not ruin the conditioning; the solution is unscaled afterwards.
+
+Lost rank is decided from precision: a singular value of the equilibrated system counts as lost
+when it is below what rounding in the working dtype can leave there, ``eps max(rows, f) s_max``
+(:func:`rank_cutoff`, the cut-off of numpy's ``matrix_rank`` and of LAPACK's drivers), not at a
+fixed fraction of s_max; ``rank_rtol`` overrides it. Exact invariants (known null directions,
+:mod:`.identifiability`) enter as constraints ``E' theta = 0``: appended as rows, they make the
+system full rank, and since ``Phi E = 0`` the solution is the minimum-norm one along E, from the
+same QR solve as every other episode. Only episodes that lose rank beyond the invariants take
+the SVD path.
 """
 
 from __future__ import annotations
@@ -11,59 +20,135 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["LstsqResult", "solve_bellman_lstsq"]
+from .identifiability import NullSpace, lost_directions, project_out
+
+__all__ = ["LstsqResult", "solve_bellman_lstsq", "rank_cutoff", "WEAK_RTOL", "MAX_WEAK"]
+
+# Kept directions whose singular value is below WEAK_RTOL s_max are reported as weak (real but
+# poorly excited); the MAX_WEAK weakest of them per episode are returned.
+WEAK_RTOL = 1e-8
+MAX_WEAK = 3
 
 
 class LstsqResult(NamedTuple):
-    """``theta (batch, f)``; ``rank (batch,)``, ``cond (batch,)`` of the scaled ``Phi``;
-    ``finite (batch,)``: False where the episode's data held NaN or Inf (its theta is zero)."""
+    """``theta (batch, f)``; ``rank (batch,)``: the rank the data determine (features less exact
+    invariants less lost rank), ``cond (batch,)`` of the determined part of the scaled system;
+    ``finite (batch,)``: False where the episode's data held NaN or Inf (its theta is zero);
+    ``null``: the lost rank beyond the invariants (:class:`NullSpace`, None when there is none);
+    ``weak (batch, f, MAX_WEAK)`` unit unscaled directions and ``weak_size (batch, MAX_WEAK)``
+    their relative singular values s / s_max (NaN where there is none; None if not asked)."""
 
     theta: torch.Tensor
     rank: torch.Tensor
     cond: torch.Tensor
     finite: torch.Tensor
+    null: NullSpace | None = None
+    weak: torch.Tensor | None = None
+    weak_size: torch.Tensor | None = None
 
 
-def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float = 1e-10,
-                        rcond: float | None = None) -> LstsqResult:
-    """Solve every episode's system in one ``torch.linalg.lstsq`` call.
+def rank_cutoff(s: torch.Tensor, rows: int, cols: int, rtol: float | None = None) -> torch.Tensor:
+    """Absolute cut-off ``(batch, 1)`` for singular values ``s (batch, k)`` (descending) of a
+    ``rows x cols`` matrix: ``rtol s_max``, or by default ``eps max(rows, cols) s_max``."""
+    rel = torch.finfo(s.dtype).eps * max(rows, cols) if rtol is None else float(rtol)
+    return rel * s[..., :1]
+
+
+def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float | None = None,
+                        rcond: float | None = None, constraints: torch.Tensor | None = None,
+                        ninputs: int | None = None, weak: bool = False) -> LstsqResult:
+    """Solve every episode's system in one ``torch.linalg.lstsq`` call (two on CPU when some
+    episodes lose rank beyond their invariants).
 
     Args:
         Phi: ``(batch, rows, f)`` features; row r of episode b uses only episode b's data.
         Y: ``(batch, rows)`` targets.
-        rank_rtol: singular values below ``rank_rtol * s_max`` count as lost rank in the report.
-        rcond: cut-off of the minimum-norm solve of rank-deficient episodes (CPU driver
-            ``gelsd``); None: LAPACK's default.
+        rank_rtol: override of the cut-off (:func:`rank_cutoff`); None: from precision.
+        rcond: unused (kept for callers of the earlier signature; the cut-off is rank_rtol's).
+        constraints: ``(batch, f, e)`` exact invariants (unscaled theta coordinates, zero
+            columns allowed) that the solution is made orthogonal to.
+        ninputs: m, to tell which lost directions reach K (needed for ``null``).
+        weak: also return the weakest kept directions.
     """
+    del rcond
+    batch, rows, f = Phi.shape
     finite = torch.isfinite(Phi).all(-1).all(-1) & torch.isfinite(Y).all(-1)
     keep = finite.reshape(-1, 1, 1)
     Phi = torch.where(keep, Phi, torch.zeros_like(Phi))
     Y = torch.where(keep[..., 0], Y, torch.zeros_like(Y))
     tiny = torch.finfo(Phi.dtype).tiny
-    col_scale = Phi.abs().amax(dim=1).clamp_min(tiny)                      # (batch, f)
+    col_max = Phi.abs().amax(dim=1)                                        # (batch, f)
+    col_scale = torch.where(col_max > 0, col_max, torch.ones_like(col_max))
     y_scale = Y.abs().amax(dim=1, keepdim=True).clamp_min(tiny)           # (batch, 1)
-    Phi_s = Phi / col_scale.unsqueeze(1)
-    Y_s = Y / y_scale
-    s = torch.linalg.svdvals(Phi_s)
-    s_max = s[..., :1].clamp_min(tiny)
-    rank = (s > rank_rtol * s_max).sum(-1)
-    # Full-rank episodes: QR (gels), as fast as gelsy here. Rank-deficient ones: gelsd (SVD,
-    # minimum norm). Not gelsy: torch leaves its pivot array uninitialized, so its results
-    # (even its rank) depend on stale memory and differ from call to call (pytorch#187411).
-    # CUDA offers only gels.
-    full = (rank == Phi.shape[2]) & (Phi.shape[1] >= Phi.shape[2])
-    sol = torch.zeros_like(Phi_s[..., 0, :])
-    if Phi.device.type != "cpu":
-        sol = torch.linalg.lstsq(Phi_s, Y_s.unsqueeze(-1), rcond=rcond, driver="gels").solution[..., 0]
-    else:
-        for subset, driver in ((full, "gels"), (~full, "gelsd")):
-            if bool(subset.any()):
-                idx = torch.nonzero(subset).flatten()
-                sol[idx] = torch.linalg.lstsq(Phi_s[idx], Y_s[idx].unsqueeze(-1), rcond=rcond,
-                                              driver=driver).solution[..., 0]
+    A, b = Phi / col_scale.unsqueeze(1), Y / y_scale
+    if constraints is not None and constraints.shape[-1]:
+        Cs = constraints.to(A.dtype) / col_scale.unsqueeze(-1)             # E' D^-1 theta_s = 0
+        Cs = Cs / Cs.norm(dim=1, keepdim=True).clamp_min(tiny)
+        A = torch.cat([A, Cs.transpose(-1, -2)], 1)
+        b = torch.cat([b, torch.zeros(batch, Cs.shape[-1], dtype=b.dtype, device=b.device)], 1)
+    s = torch.linalg.svdvals(A)
+    cut = rank_cutoff(s, A.shape[1], f, rank_rtol)
+    rank = (s > cut).sum(-1)
+    full = rank == f
+    sol = torch.zeros_like(A[..., 0, :])
+    # Full rank: QR (gels). Not gelsy: torch leaves its pivot array uninitialized, so its results
+    # differ from call to call (pytorch#187411). CUDA offers only gels.
+    if bool(full.any()):
+        idx = torch.nonzero(full).flatten()
+        sol[idx] = torch.linalg.lstsq(A[idx], b[idx].unsqueeze(-1), driver="gels").solution[..., 0]
+    null = None
+    if bool((~full & finite).any()):
+        idx = torch.nonzero(~full & finite).flatten()
+        U, sv, Vh = torch.linalg.svd(A[idx], full_matrices=True)
+        inv = torch.where(sv > cut[idx], 1.0 / sv.clamp_min(tiny), torch.zeros_like(sv))
+        k = sv.shape[-1]
+        coef = inv * (U[..., :k].transpose(-1, -2) @ b[idx].unsqueeze(-1))[..., 0]
+        sol[idx] = (Vh[:, :k].transpose(-1, -2) @ coef.unsqueeze(-1))[..., 0]
+        basis = torch.zeros(batch, f, f, dtype=A.dtype, device=A.device)
+        count = torch.zeros(batch, dtype=torch.long, device=A.device)
+        gain_det = torch.ones(batch, dtype=torch.bool, device=A.device)
+        l = int(round((-1 + (1 + 8 * f) ** 0.5) / 2))
+        part = lost_directions(Vh, col_scale[idx], rank[idx], ninputs or 1, l)
+        basis[idx], count[idx], gain_det[idx] = part.basis, part.count, part.gain_determined
+        null = NullSpace(basis, count, gain_det)
     theta = sol * y_scale / col_scale
-    cond = s_max[..., 0] / s[..., -1].clamp_min(tiny)
-    if Phi.shape[1] < Phi.shape[2]:        # fewer rows than unknowns: rank deficient by design
+    if null is not None:
+        # minimum norm in the unscaled coordinates (as along the invariants), and a feature that
+        # is zero on all rows says nothing: its coefficient is 0, not unscaled rounding
+        lost = null.count > 0
+        theta = torch.where(lost.unsqueeze(-1), project_out(theta, null.basis), theta)
+        theta = torch.where(lost.unsqueeze(-1) & (col_max == 0), torch.zeros_like(theta), theta)
+    kept = torch.gather(s, -1, (rank - 1).clamp(0, s.shape[-1] - 1).unsqueeze(-1))[..., 0]
+    cond = s[..., 0] / kept.clamp_min(tiny)
+    if rows < f and constraints is None:       # fewer rows than unknowns: rank deficient by design
         cond = torch.full_like(cond, float("inf"))
+    ncons = (constraints.abs().sum(1) > 0).sum(-1) if constraints is not None else torch.zeros_like(rank)
     theta = torch.where(finite.unsqueeze(-1), theta, torch.zeros_like(theta))
-    return LstsqResult(theta, rank, cond, finite)
+    weak_dirs = weak_size = None
+    if weak:
+        weak_dirs, weak_size = _weakest(A, s, rank, col_scale, finite)
+    return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size)
+
+
+def _weakest(A, s, rank, col_scale, finite):
+    """The ``MAX_WEAK`` weakest kept directions of episodes with one below ``WEAK_RTOL``."""
+    batch, _, f = A.shape
+    rel = s / s[..., :1].clamp_min(torch.finfo(s.dtype).tiny)
+    pos = torch.arange(s.shape[-1], device=s.device).unsqueeze(0)
+    kept = pos < rank.unsqueeze(-1)
+    weak = kept & (rel < WEAK_RTOL)
+    dirs = torch.zeros(batch, f, MAX_WEAK, dtype=A.dtype, device=A.device)
+    size = torch.full((batch, MAX_WEAK), float("nan"), dtype=A.dtype, device=A.device)
+    idx = torch.nonzero(weak.any(-1) & finite).flatten()
+    if not len(idx):
+        return dirs, size
+    _, sv, Vh = torch.linalg.svd(A[idx], full_matrices=False)
+    r = rank[idx]
+    for c in range(MAX_WEAK):               # the c-th weakest kept: index rank - 1 - c
+        j = (r - 1 - c).clamp_min(0)
+        v = torch.gather(Vh, 1, j.reshape(-1, 1, 1).expand(-1, 1, f))[:, 0] / col_scale[idx]
+        ok = (r - 1 - c >= 0) & (torch.gather(sv, 1, j.unsqueeze(-1))[:, 0] < WEAK_RTOL * sv[:, 0])
+        dirs[idx, :, c] = torch.where(ok.unsqueeze(-1), v / v.norm(dim=-1, keepdim=True), torch.zeros_like(v))
+        size[idx, c] = torch.where(ok, torch.gather(sv, 1, j.unsqueeze(-1))[:, 0] / sv[:, 0],
+                                   torch.full_like(sv[:, 0], float("nan")))
+    return dirs, size

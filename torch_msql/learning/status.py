@@ -1,13 +1,23 @@
 """Per-episode status of a learner, with the numbers behind it and a one-line message.
 
-    ok              converged (H may still be undetermined along directions that do not reach K)
-    not_converged   max|H^(j+1) - H^j| never fell below tol max|H| within max_iterations
-    rank_deficient  the data do not determine K (no or too little excitation)
-    ill_conditioned the determined part of the features is worse conditioned than cond_limit
-    diverged        the behaviour signals outgrew divergence_limit times their initial size
-                    (an intermediate policy destabilizes the plant), or the learned gain does
-                    not stabilize the noise-free evaluation rollout
-    non_finite      NaN or Inf in the data or the solution
+Every learner reports one :class:`Status` per episode. The values are declared in their fixed
+precedence, the most severe first: when several apply to one episode (a divergence that also
+left NaN behind), the first one wins (:func:`resolve`). Each value has one message template
+(:data:`MESSAGES`, filled by :func:`message`); a learner supplies only the numbers and the
+learner-specific detail and advice.
+
+    guard_tripped     the guard of one physical trajectory stopped the episode (learner.guard)
+    not_admissible    policy iteration evaluated a policy that is not stabilizing
+    diverged          the behaviour signals outgrew divergence_limit times their initial size
+                      (an intermediate policy destabilizes the plant), or the learned gain does
+                      not stabilize the noise-free evaluation rollout
+    non_finite        NaN or Inf in the data or the solution
+    rank_deficient    the data do not determine K (no or too little excitation)
+    precision_limited the working precision (float32) cannot resolve the problem; float64 can
+    ill_conditioned   the determined part of the features is worse conditioned than cond_limit
+    not_converged     the stopping rule did not fire within max_iterations
+    ok                converged (H may be undetermined along exact invariants of the data,
+                      which do not reach K; they are listed)
 
 An episode that diverges or turns non-finite is frozen with the H and K of its last good
 iteration; the others in the batch go on. :class:`EpisodeMonitor` keeps the per-episode record
@@ -16,37 +26,85 @@ iteration; the others in the batch go on. :class:`EpisodeMonitor` keeps the per-
 
 from __future__ import annotations
 
+import enum
 import math
 
 import torch
 
 from .features import kernel_to_theta, theta_to_kernel
-from .identifiability import NullSpace, describe_direction, project_out
+from .identifiability import Invariants, describe_direction, project_out
 
-__all__ = ["STATUSES", "EpisodeMonitor", "flag_unstable_evaluation", "status_ladder"]
+__all__ = ["Status", "STATUSES", "MESSAGES", "resolve", "worst", "message", "EpisodeMonitor",
+           "flag_unstable_evaluation", "evaluation_limits", "DIVERGENCE_LIMIT"]
 
-STATUSES = ("ok", "not_converged", "rank_deficient", "ill_conditioned", "diverged", "non_finite")
+
+class Status(enum.StrEnum):
+    """One episode's outcome; str-valued (``Status.OK == "ok"``, written as ``"ok"`` in JSON),
+    declared in precedence order, the most severe first."""
+
+    GUARD_TRIPPED = "guard_tripped"
+    NOT_ADMISSIBLE = "not_admissible"
+    DIVERGED = "diverged"
+    NON_FINITE = "non_finite"
+    RANK_DEFICIENT = "rank_deficient"
+    PRECISION_LIMITED = "precision_limited"
+    ILL_CONDITIONED = "ill_conditioned"
+    NOT_CONVERGED = "not_converged"
+    OK = "ok"
+
+
+STATUSES = tuple(s.value for s in Status)
+PRECEDENCE = {s: rank for rank, s in enumerate(Status)}
+
+# One template per status; a learner fills ``iteration`` (last active iteration), ``detail``
+# (what it measured) and ``advice`` (what to change), and the numbers some templates name.
+MESSAGES = {
+    Status.GUARD_TRIPPED: "the guard tripped in iteration {iteration}: {detail}. {advice}",
+    Status.NOT_ADMISSIBLE: "the evaluated Q-kernel is indefinite, so the policy being evaluated was "
+                           "not admissible (not stabilizing); {detail}. {advice}",
+    Status.DIVERGED: "{detail} in iteration {iteration}. {advice}",
+    Status.NON_FINITE: "NaN or Inf in {detail} in iteration {iteration}; {advice}",
+    Status.RANK_DEFICIENT: "the data do not determine K at iteration {iteration}: {detail}. {advice}",
+    Status.PRECISION_LIMITED: "{dtype} cannot resolve this problem at iteration {iteration}: {detail}. "
+                              "{advice}",
+    Status.ILL_CONDITIONED: "condition number {cond} of the scaled features exceeds learner.cond_limit "
+                            "{cond_limit} at iteration {iteration}; H and K may be inaccurate: {advice}",
+    Status.NOT_CONVERGED: "not converged in {iteration} iterations: {detail}; {advice}",
+    Status.OK: "converged at iteration {iteration} ({detail})",
+}
+
+
+def message(status: Status, **fields) -> str:
+    """The one-line message of ``status``, its template filled with ``fields``."""
+    text = MESSAGES[Status(status)].format(**fields)
+    return text.replace(". .", ".").replace("; .", ".").strip().rstrip(";:. ")
+
+
+def resolve(batch: int, flags: dict) -> list[Status]:
+    """Per episode the first status in precedence whose ``flags[status] (batch,)`` is True;
+    OK where none is."""
+    out = [Status.OK] * batch
+    for status in sorted(flags, key=PRECEDENCE.get, reverse=True):
+        flag = flags[status]
+        for b in torch.nonzero(torch.as_tensor(flag).cpu().reshape(-1)).flatten().tolist():
+            out[b] = status
+    return out
+
+
+def worst(a: Status, b: Status) -> Status:
+    """The more severe of two statuses."""
+    return min(Status(a), Status(b), key=PRECEDENCE.get)
+
 
 # Fault codes: why an episode was frozen.
 NONE, NON_FINITE, DIVERGED, NO_GAIN = 0, 1, 2, 3
 MAX_DIRECTIONS = 3                     # undetermined directions spelled out per episode
-
-
-def status_ladder(converged, failed, rank_short, diverged=None) -> list[str]:
-    """The status of learners without an :class:`EpisodeMonitor` (critic, BPTT), from ``(batch,)``
-    flags, the most severe first: diverged, non_finite, rank_deficient (unless converged),
-    not_converged, ok."""
-    out = []
-    for b in range(len(converged)):
-        if diverged is not None and diverged[b]:
-            out.append("diverged")
-        elif failed[b]:
-            out.append("non_finite")
-        elif rank_short[b] and not converged[b]:
-            out.append("rank_deficient")
-        else:
-            out.append("ok" if converged[b] else "not_converged")
-    return out
+DIVERGENCE_LIMIT = 1e6                 # learners without their own learner.divergence_limit
+# A weak direction limits K when rounding along it can move K by more than this, relative.
+WEAK_K_TOL = 1e-6
+# precision_limited: the working precision resolves H to about eps cond; above this it cannot
+# resolve the problem (float64 then still resolves eps64 / eps times more).
+RESOLUTION_LIMIT = 1e-2
 
 
 def _g(x) -> str:
@@ -65,11 +123,14 @@ class EpisodeMonitor:
         signal_scale: ``(batch,)`` size of the measured signals at the start (max|zp| after the
             warm-up); the divergence bound is ``divergence_limit`` times it.
         labels: names of the entries of z (for describing undetermined directions).
+        dtype: the working floating point type (its eps sets what counts as resolved).
     """
 
     def __init__(self, batch: int, nfeatures: int, signal_scale: torch.Tensor,
-                 divergence_limit: float, labels: list[str]):
+                 divergence_limit: float, labels: list[str], dtype=torch.float64):
         self.nfeatures, self.labels, self.divergence_limit = nfeatures, labels, float(divergence_limit)
+        self.dtype_name = str(dtype).replace("torch.", "")
+        self.eps = torch.finfo(dtype).eps
         tiny = torch.finfo(torch.float64).tiny
         self.scale = signal_scale.detach().cpu().double().clamp_min(tiny)
         nan = torch.full((batch,), math.nan, dtype=torch.float64)
@@ -77,14 +138,19 @@ class EpisodeMonitor:
         self.iteration = torch.zeros(batch, dtype=torch.long)       # last active iteration
         self.rank = torch.full((batch,), -1, dtype=torch.long)
         self.cond = nan.clone()                                      # of the determined part
-        self.dH = nan.clone()
+        self.dH = nan.clone()                                        # on the determined part
         self.Hmax = nan.clone()
+        self.dK = nan.clone()
+        self.Kmax = nan.clone()
         self.growth = torch.zeros(batch, dtype=torch.float64)       # max|z| / scale, so far
-        self.undetermined = torch.zeros(batch, dtype=torch.long)
+        self.invariants = torch.zeros(batch, dtype=torch.long)      # exact invariants
+        self.undetermined = torch.zeros(batch, dtype=torch.long)    # lost rank beyond them
         self.gain_determined = torch.ones(batch, dtype=torch.bool)
         self.reference_only = torch.zeros(batch, dtype=torch.bool)  # K lacks only w(k-N) parts
+        self.weak_limit = torch.zeros(batch, dtype=torch.float64)   # K error rounding may leave
         self.directions: list[list[str]] = [[] for _ in range(batch)]
-        self.basis: torch.Tensor | None = None      # (batch, f, f) null directions, once any
+        self.weak: list[list[str]] = [[] for _ in range(batch)]
+        self.basis: torch.Tensor | None = None      # (batch, f, f) undetermined directions
 
     # -- per iteration --------------------------------------------------------------------------
     def grown(self, z: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
@@ -97,44 +163,57 @@ class EpisodeMonitor:
         self.growth = torch.where(act, torch.maximum(self.growth, ratio), self.growth)
         return (act & (ratio > self.divergence_limit)).to(z.device)
 
-    def record(self, iteration: int, active, res, null: NullSpace | None, dH, Hmax, grown,
-               finite_data, finite_H, finite_K) -> None:
-        """Store the numbers of this iteration for the episodes that were active in it."""
+    def record(self, iteration: int, active, res, invariants, undetermined, dH, Hmax, dK, Kmax,
+               grown, finite_data, finite_H, finite_K, weak_limit=None) -> None:
+        """Store the numbers of this iteration for the episodes that were active in it.
+
+        ``res``: the :class:`~.lstsq.LstsqResult`; ``invariants``: the
+        :class:`~.identifiability.Invariants`; ``undetermined (batch, f, f)``: invariants and lost
+        rank together; ``dH``, ``dK``: changes on the determined part; ``weak_limit (batch,)``:
+        relative K error that rounding along the weak directions may leave."""
         act = active.cpu()
         cpu = lambda t: t.detach().cpu()  # noqa: E731
-        cond = cpu(res.cond).double()
+        l = len(self.labels)
+        i, k = torch.triu_indices(l, l)
+        on_gain = torch.tensor([lab.endswith("(k)") for lab in self.labels])[k]
+        on_ref = on_gain & torch.tensor([lab.startswith("w") for lab in self.labels])[i]
+        null = res.null
+        lost = cpu(null.count) if null is not None else torch.zeros_like(self.undetermined)
+        gain_det = cpu(null.gain_determined) if null is not None else torch.ones_like(self.gain_determined)
+        if invariants is None:          # a learner without Bellman features (identify)
+            invariants = Invariants(torch.zeros(act.shape[0], self.nfeatures, 0), torch.zeros_like(self.invariants),
+                                    torch.zeros_like(self.invariants), torch.zeros_like(self.invariants))
+        self.invariants = torch.where(act, cpu(invariants.count), self.invariants)
+        self.undetermined = torch.where(act, lost, self.undetermined)
+        self.gain_determined = torch.where(act, gain_det, self.gain_determined)
         if null is not None:
-            deficient = cpu(res.rank) < self.nfeatures
-            cond = torch.where(deficient, cpu(null.cond).double(), cond)
-            self.undetermined = torch.where(act, cpu(null.count), self.undetermined)
-            self.gain_determined = torch.where(act, cpu(null.gain_determined), self.gain_determined)
-            basis = cpu(null.basis).double()
-            if self.basis is None:
-                self.basis = torch.zeros(act.shape[0], self.nfeatures, self.nfeatures, dtype=torch.float64)
-            self.basis = torch.where(act.reshape(-1, 1, 1), basis, self.basis)
-            l = len(self.labels)
-            i, k = torch.triu_indices(l, l)
-            on_gain = torch.tensor([lab.endswith("(k)") for lab in self.labels])[k]
-            on_ref = on_gain & torch.tensor([lab.startswith("w") for lab in self.labels])[i]
-            beyond_ref = basis[:, on_gain & ~on_ref, :].norm(dim=1).amax(-1) > 1e-6
-            self.reference_only = torch.where(act, ~beyond_ref & (cpu(null.count) > 0), self.reference_only)
-            for b in torch.nonzero(act & (cpu(null.count) > 0)).flatten().tolist():
-                cols = [basis[b, :, c] for c in range(basis.shape[-1]) if basis[b, :, c].abs().sum() > 0]
+            nb = cpu(null.basis).double()
+            beyond_ref = nb[:, on_gain & ~on_ref, :].norm(dim=1).amax(-1) > 1e-6
+            self.reference_only = torch.where(act, ~beyond_ref & (lost > 0), self.reference_only)
+        basis = cpu(undetermined).double()
+        if self.basis is None:
+            self.basis = torch.zeros(act.shape[0], self.nfeatures, basis.shape[-1], dtype=torch.float64)
+        self.basis = torch.where(act.reshape(-1, 1, 1), basis, self.basis)
+        inv_basis = cpu(invariants.basis).double()
+        weak = None if res.weak is None else cpu(res.weak).double()
+        weak_size = None if res.weak_size is None else cpu(res.weak_size).double()
+        for b in torch.nonzero(act).flatten().tolist():
+            cols = []
+            if null is not None and int(lost[b]):
+                cols = [nb[b, :, c] for c in range(nb.shape[-1]) if nb[b, :, c].abs().sum() > 0]
                 cols.sort(key=lambda v: -float(v[on_gain].norm()))   # those that reach K first
-                self.directions[b] = [describe_direction(v, self.labels) for v in cols[:MAX_DIRECTIONS]]
-        else:
-            self.undetermined = torch.where(act, torch.zeros_like(self.undetermined), self.undetermined)
-            self.gain_determined = torch.where(act, torch.ones_like(self.gain_determined),
-                                               self.gain_determined)
-            for b in torch.nonzero(act).flatten().tolist():
-                self.directions[b] = []
-            if self.basis is not None:
-                self.basis = torch.where(act.reshape(-1, 1, 1), torch.zeros_like(self.basis), self.basis)
+            cols += [inv_basis[b, :, c] for c in range(inv_basis.shape[-1]) if inv_basis[b, :, c].abs().sum() > 0]
+            self.directions[b] = [describe_direction(v, self.labels) for v in cols[:MAX_DIRECTIONS]]
+            self.weak[b] = [] if weak is None else [
+                f"{describe_direction(weak[b, :, c], self.labels)} (excitation {_g(float(weak_size[b, c]))} s_max)"
+                for c in range(weak.shape[-1]) if math.isfinite(float(weak_size[b, c]))]
+        if weak_limit is not None:
+            self.weak_limit = torch.where(act, cpu(weak_limit).double(), self.weak_limit)
         self.iteration = torch.where(act, torch.full_like(self.iteration, iteration), self.iteration)
         self.rank = torch.where(act, cpu(res.rank).long(), self.rank)
-        self.cond = torch.where(act, cond, self.cond)
-        self.dH = torch.where(act, cpu(dH).double(), self.dH)
-        self.Hmax = torch.where(act, cpu(Hmax).double(), self.Hmax)
+        self.cond = torch.where(act, cpu(res.cond).double(), self.cond)
+        for name, value in (("dH", dH), ("Hmax", Hmax), ("dK", dK), ("Kmax", Kmax)):
+            setattr(self, name, torch.where(act, cpu(value).double(), getattr(self, name)))
         grown, fd, fH, fK = (cpu(t) for t in (grown, finite_data, finite_H, finite_K))
         fault = torch.full_like(self.fault, NONE)
         fault[~fK] = torch.where(self.gain_determined, NON_FINITE, NO_GAIN)[~fK]   # Huu singular
@@ -143,72 +222,96 @@ class EpisodeMonitor:
         self.fault = torch.where(act & (self.fault == NONE), fault, self.fault)
 
     # -- reading --------------------------------------------------------------------------------
-    def status(self, converged: torch.Tensor, cond_limit: float) -> list[str]:
-        out = []
+    def resolution(self) -> torch.Tensor:
+        """``(batch,)`` eps cond: the relative accuracy the working precision leaves on H."""
+        return self.eps * self.cond
+
+    def status(self, converged: torch.Tensor, cond_limit: float) -> list[Status]:
         conv = converged.cpu()
-        for b in range(self.fault.shape[0]):
-            fault = int(self.fault[b])
-            if fault == NON_FINITE:
-                out.append("non_finite")
-            elif fault == DIVERGED:
-                out.append("diverged")
-            elif fault == NO_GAIN or not bool(self.gain_determined[b]):
-                out.append("rank_deficient")
-            elif float(self.cond[b]) > cond_limit:
-                out.append("ill_conditioned")
-            elif not bool(conv[b]):
-                out.append("not_converged")
-            else:
-                out.append("ok")
-        return out
+        short = (self.resolution() > RESOLUTION_LIMIT) & (self.eps > torch.finfo(torch.float64).eps)
+        return resolve(self.fault.shape[0], {
+            Status.NON_FINITE: self.fault == NON_FINITE,
+            Status.DIVERGED: self.fault == DIVERGED,
+            Status.RANK_DEFICIENT: (self.fault == NO_GAIN) | ~self.gain_determined,
+            Status.PRECISION_LIMITED: short & ~conv,
+            Status.ILL_CONDITIONED: self.cond > cond_limit,
+            Status.NOT_CONVERGED: ~conv,
+        })
 
     def details(self, converged: torch.Tensor, *, tol: float, cond_limit: float,
-                max_iterations: int) -> list[dict]:
-        """Per episode: status, message and the numbers behind them (JSON-ready)."""
+                max_iterations: int, noise: bool = False) -> list[dict]:
+        """Per episode: status, message and the numbers behind them (JSON-ready). ``tol``: the
+        tolerance the stopping rule used; ``noise``: the data carry measurement noise or a
+        process disturbance (only then is it named as a cause)."""
         out = []
         for b, status in enumerate(self.status(converged, cond_limit)):
             j = int(self.iteration[b])
             rank, f = int(self.rank[b]), self.nfeatures
-            cond, dH, Hmax, growth = (float(t[b]) for t in (self.cond, self.dH, self.Hmax, self.growth))
-            n_und = int(self.undetermined[b])
-            dirs = self.directions[b]
+            cond, dH, Hmax, dK, Kmax, growth = (float(t[b]) for t in (
+                self.cond, self.dH, self.Hmax, self.dK, self.Kmax, self.growth))
+            n_inv, n_lost = int(self.invariants[b]), int(self.undetermined[b])
+            dirs, weak = self.directions[b], self.weak[b]
+            n_und = n_inv + n_lost
             und = (f"; H is undetermined along {n_und} direction(s) that do not reach K "
-                   f"(min-norm solution): {'; '.join(dirs)}") if n_und and status != "rank_deficient" else ""
-            if status == "ok":
-                msg = f"converged at iteration {j} (max|dH| {_g(dH)} <= tol max|H| {_g(tol * Hmax)})" + und
-            elif status == "not_converged":
-                msg = (f"not converged in {j} iterations: last max|dH| {_g(dH)} > tol max|H| "
-                       f"{_g(tol * Hmax)}; raise learner.max_iterations (now {max_iterations}) or "
-                       "learner.tol (measurement noise keeps dH from reaching tol)" + und)
-            elif status == "rank_deficient" and bool(self.reference_only[b]):
-                msg = (f"the data determine only {rank} of {f} directions of H at iteration {j}; the "
-                       "missing ones reach K only through the reference state w, which stays in a "
-                       "subspace (zero amplitude or frequency?): that part of K is not determined "
-                       "and does not act on this reference (min-norm solution)")
-            elif status == "rank_deficient":
-                msg = (f"the data determine only {rank} of {f} directions of H at iteration {j} and "
-                       "the missing ones reach K: excite the plant (raise "
-                       "learner.exploration.scale, or a signal other than none)")
-                if dirs:
-                    msg += f"; undetermined: {dirs[0]}"
-            elif status == "ill_conditioned":
-                msg = (f"condition number {_g(cond)} of the scaled features exceeds learner.cond_limit "
-                       f"{cond_limit:g} at iteration {j}; H and K may be inaccurate: raise the probing "
-                       "scale or learner.samples")
-            elif status == "diverged":
-                msg = (f"the measured signals grew to {_g(growth)} times their initial size (bound "
-                       f"learner.divergence_limit {self.divergence_limit:g}) in iteration {j}: the "
-                       f"policy K^{j - 1} destabilizes the plant; H and K are {_kept(j)}. Use "
-                       "exploration.schedule window_start, a smaller learner.beta or "
-                       "learner.samples, or a stabilizing learner.initial_gain")
+                   f"({n_inv} exact invariant(s) of the data, minimum-norm solution): {'; '.join(dirs)}"
+                   ) if n_und and status != Status.RANK_DEFICIENT else ""
+            limit = float(self.weak_limit[b])
+            weak_note = (f"; weakly excited: {weak[0]}, which may leave K off by about {_g(limit)} "
+                         "relative: raise learner.exploration.scale (or learner.samples)"
+                         ) if weak and limit > WEAK_K_TOL else ""
+            rule = (f"max|dH| {_g(dH)} on the determined part of H vs tol max|H| {_g(tol * Hmax)}, "
+                    f"max|dK| {_g(dK)} vs tol max|K| {_g(tol * Kmax)}")
+            fields = dict(iteration=j, detail="", advice="")
+            if status == Status.OK:
+                fields["detail"] = rule + und + weak_note
+            elif status == Status.NOT_CONVERGED:
+                causes = [f"the iteration limit learner.max_iterations {max_iterations} was reached "
+                          f"before the stopping rule (tol {tol:g}) fired"]
+                if noise:
+                    causes.append("measurement noise keeps dH from reaching tol")
+                fields.update(detail="last " + rule,
+                              advice="; ".join(causes) + ": raise learner.max_iterations or learner.tol"
+                              + und + weak_note)
+            elif status == Status.RANK_DEFICIENT and bool(self.reference_only[b]):
+                fields.update(detail=f"the data determine only {rank} of {f} directions of H; the "
+                              "missing ones reach K only through the reference state w, which stays in a "
+                              "subspace (zero amplitude or frequency?)",
+                              advice="That part of K is not determined and does not act on this "
+                              "reference (min-norm solution)")
+            elif status == Status.RANK_DEFICIENT:
+                fields.update(detail=f"the data determine only {rank} of {f} directions of H and the "
+                              "missing ones reach K" + (f"; undetermined: {dirs[0]}" if dirs else ""),
+                              advice="Excite the plant (raise learner.exploration.scale, or a signal other "
+                              "than none)")
+            elif status == Status.PRECISION_LIMITED:
+                fields.update(dtype=self.dtype_name,
+                              detail=f"the scaled features have condition number {_g(cond)}, so "
+                              f"{self.dtype_name} (eps {self.eps:.2g}) resolves H only to about "
+                              f"{_g(self.eps * cond)} relative (last max|dH| {_g(dH)}); float64 resolves "
+                              f"about {_g(torch.finfo(torch.float64).eps * cond)}",
+                              advice="Use dtype: float64")
+            elif status == Status.ILL_CONDITIONED:
+                fields.update(cond=_g(cond), cond_limit=f"{cond_limit:g}",
+                              advice="raise the probing scale or learner.samples" + und)
+            elif status == Status.DIVERGED:
+                fields.update(detail=f"the measured signals grew to {_g(growth)} times their initial size "
+                              f"(bound learner.divergence_limit {self.divergence_limit:g})",
+                              advice=f"The policy K^{j - 1} destabilizes the plant; H and K are {_kept(j)}. "
+                              + DIVERGED_ADVICE)
             else:
-                msg = f"NaN or Inf in the data or the solution in iteration {j}; H and K are {_kept(j)}"
+                fields.update(detail="the data or the solution", advice=f"H and K are {_kept(j)}")
+            if self.eps > torch.finfo(torch.float64).eps and status in (Status.DIVERGED, Status.NON_FINITE) \
+                    and self.eps * cond > RESOLUTION_LIMIT:
+                fields["advice"] += (f"; in {self.dtype_name} the features (condition number {_g(cond)}) "
+                                     "are resolved only to about " f"{_g(self.eps * cond)}: use dtype: float64")
             out.append({
-                "status": status, "message": msg, "iteration": j, "rank": rank, "features": f,
-                "cond": cond if math.isfinite(cond) else None,
+                "status": status, "message": message(status, **fields), "iteration": j, "rank": rank,
+                "features": f, "cond": cond if math.isfinite(cond) else None,
                 "last_dH": dH if math.isfinite(dH) else None,
+                "last_dK": dK if math.isfinite(dK) else None,
                 "growth": growth if math.isfinite(growth) else None,
-                "undetermined": n_und, "undetermined_directions": dirs,
+                "invariants": n_inv, "undetermined": n_und, "undetermined_directions": dirs,
+                "weak_directions": weak,
             })
         return out
 
@@ -222,12 +325,13 @@ class EpisodeMonitor:
         return diff.abs().flatten(1).amax(-1)
 
     # -- persistence ----------------------------------------------------------------------------
-    _TENSORS = ("scale", "fault", "iteration", "rank", "cond", "dH", "Hmax", "growth",
-                "undetermined", "gain_determined", "reference_only")
+    _TENSORS = ("scale", "fault", "iteration", "rank", "cond", "dH", "Hmax", "dK", "Kmax", "growth",
+                "invariants", "undetermined", "gain_determined", "reference_only", "weak_limit")
 
     def state_dict(self) -> dict:
         sd = {k: getattr(self, k).clone() for k in self._TENSORS}
         sd["directions"] = [list(d) for d in self.directions]
+        sd["weak"] = [list(d) for d in self.weak]
         sd["basis"] = None if self.basis is None else self.basis.clone()
         return sd
 
@@ -236,18 +340,43 @@ class EpisodeMonitor:
             if k in sd:
                 setattr(self, k, sd[k].clone())
         self.directions = [list(d) for d in sd["directions"]]
+        self.weak = [list(d) for d in sd.get("weak", [[] for _ in self.directions])]
         self.basis = None if sd.get("basis") is None else sd["basis"].clone()
 
 
-def flag_unstable_evaluation(details: list[dict], tracking_rms: list, limit: float) -> list[dict]:
+# What works when value iteration's own iterates destabilize the plant (issue 9: a stable
+# eighth-order plant with a non-minimum-phase zero diverges for every beta from H^0 = 0).
+DIVERGED_ADVICE = ("Start value iteration from a larger kernel (learner.initial_kernel, e.g. 10), use "
+                   "learner.method: hybrid, or policy iteration (learner.method: policy_iteration) from a "
+                   "known stabilizing learner.initial_gain")
+
+
+def evaluation_limits(learner, problem) -> list[float]:
+    """Per episode the tracking RMS above which the noise-free evaluation counts as blown up:
+    ``divergence_limit`` times the size of the signals (value iteration: of the measured signals
+    after the warm-up; other learners: of the reference and the initial output)."""
+    monitor = getattr(learner, "monitor", None)
+    if monitor is not None:
+        return (monitor.scale * monitor.divergence_limit).tolist()
+    limit = float(getattr(learner.settings, "divergence_limit", DIVERGENCE_LIMIT))
+    exo = problem.exo
+    ref = (exo.Cr @ exo.w0.unsqueeze(-1))[..., 0].abs().amax(-1)
+    out = problem.plant.output(problem.x0).abs().amax(-1)
+    size = torch.maximum(ref, out).detach().cpu().double().clamp_min(torch.finfo(torch.float64).tiny)
+    return (limit * size).tolist()
+
+
+def flag_unstable_evaluation(details: list[dict], tracking_rms: list, limits) -> list[dict]:
     """An ``ok`` episode whose learned gain blows up the noise-free evaluation (tracking RMS not
-    finite or above ``limit``) becomes ``diverged``: NaN is never reported as ok."""
-    for d, rms in zip(details, tracking_rms):
+    finite or above its limit; ``limits``: one per episode or one for all) becomes
+    ``diverged``: NaN is never reported as ok. Applies to every learner."""
+    limits = list(limits) if isinstance(limits, (list, tuple)) else [limits] * len(details)
+    for d, rms, limit in zip(details, tracking_rms, limits):
         if rms is None or not math.isfinite(rms) or rms > limit:
             note = (f"the learned K does not stabilize the noise-free evaluation rollout "
                     f"(tracking RMS {_g(rms)})")
-            if d["status"] == "ok":
-                d["status"], d["message"] = "diverged", note
+            if d["status"] == Status.OK:
+                d["status"], d["message"] = Status.DIVERGED, note
             else:
                 d["message"] += "; " + note
     return details

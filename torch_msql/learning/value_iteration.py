@@ -7,28 +7,38 @@ Iteration j, for every episode at once:
     N_j = 1 + floor(beta sqrt(j))                                                     (eq. 30)
 
 where the last block of ``z[k+N_j]`` is the greedy action ``-K^j zp[k+N_j]``. Each episode stops
-when ``max|H^(j+1) - H^j| <= tol max|H^(j+1)|``; its H and K are frozen from then on while the
-others go on. beta = 0 is one-step value iteration. No model enters: only u, y, w.
+when ``max|H^(j+1) - H^j| <= tol max|H^(j+1)|`` on the part of H the data determine (the exact
+invariants of :mod:`.identifiability` and lost rank removed from the difference); its H and K
+are frozen from then on while the others go on. The tolerance is never below what the working
+dtype can reach (:meth:`MultistepQLearner.tolerance`). beta = 0 is one-step value iteration.
+No model enters the learning: only u, y, w (and the designer's reference generator F, w0, for
+its invariants).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 
-from .features import greedy_gain, num_features, quadratic_features, quadratic_form, theta_to_kernel
-from .identifiability import minimum_norm, z_labels
-from .lstsq import LstsqResult, solve_bellman_lstsq
+from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
+                       theta_to_kernel)
+from .identifiability import exact_invariants, exosystem_invariants, project_out, z_labels
+from .lstsq import LstsqResult, rank_cutoff, solve_bellman_lstsq
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
 from .rollouts import Transitions, collect, warm_up
-from .status import EpisodeMonitor
+from .status import EpisodeMonitor, Status
 
 from .base import IterationInfo, IterativeLearner, step_size
 
-__all__ = ["LearnerSettings", "MultistepQLearner"]
+__all__ = ["LearnerSettings", "MultistepQLearner", "TOL_EPS"]
+
+# The stopping tolerance is at least this many eps of the working dtype: dH of a converged run
+# sits at the rounding floor of the solve, a few hundred eps times the conditioning.
+TOL_EPS = 1000.0
 
 
 @dataclass
@@ -40,7 +50,9 @@ class LearnerSettings:
     max_iterations: int = 50
     tol: float = 1e-10
     schedule: str = "window_start"
-    rank_rtol: float = 1e-10
+    # None: lost rank from precision (eps max(rows, f) s_max of the scaled features); a number
+    # overrides it with rank_rtol s_max.
+    rank_rtol: float | None = None
     cond_limit: float = 1e12
     # An episode whose measured signals exceed divergence_limit times their size after the
     # warm-up is flagged diverged and frozen (instead of running on to Inf).
@@ -75,10 +87,13 @@ class MultistepQLearner(IterativeLearner):
         self.state, self.k = warm_up(problem, problem.initial_state(), 0, probing)
         self.transitions += problem.window
         self.null = None                                # NullSpace of the last solve, if any
+        self.invariants = None                          # Invariants of the last solve
         r = problem.recon
+        self.exo_invariants = exosystem_invariants(problem.exo.F, problem.exo.w0, l,
+                                                   r.window * (r.ninputs + r.noutputs))
         self.monitor = EpisodeMonitor(B, num_features(l), problem.zp(self.state).abs().flatten(1).amax(-1),
                                       settings.divergence_limit,
-                                      z_labels(r.ninputs, r.noutputs, r.nexo, r.window))
+                                      z_labels(r.ninputs, r.noutputs, r.nexo, r.window), dtype=like["dtype"])
 
     # -- one iteration ------------------------------------------------------------------------
     def horizon(self) -> int:
@@ -91,15 +106,49 @@ class MultistepQLearner(IterativeLearner):
         Y = data.cost + data.discount.unsqueeze(-1) * quadratic_form(self.H, z_end)
         return quadratic_features(data.z), Y
 
+    def tolerance(self) -> float:
+        """The stopping tolerance: ``tol``, but never below ``TOL_EPS`` times the dtype's eps
+        (float32: about 1.2e-4; float64's floor 2.2e-13 is below every sensible tol)."""
+        return max(self.settings.tol, TOL_EPS * torch.finfo(self.H.dtype).eps)
+
     def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
         """The new kernel ``(batch, l, l)`` from one batched least squares."""
         Phi, Y = self.targets(data)
-        # What counts as lost rank is not solved for either (gelsd cut-off), and the directions
-        # the data cannot determine are removed (minimum norm), so H does not drift along them.
+        m = self.problem.plant.ninputs
+        # Exact invariants are removed (minimum norm) in the same QR solve; lost rank beyond
+        # them is not solved for either, so H does not drift along what the data cannot fix.
+        self.invariants = exact_invariants(data.z, self.exo_invariants, m)
         res = solve_bellman_lstsq(Phi, Y, rank_rtol=self.settings.rank_rtol,
-                                  rcond=self.settings.rank_rtol if Phi.device.type == "cpu" else None)
-        res, self.null = minimum_norm(Phi, res, self.problem.plant.ninputs, self.settings.rank_rtol)
+                                  constraints=self.invariants.basis, ninputs=m, weak=True)
+        self.null = res.null
         return theta_to_kernel(res.theta, self.problem.nz), res
+
+    def undetermined(self, res: LstsqResult) -> torch.Tensor:
+        """``(batch, f, f)``: the exact invariants and the lost rank of the last solve."""
+        f = num_features(self.problem.nz)
+        inv = self.invariants.basis if self.invariants is not None else \
+            torch.zeros(self.problem.batch, f, 0, dtype=self.H.dtype, device=self.H.device)
+        if res.null is None:
+            return torch.cat([inv, torch.zeros(inv.shape[0], f, f - inv.shape[-1], dtype=inv.dtype,
+                                               device=inv.device)], -1)
+        return torch.cat([inv, res.null.basis[..., inv.shape[-1]:]], -1)
+
+    def weak_limit(self, res: LstsqResult, H: torch.Tensor, K: torch.Tensor, rows: int) -> torch.Tensor:
+        """``(batch,)`` relative K error that rounding along the weak directions may leave: a
+        change of theta along each of them by its error bound ``eps max(rows, f) / s``."""
+        if res.weak is None or not bool(torch.isfinite(res.weak_size).any()):
+            return torch.zeros(H.shape[0], dtype=H.dtype, device=H.device)
+        m, l = self.problem.plant.ninputs, self.problem.nz
+        f = res.weak.shape[1]
+        eps = float(rank_cutoff(torch.ones(1, 1, dtype=H.dtype), rows, f)[0, 0])
+        size = torch.nan_to_num(res.weak_size, nan=math.inf)                     # (batch, W)
+        step = res.weak * (eps / size).unsqueeze(1) * res.theta.norm(dim=-1).reshape(-1, 1, 1)
+        dH = theta_to_kernel(step.transpose(1, 2), l)                            # (batch, W, l, l)
+        Huu = H[:, -m:, -m:].unsqueeze(1)
+        dK, _ = torch.linalg.solve_ex(Huu.expand(-1, dH.shape[1], -1, -1),
+                                      dH[..., -m:, :-m] - dH[..., -m:, -m:] @ torch.nan_to_num(K).unsqueeze(1))
+        rel = dK.abs().flatten(2).amax(-1) / K.abs().flatten(1).amax(-1, keepdim=True).clamp_min(1e-300)
+        return torch.nan_to_num(rel, nan=0.0).amax(-1)
 
     def step(self) -> IterationInfo:
         """Collect data under the current gain, solve, update the still-active episodes."""
@@ -117,20 +166,32 @@ class MultistepQLearner(IterativeLearner):
         finite_H = torch.isfinite(H_new).flatten(1).all(-1)
         finite_K = torch.isfinite(K_new).flatten(1).all(-1)
         finite = res.finite & finite_H & finite_K & ~grown
-        dH = (H_new - self.H).abs().flatten(1).amax(-1)
+        undetermined = self.undetermined(res)
+        dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
         dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
+        dK = (K_new - self.K).abs().flatten(1).amax(-1)
         update = active & finite
         self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
         scale = H_new.abs().flatten(1).amax(-1)
-        self.converged |= update & (dH <= self.settings.tol * scale)
+        Kmax = K_new.abs().flatten(1).amax(-1)
+        self.converged |= update & (dH <= self.tolerance() * scale)
         self.failed |= active & ~finite
-        self.monitor.record(self.iteration + 1, active, res, self.null, dH, scale, grown,
-                            res.finite, finite_H, finite_K)
+        weak = self.weak_limit(res, H_new, K_new, data.z.shape[1])
+        self.monitor.record(self.iteration + 1, active, res, self.invariants, undetermined, dH, scale,
+                            dK, Kmax, grown, res.finite, finite_H, finite_K, weak)
         self.iterations += active.cpu().long()
         self.iteration += 1
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
+
+    @staticmethod
+    def determined(dH: torch.Tensor, undetermined: torch.Tensor) -> torch.Tensor:
+        """``dH (batch, l, l)`` without its component along ``undetermined (batch, f, f)``."""
+        if not bool((undetermined != 0).any()):
+            return dH
+        theta = project_out(kernel_to_theta(dH), undetermined)
+        return theta_to_kernel(theta, dH.shape[-1])
 
     # -- status -------------------------------------------------------------------------------
     def status(self) -> list[str]:
@@ -142,11 +203,12 @@ class MultistepQLearner(IterativeLearner):
         """Per episode: the status, a one-line message and the numbers behind it (rank,
         condition number, last dH, signal growth, undetermined directions)."""
         st = self.settings
-        details = self.monitor.details(self.converged, tol=st.tol, cond_limit=st.cond_limit,
-                                       max_iterations=st.max_iterations)
+        details = self.monitor.details(self.converged, tol=self.tolerance(), cond_limit=st.cond_limit,
+                                       max_iterations=st.max_iterations,
+                                       noise=self.problem.noise is not None)
         if st.schedule == "every_step" and st.beta > 0:
             for d in details:
-                if d["status"] == "not_converged":
+                if d["status"] == Status.NOT_CONVERGED:
                     d["message"] += ("; under the every_step schedule the multistep target is "
                                      "biased (probing inside the windows), so dH need not reach "
                                      "tol: use window_start or bursts")

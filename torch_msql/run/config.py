@@ -254,7 +254,9 @@ SCHEMA = Section(doc="top level", fields={
         "initial_gain": Field(optional(as_matrix_or_batch), None, "K^0 (m, l - m); zeros if omitted"),
         "initial_kernel": Field(optional(as_number_or_matrix), None,
                                 "H^0: a number (times identity) or an (l, l) matrix; zeros if omitted"),
-        "rank_rtol": Field(as_float, 1e-10, "singular values below rank_rtol s_max count as lost rank", bounds=POS),
+        "rank_rtol": Field(optional(as_float), None, "override of the rank cut-off: singular values of the "
+                           "scaled features below rank_rtol s_max count as lost rank; null (auto): below "
+                           "eps max(rows, features) s_max, what the dtype can resolve", bounds=POS),
         "cond_limit": Field(as_float, 1e12, "condition number above which an episode is flagged", bounds=POS),
         "divergence_limit": Field(as_float, 1e6, "an episode whose measured signals exceed this many times "
                                   "their size after the warm-up is flagged diverged and frozen",

@@ -36,7 +36,7 @@ from .config import load_config
 from ..errors import ConfigError
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
-from ..learning.status import flag_unstable_evaluation
+from ..learning.status import evaluation_limits, flag_unstable_evaluation
 from .summary import format_summary
 
 __all__ = ["main", "run_experiment", "RunInterrupted"]
@@ -139,11 +139,8 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"]))
         evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms,
                       "tracking_rms_star": rms_star}
-        monitor = getattr(learner, "monitor", None)
-        if monitor is not None:         # a learned gain that blows up the rollout is never ok
-            limits = (monitor.scale * monitor.divergence_limit).tolist()
-            details = [flag_unstable_evaluation([d], [r], lim)[0]
-                       for d, r, lim in zip(details, rms, limits)]
+        # a learned gain that blows up the rollout is never ok, whichever learner learned it
+        details = flag_unstable_evaluation(details, rms, evaluation_limits(learner, problem))
     monitor = getattr(learner, "monitor", None)
     H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None else None
     result = {
