@@ -17,7 +17,8 @@ from torch_msql.run.build import build_ground_truth, build_learner, build_proble
 from torch_msql.run.config import resolve_config
 from torch_msql.learning.features import num_features
 from torch_msql.learning.identifiability import describe_direction, z_labels
-from torch_msql.learning.status import STATUSES, flag_unstable_evaluation
+from torch_msql.learning.status import (MESSAGES, STATUSES, Status, flag_unstable_evaluation, message,
+                                        resolve, worst)
 
 PAPER = {
     "name": "status",
@@ -208,3 +209,69 @@ def test_shipped_configs_ok(name):
     learner, truth = _learn(config)
     assert set(learner.status()) == {"ok"}
     assert float(_max_abs(learner.K, truth.K).max()) < 1e-8
+
+
+def test_status_enum_is_str_valued_ordered_and_has_one_template_each():
+    assert Status.OK == "ok" and json.dumps([Status.GUARD_TRIPPED]) == '["guard_tripped"]'
+    assert set(MESSAGES) == set(Status) and len(STATUSES) == len(Status)
+    assert {"guard_tripped", "not_admissible", "precision_limited"} <= set(STATUSES)
+    # precedence: the first declared flag that is set wins, OK where none is
+    flags = {Status.NOT_CONVERGED: torch.tensor([True, True, False]),
+             Status.DIVERGED: torch.tensor([True, False, False])}
+    assert resolve(3, flags) == [Status.DIVERGED, Status.NOT_CONVERGED, Status.OK]
+    assert worst(Status.RANK_DEFICIENT, Status.DIVERGED) == Status.DIVERGED
+    assert worst(Status.NOT_CONVERGED, Status.RANK_DEFICIENT) == Status.RANK_DEFICIENT
+    for status in Status:       # every template fills from the common fields
+        text = message(status, iteration=3, detail="d", advice="a", dtype="float32", cond="1e9",
+                       cond_limit="1e12")
+        assert text and "{" not in text
+
+
+def test_every_status_a_learner_can_emit_is_in_the_enum():
+    """Scan the package for status values: string literals compared with or assigned to a
+    status, ``Status.NAME`` references, and the statuses the docs of each learner promise."""
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2] / "torch_msql"
+    literal = re.compile(r"""(?:status\b[^\n=]*(?:==|!=|=)\s*|\[["']status["']\]\s*=\s*|return\s*\[\s*)["']([a-z_]+)["']""")
+    member = re.compile(r"\bStatus\.([A-Z_]+)\b")
+    seen_literals, seen_members = set(), set()
+    for path in root.rglob("*.py"):
+        text = path.read_text()
+        seen_literals |= set(literal.findall(text))
+        seen_members |= set(member.findall(text))
+    assert seen_members and seen_members <= set(Status.__members__)
+    assert seen_literals <= set(STATUSES), seen_literals - set(STATUSES)
+    # and the ones the learners emit by themselves, exercised
+    from torch_msql.baselines.policy_iteration import PolicyIterationLearner
+    from torch_msql.learning.guard import GuardedLearner
+    assert "Status.NOT_ADMISSIBLE" in Path(__import__("inspect").getsourcefile(PolicyIterationLearner)).read_text()
+    assert "Status.GUARD_TRIPPED" in Path(__import__("inspect").getsourcefile(GuardedLearner)).read_text()
+
+
+@pytest.mark.parametrize("method", ["bptt", "critic"])
+def test_unstable_evaluation_is_flagged_for_every_learner(tmp_path, monkeypatch, method):
+    """A learner without an episode monitor that ends 'converged' with a gain that blows up the
+    noise-free evaluation must be reported diverged, not ok (it used to be ok)."""
+    from torch_msql.learning.base import IterationInfo
+    from torch_msql.system.evaluation import closed_loop_radius
+    config = _config(learner__method=method, learner__max_iterations=1)
+    config["learner"]["critic"]["epochs"] = 1
+    problem = build_problem(config)
+    bad = torch.full((1, 1, problem.nzp), -50.0, dtype=torch.float64)
+    assert float(closed_loop_radius(problem, bad)[0]) > 1.0           # truly destabilizing
+
+    def step(self):
+        self.K = bad.clone()
+        self.converged = torch.ones_like(self.converged)
+        self.iteration += 1
+        self.iterations += 1
+        nan = torch.full((1,), math.nan, dtype=torch.float64)
+        self.last = IterationInfo(self.iteration, 1, nan, torch.tensor([problem.nz]), nan, torch.tensor([True]))
+        return self.last
+
+    cls = type(build_learner(config, problem))
+    monkeypatch.setattr(cls, "step", step)
+    result = train.run_experiment(config, tmp_path / "run", echo=False)
+    assert result["status"] == ["diverged"]
+    assert "does not stabilize the noise-free evaluation" in result["status_detail"][0]["message"]
