@@ -148,6 +148,7 @@ class EpisodeMonitor:
         self.gain_determined = torch.ones(batch, dtype=torch.bool)
         self.reference_only = torch.zeros(batch, dtype=torch.bool)  # K lacks only w(k-N) parts
         self.weak_limit = torch.zeros(batch, dtype=torch.float64)   # K error rounding may leave
+        self.tol = nan.clone()                                       # of the stopping rule
         self.directions: list[list[str]] = [[] for _ in range(batch)]
         self.weak: list[list[str]] = [[] for _ in range(batch)]
         self.basis: torch.Tensor | None = None      # (batch, f, f) undetermined directions
@@ -164,13 +165,14 @@ class EpisodeMonitor:
         return (act & (ratio > self.divergence_limit)).to(z.device)
 
     def record(self, iteration: int, active, res, invariants, undetermined, dH, Hmax, dK, Kmax,
-               grown, finite_data, finite_H, finite_K, weak_limit=None) -> None:
+               grown, finite_data, finite_H, finite_K, weak_limit=None, tol=None) -> None:
         """Store the numbers of this iteration for the episodes that were active in it.
 
         ``res``: the :class:`~.lstsq.LstsqResult`; ``invariants``: the
         :class:`~.identifiability.Invariants`; ``undetermined (batch, f, f)``: invariants and lost
         rank together; ``dH``, ``dK``: changes on the determined part; ``weak_limit (batch,)``:
-        relative K error that rounding along the weak directions may leave."""
+        relative K error that rounding along the weak directions may leave; ``tol (batch,)``: the
+        tolerance the stopping rule used."""
         act = active.cpu()
         cpu = lambda t: t.detach().cpu()  # noqa: E731
         l = len(self.labels)
@@ -207,6 +209,8 @@ class EpisodeMonitor:
             self.weak[b] = [] if weak is None else [
                 f"{describe_direction(weak[b, :, c], self.labels)} (excitation {_g(float(weak_size[b, c]))} s_max)"
                 for c in range(weak.shape[-1]) if math.isfinite(float(weak_size[b, c]))]
+        if tol is not None:
+            self.tol = torch.where(act, cpu(tol).double(), self.tol)
         if weak_limit is not None:
             self.weak_limit = torch.where(act, cpu(weak_limit).double(), self.weak_limit)
         self.iteration = torch.where(act, torch.full_like(self.iteration, iteration), self.iteration)
@@ -256,17 +260,18 @@ class EpisodeMonitor:
                    f"({n_inv} exact invariant(s) of the data, minimum-norm solution): {'; '.join(dirs)}"
                    ) if n_und and status != Status.RANK_DEFICIENT else ""
             limit = float(self.weak_limit[b])
+            tol_b = float(self.tol[b]) if math.isfinite(float(self.tol[b])) else tol
             weak_note = (f"; weakly excited: {weak[0]}, which may leave K off by about {_g(limit)} "
                          "relative: raise learner.exploration.scale (or learner.samples)"
                          ) if weak and limit > WEAK_K_TOL else ""
-            rule = (f"max|dH| {_g(dH)} on the determined part of H vs tol max|H| {_g(tol * Hmax)}, "
-                    f"max|dK| {_g(dK)} vs tol max|K| {_g(tol * Kmax)}")
+            rule = (f"max|dH| {_g(dH)} on the determined part of H vs tol max|H| {_g(tol_b * Hmax)} "
+                    f"(tol {_g(tol_b)}), max|dK| {_g(dK)}")
             fields = dict(iteration=j, detail="", advice="")
             if status == Status.OK:
                 fields["detail"] = rule + und + weak_note
             elif status == Status.NOT_CONVERGED:
                 causes = [f"the iteration limit learner.max_iterations {max_iterations} was reached "
-                          f"before the stopping rule (tol {tol:g}) fired"]
+                          f"before the stopping rule (learner.tol {tol:g}, or eps cond where larger) fired"]
                 if noise:
                     causes.append("measurement noise keeps dH from reaching tol")
                 fields.update(detail="last " + rule,
@@ -326,7 +331,7 @@ class EpisodeMonitor:
 
     # -- persistence ----------------------------------------------------------------------------
     _TENSORS = ("scale", "fault", "iteration", "rank", "cond", "dH", "Hmax", "dK", "Kmax", "growth",
-                "invariants", "undetermined", "gain_determined", "reference_only", "weak_limit")
+                "invariants", "undetermined", "gain_determined", "reference_only", "weak_limit", "tol")
 
     def state_dict(self) -> dict:
         sd = {k: getattr(self, k).clone() for k in self._TENSORS}

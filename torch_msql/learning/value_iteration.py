@@ -8,9 +8,11 @@ Iteration j, for every episode at once:
 
 where the last block of ``z[k+N_j]`` is the greedy action ``-K^j zp[k+N_j]``. Each episode stops
 when ``max|H^(j+1) - H^j| <= tol max|H^(j+1)|`` on the part of H the data determine (the exact
-invariants of :mod:`.identifiability` and lost rank removed from the difference); its H and K
-are frozen from then on while the others go on. The tolerance is never below what the working
-dtype can reach (:meth:`MultistepQLearner.tolerance`). beta = 0 is one-step value iteration.
+invariants of :mod:`.identifiability` and lost rank removed from the difference) and K has
+settled as far as that tolerance on H implies (:meth:`MultistepQLearner.gain_sensitivity`); its H and K are frozen from then on while the others
+go on. The tolerance is never below what the working dtype can reach
+(:meth:`MultistepQLearner.tolerance`) nor below what the solve resolves, eps cond of the scaled
+features (once H sits at that rounding floor, dH only fluctuates there). beta = 0 is one-step value iteration.
 No model enters the learning: only u, y, w (and the designer's reference generator F, w0, for
 its invariants).
 """
@@ -175,15 +177,29 @@ class MultistepQLearner(IterativeLearner):
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
         scale = H_new.abs().flatten(1).amax(-1)
         Kmax = K_new.abs().flatten(1).amax(-1)
-        self.converged |= update & (dH <= self.tolerance() * scale)
+        # Settled: the determined part of H and K changed by at most tol, or by what the solve
+        # can resolve (relative forward error eps cond of a least squares that fits exactly).
+        tol = torch.clamp(torch.finfo(H_new.dtype).eps * res.cond.to(H_new.dtype), min=self.tolerance())
+        tol = torch.nan_to_num(tol, nan=self.tolerance())
+        self.converged |= update & (dH <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
         self.failed |= active & ~finite
         weak = self.weak_limit(res, H_new, K_new, data.z.shape[1])
         self.monitor.record(self.iteration + 1, active, res, self.invariants, undetermined, dH, scale,
-                            dK, Kmax, grown, res.finite, finite_H, finite_K, weak)
+                            dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol)
         self.iterations += active.cpu().long()
         self.iteration += 1
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
+
+    def gain_sensitivity(self, H: torch.Tensor, Kmax: torch.Tensor) -> torch.Tensor:
+        """``(batch,)`` bound on max|dK| per unit max|dH|: from dK = Huu^-1 (dH_u,zp - dHuu K),
+        ``||Huu^-1||_inf (1 + m max|K|)``. K has settled to what the tolerance on H implies when
+        max|dK| <= tol max|H| times this."""
+        m = self.problem.plant.ninputs
+        inv, info = torch.linalg.inv_ex(H[:, -m:, -m:])
+        norm = torch.linalg.matrix_norm(inv, ord=float("inf"))
+        norm = torch.where(info == 0, norm, torch.full_like(norm, float("nan")))
+        return norm * (1 + m * Kmax)
 
     @staticmethod
     def determined(dH: torch.Tensor, undetermined: torch.Tensor) -> torch.Tensor:
