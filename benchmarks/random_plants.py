@@ -1,7 +1,7 @@
 """The random-plant suite's table: plants by class, share with K within 1e-6 of K*, worst K
 error, statuses (tests/learning/plant_suite.py has the generator and the truth).
 
-    python benchmarks/random_plants.py [--count 48] [--seed 2026] [--previous [COMMIT]] [--float32]
+    python benchmarks/random_plants.py [--count 42] [--seed 2026] [--previous [COMMIT]] [--float32]
 
 ``--previous`` runs the same suite against an earlier commit of the package (default 2c0768d,
 before the rank cut-off from precision and the stopping rule on the determined part: rank_rtol
@@ -48,7 +48,7 @@ def table(results: list[dict]) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--count", type=int, default=48)
+    ap.add_argument("--count", type=int, default=42)
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--previous", nargs="?", const=PREVIOUS, default=None)
     ap.add_argument("--float32", action="store_true")

@@ -36,7 +36,10 @@ class LstsqResult(NamedTuple):
     ``finite (batch,)``: False where the episode's data held NaN or Inf (its theta is zero);
     ``null``: the lost rank beyond the invariants (:class:`NullSpace`, None when there is none);
     ``weak (batch, f, MAX_WEAK)`` unit unscaled directions and ``weak_size (batch, MAX_WEAK)``
-    their relative singular values s / s_max (NaN where there is none; None if not asked)."""
+    their relative singular values s / s_max (NaN where there is none; None if not asked);
+    ``scaled (batch, f)``: the solution in the equilibrated coordinates the solver saw (its
+    error is bounded by about eps cond max|scaled|, which sets what a feature's coefficient
+    can resolve)."""
 
     theta: torch.Tensor
     rank: torch.Tensor
@@ -45,6 +48,7 @@ class LstsqResult(NamedTuple):
     null: NullSpace | None = None
     weak: torch.Tensor | None = None
     weak_size: torch.Tensor | None = None
+    scaled: torch.Tensor | None = None
 
 
 def rank_cutoff(s: torch.Tensor, rows: int, cols: int, rtol: float | None = None) -> torch.Tensor:
@@ -127,7 +131,8 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     weak_dirs = weak_size = None
     if weak:
         weak_dirs, weak_size = _weakest(A, s, rank, col_scale, finite)
-    return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size)
+    sol = torch.where(finite.unsqueeze(-1), sol, torch.zeros_like(sol))
+    return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size, sol)
 
 
 def _weakest(A, s, rank, col_scale, finite):

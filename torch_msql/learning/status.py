@@ -97,14 +97,15 @@ def worst(a: Status, b: Status) -> Status:
 
 
 # Fault codes: why an episode was frozen.
-NONE, NON_FINITE, DIVERGED, NO_GAIN = 0, 1, 2, 3
+NONE, NON_FINITE, DIVERGED, NO_GAIN, UNRESOLVED = 0, 1, 2, 3, 4
 MAX_DIRECTIONS = 3                     # undetermined directions spelled out per episode
 DIVERGENCE_LIMIT = 1e6                 # learners without their own learner.divergence_limit
 # A weak direction limits K when rounding along it can move K by more than this, relative.
 WEAK_K_TOL = 1e-6
-# precision_limited: the working precision resolves H to about eps cond; above this it cannot
-# resolve the problem (float64 then still resolves eps64 / eps times more).
-RESOLUTION_LIMIT = 1e-2
+# precision_limited (dtypes below float64): the working precision resolves K only to worse than
+# this, relative (the accuracy an ok episode is expected to have; float64 resolves eps64 / eps
+# times more from the same data).
+RESOLUTION_LIMIT = 1e-4
 
 
 def _g(x) -> str:
@@ -149,6 +150,7 @@ class EpisodeMonitor:
         self.reference_only = torch.zeros(batch, dtype=torch.bool)  # K lacks only w(k-N) parts
         self.weak_limit = torch.zeros(batch, dtype=torch.float64)   # K error rounding may leave
         self.tol = nan.clone()                                       # of the stopping rule
+        self.gain_res = nan.clone()                                  # K's resolution, relative
         self.directions: list[list[str]] = [[] for _ in range(batch)]
         self.weak: list[list[str]] = [[] for _ in range(batch)]
         self.basis: torch.Tensor | None = None      # (batch, f, f) undetermined directions
@@ -165,14 +167,16 @@ class EpisodeMonitor:
         return (act & (ratio > self.divergence_limit)).to(z.device)
 
     def record(self, iteration: int, active, res, invariants, undetermined, dH, Hmax, dK, Kmax,
-               grown, finite_data, finite_H, finite_K, weak_limit=None, tol=None) -> None:
+               grown, finite_data, finite_H, finite_K, weak_limit=None, tol=None, resolution=None,
+               unresolved=None) -> None:
         """Store the numbers of this iteration for the episodes that were active in it.
 
         ``res``: the :class:`~.lstsq.LstsqResult`; ``invariants``: the
         :class:`~.identifiability.Invariants`; ``undetermined (batch, f, f)``: invariants and lost
         rank together; ``dH``, ``dK``: changes on the determined part; ``weak_limit (batch,)``:
         relative K error that rounding along the weak directions may leave; ``tol (batch,)``: the
-        tolerance the stopping rule used."""
+        tolerance the stopping rule used; ``resolution (batch,)``: relative accuracy to which the
+        working precision resolves K."""
         act = active.cpu()
         cpu = lambda t: t.detach().cpu()  # noqa: E731
         l = len(self.labels)
@@ -209,6 +213,8 @@ class EpisodeMonitor:
             self.weak[b] = [] if weak is None else [
                 f"{describe_direction(weak[b, :, c], self.labels)} (excitation {_g(float(weak_size[b, c]))} s_max)"
                 for c in range(weak.shape[-1]) if math.isfinite(float(weak_size[b, c]))]
+        if resolution is not None:
+            self.gain_res = torch.where(act, cpu(resolution).double(), self.gain_res)
         if tol is not None:
             self.tol = torch.where(act, cpu(tol).double(), self.tol)
         if weak_limit is not None:
@@ -223,12 +229,15 @@ class EpisodeMonitor:
         fault[~fK] = torch.where(self.gain_determined, NON_FINITE, NO_GAIN)[~fK]   # Huu singular
         fault[~fd | ~fH] = NON_FINITE
         fault[grown] = DIVERGED
+        if unresolved is not None:
+            fault[cpu(unresolved) & fd & fH] = UNRESOLVED
         self.fault = torch.where(act & (self.fault == NONE), fault, self.fault)
 
     # -- reading --------------------------------------------------------------------------------
     def resolution(self) -> torch.Tensor:
-        """``(batch,)`` eps cond: the relative accuracy the working precision leaves on H."""
-        return self.eps * self.cond
+        """``(batch,)`` the relative accuracy to which the working precision resolves K (eps cond
+        where the learner does not say)."""
+        return torch.where(torch.isfinite(self.gain_res), self.gain_res, self.eps * self.cond)
 
     def status(self, converged: torch.Tensor, cond_limit: float) -> list[Status]:
         conv = converged.cpu()
@@ -237,7 +246,7 @@ class EpisodeMonitor:
             Status.NON_FINITE: self.fault == NON_FINITE,
             Status.DIVERGED: self.fault == DIVERGED,
             Status.RANK_DEFICIENT: (self.fault == NO_GAIN) | ~self.gain_determined,
-            Status.PRECISION_LIMITED: short & ~conv,
+            Status.PRECISION_LIMITED: short | (self.fault == UNRESOLVED),
             Status.ILL_CONDITIONED: self.cond > cond_limit,
             Status.NOT_CONVERGED: ~conv,
         })
@@ -289,12 +298,15 @@ class EpisodeMonitor:
                               advice="Excite the plant (raise learner.exploration.scale, or a signal other "
                               "than none)")
             elif status == Status.PRECISION_LIMITED:
+                res = float(self.resolution()[b])
                 fields.update(dtype=self.dtype_name,
-                              detail=f"the scaled features have condition number {_g(cond)}, so "
-                              f"{self.dtype_name} (eps {self.eps:.2g}) resolves H only to about "
-                              f"{_g(self.eps * cond)} relative (last max|dH| {_g(dH)}); float64 resolves "
-                              f"about {_g(torch.finfo(torch.float64).eps * cond)}",
-                              advice="Use dtype: float64")
+                              detail=f"with condition number {_g(cond)} of the scaled features and the "
+                              f"probing's share of the targets, {self.dtype_name} (eps {self.eps:.2g}) "
+                              f"resolves K only to about {_g(res)} relative (last max|dH| {_g(dH)}); the "
+                              f"same data in float64 would resolve about "
+                              f"{_g(res * torch.finfo(torch.float64).eps / self.eps)}",
+                              advice=("H and K are " + _kept(j) + ". " if int(self.fault[b]) == UNRESOLVED
+                                      else "") + "Use dtype: float64")
             elif status == Status.ILL_CONDITIONED:
                 fields.update(cond=_g(cond), cond_limit=f"{cond_limit:g}",
                               advice="raise the probing scale or learner.samples" + und)
@@ -306,9 +318,9 @@ class EpisodeMonitor:
             else:
                 fields.update(detail="the data or the solution", advice=f"H and K are {_kept(j)}")
             if self.eps > torch.finfo(torch.float64).eps and status in (Status.DIVERGED, Status.NON_FINITE) \
-                    and self.eps * cond > RESOLUTION_LIMIT:
-                fields["advice"] += (f"; in {self.dtype_name} the features (condition number {_g(cond)}) "
-                                     "are resolved only to about " f"{_g(self.eps * cond)}: use dtype: float64")
+                    and float(self.resolution()[b]) > RESOLUTION_LIMIT:
+                fields["advice"] += (f"; {self.dtype_name} resolves K here only to about "
+                                     f"{_g(float(self.resolution()[b]))} relative: use dtype: float64")
             out.append({
                 "status": status, "message": message(status, **fields), "iteration": j, "rank": rank,
                 "features": f, "cond": cond if math.isfinite(cond) else None,
@@ -331,7 +343,8 @@ class EpisodeMonitor:
 
     # -- persistence ----------------------------------------------------------------------------
     _TENSORS = ("scale", "fault", "iteration", "rank", "cond", "dH", "Hmax", "dK", "Kmax", "growth",
-                "invariants", "undetermined", "gain_determined", "reference_only", "weak_limit", "tol")
+                "invariants", "undetermined", "gain_determined", "reference_only", "weak_limit", "tol",
+                "gain_res")
 
     def state_dict(self) -> dict:
         sd = {k: getattr(self, k).clone() for k in self._TENSORS}

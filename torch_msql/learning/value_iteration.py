@@ -167,7 +167,11 @@ class MultistepQLearner(IterativeLearner):
         K_new = greedy_gain(H_new, self.problem.plant.ninputs)
         finite_H = torch.isfinite(H_new).flatten(1).all(-1)
         finite_K = torch.isfinite(K_new).flatten(1).all(-1)
-        finite = res.finite & finite_H & finite_K & ~grown
+        resolution = self.gain_resolution(res)
+        # Below float64 an iteration whose K the precision cannot resolve at all is not used
+        # (its gain would be rounding); the episode stops as precision_limited.
+        unresolved = ~(resolution <= 1.0) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
+        finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
         dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
         dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
@@ -185,11 +189,24 @@ class MultistepQLearner(IterativeLearner):
         self.failed |= active & ~finite
         weak = self.weak_limit(res, H_new, K_new, data.z.shape[1])
         self.monitor.record(self.iteration + 1, active, res, self.invariants, undetermined, dH, scale,
-                            dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol)
+                            dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol,
+                            resolution, unresolved)
         self.iterations += active.cpu().long()
         self.iteration += 1
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
+
+    def gain_resolution(self, res: LstsqResult) -> torch.Tensor:
+        """``(batch,)`` relative accuracy to which the working precision resolves K: the solve's
+        error, about ``eps cond max|scaled|``, over the largest coefficient of a feature with
+        u[k] (in the coordinates the solver saw). In the paper's experiment the probing's part
+        of the targets is about 1e-5 of the reference's, which float32 (eps 1.2e-7) cannot see."""
+        m, l = self.problem.plant.ninputs, self.problem.nz
+        from .identifiability import gain_features
+        sol = res.scaled.abs()
+        gain = sol[:, gain_features(l, m, sol.device)].amax(-1)
+        eps = torch.finfo(sol.dtype).eps
+        return eps * res.cond.to(sol.dtype) * sol.amax(-1) / gain.clamp_min(torch.finfo(sol.dtype).tiny)
 
     def gain_sensitivity(self, H: torch.Tensor, Kmax: torch.Tensor) -> torch.Tensor:
         """``(batch,)`` bound on max|dK| per unit max|dH|: from dK = Huu^-1 (dH_u,zp - dHuu K),
