@@ -37,7 +37,12 @@ def test_least_squares_recovers_h_star_from_its_own_fixed_point():
                          learner.probing, 40, 5)
     H, res = learner.solve(data)
     assert (res.rank == 28).all()
-    assert max_abs(H, truth.H).max() < 1e-10
+    # Exact data: only rounding separates H from H*. The least-squares forward error bound for a
+    # zero-residual system is of order eps cond(Phi_s) per unit of the solution, times a
+    # dimension factor (here max(rows, f) = 40); measured here 0.01-0.23 of eps cond max|H*|.
+    bound = 40 * torch.finfo(DT).eps * res.cond * truth.H.abs().flatten(1).amax(-1)
+    assert (max_abs(H, truth.H) <= bound).all()
+    assert (bound < 1e-8).all()                      # and that bound is a tight claim here
 
 
 def test_paper_experiment_reaches_the_optimum(paper_problem):

@@ -314,13 +314,14 @@ class EpisodeMonitor:
                 fields.update(detail=f"the measured signals grew to {_g(growth)} times their initial size "
                               f"(bound learner.divergence_limit {self.divergence_limit:g})",
                               advice=f"The policy K^{j - 1} destabilizes the plant; H and K are {_kept(j)}. "
-                              + DIVERGED_ADVICE)
+                              + (FIRST_DIVERGED_ADVICE if j <= 1 else DIVERGED_ADVICE))
             else:
                 fields.update(detail="the data or the solution", advice=f"H and K are {_kept(j)}")
-            if self.eps > torch.finfo(torch.float64).eps and status in (Status.DIVERGED, Status.NON_FINITE) \
-                    and float(self.resolution()[b]) > RESOLUTION_LIMIT:
+            if self.eps > torch.finfo(torch.float64).eps and status != Status.OK \
+                    and status != Status.PRECISION_LIMITED:
                 fields["advice"] += (f"; {self.dtype_name} resolves K here only to about "
-                                     f"{_g(float(self.resolution()[b]))} relative: use dtype: float64")
+                                     f"{_g(float(self.resolution()[b]))} relative: rerun in dtype: float64 to "
+                                     f"tell whether {self.dtype_name} is the cause")
             out.append({
                 "status": status, "message": message(status, **fields), "iteration": j, "rank": rank,
                 "features": f, "cond": cond if math.isfinite(cond) else None,
@@ -367,6 +368,14 @@ class EpisodeMonitor:
 DIVERGED_ADVICE = ("Start value iteration from a larger kernel (learner.initial_kernel, e.g. 10), use "
                    "learner.method: hybrid, or policy iteration (learner.method: policy_iteration) from a "
                    "known stabilizing learner.initial_gain")
+
+
+# Iteration 1 runs the initial gain on a behaviour trajectory as long as learner.samples: an
+# open-loop unstable plant under K^0 = 0 grows over it before value iteration has done anything.
+FIRST_DIVERGED_ADVICE = ("The initial gain K^0 (learner.initial_gain, zero by default) does not keep the "
+                         "plant within the bound over the first behaviour trajectory: give a stabilizing "
+                         "learner.initial_gain, or collect the first iteration's rows from shorter restarted "
+                         "behaviour trajectories")
 
 
 def evaluation_limits(learner, problem) -> list[float]:

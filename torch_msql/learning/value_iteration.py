@@ -41,6 +41,9 @@ __all__ = ["LearnerSettings", "MultistepQLearner", "TOL_EPS"]
 # The stopping tolerance is at least this many eps of the working dtype: dH of a converged run
 # sits at the rounding floor of the solve, a few hundred eps times the conditioning.
 TOL_EPS = 1000.0
+# Below float64, an iteration whose K is resolved only to worse than this (relative) is not used:
+# a gain that far off can destabilize the plant, and float64 resolves the same data.
+UNRESOLVED = 0.1
 
 
 @dataclass
@@ -168,9 +171,9 @@ class MultistepQLearner(IterativeLearner):
         finite_H = torch.isfinite(H_new).flatten(1).all(-1)
         finite_K = torch.isfinite(K_new).flatten(1).all(-1)
         resolution = self.gain_resolution(res)
-        # Below float64 an iteration whose K the precision cannot resolve at all is not used
-        # (its gain would be rounding); the episode stops as precision_limited.
-        unresolved = ~(resolution <= 1.0) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
+        # Below float64 an iteration whose K the precision cannot resolve is not used (its gain
+        # would be mostly rounding); the episode stops as precision_limited.
+        unresolved = ~(resolution <= UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
         dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
