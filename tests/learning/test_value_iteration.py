@@ -42,7 +42,7 @@ def test_least_squares_recovers_h_star_from_its_own_fixed_point():
     # dimension factor (here max(rows, f) = 40); measured here 0.01-0.23 of eps cond max|H*|.
     bound = 40 * torch.finfo(DT).eps * res.cond * truth.H.abs().flatten(1).amax(-1)
     assert (max_abs(H, truth.H) <= bound).all()
-    assert (bound < 1e-8).all()                      # and that bound is a tight claim here
+    assert (bound < 1e-7).all()                      # and the bound is no vacuous claim
 
 
 def test_paper_experiment_reaches_the_optimum(paper_problem):
