@@ -1,7 +1,7 @@
 """The random-plant suite's table: plants by class, share with K within 1e-6 of K*, worst K
 error, statuses (tests/learning/plant_suite.py has the generator and the truth).
 
-    python benchmarks/random_plants.py [--count 42] [--seed 2026] [--previous [COMMIT]] [--float32]
+    python benchmarks/random_plants.py [--count 48] [--seed 2026] [--previous [COMMIT]] [--float32]
 
 ``--previous`` runs the same suite against an earlier commit of the package (default 2c0768d,
 before the rank cut-off from precision and the stopping rule on the determined part: rank_rtol
@@ -27,13 +27,15 @@ PREVIOUS = "2c0768d"
 
 def table(results: list[dict]) -> str:
     groups = defaultdict(list)
-    for r in results:
+    for r in sorted(results, key=lambda r: (r["case"].unstable, r["case"].n)):
         c = r["case"]
-        groups[(f"n {c.n}", "unstable" if c.unstable else "stable")].append(r)
-        groups[("reference", c.reference)].append(r)
-    groups[("all", "")] = results
+        groups[(0, f"n {c.n}", "unstable" if c.unstable else "stable")].append(r)
+        groups[(1, "reference", c.reference)].append(r)
+        groups[(2, "awaits the data branch" if c.awaits_data_branch else "handled here",
+                "")].append(r)
+    groups[(3, "all", "")] = results
     lines = ["| class | | plants | K within 1e-6 | worst K error | statuses |", "|---|---|---:|---:|---:|---|"]
-    for (a, b), rs in groups.items():
+    for (_, a, b), rs in sorted(groups.items(), key=lambda kv: kv[0][0]):
         good = sum(r["K_error"] <= 1e-6 for r in rs)
         worst = max(r["K_error"] for r in rs)
         st = ", ".join(f"{k} {v}" for k, v in sorted(Counter(r["status"] for r in rs).items()))
@@ -42,13 +44,14 @@ def table(results: list[dict]) -> str:
     lines.append(f"\nok with K worse than 1e-4: {len(bad_ok)}")
     for r in results:
         if not r["K_error"] <= 1e-6 or r["status"] != "ok":
-            lines.append(f"- {r['case'].label}: {r['status']}, K error {r['K_error']:.1e}: {r['message'][:240]}")
+            lines.append(f"- {r['case'].label} (open-loop growth {r['case'].first_growth:.1e}): {r['status']}, "
+                         f"K error {r['K_error']:.1e}: {r['message'][:240]}")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--count", type=int, default=42)
+    ap.add_argument("--count", type=int, default=48)
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--previous", nargs="?", const=PREVIOUS, default=None)
     ap.add_argument("--float32", action="store_true")

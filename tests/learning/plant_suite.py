@@ -8,7 +8,9 @@ Plants: n 2-8, m and p 1-3, random (A, B, C) scaled to a spectral radius (stable
 open-loop unstable: 1.02-1.15), kept only when (A, B) and (A, C) are well conditioned
 (controllability and observability matrices of condition number below 1e6: the problem the
 learner gets is well posed); references constant (q = 1), one harmonic (q = 2) or two harmonics
-(q = 4) with random output maps; gamma in 0.5-0.99; Q = I, R = 0.1 I. Documented settings:
+(q = 4) with random output maps; gamma in 0.5-0.99; Q = I, R = 0.1 I; kept only when the optimal
+gain K* stabilizes the plant (a discounted optimum need not: it only needs sqrt(gamma) radius < 1,
+and a learner cannot run such a policy on the plant). Documented settings:
 window N = ceil(n / p) (the observability index of a generic plant; pN > n when p does not
 divide n, a redundant window), gaussian probing 0.05, samples = features + 10, window_start,
 beta 4, from K^0 = 0 and H^0 = 0.
@@ -22,12 +24,14 @@ when pN = n).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
 import torch
 
 import torch_msql as tm
+from torch_msql.system.evaluation import closed_loop_radius
 
 DT = torch.float64
 GAMMAS = (0.5, 0.8, 0.9, 0.95, 0.99)
@@ -45,6 +49,29 @@ class Case:
     reference: str
     gamma: float
     problem: tm.TrackingProblem
+
+    @property
+    def first_growth(self) -> float:
+        """How much the open loop (K^0 = 0) can grow over the first iteration's behaviour
+        trajectory (warm-up plus samples steps): spectral radius to that power."""
+        l = self.problem.nz
+        steps = self.problem.window + l * (l + 1) // 2 + 10
+        return float(torch.linalg.eigvals(self.problem.plant.A[0]).abs().max()) ** steps
+
+    @property
+    def long_first_trajectory(self) -> bool:
+        """Open-loop unstable and growing past the learner's divergence bound (1e6) over the first
+        behaviour trajectory: value iteration from K^0 = 0 needs shorter, restarted behaviour
+        trajectories for these (the data side of issue 9)."""
+        return self.first_growth > 1e6
+
+    @property
+    def awaits_data_branch(self) -> bool:
+        """The classes value iteration from K^0 = 0 cannot learn yet because of how the data are
+        collected (one behaviour trajectory as long as the number of unknowns): open-loop
+        unstable plants of order 6-8, and unstable plants that outgrow the bound over the first
+        trajectory. Everything else is the class this branch's numerics must handle."""
+        return self.unstable and (self.n >= 6 or self.long_first_trajectory)
 
     @property
     def label(self) -> str:
@@ -107,8 +134,10 @@ def make_cases(count: int, seed: int = 2026, orders=range(2, 9)) -> list[Case]:
         window = math.ceil(n / p)
         problem = tm.TrackingProblem(plant, exo, 1.0, 0.1, gamma, window)
         try:
-            problem.ground_truth()
+            truth = problem.ground_truth()
         except Exception:          # no stabilizing solution of the discounted ARE: not a case
+            continue
+        if not float(closed_loop_radius(problem, truth.K)[0]) < 1.0:
             continue
         cases.append(Case(n, m, p, unstable, reference, gamma, problem))
     return cases
@@ -148,7 +177,7 @@ def run_case(case: Case, *, dtype=DT, max_iterations: int = 100, **settings) -> 
     problem = case.problem
     truth = problem.ground_truth()
     if dtype != DT:
-        problem = problem.to(dtype)
+        problem = copy.deepcopy(problem).to(dtype)
     l = problem.nz
     st = tm.LearnerSettings(samples=l * (l + 1) // 2 + 10, max_iterations=max_iterations, **settings)
     probing = tm.Probing("gaussian", 0.05, 1, problem.plant.ninputs, seed=0, dtype=dtype)
