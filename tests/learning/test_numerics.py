@@ -5,7 +5,6 @@ part, and float32 said plainly (issue 9). Truth: the model-based Riccati solutio
 import copy
 import math
 
-import pytest
 import torch
 
 import torch_msql as tm

@@ -265,9 +265,9 @@ class EpisodeMonitor:
             n_inv, n_lost = int(self.invariants[b]), int(self.undetermined[b])
             dirs, weak = self.directions[b], self.weak[b]
             n_und = n_inv + n_lost
-            und = (f"; H is undetermined along {n_und} direction(s) that do not reach K "
-                   f"({n_inv} exact invariant(s) of the data, minimum-norm solution): {'; '.join(dirs)}"
-                   ) if n_und and status != Status.RANK_DEFICIENT else ""
+            und = (f"; H is undetermined along {n_und} direction(s) that leave the policy unchanged on "
+                   f"every window the data can show ({n_inv} exact invariant(s) of the data, minimum-norm "
+                   f"solution): {'; '.join(dirs)}") if n_und and status != Status.RANK_DEFICIENT else ""
             limit = float(self.weak_limit[b])
             tol_b = float(self.tol[b]) if math.isfinite(float(self.tol[b])) else tol
             weak_note = (f"; weakly excited: {weak[0]}, which may leave K off by about {_g(limit)} "

@@ -26,8 +26,8 @@ import torch
 
 from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
                        theta_to_kernel)
-from .identifiability import exact_invariants, exosystem_invariants, project_out, z_labels
-from .lstsq import LstsqResult, rank_cutoff, solve_bellman_lstsq
+from .identifiability import exact_invariants, exosystem_invariants, gain_features, project_out, z_labels
+from .lstsq import LstsqResult, solve_bellman_lstsq
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
@@ -138,14 +138,14 @@ class MultistepQLearner(IterativeLearner):
                                                device=inv.device)], -1)
         return torch.cat([inv, res.null.basis[..., inv.shape[-1]:]], -1)
 
-    def weak_limit(self, res: LstsqResult, H: torch.Tensor, K: torch.Tensor, rows: int) -> torch.Tensor:
+    def weak_limit(self, res: LstsqResult, H: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         """``(batch,)`` relative K error that rounding along the weak directions may leave: a
-        change of theta along each of them by its error bound ``eps max(rows, f) / s``."""
+        change of theta along each of them by the typical rounding error there, ``eps / s``
+        times the size of theta (the worst-case bound adds a factor max(rows, f))."""
         if res.weak is None or not bool(torch.isfinite(res.weak_size).any()):
             return torch.zeros(H.shape[0], dtype=H.dtype, device=H.device)
         m, l = self.problem.plant.ninputs, self.problem.nz
-        f = res.weak.shape[1]
-        eps = float(rank_cutoff(torch.ones(1, 1, dtype=H.dtype), rows, f)[0, 0])
+        eps = torch.finfo(H.dtype).eps
         size = torch.nan_to_num(res.weak_size, nan=math.inf)                     # (batch, W)
         step = res.weak * (eps / size).unsqueeze(1) * res.theta.norm(dim=-1).reshape(-1, 1, 1)
         dH = theta_to_kernel(step.transpose(1, 2), l)                            # (batch, W, l, l)
@@ -190,7 +190,7 @@ class MultistepQLearner(IterativeLearner):
         tol = torch.nan_to_num(tol, nan=self.tolerance())
         self.converged |= update & (dH <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
         self.failed |= active & ~finite
-        weak = self.weak_limit(res, H_new, K_new, data.z.shape[1])
+        weak = self.weak_limit(res, H_new, K_new)
         self.monitor.record(self.iteration + 1, active, res, self.invariants, undetermined, dH, scale,
                             dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol,
                             resolution, unresolved)
@@ -205,7 +205,6 @@ class MultistepQLearner(IterativeLearner):
         u[k] (in the coordinates the solver saw). In the paper's experiment the probing's part
         of the targets is about 1e-5 of the reference's, which float32 (eps 1.2e-7) cannot see."""
         m, l = self.problem.plant.ninputs, self.problem.nz
-        from .identifiability import gain_features
         sol = res.scaled.abs()
         gain = sol[:, gain_features(l, m, sol.device)].amax(-1)
         eps = torch.finfo(sol.dtype).eps
