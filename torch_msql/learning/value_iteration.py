@@ -173,7 +173,7 @@ class MultistepQLearner(IterativeLearner):
         resolution = self.gain_resolution(res)
         # Below float64 an iteration whose K the precision cannot resolve is not used (its gain
         # would be mostly rounding); the episode stops as precision_limited.
-        unresolved = ~(resolution <= UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
+        unresolved = (resolution > UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
         dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
@@ -205,6 +205,8 @@ class MultistepQLearner(IterativeLearner):
         u[k] (in the coordinates the solver saw). In the paper's experiment the probing's part
         of the targets is about 1e-5 of the reference's, which float32 (eps 1.2e-7) cannot see."""
         m, l = self.problem.plant.ninputs, self.problem.nz
+        if res.scaled is None:                  # a solve without Bellman features (identify)
+            return torch.full_like(res.cond, float("nan"), dtype=self.H.dtype)
         sol = res.scaled.abs()
         gain = sol[:, gain_features(l, m, sol.device)].amax(-1)
         eps = torch.finfo(sol.dtype).eps
