@@ -203,7 +203,12 @@ class EpisodeMonitor:
         inv_basis = cpu(invariants.basis).double()
         weak = None if res.weak is None else cpu(res.weak).double()
         weak_size = None if res.weak_size is None else cpu(res.weak_size).double()
-        for b in torch.nonzero(act).flatten().tolist():
+        described = (lost > 0) | (cpu(invariants.count) > 0)
+        if weak_size is not None:
+            described |= torch.isfinite(weak_size).any(-1)
+        for b in torch.nonzero(act & ~described).flatten().tolist():
+            self.directions[b], self.weak[b] = [], []
+        for b in torch.nonzero(act & described).flatten().tolist():     # spelled out only where any
             cols = []
             if null is not None and int(lost[b]):
                 cols = [nb[b, :, c] for c in range(nb.shape[-1]) if nb[b, :, c].abs().sum() > 0]
