@@ -78,8 +78,13 @@ def test_rank_cutoff_keeps_weak_directions_and_drops_exact_ones():
     Phi = (U * s) @ V.T
     theta = V[:, :5] @ torch.tensor([1.0, -2.0, 0.5, 1.5, 1.0], dtype=DT)   # no null component
     Y = Phi @ theta
-    res = solve_bellman_lstsq(Phi[None], Y[None], ninputs=1)
+    res = solve_bellman_lstsq(Phi[None], Y[None], ninputs=1, weak=True)
     assert int(res.rank[0]) == 5
+    # reported as weak, with its excitation (relative singular value of the equilibrated system
+    # the solver sees, so of the order of the constructed 1e-11) and its direction
+    assert 1e-12 < float(res.weak_size[0, 0]) < 1e-10
+    assert abs(float(res.weak[0, :, 0] @ V[:, 4])) > 0.9          # 0.95: equilibration tilts it
+    assert not torch.isfinite(res.weak_size[0, 1:]).any()
     # error along the weak direction: eps max(rows, f) / 1e-11 relative at most
     bound = float(rank_cutoff(torch.ones(1, 1, dtype=DT), rows, f)[0, 0]) / 1e-11 * float(theta.norm())
     assert float((res.theta[0] - theta).norm()) <= bound < 1e-2
