@@ -94,11 +94,11 @@ def _pick(take: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _full_null(res: LstsqResult, f: int) -> NullSpace:
-    """The :class:`NullSpace` of a solve in which every episode had full rank."""
-    B, device = res.theta.shape[0], res.theta.device
-    return NullSpace(torch.zeros(B, f, f, dtype=res.theta.dtype, device=device),
-                     torch.zeros(B, dtype=torch.long, device=device),
-                     torch.ones(B, dtype=torch.bool, device=device), res.cond)
+    """The :class:`NullSpace` of a solve in which no episode lost rank."""
+    batch, device = res.theta.shape[0], res.theta.device
+    return NullSpace(torch.zeros(batch, f, f, dtype=res.theta.dtype, device=device),
+                     torch.zeros(batch, dtype=torch.long, device=device),
+                     torch.ones(batch, dtype=torch.bool, device=device))
 
 
 class HybridLearner(MultistepQLearner):
@@ -114,10 +114,10 @@ class HybridLearner(MultistepQLearner):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        B = self.problem.batch
-        self.phase = torch.full((B,), VI, dtype=torch.long)
-        self.switched_at = torch.zeros(B, dtype=torch.long)
-        self.fallbacks = torch.zeros(B, dtype=torch.long)
+        batch = self.problem.batch
+        self.phase = torch.full((batch,), VI, dtype=torch.long)
+        self.switched_at = torch.zeros(batch, dtype=torch.long)
+        self.fallbacks = torch.zeros(batch, dtype=torch.long)
         self._evaluating = False
         self._test = None                                  # (admissible, margin) of the last solve
 
@@ -144,14 +144,17 @@ class HybridLearner(MultistepQLearner):
         null_vi = self.null
         ok, margin = admissible_kernel(H_eval, res_eval, null_eval, self.problem.plant.ninputs)
         self._test = (ok, margin)
-        if null_eval is None and null_vi is None:
-            self.null = None
-        else:
+        null = None
+        if null_eval is not None or null_vi is not None:
             f = res_vi.theta.shape[-1]
             a = null_eval if null_eval is not None else _full_null(res_eval, f)
             b = null_vi if null_vi is not None else _full_null(res_vi, f)
-            self.null = NullSpace(*(_pick(ok, x, y) for x, y in zip(a, b)))
-        res = LstsqResult(*(_pick(ok, x, y) for x, y in zip(res_eval, res_vi)))
+            null = NullSpace(*(_pick(ok, x, y) for x, y in zip(a, b)))
+        self.null = null
+        # the invariants come from the rows' z alone, the same for both solves (self.invariants)
+        res = LstsqResult(*(None if x is None and y is None else _pick(ok, x, y)
+                            for x, y in zip(res_eval._replace(null=None), res_vi._replace(null=None))))
+        res = res._replace(null=null)
         return _pick(ok, H_eval, H_vi), res
 
     def step(self) -> HybridIterationInfo:

@@ -38,7 +38,7 @@ from ..formatting import json_floats as _floats
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from ..learning.base import max_abs_error as _max_abs
-from ..learning.status import flag_unstable_evaluation
+from ..learning.status import evaluation_limits, flag_unstable_evaluation
 from .summary import format_summary
 
 __all__ = ["main", "run_experiment", "RunInterrupted"]
@@ -123,11 +123,8 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"]))
         evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms,
                       "tracking_rms_star": rms_star}
-        monitor = learner.monitor
-        if monitor is not None:         # a learned gain that blows up the rollout is never ok
-            limits = (monitor.scale * monitor.divergence_limit).tolist()
-            details = [flag_unstable_evaluation([d], [r], lim)[0]
-                       for d, r, lim in zip(details, rms, limits)]
+        # a learned gain that blows up the rollout is never ok, whichever learner learned it
+        details = flag_unstable_evaluation(details, rms, evaluation_limits(learner, problem))
     monitor = learner.monitor
     H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None else None
     result = {
