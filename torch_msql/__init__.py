@@ -13,6 +13,7 @@ A small public API over the modules underneath:
     ...     info = learner.step()
 """
 
+from . import _startup  # noqa: F401  (first: Ctrl-C while torch loads, under a command line)
 from .baselines.bptt import BPTTLearner, BPTTSettings
 from .errors import ConfigError, MsqlInputError, NumericalError, PlantError, RiccatiError
 from .system.evaluation import discounted_cost, rollout, tracking_rms

@@ -9,14 +9,17 @@
     torch-msql config-reference                       the config keys, defaults and meanings
 
 Each sub-command is the ``main(argv)`` of its module, imported only when chosen (the critic's
-Lightning import takes seconds); exit statuses are shared: 0 done, 2 bad input, 1 internal
-error, 130/143 interrupted.
+Lightning import takes seconds). Options, exit statuses and Ctrl-C are shared, in
+:mod:`torch_msql.run.exits`: ``--config``, ``--out``/``--run-dir``, ``--set KEY=VALUE``,
+``--debug``; 0 done, 2 bad input (one line), 1 internal error, 130/143 interrupted.
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
+
+from .run.exits import Interrupted, end_startup, exit_status, signal_name
 
 __all__ = ["COMMANDS", "main"]
 
@@ -53,12 +56,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if name == "resume":
         rest = ["--resume", *rest] if rest and not rest[0].startswith("-") else rest
-    module = importlib.import_module(COMMANDS[name][0])
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+    except KeyboardInterrupt as exc:
+        return exit_status(Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} while "
+                                       "starting; nothing was written"), False)
+    end_startup()
     try:
         return int(module.main(rest) or 0)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:      # a command that does not use run_main
+        return exit_status(exc, False)
 
 
 if __name__ == "__main__":

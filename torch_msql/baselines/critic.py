@@ -321,7 +321,8 @@ class CriticLearner(IterativeLearner):
                                   settings.critic_lr, settings.actor_lr, settings.actor_start).to(**like)
         if K0 is not None:
             if not settings.linear_actor:
-                raise ValueError("an initial gain needs the linear actor")
+                raise ConfigError("learner.initial_gain: needs learner.critic.linear_actor: true (an MLP "
+                                  "actor has no gain to start from)")
             with torch.no_grad():
                 self.module.gain_param.copy_(K0.to(**like).expand(B, m, l - m))
         self.prev: ActorCritic | None = None                  # Q_j, mu_j of the targets

@@ -222,6 +222,9 @@ def initial_guess(config: dict, problem: TrackingProblem):
         _check_shape(K0, (m, problem.nzp), "learner.initial_gain",
                      f"m x (mN + pN + q) = {m} x {problem.nzp}")
         _common_batch({"learner.initial_gain": K0.shape[0], "episodes": problem.batch})
+        if K0.shape[0] not in (1, problem.batch):     # the episodes come from the plant
+            raise ConfigError(f"learner.initial_gain: gives {K0.shape[0]} episodes but the plant gives "
+                              f"{problem.batch}; one entry per episode or a single entry")
     H0 = config["learner"]["initial_kernel"]
     if H0 is not None:
         H0 = torch.as_tensor(np.array(H0, dtype=float), **like)
@@ -232,6 +235,9 @@ def initial_guess(config: dict, problem: TrackingProblem):
         if not torch.allclose(H0, H0.transpose(-1, -2)):
             raise ConfigError("learner.initial_kernel: must be symmetric")
         _common_batch({"learner.initial_kernel": H0.shape[0], "episodes": problem.batch})
+        if H0.shape[0] not in (1, problem.batch):     # the episodes come from the plant
+            raise ConfigError(f"learner.initial_kernel: gives {H0.shape[0]} episodes but the plant gives "
+                              f"{problem.batch}; one entry per episode or a single entry")
     return H0, K0
 
 

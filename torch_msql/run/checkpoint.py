@@ -25,6 +25,7 @@ import torch
 import yaml
 
 from ..errors import ConfigError
+from .exits import EXIT_CODES
 from .rundir import atomic_write_bytes
 
 __all__ = ["CHECKPOINT", "FORMAT", "config_fingerprint", "snapshot", "save_checkpoint",
@@ -32,7 +33,6 @@ __all__ = ["CHECKPOINT", "FORMAT", "config_fingerprint", "snapshot", "save_check
 
 CHECKPOINT = "checkpoint.pt"
 FORMAT = 1
-EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}       # 128 + the signal number, as shells report
 
 
 def config_fingerprint(config: dict) -> str:
@@ -70,11 +70,12 @@ def save_checkpoint(run_dir: str | Path, snap: dict) -> None:
     atomic_write_bytes(Path(run_dir) / CHECKPOINT, buffer.getvalue())
 
 
-def load_checkpoint(run_dir: str | Path, config: dict) -> dict | None:
-    """The run's checkpoint (None if it stopped before its first iteration completed)."""
+def load_checkpoint(run_dir: str | Path, config: dict) -> dict:
+    """The run's checkpoint (every run writes one, for iteration 0, with its config.yaml)."""
     path = Path(run_dir) / CHECKPOINT
-    if not path.exists():
-        return None
+    if not path.is_file():
+        raise ConfigError(f"--resume: {str(Path(run_dir))!r} holds no {CHECKPOINT}, so there is nothing "
+                          "to go on from")
     try:
         snap = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated or foreign file; weights_only refuses pickled code

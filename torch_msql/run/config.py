@@ -400,12 +400,22 @@ def resolve_config(raw: dict) -> dict:
 def load_config(path: str | Path) -> dict:
     """Read and resolve a YAML config (safe loader only)."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file {str(path)!r} is a folder; give a YAML file such as "
+                          "configs/paper.yaml")
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})".replace("\n", " ")) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file in UTF-8 (byte {exc.start})") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {str(path)!r} cannot be read ({exc.strerror})") from None
+    if raw is None:
+        raise ConfigError(f"{path}: the file is empty (or only comments); a config needs at least a "
+                          "plant section, see configs/paper.yaml")
     return resolve_config(raw)
 
 

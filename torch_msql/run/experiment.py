@@ -1,7 +1,8 @@
 """Command line: learn a tracking controller from a YAML config.
 
-    python -m torch_msql.train --config configs/paper.yaml [--run-dir DIR]
-    python -m torch_msql.train --resume DIR
+    torch-msql train --config configs/paper.yaml [--run-dir DIR] [--set learner.beta=0 ...]
+    torch-msql resume DIR
+    python -m torch_msql.train ...        the same as torch-msql train
 
 Reads and checks the config (exit 2 with one message if anything is wrong, nothing written),
 computes the model-based optimum H*, K* to measure against, runs the learner (batched over
@@ -11,31 +12,32 @@ rollout and writes ``config.yaml`` and ``result.json`` into a fresh run folder.
 No run is lost: after every iteration ``checkpoint.pt`` is written (atomically); on SIGINT or
 SIGTERM the run stops after the iteration in progress, ``result.json`` says ``"run_state":
 "interrupted"`` with that iteration's H and K, and ``--resume DIR`` continues it to the same
-result as an uninterrupted run. Exit status: 0 done, 1 internal error (traceback with --debug),
-2 bad input (one line), 130 / 143 interrupted by SIGINT / SIGTERM.
+result as an uninterrupted run. A signal before the run folder exists leaves nothing behind.
+Exit status (:mod:`.exits`): 0 done, 1 internal error (traceback with --debug), 2 bad input
+(one line), 130 / 143 interrupted by SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
+import os
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import torch
 import yaml
 
 from .build import build_ground_truth, build_learner, build_problem, resolve_device
-from .checkpoint import (EXIT_CODES, GracefulStop, config_fingerprint, load_checkpoint, restore,
+from .checkpoint import (CHECKPOINT, GracefulStop, config_fingerprint, load_checkpoint, restore,
                          save_checkpoint, snapshot)
-from .exits import exit_status
+from .exits import Interrupted, command_parser, config_from_args, run_main, signal_name
 from .config import load_config
+from .limits import check_data_size
 from ..errors import ConfigError
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
-from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
+from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
 from ..learning.status import flag_unstable_evaluation
 from .summary import format_summary
 
@@ -45,12 +47,14 @@ __all__ = ["main", "run_experiment", "RunInterrupted"]
 TIMING_FIELDS = ("learn_time_s", "wall_time_s")
 
 
-class RunInterrupted(Exception):
+class RunInterrupted(Interrupted):
     """A signal stopped the run; its folder holds the last completed iteration (resumable)."""
 
     def __init__(self, signal_name: str, run_dir: Path, iteration: int):
-        super().__init__(f"interrupted by {signal_name} after iteration {iteration}")
-        self.signal_name, self.run_dir, self.iteration = signal_name, Path(run_dir), iteration
+        super().__init__(signal_name, f"interrupted by {signal_name} after iteration {iteration}; "
+                         f"{run_dir} holds its H and K; continue with: torch-msql resume {run_dir} "
+                         f"(or python -m torch_msql.train --resume {run_dir})")
+        self.run_dir, self.iteration = Path(run_dir), iteration
 
 
 def _max_abs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -177,32 +181,69 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
     return result
 
 
+def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learner, problem):
+    """The run folder, its history and time so far, and the checkpoint to fall back on.
+
+    A new run gets ``config.yaml`` and the iteration-0 checkpoint together: if either cannot be
+    written (or a second signal comes in between), what was made is removed again.
+    """
+    if resume:
+        run_dir = Path(run_dir)
+        snap = load_checkpoint(run_dir, config)
+        history, elapsed = restore(snap, learner, problem)
+        return run_dir, snap, history, elapsed
+    existed = run_dir is not None and Path(run_dir).is_dir()
+    run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
+    try:
+        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        snap = snapshot(fingerprint, learner, problem, [], 0.0)   # resumable from the start
+        save_checkpoint(run_dir, snap)
+    except BaseException:
+        discard_run_dir(run_dir, keep_folder=existed)
+        raise
+    return run_dir, snap, [], 0.0
+
+
 def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str | Path = "runs",
                    echo: bool = True, resume: bool = False, on_iteration=None) -> dict:
     """Run one resolved config end to end; returns the result dict written to result.json.
 
     ``resume``: ``run_dir`` is an interrupted run of this config; go on from its checkpoint.
     ``on_iteration(learner, record)`` is called after each completed (and checkpointed)
-    iteration. Raises :class:`RunInterrupted` after writing an interrupted run's result.json.
+    iteration. A signal before the run folder exists raises :class:`~.exits.Interrupted`
+    (nothing written); once it exists, :class:`RunInterrupted` (the folder is resumable).
     """
-    torch.manual_seed(config["seed"])
-    device = resolve_device(config["device"])
-    problem = build_problem(config, device)
-    truth = build_ground_truth(problem)       # raises before anything is written
-    learner = build_learner(config, problem)
-    history, elapsed, snap = [], 0.0, None
+    try:                                      # nothing is written before the run folder opens
+        torch.manual_seed(config["seed"])
+        device = resolve_device(config["device"])
+        problem = build_problem(config, device)
+        check_data_size(config, problem)
+        truth = build_ground_truth(problem)
+        learner = build_learner(config, problem)
+    except KeyboardInterrupt as exc:
+        what = f"{run_dir} is unchanged" if resume else "nothing was written"
+        raise Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} before the run "
+                          f"started; {what}") from None
     fingerprint = config_fingerprint(config)
-    if resume:
-        run_dir = Path(run_dir)
-        snap = load_checkpoint(run_dir, config)
-        if snap is not None:
-            history, elapsed = restore(snap, learner, problem)
-    else:
-        run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
-        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
-    if snap is None:                          # iteration 0: the run is resumable from the start
-        snap = snapshot(fingerprint, learner, problem, history, elapsed)
-        save_checkpoint(run_dir, snap)
+    stop = GracefulStop(echo=echo)            # from here a first signal asks to stop in order
+    with stop:
+        try:
+            run_dir, snap, history, elapsed = _open_run(config, run_dir, root, resume, fingerprint,
+                                                        learner, problem)
+        except KeyboardInterrupt as exc:      # a second signal while opening: nothing was kept
+            raise Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} before the run "
+                              "started; nothing was written") from None
+        try:
+            return _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, stop,
+                            fingerprint, echo, on_iteration)
+        except KeyboardInterrupt as exc:      # a further signal while wrapping up: the checkpoint holds
+            raise RunInterrupted(stop.requested or signal_name(exc), run_dir,
+                                 int(load_checkpoint(run_dir, config)["iteration"])) from None
+
+
+def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, stop, fingerprint,
+             echo, on_iteration) -> dict:
+    """The iterations, each checkpointed, then result.json (under ``stop``'s signal handlers)."""
     logger = _Logger(run_dir, config["logging"]["tensorboard"], config)
     if hasattr(learner, "attach_run_dir"):    # learners with a logger of their own (critic: Lightning)
         learner.attach_run_dir(run_dir, config["logging"]["tensorboard"])
@@ -210,22 +251,20 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
     start = time.perf_counter()
     wall = lambda: time.perf_counter() - start  # noqa: E731
     bar = _progress(config, learner.settings.max_iterations)
-    stop = GracefulStop(echo=echo)
     try:
-        with stop:
-            while not learner.done and stop.requested is None:
-                info = learner.step()
-                record = _record(info, learner, truth)
-                history.append(record)
-                snap = snapshot(fingerprint, learner, problem, history, elapsed + wall())
-                save_checkpoint(run_dir, snap)
-                logger.iteration(info.iteration, record)
-                if bar is not None:
-                    bar.update(1)
-                if on_iteration is not None:
-                    on_iteration(learner, record)
-    except KeyboardInterrupt:                 # a second signal, inside an iteration
-        stop.requested = stop.requested or "SIGINT"
+        while not learner.done and stop.requested is None:
+            info = learner.step()
+            record = _record(info, learner, truth)
+            history.append(record)
+            snap = snapshot(fingerprint, learner, problem, history, elapsed + wall())
+            save_checkpoint(run_dir, snap)
+            logger.iteration(info.iteration, record)
+            if bar is not None:
+                bar.update(1)
+            if on_iteration is not None:
+                on_iteration(learner, record)
+    except KeyboardInterrupt as exc:          # a second signal, inside an iteration
+        stop.requested = stop.requested or signal_name(exc)
         history, _ = restore(snap, learner, problem)        # back to the last completed one
         save_checkpoint(run_dir, snap)
     except Exception as exc:                  # an internal error: keep what was completed
@@ -271,43 +310,39 @@ def _resume_config(run_dir: str) -> dict:
         if state == "completed":
             raise ConfigError(f"--resume: {run_dir!r} is complete (result.json says completed); "
                               "nothing to resume")
+    if not (path / CHECKPOINT).is_file():     # every run writes it with config.yaml: it was removed
+        raise ConfigError(f"--resume: {run_dir!r} holds no {CHECKPOINT}, so there is nothing to go on "
+                          f"from; start a new run with --config {path / 'config.yaml'}")
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ConfigError(f"--resume: {run_dir!r} is not writable, so the run cannot go on there")
     return load_config(path / "config.yaml")
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m torch_msql.train", description=__doc__.split("\n\n")[0])
-    what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument("--config", help="YAML config file")
-    what.add_argument("--resume", metavar="DIR", help="continue an interrupted run in DIR")
-    p.add_argument("--run-dir", default=None, help="output folder (new or empty); default: a fresh "
-                   "folder under runs/")
-    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+def _parser():
+    p = command_parser("torch-msql train", __doc__.split("\n\n")[0])
+    p.add_argument("--resume", metavar="DIR", default=None, help="continue an interrupted run in DIR "
+                   "(torch-msql resume DIR)")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
-    if args.resume is not None and args.run_dir is not None:
-        parser.error("--run-dir cannot be used with --resume (the run folder is DIR)")
-    try:
-        with warnings.catch_warnings():
-            if not args.debug:      # overflow and the like: the per-episode status reports them
-                warnings.simplefilter("ignore", RuntimeWarning)
-            if args.resume is not None:
-                run_experiment(_resume_config(args.resume), args.resume, resume=True)
-            else:
-                run_experiment(load_config(args.config), args.run_dir)
-    except RunInterrupted as exc:
-        print(f"{exc}; {exc.run_dir} holds its H and K; continue with: python -m torch_msql.train "
-              f"--resume {exc.run_dir}", file=sys.stderr)
-        return EXIT_CODES.get(exc.signal_name, 130)
-    except KeyboardInterrupt:
-        print("interrupted before the run started; nothing was written", file=sys.stderr)
-        return 130
-    except Exception as exc:  # bad input: exit 2; internal errors: exit 1, traceback under --debug
-        return exit_status(exc, args.debug)
+def _train(args) -> int:
+    if args.resume is None:
+        if args.config is None:
+            raise ConfigError("--config FILE (or --resume DIR) is required")
+        run_experiment(config_from_args(args), args.out)
+        return 0
+    for given, option in ((args.config, "--config"), (args.out, "--run-dir/--out"),
+                          (args.overrides, "--set")):
+        if given:
+            raise ConfigError(f"{option} cannot be used with --resume: the run goes on with the "
+                              "config and folder it started with")
+    run_experiment(_resume_config(args.resume), args.resume, resume=True)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``torch-msql train`` / ``python -m torch_msql.train``; the exit status (see the module doc)."""
+    return run_main(_train, _parser().parse_args(argv))
 
 
 if __name__ == "__main__":

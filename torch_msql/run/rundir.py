@@ -11,8 +11,8 @@ from pathlib import Path
 
 from ..errors import ConfigError
 
-__all__ = ["new_run_dir", "claim_run_dir", "atomic_write_text", "atomic_write_bytes", "atomic_write_json",
-           "safe_name"]
+__all__ = ["new_run_dir", "claim_run_dir", "discard_run_dir", "atomic_write_text", "atomic_write_bytes",
+           "atomic_write_json", "safe_name"]
 
 
 def safe_name(name: str) -> str:
@@ -21,32 +21,81 @@ def safe_name(name: str) -> str:
     return cleaned[:80]
 
 
+def _unusable(path: Path, exc: OSError, what: str) -> ConfigError:
+    reason = exc.strerror or type(exc).__name__
+    if isinstance(exc, (NotADirectoryError, FileExistsError)):
+        reason = "a file is in the way"
+    return ConfigError(f"{what}: cannot create {str(path)!r} ({reason}); choose another folder")
+
+
+def _check_writable(path: Path, what: str) -> None:
+    """A probe file, made and removed: the permissions as the file system applies them
+    (os.access says yes to root on a read-only mount)."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test.")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"{what}: {str(path)!r} is not writable ({exc.strerror or type(exc).__name__}); "
+                          "choose another folder") from None
+
+
 def new_run_dir(name: str, root: str | Path = "runs") -> Path:
     """``root/<name>-<YYYYmmdd-HHMMSS>[-i]``, created empty and never an existing folder."""
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _unusable(root, exc, "run folder root") from None
     stamp = time.strftime("%Y%m%d-%H%M%S")
     base = f"{safe_name(name)}-{stamp}"
     for i in range(1000):
         path = root / (base if i == 0 else f"{base}-{i}")
         try:
             path.mkdir()
-            return path
         except FileExistsError:
             continue
-    raise RuntimeError(f"could not find a free run folder name under {root}")
+        except OSError as exc:
+            raise _unusable(path, exc, f"run folder under {str(root)!r} (or choose --run-dir)") from None
+        _check_writable(path, "run folder")
+        return path
+    raise ConfigError(f"no free run folder name under {str(root)!r} for {base}; choose --run-dir")
 
 
 def claim_run_dir(path: str | Path) -> Path:
-    """Use ``path`` as the run folder: it may not exist yet or be empty, never hold files."""
+    """Use ``path`` as the run folder: it may not exist yet or be empty, never hold files.
+    Refused (:class:`ConfigError`, nothing made) when it cannot be created or written."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ConfigError(f"--run-dir: {str(path)!r} exists and is not a folder")
     if path.is_dir() and any(path.iterdir()):
         raise ConfigError(f"--run-dir: {str(path)!r} is not empty; nothing was written. Choose a new "
                           "folder, or leave --run-dir out for a fresh one under runs/")
-    path.mkdir(parents=True, exist_ok=True)
+    existed = path.is_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _unusable(path, exc, "--run-dir") from None
+    try:
+        _check_writable(path, "--run-dir")
+    except ConfigError:
+        if not existed:
+            path.rmdir()
+        raise
     return path
+
+
+def discard_run_dir(path: str | Path, keep_folder: bool) -> None:
+    """Undo a run folder that never started: the files written into it, and the folder itself
+    unless it was there before (``keep_folder``). Only ever called on a folder found empty."""
+    path = Path(path)
+    for name in ("config.yaml", "checkpoint.pt"):
+        (path / name).unlink(missing_ok=True)
+    if not keep_folder:
+        try:
+            path.rmdir()
+        except OSError:         # something else appeared in it: leave it
+            pass
 
 
 def _atomic_write(path: str | Path, data: str | bytes) -> None:
