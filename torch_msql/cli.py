@@ -19,7 +19,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from .run.exits import Interrupted, end_startup, exit_status, signal_name
+from .run.exits import INTERRUPTS, Interrupted, end_startup, exit_status, signal_name
 
 __all__ = ["COMMANDS", "main"]
 
@@ -58,13 +58,13 @@ def main(argv: list[str] | None = None) -> int:
         rest = ["--resume", *rest] if rest and not rest[0].startswith("-") else rest
     try:
         module = importlib.import_module(COMMANDS[name][0])
-    except KeyboardInterrupt as exc:
+    except INTERRUPTS as exc:
         return exit_status(Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} while "
                                        "starting; nothing was written"), False)
     end_startup()
     try:
         return int(module.main(rest) or 0)
-    except KeyboardInterrupt as exc:      # a command that does not use run_main
+    except INTERRUPTS as exc:      # a command that does not use run_main
         return exit_status(exc, False)
 
 

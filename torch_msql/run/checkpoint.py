@@ -8,7 +8,7 @@ learning time so far, plus a fingerprint of the resolved config. It is written a
 containers only, never arbitrary pickles.
 
 :class:`GracefulStop` turns the first SIGINT (Ctrl-C) or SIGTERM into a request to stop after
-the iteration in progress; a second one interrupts at once (KeyboardInterrupt).
+the iteration in progress; a second one interrupts at once (:class:`~.exits.StopNow`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import torch
 import yaml
 
 from ..errors import ConfigError
-from .exits import EXIT_CODES
+from .exits import EXIT_CODES, StopNow
 from .rundir import atomic_write_bytes
 
 __all__ = ["CHECKPOINT", "FORMAT", "config_fingerprint", "snapshot", "save_checkpoint",
@@ -117,7 +117,7 @@ def restore(snap: dict, learner, problem) -> tuple[list, float]:
 
 class GracefulStop:
     """Context manager: the first SIGINT/SIGTERM sets :attr:`requested` (the signal's name), the
-    second raises KeyboardInterrupt. Handlers are installed only in the main thread and the
+    second raises :class:`~.exits.StopNow`. Handlers are installed only in the main thread and the
     previous ones are put back on exit."""
 
     SIGNALS = ("SIGINT", "SIGTERM")
@@ -130,7 +130,7 @@ class GracefulStop:
     def _handle(self, signum, frame):
         name = signal.Signals(signum).name
         if self.requested is not None:
-            raise KeyboardInterrupt(name)
+            raise StopNow(name)
         self.requested = name
         if self.echo:
             print(f"{name}: stopping after the iteration in progress (again to stop at once)",

@@ -34,8 +34,8 @@ import warnings
 
 from ..errors import MsqlInputError
 
-__all__ = ["EXIT_CODES", "Interrupted", "one_line", "exit_status", "signal_name", "common_parser",
-           "command_parser", "config_from_args", "run_main", "guard_startup", "end_startup"]
+__all__ = ["EXIT_CODES", "Interrupted", "StopNow", "one_line", "exit_status", "signal_name", "common_parser",
+           "INTERRUPTS", "command_parser", "config_from_args", "run_main", "guard_startup", "end_startup"]
 
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}       # 128 + the signal number, as shells report
 
@@ -48,12 +48,21 @@ class Interrupted(Exception):
         self.signal_name = signal_name
 
 
+class StopNow(BaseException):
+    """A second signal: stop at once (raised by :class:`~.checkpoint.GracefulStop`; ``args[0]``
+    is the signal's name). Not a KeyboardInterrupt on purpose: Lightning's Trainer turns that
+    into ``sys.exit(1)`` and ignores SIGINT from then on, a BaseException it lets through."""
+
+
+INTERRUPTS = (KeyboardInterrupt, StopNow)
+
+
 def one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split("\n"))
 
 
-def signal_name(exc: KeyboardInterrupt) -> str:
-    """The signal behind a KeyboardInterrupt (GracefulStop raises it with SIGTERM's name)."""
+def signal_name(exc: BaseException) -> str:
+    """The signal behind a KeyboardInterrupt or :class:`StopNow` (SIGINT unless it names one)."""
     name = exc.args[0] if exc.args else None
     return name if name in EXIT_CODES else "SIGINT"
 
@@ -63,7 +72,7 @@ def exit_status(exc: BaseException, debug: bool) -> int:
     if isinstance(exc, Interrupted):
         print(one_line(exc), file=sys.stderr)
         return EXIT_CODES.get(exc.signal_name, 130)
-    if isinstance(exc, KeyboardInterrupt):
+    if isinstance(exc, INTERRUPTS):
         name = signal_name(exc)
         print(f"interrupted by {name}", file=sys.stderr)
         return EXIT_CODES[name]
@@ -133,7 +142,7 @@ def run_main(fn, args: argparse.Namespace) -> int:
             if not debug:       # overflow and the like: the per-episode status reports them
                 warnings.simplefilter("ignore", RuntimeWarning)
             return int(fn(args) or 0)
-    except (Exception, KeyboardInterrupt) as exc:
+    except (Exception, *INTERRUPTS) as exc:
         return exit_status(exc, debug)
 
 

@@ -32,12 +32,13 @@ import yaml
 from .build import build_ground_truth, build_learner, build_problem, resolve_device
 from .checkpoint import (CHECKPOINT, GracefulStop, config_fingerprint, load_checkpoint, restore,
                          save_checkpoint, snapshot)
-from .exits import Interrupted, command_parser, config_from_args, run_main, signal_name
+from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .config import load_config
 from .limits import check_data_size
 from ..errors import ConfigError
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
-from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
+from .rundir import (atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir,
+                     json_floats as _floats)
 from ..learning.status import flag_unstable_evaluation
 from .summary import format_summary
 
@@ -60,17 +61,6 @@ class RunInterrupted(Interrupted):
 def _max_abs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """max|a - b| per episode: ``(batch, ...)`` -> ``(batch,)``."""
     return (a - b).abs().flatten(1).amax(-1)
-
-
-def _floats(t: torch.Tensor) -> list:
-    """A tensor as nested lists with NaN and Inf written as null (strict JSON)."""
-    values = t.detach().cpu().double().tolist()
-
-    def clean(v):
-        if isinstance(v, list):
-            return [clean(x) for x in v]
-        return v if math.isfinite(v) else None
-    return clean(values)
 
 
 class _Logger:
@@ -220,7 +210,7 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
         check_data_size(config, problem)
         truth = build_ground_truth(problem)
         learner = build_learner(config, problem)
-    except KeyboardInterrupt as exc:
+    except INTERRUPTS as exc:
         what = f"{run_dir} is unchanged" if resume else "nothing was written"
         raise Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} before the run "
                           f"started; {what}") from None
@@ -230,13 +220,13 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
         try:
             run_dir, snap, history, elapsed = _open_run(config, run_dir, root, resume, fingerprint,
                                                         learner, problem)
-        except KeyboardInterrupt as exc:      # a second signal while opening: nothing was kept
+        except INTERRUPTS as exc:      # a second signal while opening: nothing was kept
             raise Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} before the run "
                               "started; nothing was written") from None
         try:
             return _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, stop,
                             fingerprint, echo, on_iteration)
-        except KeyboardInterrupt as exc:      # a further signal while wrapping up: the checkpoint holds
+        except INTERRUPTS as exc:      # a further signal while wrapping up: the checkpoint holds
             raise RunInterrupted(stop.requested or signal_name(exc), run_dir,
                                  int(load_checkpoint(run_dir, config)["iteration"])) from None
 
@@ -263,7 +253,7 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
                 bar.update(1)
             if on_iteration is not None:
                 on_iteration(learner, record)
-    except KeyboardInterrupt as exc:          # a second signal, inside an iteration
+    except INTERRUPTS as exc:          # a second signal, inside an iteration
         stop.requested = stop.requested or signal_name(exc)
         history, _ = restore(snap, learner, problem)        # back to the last completed one
         save_checkpoint(run_dir, snap)

@@ -1,6 +1,6 @@
 """The load step: a controller that runs continuously, notices a plant change and re-learns.
 
-    torch-msql online --config configs/online.yaml [--run-dir DIR]
+    torch-msql online --config configs/online.yaml [--run-dir DIR] [--set online.step_at=2000 ...]
 
 One physical trajectory (the ``bursts`` schedule; window_start's side rollouts need a resettable
 plant). The run alternates two modes:
@@ -25,7 +25,6 @@ gain errors against K* of the plant before and after), ``online.png`` and Tensor
 
 from __future__ import annotations
 
-import argparse
 import copy
 import math
 import sys
@@ -36,12 +35,13 @@ import torch
 import yaml
 
 from .build import build_learner, build_probing, build_problem
-from .config import load_config, resolve_config
-from .exits import exit_status
+from .config import resolve_config
+from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
+from .limits import check_data_size
 from ..errors import ConfigError
 from ..learning.features import quadratic_form
 from ..system.problem import TrackingProblem
-from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
+from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, json_floats, new_run_dir
 from ..system.trace import Trace
 
 __all__ = ["run_online", "main", "after_config", "LoadStep"]
@@ -128,8 +128,7 @@ def _max_abs(a, b):
     return (a - b).abs().flatten(1).amax(-1)
 
 
-def _floats(t: torch.Tensor) -> list:
-    return [v if math.isfinite(v) else None for v in t.detach().cpu().double().reshape(-1).tolist()]
+_floats = json_floats          # shape-preserving: K stays (batch, m, nzp) as in train's result.json
 
 
 def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | Path = "runs",
@@ -137,17 +136,31 @@ def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | P
     """Run the online mode of a resolved config; returns the result written to result.json
     (plus the ``trace`` tensors and per-step records under ``_series``, not written)."""
     _check(config)
-    torch.manual_seed(config["seed"])
-    cfg_after = after_config(config)
-    before, after = build_problem(config), build_problem(cfg_after)
-    if (before.batch, before.nz) != (after.batch, after.nz):
-        raise ConfigError("online.plant_after: the plant after the step must have the same sizes and "
-                          "episodes as before")
-    truth_before, truth_after = before.ground_truth(), after.ground_truth()
-    oc = config["online"]
+    try:                                      # nothing is written before the run folder opens
+        torch.manual_seed(config["seed"])
+        cfg_after = after_config(config)
+        before, after = build_problem(config), build_problem(cfg_after)
+        if (before.batch, before.nz) != (after.batch, after.nz):
+            raise ConfigError("online.plant_after: the plant after the step must have the same sizes "
+                              "and episodes as before")
+        check_data_size(config, before)
+        truth_before, truth_after = before.ground_truth(), after.ground_truth()
+    except INTERRUPTS as exc:
+        raise Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} before the run "
+                          "started; nothing was written") from None
+    existed = run_dir is not None and Path(run_dir).is_dir()
     run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
-    atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+    try:
+        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        return _run(config, run_dir, before, after, truth_before, truth_after, echo)
+    except INTERRUPTS as exc:          # one trajectory, not resumable: leave no half run behind
+        discard_run_dir(run_dir, keep_folder=existed)
+        raise Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)}; an online run cannot "
+                          f"be resumed, so {run_dir} was removed again; run it again") from None
 
+
+def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dict:
+    oc = config["online"]
     start = time.perf_counter()
     world = LoadStep(before, after, oc["step_at"])
     trace = Trace(before)
@@ -243,9 +256,39 @@ def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | P
     T_run = arrays["e"].shape[1]
     result["_series"] = {**arrays, **{k: torch.stack(v[:T_run], 1) for k, v in series.items()}}
     _figure(result, run_dir, config)
+    if config["logging"]["tensorboard"]:
+        _scalars(run_dir, history, result["_series"], result["phases"])
     if echo:
         print(format_online(result, run_dir))
     return result
+
+
+def _scalars(run_dir: Path, history: list, series: dict, phases: list) -> None:
+    """TensorBoard scalars against the sample index, grouped by phase: ``learn/`` per iteration
+    (dH, K errors against both optima, N_j), ``run/`` per sample of the running policy (the
+    detector statistic), ``error/`` per sample (the gain that ran against K* before and after);
+    each the max over episodes."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    def worst(values):
+        finite = [v for v in values if v is not None]
+        return max(finite) if finite else math.nan
+
+    with SummaryWriter(log_dir=str(run_dir)) as w:
+        for h in history:
+            w.add_scalar("learn/dH_max", worst(h["dH"]), h["sample"])
+            w.add_scalar("learn/K_error_before_max", worst(h["K_error_before"]), h["sample"])
+            w.add_scalar("learn/K_error_after_max", worst(h["K_error_after"]), h["sample"])
+            w.add_scalar("learn/N_j", h["N_j"], h["sample"])
+        stat = series["stat"].amax(0)                                   # (T,)
+        err_before, err_after = series["K_err_before"].amax(0), series["K_err_after"].amax(0)
+        for mode, first, last in phases:
+            for k in range(first, min(last, stat.shape[0])):
+                if mode == "run":
+                    w.add_scalar("run/detector_statistic_max", float(stat[k]), k)
+        for k in range(err_before.shape[0]):
+            w.add_scalar("error/K_before_max", float(err_before[k]), k)
+            w.add_scalar("error/K_after_max", float(err_after[k]), k)
 
 
 def _figure(result: dict, run_dir: Path, config: dict) -> None:
@@ -277,19 +320,16 @@ def format_online(result: dict, run_dir) -> str:
 
 
 def _parser():
-    p = argparse.ArgumentParser(prog="torch-msql online", description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", required=True, help="YAML config with an online section")
-    p.add_argument("--run-dir", default=None, help="output folder (new or empty)")
-    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
-    return p
+    return command_parser("torch-msql online", __doc__.split("\n\n")[0])
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        run_online(load_config(args.config), args.run_dir)
-    except Exception as exc:
-        return exit_status(exc, args.debug)
+    """``torch-msql online --config FILE [--run-dir DIR] [--set KEY=VALUE ...]``."""
+    return run_main(_online, _parser().parse_args(argv))
+
+
+def _online(args) -> int:
+    run_online(config_from_args(args), args.out)
     return 0
 
 

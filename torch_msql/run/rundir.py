@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import tempfile
@@ -12,7 +13,7 @@ from pathlib import Path
 from ..errors import ConfigError
 
 __all__ = ["new_run_dir", "claim_run_dir", "discard_run_dir", "atomic_write_text", "atomic_write_bytes",
-           "atomic_write_json", "safe_name"]
+           "atomic_write_json", "json_floats", "safe_name"]
 
 
 def safe_name(name: str) -> str:
@@ -124,6 +125,16 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """:func:`atomic_write_text` for bytes (checkpoints)."""
     _atomic_write(path, data)
+
+
+def json_floats(t) -> list | float | None:
+    """A tensor as (nested) lists of its shape, ``(batch, m, nzp)`` stays three deep, with NaN
+    and Inf written as null (strict JSON). The one conversion of every result.json."""
+    def clean(v):
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v if math.isfinite(v) else None
+    return clean(t.detach().cpu().double().tolist())
 
 
 def atomic_write_json(path: str | Path, obj) -> None:
