@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from torch_msql.run import experiment as train
@@ -28,6 +29,7 @@ def _write(tmp_path, cfg, name="cfg.yaml"):
     return path
 
 
+@pytest.mark.slow
 def test_cli_subprocess_writes_result_and_events(tmp_path):
     cfg = _write(tmp_path, TINY)
     run_dir = tmp_path / "run"

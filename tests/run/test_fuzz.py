@@ -15,12 +15,15 @@ from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from torch_msql.run import experiment as train
 from torch_msql.learning.status import STATUSES
+
+pytestmark = pytest.mark.slow
 
 FUZZ = settings(max_examples=30, deadline=timedelta(seconds=10), derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow])

@@ -83,3 +83,32 @@ def test_online_config_errors(tmp_path, change, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         run_online(cfg, tmp_path / "run", echo=False)
     assert not (tmp_path / "run").exists()                    # nothing written
+
+
+def test_result_keeps_the_gain_shapes_and_tensorboard_gets_scalars(tmp_path):
+    """K, K_star_before, K_star_after keep (batch, m, nzp) as train's result.json does; the
+    TensorBoard log has the detector statistic and the K errors, grouped by phase."""
+    import json
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = _config()
+    cfg["logging"]["tensorboard"] = True
+    run_dir = tmp_path / "run"
+    run_online(cfg, run_dir, echo=False)
+    saved = json.loads((run_dir / "result.json").read_text())
+    after, before = _truth(40.0), _truth(50.0)
+    for key, truth in (("K", after), ("K_star_after", after), ("K_star_before", before)):
+        K = torch.tensor(saved[key], dtype=torch.float64)
+        assert K.shape == truth.K.shape == (1, 1, 6), key
+        assert (K - truth.K).abs().max() <= 1e-6, key
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"learn/dH_max", "learn/K_error_before_max", "learn/K_error_after_max", "learn/N_j",
+            "run/detector_statistic_max", "error/K_before_max", "error/K_after_max"} <= tags
+    stat = {e.step: e.value for e in acc.Scalars("run/detector_statistic_max")}
+    assert max(stat.values()) > saved["threshold"]                     # the step was seen
+    assert max(v for k, v in stat.items() if k < saved["step_at"]) < saved["threshold"]
+    err_after = acc.Scalars("error/K_after_max")
+    assert err_after[-1].value <= 1e-6 < err_after[0].value               # re-learned to K*(after)

@@ -279,8 +279,8 @@ def test_resume_refuses_other_options(tmp_path, capsys):
 
 def test_set_overrides_a_key_on_the_command_line(tmp_path, capsys):
     run_dir = tmp_path / "run"
-    rc, _ = _main(["--config", str(_cfg(tmp_path)), "--out", str(run_dir), "--set", "learner.max_iterations=2",
-                   "--set", "cost.gamma=0.4"], capsys)
+    rc, _ = _main(["--config", str(_cfg(tmp_path)), "--out", str(run_dir),
+                   "--set", "learner.max_iterations=2", "--set", "cost.gamma=0.4"], capsys)
     assert rc == 0
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert saved["learner"]["max_iterations"] == 2 and saved["cost"]["gamma"] == 0.4

@@ -1,5 +1,6 @@
 """Dotted-key overrides: one function for the CLI, the report, compare, online and noise study."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -27,5 +28,5 @@ def test_override_sets_nested_keys_and_leaves_the_input_alone():
     ("learner.beta=[1", "not valid YAML"),
 ])
 def test_bad_override_is_one_clear_config_error(override, message):
-    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         apply_overrides(load_config(PAPER), [override])

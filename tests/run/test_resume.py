@@ -63,6 +63,7 @@ def uninterrupted(tmp_path_factory):
 def test_interrupt_then_resume_equals_uninterrupted(tmp_path, capsys, uninterrupted, j, times):
     run_dir = tmp_path / "run"
     seen = {}
+    handler_before = signal.getsignal(signal.SIGINT)     # SIG_IGN when the runner ignores SIGINT
 
     def hook(learner, record):
         seen[record["iteration"]] = (learner.H.clone(), learner.K.clone())
@@ -78,7 +79,7 @@ def test_interrupt_then_resume_equals_uninterrupted(tmp_path, capsys, uninterrup
     assert torch.equal(torch.tensor(stopped["H"], dtype=torch.float64), H)
     assert torch.equal(torch.tensor(stopped["K"], dtype=torch.float64), K)
     assert stopped["history"] == uninterrupted["history"][:j]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler      # handlers put back
+    assert signal.getsignal(signal.SIGINT) is handler_before                  # handlers put back
 
     assert train.main(["--resume", str(run_dir)]) == 0
     capsys.readouterr()
@@ -101,6 +102,12 @@ def test_main_reports_interruption_with_exit_130(tmp_path, capsys, monkeypatch):
     assert f"--resume {run_dir}" in err[-1]
 
 
+def _default_signals():
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+
+
+@pytest.mark.slow
 def test_sigterm_subprocess_leaves_interrupted_run(tmp_path):
     """The real process under SIGTERM: exit 143, result.json marked interrupted with the H and
     K of the checkpointed iteration, and a history bit-identical to this process's own run of
@@ -109,16 +116,20 @@ def test_sigterm_subprocess_leaves_interrupted_run(tmp_path):
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text(yaml.safe_dump(raw))
     run_dir = tmp_path / "run"
+    # The child runs this tree's package (not whatever `pip install -e` the interpreter points
+    # at: then parent and child ran different code) with the signals at their defaults (a
+    # runner may ignore them); it is signalled only once it is inside its iterations.
     proc = subprocess.Popen([sys.executable, "-m", "torch_msql.train", "--config", str(cfg),
                              "--run-dir", str(run_dir)], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_signals,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
-        deadline = time.time() + 120
-        while time.time() < deadline and proc.poll() is None:
+        deadline, reached = time.time() + 300, False
+        while not reached and time.time() < deadline and proc.poll() is None:
             ckpt = run_dir / "checkpoint.pt"
-            if ckpt.exists() and torch.load(ckpt, weights_only=True)["iteration"] >= 2:
-                break
+            reached = ckpt.exists() and torch.load(ckpt, weights_only=True)["iteration"] >= 2
             time.sleep(0.05)
+        assert reached, f"the run did not reach iteration 2 (exit {proc.poll()})"
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
     finally:

@@ -19,8 +19,9 @@ and K (value iteration needs no model and no stabilizing start, and its iteratio
 afresh), then the policy runs again. A learning phase that does not converge (the guard
 tripped, or ``learner.max_iterations``) leaves its last (safe) gain running and disarms the
 detector for that episode (``detector_armed`` in result.json). If the plant changes while the
-controller is learning, that iteration mixes data of both plants. Writes ``config.yaml``, ``result.json`` (events, times,
-gain errors against K* of the plant before and after), ``online.png`` and TensorBoard events.
+controller is learning, that iteration mixes data of both plants. Writes ``config.yaml``,
+``result.json`` (events, times, gain errors against K* of the plant before and after),
+``online.png`` and TensorBoard events (scalars by phase, see :func:`_scalars`).
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ from .limits import check_data_size
 from ..errors import ConfigError
 from ..learning.features import quadratic_form
 from ..system.problem import TrackingProblem
-from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, json_floats, new_run_dir
+from .rundir import (atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, json_floats,
+                     new_run_dir)
 from ..system.trace import Trace
 
 __all__ = ["run_online", "main", "after_config", "LoadStep"]
@@ -306,11 +308,14 @@ def format_online(result: dict, run_dir) -> str:
     at = result["step_at"]
     lines = [
         f"run        {run_dir}",
-        f"load step  at sample {at}" + (f" ({at * T:.4f} s)" if T else "") + f": plant {result['plant_after']}",
+        f"load step  at sample {at}" + (f" ({at * T:.4f} s)" if T else "")
+        + f": plant {result['plant_after']}",
         f"detector   relative Bellman residual over {result['detector_window']} samples > "
         f"{result['threshold']:g}; false alarms before the step: {result['false_alarms']}",
-        f"detected   at sample {g(result['detected_at'], '{}')} (delay {g(result['detection_delay_samples'], '{}')} samples)",
-        f"recovered  at sample {g(result['recovered_at'], '{}')}: {g(result['recovery_samples'], '{}')} samples"
+        f"detected   at sample {g(result['detected_at'], '{}')} "
+        f"(delay {g(result['detection_delay_samples'], '{}')} samples)",
+        f"recovered  at sample {g(result['recovered_at'], '{}')}: "
+        f"{g(result['recovery_samples'], '{}')} samples"
         + (f" = {result['recovery_s']:.4f} s after the step" if result["recovery_s"] is not None else ""),
         f"max|K - K*(after)| {', '.join(g(v) for v in result['K_error_after'])}   status "
         f"{', '.join(result['status'])}",
