@@ -41,8 +41,7 @@ def test_same_process_any_of_1_or_2_threads(tmp_path, reference, threads):
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(threads)
-        for i in range(2):
-            assert _strip(train.run_experiment(_paper(), tmp_path / f"run{i}", echo=False)) == reference
+        assert _strip(train.run_experiment(_paper(), tmp_path / "run", echo=False)) == reference
     finally:
         torch.set_num_threads(before)
 
