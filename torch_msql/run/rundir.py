@@ -63,22 +63,23 @@ def new_run_dir(name: str, root: str | Path = "runs") -> Path:
     raise ConfigError(f"no free run folder name under {str(root)!r} for {base}; choose --run-dir")
 
 
-def claim_run_dir(path: str | Path) -> Path:
+def claim_run_dir(path: str | Path, option: str = "--run-dir") -> Path:
     """Use ``path`` as the run folder: it may not exist yet or be empty, never hold files.
-    Refused (:class:`ConfigError`, nothing made) when it cannot be created or written."""
+    Refused (:class:`ConfigError` naming ``option``, nothing made) when it cannot be created or
+    written."""
     path = Path(path)
     if path.exists() and not path.is_dir():
-        raise ConfigError(f"--run-dir: {str(path)!r} exists and is not a folder")
+        raise ConfigError(f"{option}: {str(path)!r} exists and is not a folder")
     if path.is_dir() and any(path.iterdir()):
-        raise ConfigError(f"--run-dir: {str(path)!r} is not empty; nothing was written. Choose a new "
-                          "folder, or leave --run-dir out for a fresh one under runs/")
+        raise ConfigError(f"{option}: {str(path)!r} is not empty; nothing was written. Choose a new "
+                          f"folder, or leave {option} out for a fresh one under runs/")
     existed = path.is_dir()
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise _unusable(path, exc, "--run-dir") from None
+        raise _unusable(path, exc, option) from None
     try:
-        _check_writable(path, "--run-dir")
+        _check_writable(path, option)
     except ConfigError:
         if not existed:
             path.rmdir()
