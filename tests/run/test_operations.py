@@ -302,3 +302,12 @@ def test_dispatcher_commands(capsys):
     assert "did you mean 'train'" in capsys.readouterr().err
     assert cli.main(["config-reference"]) == 0
     assert "| `learner.samples` |" in capsys.readouterr().out
+
+
+def test_dispatcher_shares_the_options(tmp_path, capsys):
+    """resume DIR and online take the shared options and exit statuses."""
+    from torch_msql import cli
+    assert cli.main(["resume", str(tmp_path / "missing")]) == 2
+    assert capsys.readouterr().err.strip() == f"error: --resume: '{tmp_path / 'missing'}' is not a folder"
+    assert cli.main(["online", "--config", str(_cfg(tmp_path)), "--set", "learner.betta=1"]) == 2
+    assert "did you mean 'beta'" in capsys.readouterr().err
