@@ -25,8 +25,17 @@ def _truth(Ro):
     return problem.ground_truth()
 
 
-def test_load_step_is_detected_and_relearned_to_the_new_optimum(tmp_path):
-    result = run_online(_config(), tmp_path / "run", echo=False)
+@pytest.fixture(scope="module")
+def load_step(tmp_path_factory):
+    """One online run of the load step 50 -> 40 ohm, TensorBoard on: (run folder, result)."""
+    cfg = _config()
+    cfg["logging"]["tensorboard"] = True
+    run_dir = tmp_path_factory.mktemp("online") / "run"
+    return run_dir, run_online(cfg, run_dir, echo=False)
+
+
+def test_load_step_is_detected_and_relearned_to_the_new_optimum(load_step):
+    run_dir, result = load_step
     assert result["false_alarms"] == 0
     assert result["step_at"] <= result["detected_at"] <= result["step_at"] + 20
     assert result["recovered_at"] is not None and result["status"] == ["ok"]
@@ -35,7 +44,7 @@ def test_load_step_is_detected_and_relearned_to_the_new_optimum(tmp_path):
     assert (K - _truth(40.0).K).abs().max() < 1e-8            # what it reaches here
     assert (K - _truth(50.0).K).abs().max() > 1e-3            # it did move
     assert result["recovery_s"] == pytest.approx((result["recovered_at"] - result["step_at"]) * 1e-4)
-    assert (tmp_path / "run" / "online.png").is_file() and (tmp_path / "run" / "result.json").is_file()
+    assert (run_dir / "online.png").is_file() and (run_dir / "result.json").is_file()
     s = result["_series"]
     before = s["stat"][0, result["events"][0]["sample"] + 20:result["step_at"]]
     assert before.max() < 1e-3 * result["threshold"]          # the detector's margin before the step
@@ -85,17 +94,14 @@ def test_online_config_errors(tmp_path, change, key):
     assert not (tmp_path / "run").exists()                    # nothing written
 
 
-def test_result_keeps_the_gain_shapes_and_tensorboard_gets_scalars(tmp_path):
+def test_result_keeps_the_gain_shapes_and_tensorboard_gets_scalars(load_step):
     """K, K_star_before, K_star_after keep (batch, m, nzp) as train's result.json does; the
     TensorBoard log has the detector statistic and the K errors, grouped by phase."""
     import json
 
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    cfg = _config()
-    cfg["logging"]["tensorboard"] = True
-    run_dir = tmp_path / "run"
-    run_online(cfg, run_dir, echo=False)
+    run_dir, _ = load_step
     saved = json.loads((run_dir / "result.json").read_text())
     after, before = _truth(40.0), _truth(50.0)
     for key, truth in (("K", after), ("K_star_after", after), ("K_star_before", before)):
