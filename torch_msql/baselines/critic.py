@@ -49,6 +49,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
 
+from ..errors import ConfigError
 from ..learning.base import IterationInfo, IterativeLearner, max_abs, max_abs_error, step_size
 from ..system.plant import batched_matvec
 from ..system.evaluation import cost_horizon, cost_ratio, excited_windows
@@ -295,7 +296,8 @@ class CriticLearner(IterativeLearner):
                                   settings.critic_lr, settings.actor_lr, settings.actor_start).to(**like)
         if K0 is not None:
             if not settings.linear_actor:
-                raise ValueError("an initial gain needs the linear actor")
+                raise ConfigError("learner.initial_gain: needs learner.critic.linear_actor: true (an MLP "
+                                  "actor has no gain to start from)")
             with torch.no_grad():
                 self.module.gain_param.copy_(K0.to(**like).expand(batch, m, l - m))
         self.prev: ActorCritic | None = None                  # Q_j, mu_j of the targets

@@ -8,7 +8,7 @@ learning time so far, plus a fingerprint of the resolved config. It is written a
 containers only, never arbitrary pickles.
 
 :class:`GracefulStop` turns the first SIGINT (Ctrl-C) or SIGTERM into a request to stop after
-the iteration in progress; a second one interrupts at once (KeyboardInterrupt).
+the iteration in progress; a second one interrupts at once (:class:`~.exits.StopNow`).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import torch
 import yaml
 
 from ..errors import ConfigError
+from .exits import EXIT_CODES, StopNow
 from .rundir import atomic_write_bytes
 
 __all__ = ["CHECKPOINT", "FORMAT", "config_fingerprint", "snapshot", "save_checkpoint",
@@ -32,7 +33,6 @@ __all__ = ["CHECKPOINT", "FORMAT", "config_fingerprint", "snapshot", "save_check
 
 CHECKPOINT = "checkpoint.pt"
 FORMAT = 1
-EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}       # 128 + the signal number, as shells report
 
 
 def config_fingerprint(config: dict) -> str:
@@ -70,11 +70,12 @@ def save_checkpoint(run_dir: str | Path, snap: dict) -> None:
     atomic_write_bytes(Path(run_dir) / CHECKPOINT, buffer.getvalue())
 
 
-def load_checkpoint(run_dir: str | Path, config: dict) -> dict | None:
-    """The run's checkpoint (None if it stopped before its first iteration completed)."""
+def load_checkpoint(run_dir: str | Path, config: dict) -> dict:
+    """The run's checkpoint (every run writes one, for iteration 0, with its config.yaml)."""
     path = Path(run_dir) / CHECKPOINT
-    if not path.exists():
-        return None
+    if not path.is_file():
+        raise ConfigError(f"--resume: {str(Path(run_dir))!r} holds no {CHECKPOINT}, so there is nothing "
+                          "to go on from")
     try:
         snap = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated or foreign file; weights_only refuses pickled code
@@ -116,7 +117,7 @@ def restore(snap: dict, learner, problem) -> tuple[list, float]:
 
 class GracefulStop:
     """Context manager: the first SIGINT/SIGTERM sets :attr:`requested` (the signal's name), the
-    second raises KeyboardInterrupt. Handlers are installed only in the main thread and the
+    second raises :class:`~.exits.StopNow`. Handlers are installed only in the main thread and the
     previous ones are put back on exit."""
 
     SIGNALS = ("SIGINT", "SIGTERM")
@@ -129,7 +130,7 @@ class GracefulStop:
     def _handle(self, signum, frame):
         name = signal.Signals(signum).name
         if self.requested is not None:
-            raise KeyboardInterrupt(name)
+            raise StopNow(name)
         self.requested = name
         if self.echo:
             print(f"{name}: stopping after the iteration in progress (again to stop at once)",
