@@ -57,8 +57,8 @@ def main() -> None:
     ap.add_argument("--noise", type=float, nargs="+", default=[0.0], help="noise.measurement levels")
     args = ap.parse_args()
     start = time.perf_counter()
-    head = (f"{'noise':>6s} {'plant':9s} {'gamma':>6s} {'method':17s} {'status':14s} {'iters':>6s} {'transitions':>12s} "
-            f"{'K rel err':>10s} {'K<=1e-6 at':>11s} {'transitions':>12s}")
+    head = (f"{'noise':>6s} {'plant':9s} {'gamma':>6s} {'method':17s} {'status':14s} {'iters':>6s} "
+            f"{'transitions':>12s} {'K rel err':>10s} {'K<=1e-6 at':>11s} {'transitions':>12s}")
     print(head)
     print("-" * len(head))
     for noise in args.noise:

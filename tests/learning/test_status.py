@@ -74,8 +74,10 @@ def test_nan_in_one_episode_spares_the_others(tmp_path, monkeypatch):
 
     seen = {}
     monkeypatch.setattr(learner_module, "collect", faulty)
-    result = train.run_experiment(config, tmp_path / "run", echo=False,
-                                  on_iteration=lambda lr, rec: seen.setdefault(rec["iteration"], (lr.H.clone(), lr.K.clone())))
+    def keep(lr, rec):
+        seen.setdefault(rec["iteration"], (lr.H.clone(), lr.K.clone()))
+
+    result = train.run_experiment(config, tmp_path / "run", echo=False, on_iteration=keep)
     assert result["status"] == ["ok", "non_finite", "ok"]
     detail = result["status_detail"][1]
     assert detail["iteration"] == 2 and "those of iteration 1" in detail["message"]
@@ -241,7 +243,8 @@ def test_every_status_a_learner_can_emit_is_in_the_enum():
     import re
     from pathlib import Path
     root = Path(__file__).resolve().parents[2] / "torch_msql"
-    literal = re.compile(r"""(?:status\b[^\n=]*(?:==|!=|=)\s*|\[["']status["']\]\s*=\s*|return\s*\[\s*)["']([a-z_]+)["']""")
+    literal = re.compile(r"""(?:status\b[^\n=]*(?:==|!=|=)\s*|\[["']status["']\]\s*=\s*|return\s*\[\s*)"""
+                         r"""["']([a-z_]+)["']""")
     member = re.compile(r"\bStatus\.([A-Z_]+)\b")
     seen_literals, seen_members = set(), set()
     for path in root.rglob("*.py"):

@@ -186,7 +186,8 @@ class BPTTLearner(IterativeLearner):
     def state_dict(self) -> dict:
         w = self.windows
         return {"param": self.param.detach().clone(), **self.progress_state(),
-                "evaluations": self.evaluations, "optimizer": self.optimizer.state_dict(), "fixed": self.fixed, "scale": self.scale, "dK": self.dK,
+                "evaluations": self.evaluations, "optimizer": self.optimizer.state_dict(), "fixed": self.fixed,
+                "scale": self.scale, "dK": self.dK,
                 "windows": {"x": w.x, "w": w.w, "window": tuple(w.window)}}
 
     def load_state_dict(self, sd: dict) -> None:

@@ -492,9 +492,9 @@ class CriticLearner(IterativeLearner):
         """Per episode: ok, diverged (see ``divergence_limit``), non_finite, rank_deficient (rows
         span fewer than l directions) or not_converged."""
         rank = self.last.rank if self.last is not None else torch.full_like(self.iterations, self.problem.nz)
+        lost = (rank < self.problem.nz).cpu() & ~self.converged.cpu()
         return resolve(self.problem.batch, {Status.DIVERGED: self.diverged, Status.NON_FINITE: self.failed,
-                                            Status.RANK_DEFICIENT: (rank < self.problem.nz).cpu() & ~self.converged.cpu(),
-                                            Status.NOT_CONVERGED: ~self.converged})
+                                            Status.RANK_DEFICIENT: lost, Status.NOT_CONVERGED: ~self.converged})
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -9,8 +9,8 @@ Iteration j, for every episode at once:
 where the last block of ``z[k+N_j]`` is the greedy action ``-K^j zp[k+N_j]``. Each episode stops
 when ``max|H^(j+1) - H^j| <= tol max|H^(j+1)|`` on the part of H the data determine (the exact
 invariants of :mod:`.identifiability` and lost rank removed from the difference) and K has
-settled as far as that tolerance on H implies (:meth:`MultistepQLearner.gain_sensitivity`); its H and K are frozen from then on while the others
-go on. The tolerance is never below what the working dtype can reach
+settled as far as that tolerance on H implies (:meth:`MultistepQLearner.gain_sensitivity`); its H
+and K are frozen from then on while the others go on. The tolerance is never below what the working dtype can reach
 (:meth:`MultistepQLearner.tolerance`) nor below what the solve resolves, eps cond of the scaled
 features (once H sits at that rounding floor, dH only fluctuates there). beta = 0 is one-step value iteration.
 No model enters the learning: only u, y, w (and the designer's reference generator F, w0, for

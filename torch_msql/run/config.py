@@ -247,8 +247,10 @@ SCHEMA = Section(doc="top level", fields={
     "learner": Section(doc="the learning algorithm", fields={
         "method": Field(as_str, "value_iteration", "learning algorithm: " + ", ".join(
                         f"{name} ({entry.doc})" for name, entry in LEARNERS.items()), choices=METHODS),
-        "window": Field(as_int, 2, "N, the input/output window (>= observability index)", bounds=(1, math.inf, False, True)),
-        "beta": Field(as_float, 4.0, "step-size rule N_j = 1 + floor(beta sqrt(j)); 0: one-step VI", bounds=(0.0, math.inf, False, True)),
+        "window": Field(as_int, 2, "N, the input/output window (>= observability index)",
+                        bounds=(1, math.inf, False, True)),
+        "beta": Field(as_float, 4.0, "step-size rule N_j = 1 + floor(beta sqrt(j)); 0: one-step VI",
+                      bounds=(0.0, math.inf, False, True)),
         "samples": Field(as_int, 30, "least-squares rows per iteration per episode", bounds=(1, math.inf, False, True)),
         "max_iterations": Field(as_int, 50, "iteration limit", bounds=(1, math.inf, False, True)),
         "tol": Field(as_float, 1e-10, "stop when max|H^(j+1) - H^j| <= tol max|H^(j+1)|", bounds=POS),
@@ -262,8 +264,8 @@ SCHEMA = Section(doc="top level", fields={
         "divergence_limit": Field(as_float, 1e6, "an episode whose measured signals exceed this many times "
                                   "their size after the warm-up is flagged diverged and frozen",
                                   bounds=(1.0, math.inf, True, True)),
-        "restart": Field(as_bool, True, "window_start: restart each iteration's behaviour trajectory from x0 and w0 (and every "
-                         "exploration.segment rows from x0)"),
+        "restart": Field(as_bool, True, "window_start: restart each iteration's behaviour trajectory from x0 "
+                         "and w0 (and every exploration.segment rows from x0)"),
         "exploration": Section(doc="probing", fields={
             "schedule": Field(as_str, "window_start", "where probing enters (bursts: one physical "
                               "trajectory, guarded)", choices=("window_start", "every_step", "bursts")),
