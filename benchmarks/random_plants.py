@@ -31,8 +31,7 @@ def table(results: list[dict]) -> str:
         c = r["case"]
         groups[(0, f"n {c.n}", "unstable" if c.unstable else "stable")].append(r)
         groups[(1, "reference", c.reference)].append(r)
-        groups[(2, "awaits the data branch" if c.awaits_data_branch else "handled here",
-                "")].append(r)
+        groups[(2, "hard from K = 0" if c.hard_from_zero_gain else "the rest", "")].append(r)
     groups[(3, "all", "")] = results
     lines = ["| class | | plants | K within 1e-6 | worst K error | statuses |", "|---|---|---:|---:|---:|---|"]
     for (_, a, b), rs in sorted(groups.items(), key=lambda kv: kv[0][0]):

@@ -66,11 +66,11 @@ class Case:
         return self.first_growth > 1e6
 
     @property
-    def awaits_data_branch(self) -> bool:
-        """The classes value iteration from K^0 = 0 cannot learn yet because of how the data are
-        collected (one behaviour trajectory as long as the number of unknowns): open-loop
-        unstable plants of order 6-8, and unstable plants that outgrow the bound over the first
-        trajectory. Everything else is the class this branch's numerics must handle."""
+    def hard_from_zero_gain(self) -> bool:
+        """The class that one long behaviour trajectory under K^0 = 0 could not learn (it grows
+        by up to 1e14 before the first solve): open-loop unstable plants of order 6-8, and
+        unstable plants that outgrow the divergence bound over the first trajectory. Short
+        restarted behaviour pieces (``learner.exploration.segment``) are what makes it learnable."""
         return self.unstable and (self.n >= 6 or self.long_first_trajectory)
 
     @property
