@@ -368,11 +368,14 @@ class EpisodeMonitor:
         self.basis = None if sd.get("basis") is None else sd["basis"].clone()
 
 
-# What works when value iteration's own iterates destabilize the plant (issue 9: a stable
-# eighth-order plant with a non-minimum-phase zero diverges for every beta from H^0 = 0).
-DIVERGED_ADVICE = ("Start value iteration from a larger kernel (learner.initial_kernel, e.g. 10), use "
-                   "learner.method: hybrid, or policy iteration (learner.method: policy_iteration) from a "
-                   "known stabilizing learner.initial_gain")
+# What works when value iteration's own iterates destabilize the plant (issue 9; measured in
+# tests/learning/test_nonminimum_phase.py: on a stable non-minimum-phase plant the hybrid method,
+# policy iteration from K^0 = 0 and beta 4 reach K* where beta 0 and 1 diverge; an initial
+# kernel fixed the SPEC's plant but not that one, so it comes last).
+DIVERGED_ADVICE = ("Use learner.method: hybrid, or policy iteration (learner.method: policy_iteration) from a "
+                   "known stabilizing learner.initial_gain (zero where the plant is open-loop stable); a "
+                   "larger learner.beta or a larger initial kernel (learner.initial_kernel, e.g. 10) helps on "
+                   "some plants")
 
 
 # Iteration 1 runs the initial gain on a behaviour trajectory as long as learner.samples: an

@@ -1,0 +1,117 @@
+"""A stable eighth-order SISO plant with a non-minimum-phase zero, on which exact value iteration
+from P^0 = 0 destabilizes the plant with its own second gain (issue 9, SPEC section 7).
+
+The premise is shown from the model alone (the Riccati recursion of SPEC section 2 on the
+discounted augmented system); the learner is then checked against it: one-step value iteration
+(beta 0 and 1) diverges at the same gain and its message names what works, and what it names
+(the hybrid method, policy iteration from a known stabilizing gain, a larger beta) reaches K*.
+"""
+
+import numpy as np
+import pytest
+import scipy.signal
+import torch
+
+import torch_msql as tm
+from conftest import max_abs, sinusoid_reference
+from torch_msql.learning.hybrid import HybridLearner
+from torch_msql.learning.status import Status
+from torch_msql.system.evaluation import closed_loop_radius
+from torch_msql.system.riccati import augmented_system
+
+DT = torch.float64
+GAMMA, WINDOW = 0.8, 8
+# Explicit poles (four stable complex pairs r e^{+-i a}), zeros (-2.946 outside the unit circle)
+# and gain of the transfer function y/u.
+RADII, ANGLES = (0.393, 0.823, 0.784, 0.874), (2.524, 1.869, 1.661, 2.828)
+ZEROS, GAIN = (-2.946, 0.876, 0.841, -0.528, 0.876, 0.173, -0.532), 1.638
+
+
+def _problem() -> tm.TrackingProblem:
+    poles = np.concatenate([np.multiply(RADII, np.exp(1j * np.array(ANGLES))),
+                            np.multiply(RADII, np.exp(-1j * np.array(ANGLES)))])
+    A, B, C, _ = scipy.signal.tf2ss(GAIN * np.poly(ZEROS), np.real(np.poly(poles)))
+    plant = tm.LinearPlant(*(torch.tensor(M, dtype=DT)[None] for M in (A, B, C)))
+    return tm.TrackingProblem(plant, sinusoid_reference(1), 1.0, 1.0, GAMMA, WINDOW)
+
+
+def _exact_value_iteration(problem: tm.TrackingProblem, iterations: int) -> list[torch.Tensor]:
+    """Gains ``K_X^j (1, m, n+q)``, j = 0..iterations, of model-based value iteration in the
+    learner's numbering: ``K^0 = 0``, and from ``P^0 = 0`` (H^0 = 0)
+    ``K^(j+1) = (R + g B1'P^j B1)^-1 g B1'P^j Tm``, ``P^(j+1)`` the discounted Riccati update."""
+    Tm, B1, _, Pi = augmented_system(problem.plant.A, problem.plant.B, problem.plant.C,
+                                     problem.exo.F, problem.exo.Cr, problem.Q)
+    R, g = problem.R, GAMMA
+    P = torch.zeros_like(Pi)
+    gains = [torch.zeros_like(B1.mT)]
+    for _ in range(iterations):
+        G = R + g * B1.mT @ P @ B1
+        gains.append(torch.linalg.solve(G, g * B1.mT @ P @ Tm))
+        P = Pi + g * Tm.mT @ P @ Tm - g * g * Tm.mT @ P @ B1 @ torch.linalg.solve(G, B1.mT @ P @ Tm)
+    return gains
+
+
+def _learn(learner_cls, beta: float, max_iterations: int = 40, **kwargs):
+    """Documented settings: samples = features + 10, gaussian probing 0.05, seeded."""
+    problem = _problem()
+    nf = problem.nz * (problem.nz + 1) // 2
+    settings = tm.LearnerSettings(beta=beta, samples=nf + 10, max_iterations=max_iterations)
+    learner = learner_cls(problem, settings, tm.Probing("gaussian", 0.05, 1, 1, seed=0), **kwargs)
+    while not learner.done:
+        learner.step()
+    truth = problem.ground_truth()
+    return learner, float(max_abs(learner.K, truth.K)[0] / truth.K.abs().max()), problem
+
+
+def test_exact_value_iteration_destabilizes_the_plant():
+    """Model only: the plant is stable and non-minimum-phase, K^0 = K^1 = 0 keep it stable, K^2
+    has closed-loop radius about 2.67 (read off the simulator's step with the window gain
+    K_X M), and the recursion still converges to the stabilizing K*."""
+    problem = _problem()
+    A = problem.plant.A[0]
+    assert float(torch.linalg.eigvals(A).abs().max()) < 1
+    assert max(abs(z) for z in ZEROS) > 1
+    M = problem.ground_truth().M
+    gains = _exact_value_iteration(problem, 60)
+    n = problem.plant.nstates
+    radii = [float(torch.linalg.eigvals(A - problem.plant.B[0] @ K[0, :, :n]).abs().max()) for K in gains]
+    via_window = [float(closed_loop_radius(problem, K @ M)[0]) for K in gains[:4]]
+    assert via_window == pytest.approx(radii[:4], rel=1e-6)
+    assert radii[0] < 1 and radii[1] < 1
+    assert radii[2] > 2 and radii[3] > 2                  # 2.67, 3.33: destabilized by VI itself
+    truth = problem.ground_truth()
+    assert float(max_abs(gains[-1] @ M, truth.K)[0] / truth.K.abs().max()) < 1e-9
+    assert radii[-1] < 1
+
+
+@pytest.mark.parametrize("beta", [0.0, 1.0])
+def test_one_step_value_iteration_diverges_and_says_what_works(beta):
+    """Value iteration with short horizons follows the model: K^2 destabilizes, the run stops
+    diverged in iteration 3 with K^2 frozen, and the message names the hybrid method, policy
+    iteration from a known stabilizing gain and a larger beta (each tested below)."""
+    learner, _, problem = _learn(tm.MultistepQLearner, beta)
+    detail = learner.status_details()[0]
+    assert detail["status"] == Status.DIVERGED and detail["iteration"] == 3
+    assert float(closed_loop_radius(problem, learner.K)[0]) > 1
+    for key in ("learner.method: hybrid", "learner.method: policy_iteration", "stabilizing learner.initial_gain",
+                "larger learner.beta"):
+        assert key in detail["message"], detail["message"]
+
+
+@pytest.mark.parametrize("method", ["hybrid", "policy_iteration"])
+def test_advised_methods_reach_K_star(method):
+    """The plant is open-loop stable, so K^0 = 0 is a known stabilizing gain: the hybrid method
+    (it evaluates K^0, finds it admissible and goes on by policy iteration) and policy iteration
+    from it reach K* within 1e-6, at beta 1 where value iteration diverges."""
+    cls = HybridLearner if method == "hybrid" else tm.PolicyIterationLearner
+    learner, error, _ = _learn(cls, 1.0)
+    assert learner.status() == [Status.OK]
+    assert error < 1e-6
+
+
+def test_default_beta_reaches_K_star():
+    """At the documented beta 4 the multistep horizons carry value iteration past the
+    destabilizing gain of the one-step recursion: ok, K within 1e-6 of K*."""
+    learner, error, _ = _learn(tm.MultistepQLearner, 4.0)
+    assert learner.status() == [Status.OK]
+    assert error < 1e-6
