@@ -16,6 +16,8 @@ import torch_msql as tm
 from conftest import max_abs, sinusoid_reference
 from torch_msql.learning.hybrid import HybridLearner
 from torch_msql.learning.status import Status
+from torch_msql.run.config import apply_overrides, resolve_config
+from torch_msql.run.experiment import run_experiment
 from torch_msql.system.evaluation import closed_loop_radius
 from torch_msql.system.riccati import augmented_system
 
@@ -115,3 +117,22 @@ def test_default_beta_reaches_K_star():
     learner, error, _ = _learn(tm.MultistepQLearner, 4.0)
     assert learner.status() == [Status.OK]
     assert error < 1e-6
+
+
+def test_following_the_advice_through_the_config(tmp_path):
+    """The user's path: a state_space config at beta 1 ends diverged, its message names
+    `learner.method: hybrid`, and the same config with that key set reaches K* within 1e-6."""
+    problem = _problem()
+    l = problem.nz
+    raw = {"name": "nmp", "plant": {"kind": "state_space", **{k: getattr(problem.plant, k)[0].tolist() for k in "ABC"}},
+           "reference": {"kind": "sinusoid", "freq_hz": 50.0, "T": 1e-3}, "cost": {"Q": 1.0, "R": 1.0, "gamma": GAMMA},
+           "learner": {"window": WINDOW, "beta": 1.0, "samples": l * (l + 1) // 2 + 10, "max_iterations": 40},
+           "evaluation": {"steps": 50}, "logging": {"tensorboard": False}}
+    config = resolve_config(raw)
+    first = run_experiment(config, tmp_path / "vi", echo=False)
+    assert first["status"] == [Status.DIVERGED]
+    assert "learner.method: hybrid" in first["status_detail"][0]["message"]
+    second = run_experiment(apply_overrides(config, {"learner.method": "hybrid"}), tmp_path / "hybrid", echo=False)
+    K_star = problem.ground_truth().K[0]
+    assert second["status"] == [Status.OK]
+    assert float((torch.tensor(second["K"][0], dtype=DT) - K_star).abs().max() / K_star.abs().max()) < 1e-6
