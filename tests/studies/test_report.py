@@ -77,13 +77,25 @@ def test_report_on_a_tiny_budget(tmp_path):
                            work=tmp_path / "work")
     text = (out / "report.md").read_text()
     assert text.startswith(TITLE)
-    for heading in ("## (a)", "## (b)", "## (c)", "## (d)", "## (e)", "## (f)", "stabilizing start", "## Figures"):
+    for heading in ("## (a)", "## (b)", "## (c)", "## (c')", "## (d)", "## (e)", "## (f)", "stabilizing start",
+                    "## Figures"):
         assert heading in text
     assert "Skipped" not in text
     assert "[comparison.md](comparison.md)" in text
-    for method in ("one-step VI", "multistep VI, beta 1", "multistep VI, beta 4", "policy iteration",
-                   "identify-then-design"):
-        assert text.count(f"| {method}") == len(TINY.gammas)
+    table, unstable = text.split("## (c) ")[1].split("## (d)")[0].split("## (c') ")
+    methods = ("one-step VI", "multistep VI, beta 1", "multistep VI, beta 4", "policy iteration", "hybrid",
+               "identify-then-design")
+    for method in methods:
+        assert table.count(f"| {method}") == len(TINY.gammas), method
+        assert unstable.count(f"| {method}") == (0 if method == "policy iteration" else len(TINY.gammas)), method
+    # the open-loop unstable plant from K^0 = 0: policy iteration refused with its message, the hybrid
+    # at the Riccati K* within the tiny budget
+    assert "policy iteration (Alg. 1): refused before it ran" in unstable
+    assert "needs a stabilizing initial gain" in unstable
+    assert list(numbers["table_unstable"]["refused"]) == ["policy iteration (Alg. 1)"]
+    hybrid = numbers["table_unstable"]["methods"]["hybrid (VI, then PI)"]
+    assert all(hybrid["converged"]) and max(hybrid["K_error"]) <= 1e-8
+    assert numbers["table"]["methods"]["hybrid (VI, then PI)"]["converged"] == [True, True]
     assert "Quick budget" in text
     # the paper's printed K* and H* against the Riccati solution of the paper's config
     assert numbers["paper"]["K_star_matches_printed"]
@@ -115,7 +127,7 @@ def test_report_command_on_a_config_that_is_not_the_papers(tmp_path, monkeypatch
     for key in ("paper", "ro_sweep", "load_step"):
         assert "skipped" in numbers[key], key
     assert text.count("Skipped: ") == 3
-    for heading in ("## (b)", "## (c)", "## (d)", "## (e)", "stabilizing start"):
+    for heading in ("## (b)", "## (c)", "## (c')", "## (d)", "## (e)", "stabilizing start"):
         assert heading in text
     assert numbers["bursts"]["features"] == 78           # l = 2*2 + 2*2 + 2 + 2 = 12 entries of z
     assert " ohm" not in text.split("## Policy iteration")[0]

@@ -1,5 +1,6 @@
 """The configs the studies run by default, shipped inside the package so that ``torch-msql
-compare`` and ``torch-msql noise-study`` work from an installed wheel. Each file here is a
+compare``, ``torch-msql noise-study`` and the report's
+table (c') work from an installed wheel. Each file here is a
 symbolic link to the file of the same name in configs/ (one copy in git; the wheel build copies
 the target)."""
 
@@ -11,7 +12,7 @@ from ...run.config import load_config
 
 __all__ = ["NAMES", "load_preset"]
 
-NAMES = ("paper", "unstable", "critic", "critic_gamma09", "bptt", "bptt_gamma09")
+NAMES = ("paper", "unstable", "critic", "critic_gamma09", "bptt", "bptt_gamma09", "hybrid_unstable")
 
 
 def load_preset(name: str) -> dict:

@@ -9,7 +9,8 @@ function of :class:`Context` returning a :class:`Section` (its text, numbers and
 
   (a) the paper's printed K*, H*, K3 beside ours (the paper's config only);  (b) Figs. 4-5:
   multistep against one-step, with Figs. 6 and 10;  Figs. 2, 3, 7, 8 on one trajectory; Fig. 9
-  (the inverter only);  (c) gamma x method;  (d) every_step against the bias-free schedule;
+  (the inverter only);  (c) gamma x method, and (c') the same on an open-loop
+  unstable plant;  (d) every_step against the bias-free schedule;
   (e) the one-trajectory bursts schedule and its guard;  policy iteration's stabilizing start;
   (f) the load step (online mode; with --online-config or an online section).
 
@@ -39,7 +40,7 @@ from ...run.rundir import atomic_write_json, atomic_write_text, new_run_dir
 from ..outputs import claim_outputs
 from .common import PAPER, QUICK, Budget, Context, Runner, Section, fmt, paper_mismatch
 from .load_step import load_step
-from .methods import method_table
+from .methods import method_table, unstable_method_table
 from .paper import convergence, printed_numbers
 from .refusal import refusal
 from .schedules import bias, bursts
@@ -48,7 +49,8 @@ from .trajectory import ro_sweep, time_plots
 __all__ = ["PAPER", "QUICK", "SECTIONS", "TITLE", "Budget", "Context", "Section", "build_report",
            "comparison_link", "main"]
 
-SECTIONS = (printed_numbers, convergence, time_plots, ro_sweep, method_table, bias, bursts, refusal, load_step)
+SECTIONS = (printed_numbers, convergence, time_plots, ro_sweep, method_table, unstable_method_table, bias, bursts,
+            refusal, load_step)
 TITLE = "# torch_msql: "          # every report's first line starts so (how --out recognises one)
 COMPARISON = "comparison.md"      # the baselines' study, linked when it sits beside the report
 
@@ -98,13 +100,15 @@ def summary(sections: dict[str, Section], budget: Budget, paper: bool) -> str:
                             else "")
                          + (f"; under every_step, multistep {fmt(_at3(curves[2]), '{:.1e}')}" if len(curves) > 2
                             else "") + ".")
-    methods = table.get("methods")
-    if methods:
-        def its(r):
-            return "/".join(f"{i}" if c else f">{i}" for i, c in zip(r["iterations"], r["converged"]))
-        lines.append(f"- **Multistep and the baselines** (table (c), iterations to converge at gamma "
-                     f"{'/'.join(f'{g:g}' for g in table['gammas'])}): "
-                     + "; ".join(f"{k} {its(r)}" for k, r in methods.items()) + ".")
+    def its(r):
+        return "/".join(f"{i}" if c else f">{i}" for i, c in zip(r["iterations"], r["converged"]))
+    for key, what in (("table", "Multistep and the baselines** (table (c)"),
+                      ("table_unstable", "On an open-loop unstable plant from K^0 = 0** (table (c')")):
+        t = n.get(key, {})
+        if t.get("methods") or t.get("refused"):
+            lines.append(f"- **{what}, iterations to converge at gamma {'/'.join(f'{g:g}' for g in t['gammas'])}): "
+                         + "; ".join([f"{k} {its(r)}" for k, r in t["methods"].items()]
+                                     + [f"{k} refused" for k in t["refused"]]) + ".")
     ls = n.get("load_step")
     if ls:
         first = next(iter(ls.values()))

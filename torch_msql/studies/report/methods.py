@@ -1,12 +1,16 @@
-"""Section (c): gamma x method on the same plant, data budget and probing."""
+"""Section (c): gamma x method on the same plant, data budget and probing; (c') the same table on
+an open-loop unstable plant of its own (the preset ``hybrid_unstable``), from K^0 = 0."""
 
 from __future__ import annotations
 
+import numpy as np
+
 from ... import figures as F
 from ...errors import MsqlInputError
+from ..presets import load_preset
 from .common import Context, Figure, Section, fmt, markdown_table, overrides_text, unit, variant
 
-__all__ = ["METHODS", "method_table"]
+__all__ = ["METHODS", "UNSTABLE_PRESET", "method_table", "unstable_method_table"]
 
 # label -> overrides of the report's config
 METHODS = {
@@ -14,23 +18,55 @@ METHODS = {
     "multistep VI, beta 1": {"learner.method": "value_iteration", "learner.beta": 1.0},
     "multistep VI, beta 4": {"learner.method": "value_iteration", "learner.beta": 4.0},
     "policy iteration (Alg. 1)": {"learner.method": "policy_iteration"},
+    "hybrid (VI, then PI)": {"learner.method": "hybrid"},
     "identify-then-design": {"learner.method": "identify"},
 }
 REFERENCE = "multistep VI, beta 4"     # the reading is taken where this one converged
+UNSTABLE_PRESET = "hybrid_unstable"      # third order, eigenvalues 1.1, 0.7, 0.4; K^0 = 0
 
 
-def _name(label: str) -> str:
-    return "table_" + label.split(" (")[0].replace(" ", "_").replace(",", "").replace("-", "_")
+def _name(prefix: str, label: str) -> str:
+    return prefix + label.split(" (")[0].replace(" ", "_").replace(",", "").replace("-", "_")
 
 
 def method_table(ctx: Context) -> Section:
+    """(c): every method on the report's config."""
+    c = ctx.config
+    ex = c["learner"]["exploration"]
+    return _table(ctx, "table", None, "## (c) gamma x method: the same plant, data budget and probing",
+                  f"Every method runs on `{ctx.config_path}` ({c['plant']['kind']} plant, {ex['signal']} probing of "
+                  f"scale {ex['scale']:g}, {c['learner']['samples']} rows per iteration, {ex['schedule']} schedule; "
+                  "policy iteration and identify-then-design use one-step rows, the hybrid N_j-step rows while an "
+                  "episode is in value iteration and one-step rows after), K^0 from the config", "methods")
+
+
+def unstable_method_table(ctx: Context) -> Section:
+    """(c'): every method on an open-loop unstable plant from K^0 = 0 (whatever the report's config),
+    where policy iteration is refused and value iteration is slow at high gamma."""
+    base = load_preset(UNSTABLE_PRESET)
+    p, ex = base["plant"], base["learner"]["exploration"]
+    radius = max(abs(v) for v in np.linalg.eigvals(np.asarray(p["A"], dtype=float)))
+    return _table(ctx, "table_unstable", base, "## (c') gamma x method on an open-loop unstable plant",
+                  f"The same methods on an open-loop unstable plant of its own (the preset `{UNSTABLE_PRESET}`, "
+                  f"configs/{UNSTABLE_PRESET}.yaml: A = {_matrix(p['A'])}, B = {_matrix(p['B'])}, C = "
+                  f"{_matrix(p['C'])}, spectral radius {radius:.3g}; {ex['signal']} probing of scale {ex['scale']:g}, "
+                  f"{base['learner']['samples']} rows per iteration, {ex['schedule']} schedule; this section does not "
+                  "use the report's config), from K^0 = 0, which does not stabilize the plant", "methods_unstable")
+
+
+def _matrix(rows) -> str:
+    return "[" + "; ".join(", ".join(f"{v:g}" for v in row) for row in rows) + "]"
+
+
+def _table(ctx: Context, key: str, base: dict | None, heading: str, setting: str, figure: str) -> Section:
+    """Every method of METHODS on ``base`` (None: the report's config) at the budget's gammas."""
     b = ctx.budget
     gammas = list(b.gammas)
     common = {"cost.gamma": gammas, "learner.max_iterations": b.max_iterations}
     rows, numbers, refused = [], {}, {}
     for label, change in METHODS.items():
         try:
-            run = ctx.run(variant(ctx, _name(label), {**common, **change}))
+            run = ctx.run(variant(ctx, _name(key + "_", label), {**common, **change}, base=base))
         except MsqlInputError as exc:         # policy iteration from K^0 = 0 on an unstable plant
             refused[label] = str(exc)
             continue
@@ -44,16 +80,13 @@ def method_table(ctx: Context) -> Section:
             rows.append([label, f"{g:g}", its, r["transitions"][e], fmt(r["H_error"][e]), fmt(r["K_error"][e]),
                          fmt(r["evaluation"]["tracking_rms"][e], "{:.4f}"),
                          fmt(r["evaluation"]["tracking_rms_star"][e], "{:.4f}"), r["status"][e]])
-    c = ctx.config
-    ex = c["learner"]["exploration"]
+    c = ctx.config if base is None else base
     u = unit(c)
     rms = f"tracking RMS ({u})" if u else "tracking RMS"
     text = [
-        "## (c) gamma x method: the same plant, data budget and probing", "",
-        f"Every method runs on `{ctx.config_path}` ({c['plant']['kind']} plant, {ex['signal']} probing of scale "
-        f"{ex['scale']:g}, {c['learner']['samples']} rows per iteration, {ex['schedule']} schedule; policy "
-        f"iteration and identify-then-design use one-step rows), K^0 from the config, at most {b.max_iterations} "
-        f"iterations, tol {c['learner']['tol']:g} (relative), with {overrides_text(common)} and per method: "
+        heading, "",
+        f"{setting}, at most {b.max_iterations} iterations, tol {c['learner']['tol']:g} (relative), with "
+        f"{overrides_text(common)} and per method: "
         + "; ".join(f"{label}: {overrides_text(ch)}" for label, ch in METHODS.items())
         + f". The {len(gammas)} gammas are {len(gammas)} episodes of one batched run per method. *iterations*: to "
         "convergence ('(no)': not within the limit); *transitions*: plant steps simulated; errors against the "
@@ -62,18 +95,19 @@ def method_table(ctx: Context) -> Section:
         markdown_table(["method", "gamma", "iterations", "transitions", "max\\|H - H*\\|", "max\\|K - K*\\|",
                         rms, f"{rms} under K*", "status"], rows), "",
     ]
-    text += [f"{label}: refused before it ran: {msg}" for label, msg in refused.items()]
+    for label, msg in refused.items():
+        text += [f"{label}: refused before it ran (CLI exit status 2):", "", f"> {msg}", ""]
     e = _reading_episode(numbers)
     figs = []
     if e is not None:
         text.append(_reading(numbers, gammas, e))
         g = gammas[e]
         curves = {label: [h[e] for h in v["history_H_error"]] for label, v in numbers.items()}
-        figs.append(Figure(f"methods_gamma_{g:g}", "Methods", f"max|H - H*| per iteration at gamma {g:g} for "
-                           "each method of table (c).",
+        figs.append(Figure(f"{figure}_gamma_{g:g}", "Methods", f"max|H - H*| per iteration at gamma {g:g} for "
+                           f"each method of table {heading.split()[1]}.",
                            F.error_per_iteration_figure(curves, title=f"max|H - H*| per iteration at gamma {g:g}, "
                                                         "per method")))
-    return Section("table", "\n".join(text), {"methods": numbers, "refused": refused, "gammas": gammas,
+    return Section(key, "\n".join(text), {"methods": numbers, "refused": refused, "gammas": gammas,
                                              "reading_gamma": None if e is None else gammas[e]}, figs)
 
 

@@ -1,0 +1,1 @@
+../../../configs/hybrid_unstable.yaml
