@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from torch_msql.run.config import load_config
+from torch_msql.run.config import apply_overrides, load_config
 from torch_msql.studies.report import PAPER, TITLE, Budget, build_report, comparison_link, main
 from torch_msql.studies.report.common import half_ulp, paper_mismatch, printed_match
 
@@ -166,3 +166,21 @@ def test_bad_out_is_refused_before_anything_runs(tmp_path, capsys, monkeypatch):
             assert "not writable" in _one_line_error(capsys)
         finally:
             locked.chmod(0o700)
+
+
+def test_set_reaches_the_report(tmp_path, monkeypatch):
+    """`torch-msql report --config C --set K=V`: the report runs on C with K=V and cites both."""
+    import torch_msql.studies.report as report
+
+    monkeypatch.chdir(tmp_path)
+    seen = {}
+
+    def fake(config, out, budget, online, command, **kw):
+        seen.update(config=config, budget=budget, command=command, **kw)
+        return {"seconds": 0.0}
+
+    monkeypatch.setattr(report, "build_report", fake)
+    assert main(["--config", str(CONFIGS / "paper.yaml"), "--set", "cost.gamma=0.5", "--quick"]) == 0
+    assert seen["config"] == apply_overrides(load_config(CONFIGS / "paper.yaml"), {"cost.gamma": 0.5})
+    assert seen["config_path"].endswith("paper.yaml --set cost.gamma=0.5")
+    assert "--set cost.gamma=0.5" in seen["command"] and seen["budget"].quick

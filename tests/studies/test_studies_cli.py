@@ -118,3 +118,33 @@ def test_compare_writes_its_outputs(tmp_path):
     assert kernel["K_error"] < 1e-8 and kernel["status"] == "ok"
     assert compare.main(["--out", str(out), "--replot"]) == 0
     assert (out / "comparison.md").read_text() == text
+
+
+def test_set_reaches_the_noise_study_presets(tmp_path):
+    """--set without --config applies to each default preset: the rows run with the rows per
+    iteration it sets, noise-free at K* (the Riccati solution), and noise.md cites it."""
+    out = tmp_path / "out"
+    argv = ["--out", str(out), "--set", "learner.samples=60", "--levels", "0", "--replicas", "1",
+            "--kinds", "measurement", "--samples", "1", "--max-iterations", "40"]
+    assert noise_study.main(argv) == 0
+    rows = json.loads((out / "noise.json").read_text())["rows"]
+    assert [(r["plant"], r["samples"]) for r in rows] == [("paper", 60), ("unstable", 60)]
+    assert all(r["status"] == {"ok": 1} and r["K_error_median"] < 1e-8 for r in rows)
+    text = (out / "noise.md").read_text()
+    assert text.count("`--set learner.samples=60`") == 2 and "--set learner.samples=60 --levels" in text
+
+
+def test_set_reaches_the_compare_base(tmp_path, monkeypatch, capsys):
+    """--set applies to the preset (no --config) or to --config; --replot refuses it."""
+    seen = {}
+    monkeypatch.setattr(compare, "compare", lambda base, out, *a, **kw: seen.update(base=base, **kw))
+    assert compare.main(["--out", str(tmp_path / "a"), "--set", "cost.R=0.01"]) == 0
+    assert seen["base"] == apply_overrides(load_preset("paper"), {"cost.R": 0.01})
+    assert "`cost.R=0.01`" in seen["base_name"] and "--set cost.R=0.01" in seen["command"]
+    assert compare.main(["--out", str(tmp_path / "b"), "--config", str(CONFIGS / "unstable.yaml"),
+                         "--set", "cost.gamma=0.5"]) == 0
+    assert seen["base"] == apply_overrides(load_config(CONFIGS / "unstable.yaml"), {"cost.gamma": 0.5})
+    assert compare.main(["--out", str(tmp_path / "a"), "--replot", "--set", "cost.R=0.01"]) == 2
+    assert "--replot" in _err(capsys)
+    assert compare.main(["--out", str(tmp_path / "a"), "--set", "cost.nope=1"]) == 2
+    assert "cost.nope" in _err(capsys)

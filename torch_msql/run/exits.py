@@ -113,9 +113,10 @@ def common_parser() -> argparse.ArgumentParser:
     return p
 
 
-def command_parser(prog: str, description: str | None = None) -> argparse.ArgumentParser:
-    """A sub-command's parser: the shared options, one-line usage errors."""
-    return _Parser(prog=prog, description=description, parents=[common_parser()])
+def command_parser(prog: str, description: str | None = None, **kwargs) -> argparse.ArgumentParser:
+    """A sub-command's parser: the shared options, one-line usage errors; ``kwargs`` go to argparse
+    (``conflict_handler="resolve"`` lets a command redefine a shared option)."""
+    return _Parser(prog=prog, description=description, parents=[common_parser()], **kwargs)
 
 
 def config_from_args(args: argparse.Namespace, required: bool = True) -> dict | None:

@@ -1,26 +1,27 @@
 """Compare the Q-kernel learner with the alternatives the paper rejects (issue 5).
 
-    torch-msql compare --out DIR [--config BASE] [--gammas 0.009,0.9] [--critic-iterations 40]
+    torch-msql compare --out DIR [--config BASE] [--set KEY=VALUE ...] [--gammas 0.009,0.9]
+                       [--critic-iterations 40] [--replot]
 
 Runs, on the base config's plant, reference and cost (default: the paper's experiment, shipped
-as the preset ``paper``) at each gamma: multistep value iteration on the Q-kernel (with the
-base config's probing, and with the critic's), the MLP actor-critic (``method: critic``, same
-data stream as the kernel learner with that probing), gradient descent through the simulator
-(``method: bptt``, L-BFGS; Adam too at gamma < 0.5), and K = 0 as the do-nothing reference. The
-critic's and BPTT's settings are the ``learner`` sections of the presets ``critic``/``bptt``
-(gamma below 0.5) and ``critic_gamma09``/``bptt_gamma09`` (above), applied to the base config
-with :func:`apply_overrides`. For each: transitions (plant steps; for bptt simulated through
-the known model), wall time of the learning loop, the final ``max|K - K*|``, the excess
-closed-loop cost ``J(K)/J(K*) - 1`` from 64 consistent excited windows that no learner saw
-(seed 2024, horizon with ``gamma^T <= 1e-12``), and the tracking RMS of the noise-free rollout
-(as in result.json). Writes ``comparison.md``, ``comparison.png`` and ``comparison.pdf`` (gain
-error against transitions) and ``comparison.json`` into DIR (which may be docs/: only the
-files of an earlier comparison are replaced). K* comes from the Riccati solution.
+as the preset ``paper``; the ``--set`` overrides apply to the base) at each gamma: multistep
+value iteration on the Q-kernel (with the base config's probing, and with the critic's), the MLP
+actor-critic (``method: critic``, same data stream as the kernel learner with that probing),
+gradient descent through the simulator (``method: bptt``, L-BFGS; Adam too at gamma < 0.5), and
+K = 0 as the do-nothing reference. The critic's and BPTT's settings are the ``learner`` sections
+of the presets ``critic``/``bptt`` (gamma below 0.5) and ``critic_gamma09``/``bptt_gamma09``
+(above), applied to the base config with :func:`apply_overrides`. For each: transitions (plant
+steps; for bptt simulated through the known model), wall time of the learning loop, the final
+``max|K - K*|``, the excess closed-loop cost ``J(K)/J(K*) - 1`` from 64 consistent excited
+windows that no learner saw (seed 2024, horizon with ``gamma^T <= 1e-12``), and the tracking RMS
+of the noise-free rollout (as in result.json). Writes ``comparison.md``, ``comparison.png`` and
+``comparison.pdf`` (gain error against transitions) and ``comparison.json`` into DIR (which may
+be docs/: only the files of an earlier comparison are replaced). K* comes from the Riccati
+solution.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import platform
@@ -32,14 +33,14 @@ import torch
 
 from ..errors import ConfigError
 from ..run.build import build_learner, build_problem
-from ..run.config import apply_overrides, load_config
-from ..run.exits import exit_status
+from ..run.config import apply_overrides
+from ..run.exits import command_parser, run_main
 from ..run.rundir import atomic_write_json, atomic_write_text
 from ..system.evaluation import cost_horizon, cost_ratio, excited_windows, rollout, tracking_rms
 from .. import figures as F
 from .describe import describe
 from .outputs import claim_outputs
-from .presets import load_preset
+from .presets import config_or_preset, load_preset
 
 __all__ = ["TITLE", "cases", "compare", "main", "run_case"]
 
@@ -223,15 +224,16 @@ def write(results: list[dict], out: Path, meta: dict) -> None:
 
 
 def _parser():
-    p = argparse.ArgumentParser(prog="torch-msql compare", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True, help="folder for comparison.md, .png, .pdf, .json (may be docs/)")
-    p.add_argument("--config", default=None, help="base config (plant, reference, cost, kernel learner); "
-                   "default: the shipped preset paper (configs/paper.yaml)")
+    p = command_parser("torch-msql compare", __doc__.split("\n\n")[0], conflict_handler="resolve")
+    # --out required, and --config with its default, in place of the shared ones
+    p.add_argument("--out", "--run-dir", dest="out", metavar="DIR", required=True,
+                   help="folder for comparison.md, .png, .pdf, .json (may be docs/)")
+    p.add_argument("--config", metavar="FILE", default=None, help="base config (plant, reference, cost, kernel "
+                   "learner); default: the shipped preset paper (configs/paper.yaml)")
     p.add_argument("--gammas", default="0.009,0.9", help="comma-separated discounts (default 0.009,0.9)")
     p.add_argument("--critic-iterations", type=int, default=40, help="iterations of the critic runs")
     p.add_argument("--replot", action="store_true", help="rewrite the figure and table from DIR's "
                    "comparison.json instead of running")
-    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     return p
 
 
@@ -245,27 +247,35 @@ def _gammas(text: str) -> list[float]:
     return values
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        if args.critic_iterations < 1:
-            raise ConfigError(f"--critic-iterations: {args.critic_iterations} must be at least 1")
-        gammas = _gammas(args.gammas)
-        out = claim_outputs(args.out, "comparison.md", TITLE, OUTPUTS)
-        if args.replot:
-            path = out / "comparison.json"
-            if not path.is_file():
-                raise ConfigError(f"--replot: {str(path)!r} does not exist; run the comparison first")
-            saved = json.loads(path.read_text())
-            write(saved["results"], out, {k: v for k, v in saved.items() if k != "results"})
-            return 0
-        base = load_config(args.config) if args.config else load_preset("paper")
-        given = sys.argv[1:] if argv is None else argv
-        compare(base, out, gammas, args.critic_iterations, command=" ".join(["torch-msql compare", *given]),
-                base_name=f"`{args.config}`" if args.config else "the preset `paper` (= configs/paper.yaml)")
-    except Exception as exc:
-        return exit_status(exc, args.debug)
+def _compare(args, given: list[str]) -> int:
+    """--config: the base config (plant, reference, cost, kernel learner), default the shipped preset
+    paper (configs/paper.yaml); --set applies to the base."""
+    if args.critic_iterations < 1:
+        raise ConfigError(f"--critic-iterations: {args.critic_iterations} must be at least 1")
+    gammas = _gammas(args.gammas)
+    out = claim_outputs(args.out, "comparison.md", TITLE, OUTPUTS)
+    if args.replot:
+        if args.config or args.overrides:
+            raise ConfigError("--replot rewrites the saved comparison; --config and --set do not apply to it")
+        path = out / "comparison.json"
+        if not path.is_file():
+            raise ConfigError(f"--replot: {str(path)!r} does not exist; run the comparison first")
+        saved = json.loads(path.read_text())
+        write(saved["results"], out, {k: v for k, v in saved.items() if k != "results"})
+        return 0
+    base = config_or_preset(args, "paper")
+    name = f"`{args.config}`" if args.config else "the preset `paper` (= configs/paper.yaml)"
+    if args.overrides:
+        name += " with " + ", ".join(f"`{o}`" for o in args.overrides)
+    compare(base, out, gammas, args.critic_iterations, command=" ".join(["torch-msql compare", *given]),
+            base_name=name)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``torch-msql compare``; the shared exit statuses (:mod:`torch_msql.run.exits`)."""
+    given = sys.argv[1:] if argv is None else argv        # cited in comparison.md
+    return run_main(lambda args: _compare(args, given), _parser().parse_args(argv))
 
 
 if __name__ == "__main__":

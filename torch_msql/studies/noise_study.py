@@ -1,7 +1,7 @@
 """Noise study: the learned gain's error against the level of measurement noise and process
 disturbance, from real runs of the training pipeline, written as a markdown table.
 
-    torch-msql noise-study --out DIR [--config PATH ...] [--replicas 5]
+    torch-msql noise-study --out DIR [--config PATH ...] [--set KEY=VALUE ...] [--replicas 5]
 
 For every (config, noise kind, sample count) one batched run holds all levels times all
 replicas as episodes (each episode draws its own noise), through :func:`run_experiment`
@@ -14,7 +14,6 @@ only the files of an earlier noise study are replaced).
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import tempfile
@@ -26,7 +25,7 @@ import torch
 
 from ..errors import ConfigError
 from ..run.config import apply_overrides, load_config
-from ..run.exits import exit_status
+from ..run.exits import command_parser, run_main
 from ..run.experiment import run_experiment
 from ..run.rundir import atomic_write_json, atomic_write_text
 from .describe import describe
@@ -44,13 +43,14 @@ PLANTS = {"paper": (20, (1, 4)), "unstable": (40, (1,))}
 
 
 def study(plant: str | dict, kind: str, levels, replicas: int, samples: int = 1, seed: int = 0,
-          max_iterations: int | None = None) -> list[dict]:
+          max_iterations: int | None = None, overrides: list[str] | dict | None = None) -> list[dict]:
     """One batched run; a row per level: level, K errors over the replicas, statuses.
     ``plant``: a preset name of :data:`PLANTS` or a resolved config; ``samples``: rows per
     iteration as a multiple of the config's; ``max_iterations``: default the preset's (for a
-    config: its own)."""
+    config: its own); ``overrides`` (``--set``): applied to a preset before the study's own
+    settings (a config comes with them applied)."""
     if isinstance(plant, str):
-        config, label, iterations = load_preset(plant), plant, PLANTS[plant][0]
+        config, label, iterations = apply_overrides(load_preset(plant), overrides), plant, PLANTS[plant][0]
     else:
         config, label, iterations = plant, plant["name"], plant["learner"]["max_iterations"]
     config = apply_overrides(config, {
@@ -124,10 +124,13 @@ status's one-line message and numbers are in result.json (`status_detail`).
 
 
 def _parser():
-    p = argparse.ArgumentParser(prog="torch-msql noise-study", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True, help="folder for noise.md and noise.json (may be docs/)")
-    p.add_argument("--config", action="append", default=None, metavar="PATH",
-                   help="a config to study (repeatable); default: the presets paper and unstable")
+    # --out required and --config repeatable, in place of the shared ones
+    p = command_parser("torch-msql noise-study", __doc__.split("\n\n")[0], conflict_handler="resolve")
+    p.add_argument("--out", "--run-dir", dest="out", metavar="DIR", required=True,
+                   help="folder for noise.md and noise.json (may be docs/)")
+    p.add_argument("--config", action="append", default=None, metavar="FILE",
+                   help="a config to study (repeatable); default: the presets paper and unstable; the --set "
+                   "overrides apply to each")
     p.add_argument("--replicas", type=int, default=5)
     p.add_argument("--levels", default=",".join(f"{x:g}" for x in LEVELS))
     p.add_argument("--kinds", default="measurement,process")
@@ -136,7 +139,6 @@ def _parser():
                    "preset (paper 1,4; unstable 1), 1 for a --config")
     p.add_argument("--max-iterations", type=int, default=None,
                    help="iteration limit; default: per preset (paper 20, unstable 40), a --config's own")
-    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     return p
 
 
@@ -150,41 +152,45 @@ def _numbers(text: str, what: str, kind=float) -> list:
     return values
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        levels = _numbers(args.levels, "levels")
-        kinds = args.kinds.split(",")
-        bad = [k for k in kinds if k not in ("measurement", "process")]
-        if bad:
-            raise ConfigError(f"--kinds: {bad[0]!r} is not a noise kind; choose measurement or process")
-        if args.replicas < 1 or (args.max_iterations is not None and args.max_iterations < 1):
-            raise ConfigError("--replicas and --max-iterations must be at least 1")
-        multiples = _numbers(args.samples, "samples", int) if args.samples else None
-        out = claim_outputs(args.out, "noise.md", TITLE, ("noise.json",))
-        plants = ([(path, load_config(path)) for path in args.config] if args.config else
-                  [(f"the preset {name}", name) for name in PLANTS])
-        start = time.perf_counter()
-        rows, described = [], []
-        for label, plant in plants:
-            config = load_preset(plant) if isinstance(plant, str) else plant
-            described.append(f"- `{config['name'] if isinstance(plant, dict) else plant}` ({label}): "
-                             f"{describe(config)}.")
-            for kind in kinds:
-                for samples in multiples or (PLANTS[plant][1] if isinstance(plant, str) else (1,)):
-                    rows += study(plant, kind, levels, args.replicas, samples, max_iterations=args.max_iterations)
-                    print(format_table(rows[-len(levels):]).split("\n", 2)[-1], flush=True)
-        given = sys.argv[1:] if argv is None else argv
-        seconds = time.perf_counter() - start
-        text = HEADER.format(title=TITLE, replicas=args.replicas, command=" ".join(["torch-msql noise-study", *given]),
-                             seconds=seconds, threads=torch.get_num_threads(), torch=torch.__version__,
-                             configs="\n".join(described))
-        atomic_write_text(out / "noise.md", text + format_table(rows) + "\n")
-        atomic_write_json(out / "noise.json", {"seconds": seconds, "rows": rows})
-        print(f"wrote {out / 'noise.md'}")
-    except Exception as exc:
-        return exit_status(exc, args.debug)
+def _noise_study(args, given: list[str]) -> int:
+    """What the options ask for (see the module doc)."""
+    levels = _numbers(args.levels, "levels")
+    kinds = args.kinds.split(",")
+    bad = [k for k in kinds if k not in ("measurement", "process")]
+    if bad:
+        raise ConfigError(f"--kinds: {bad[0]!r} is not a noise kind; choose measurement or process")
+    if args.replicas < 1 or (args.max_iterations is not None and args.max_iterations < 1):
+        raise ConfigError("--replicas and --max-iterations must be at least 1")
+    multiples = _numbers(args.samples, "samples", int) if args.samples else None
+    out = claim_outputs(args.out, "noise.md", TITLE, ("noise.json",))
+    overrides = args.overrides
+    plants = ([(path, apply_overrides(load_config(path), overrides)) for path in args.config] if args.config else
+              [(f"the preset {name}", name) for name in PLANTS])
+    start = time.perf_counter()
+    rows, described = [], []
+    for label, plant in plants:
+        config = apply_overrides(load_preset(plant), overrides) if isinstance(plant, str) else plant
+        described.append(f"- `{config['name'] if isinstance(plant, dict) else plant}` ({label}"
+                         + "".join(f", `--set {o}`" for o in overrides) + f"): {describe(config)}.")
+        for kind in kinds:
+            for samples in multiples or (PLANTS[plant][1] if isinstance(plant, str) else (1,)):
+                rows += study(plant, kind, levels, args.replicas, samples, max_iterations=args.max_iterations,
+                              overrides=overrides)
+                print(format_table(rows[-len(levels):]).split("\n", 2)[-1], flush=True)
+    seconds = time.perf_counter() - start
+    text = HEADER.format(title=TITLE, replicas=args.replicas, command=" ".join(["torch-msql noise-study", *given]),
+                         seconds=seconds, threads=torch.get_num_threads(), torch=torch.__version__,
+                         configs="\n".join(described))
+    atomic_write_text(out / "noise.md", text + format_table(rows) + "\n")
+    atomic_write_json(out / "noise.json", {"seconds": seconds, "rows": rows})
+    print(f"wrote {out / 'noise.md'}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``torch-msql noise-study``; the shared exit statuses (:mod:`torch_msql.run.exits`)."""
+    given = sys.argv[1:] if argv is None else argv        # cited in noise.md
+    return run_main(lambda args: _noise_study(args, given), _parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from importlib import resources
 
-from ...run.config import load_config
+from ...run.config import apply_overrides, load_config
+from ...run.exits import config_from_args
 
-__all__ = ["NAMES", "load_preset"]
+__all__ = ["NAMES", "config_or_preset", "load_preset"]
 
 NAMES = ("paper", "unstable", "critic", "critic_gamma09", "bptt", "bptt_gamma09", "hybrid_unstable")
 
@@ -21,3 +22,13 @@ def load_preset(name: str) -> dict:
         raise KeyError(f"no preset {name!r}; the presets are {', '.join(NAMES)}")
     with resources.as_file(resources.files(__name__) / f"{name}.yaml") as path:
         return load_config(path)
+
+
+def config_or_preset(args, name: str) -> dict:
+    """A study's base config from the shared options: ``--config`` with the ``--set`` overrides
+    applied (:func:`~torch_msql.run.exits.config_from_args`), or without --config the preset
+    ``name`` with them."""
+    if args.config is not None:
+        return config_from_args(args)
+    preset = load_preset(name)
+    return apply_overrides(preset, args.overrides) if args.overrides else preset

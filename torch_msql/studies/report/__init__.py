@@ -1,6 +1,7 @@
 """The paper reproduced and its claims tested, from one command: figures and a Markdown report.
 
-    torch-msql report --config configs/paper.yaml [--online-config configs/online.yaml] [--out DIR] [--quick]
+    torch-msql report --config configs/paper.yaml [--set KEY=VALUE ...] [--online-config configs/online.yaml]
+                      [--out DIR] [--quick]
 
 Every number in the report comes from a run made by this command (through
 :func:`torch_msql.run.experiment.run_experiment`; each run's ``result.json`` is kept under the
@@ -24,7 +25,6 @@ the report's.
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import sys
@@ -35,7 +35,7 @@ import torch
 
 from ... import figures as F
 from ...run.config import load_config
-from ...run.exits import exit_status
+from ...run.exits import command_parser, config_from_args, run_main
 from ...run.rundir import atomic_write_json, atomic_write_text, new_run_dir
 from ..outputs import claim_outputs
 from .common import PAPER, QUICK, Budget, Context, Runner, Section, fmt, paper_mismatch
@@ -184,40 +184,40 @@ def build_report(config: dict, out: Path, budget: Budget = Budget(), online_conf
 
 
 def _parser():
-    p = argparse.ArgumentParser(prog="torch-msql report", description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", required=True, help="the config to study (configs/paper.yaml: the paper's)")
+    p = command_parser("torch-msql report", __doc__.split("\n\n")[0])
     p.add_argument("--online-config", default=None,
                    help="config of the load step (section (f)); default: the config itself when it has "
-                   "online.plant_after, else the section is skipped")
-    p.add_argument("--out", default=None, help="folder for report.md, report.json and figures/ (may be docs/; "
-                   "default: the work folder runs/report-<time>)")
+                   "online.plant_after, else the section is skipped (--set applies to the config, not to this)")
     p.add_argument("--quick", action="store_true", help="a tiny budget (smoke test; not the report's numbers)")
-    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        config = load_config(args.config)
-        online, online_path = None, None
-        if args.online_config:
-            online, online_path = load_config(args.online_config), args.online_config
-        elif config["online"]["plant_after"] is not None:
-            online, online_path = config, args.config
-        if args.out:          # checked before anything runs
-            claim_outputs(args.out, "report.md", TITLE, ("report.json", "figures/"))
-        work = new_run_dir("report", "runs")
-        out = Path(args.out) if args.out else work
-        command = " ".join(["torch-msql report", "--config", args.config]
-                           + (["--online-config", args.online_config] if args.online_config else [])
-                           + (["--out", args.out] if args.out else []) + (["--quick"] if args.quick else []))
-        numbers = build_report(config, out, QUICK if args.quick else Budget(), online, command,
-                               config_path=args.config, online_path=online_path, work=work)
-        print(f"report     {out / 'report.md'} ({numbers['seconds']:.0f} s); runs in {work}")
-    except Exception as exc:
-        return exit_status(exc, args.debug)
+def _report(args) -> int:
+    """--config (required; configs/paper.yaml: the paper's) with --set applied; --out (may be docs/;
+    default: the work folder runs/report-<time>) receives report.md, report.json and figures/."""
+    config = config_from_args(args)
+    config_path = " ".join([args.config] + [f"--set {o}" for o in args.overrides])   # as the text cites it
+    online, online_path = None, None
+    if args.online_config:
+        online, online_path = load_config(args.online_config), args.online_config
+    elif config["online"]["plant_after"] is not None:
+        online, online_path = config, config_path
+    if args.out:          # checked before anything runs
+        claim_outputs(args.out, "report.md", TITLE, ("report.json", "figures/"))
+    work = new_run_dir("report", "runs")
+    out = Path(args.out) if args.out else work
+    command = " ".join(["torch-msql report", "--config", config_path]
+                       + (["--online-config", args.online_config] if args.online_config else [])
+                       + (["--out", args.out] if args.out else []) + (["--quick"] if args.quick else []))
+    numbers = build_report(config, out, QUICK if args.quick else Budget(), online, command,
+                           config_path=config_path, online_path=online_path, work=work)
+    print(f"report     {out / 'report.md'} ({numbers['seconds']:.0f} s); runs in {work}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``torch-msql report``; the shared exit statuses (:mod:`torch_msql.run.exits`)."""
+    return run_main(_report, _parser().parse_args(argv))
 
 
 if __name__ == "__main__":
