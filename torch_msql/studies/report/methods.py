@@ -7,6 +7,8 @@ import numpy as np
 
 from ... import figures as F
 from ...errors import MsqlInputError
+from ...run.build import build_problem
+from ...system.evaluation import closed_loop_radius
 from ..presets import load_preset
 from .common import Context, Figure, Section, fmt, markdown_table, overrides_text, unit, variant
 
@@ -46,12 +48,25 @@ def unstable_method_table(ctx: Context) -> Section:
     base = load_preset(UNSTABLE_PRESET)
     p, ex = base["plant"], base["learner"]["exploration"]
     radius = max(abs(v) for v in np.linalg.eigvals(np.asarray(p["A"], dtype=float)))
-    return _table(ctx, "table_unstable", base, "## (c') gamma x method on an open-loop unstable plant",
+    section = _table(ctx, "table_unstable", base, "## (c') gamma x method on an open-loop unstable plant",
                   f"The same methods on an open-loop unstable plant of its own (the preset `{UNSTABLE_PRESET}`, "
                   f"configs/{UNSTABLE_PRESET}.yaml: A = {_matrix(p['A'])}, B = {_matrix(p['B'])}, C = "
                   f"{_matrix(p['C'])}, spectral radius {radius:.3g}; {ex['signal']} probing of scale {ex['scale']:g}, "
                   f"{base['learner']['samples']} rows per iteration, {ex['schedule']} schedule; this section does not "
                   "use the report's config), from K^0 = 0, which does not stabilize the plant", "methods_unstable")
+    gammas = list(ctx.budget.gammas)
+    problem = build_problem(variant(ctx, "table_unstable_truth", {"cost.gamma": gammas}, base=base))
+    radii = closed_loop_radius(problem, problem.ground_truth().K).tolist()
+    open_at = [f"{g:g}" for g, r in zip(gammas, radii) if r >= 1]
+    section.numbers["closed_loop_radius_K_star"] = radii
+    section.text += (
+        "\n\nUnder K* (the Riccati solution) the closed loop A - B K* has spectral radius "
+        + ", ".join(f"{r:.3f} at gamma {g:g}" for g, r in zip(gammas, radii))
+        + ". The discounted optimum guarantees only sqrt(gamma) (A - B K*) stable"
+        + (f"; at gamma {', '.join(open_at)} K* itself does not stabilize the plant, so the noise-free evaluation "
+           "rollout grows without bound (under K* as under the learned K) and those runs end `diverged` with "
+           "their K at K*." if open_at else ", and here K* stabilizes the plant at every gamma."))
+    return section
 
 
 def _matrix(rows) -> str:
@@ -78,8 +93,8 @@ def _table(ctx: Context, key: str, base: dict | None, heading: str, setting: str
         for e, g in enumerate(gammas):
             its = f"{r['iterations'][e]}" + ("" if r["converged"][e] else " (no)")
             rows.append([label, f"{g:g}", its, r["transitions"][e], fmt(r["H_error"][e]), fmt(r["K_error"][e]),
-                         fmt(r["evaluation"]["tracking_rms"][e], "{:.4f}"),
-                         fmt(r["evaluation"]["tracking_rms_star"][e], "{:.4f}"), r["status"][e]])
+                         _rms(r["evaluation"]["tracking_rms"][e]), _rms(r["evaluation"]["tracking_rms_star"][e]),
+                         r["status"][e]])
     c = ctx.config if base is None else base
     u = unit(c)
     rms = f"tracking RMS ({u})" if u else "tracking RMS"
@@ -109,6 +124,11 @@ def _table(ctx: Context, key: str, base: dict | None, heading: str, setting: str
                                                         "per method")))
     return Section(key, "\n".join(text), {"methods": numbers, "refused": refused, "gammas": gammas,
                                              "reading_gamma": None if e is None else gammas[e]}, figs)
+
+
+def _rms(v) -> str:
+    """Four decimals, or a power of ten where the rollout grew (a gain that does not stabilize)."""
+    return fmt(v, "{:.4f}" if v is None or abs(v) < 1e3 else "{:.1e}")
 
 
 def _reading_episode(numbers: dict) -> int | None:
