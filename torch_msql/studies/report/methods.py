@@ -3,6 +3,8 @@ an open-loop unstable plant of its own (the preset ``hybrid_unstable``), from K^
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 from ... import figures as F
@@ -57,15 +59,22 @@ def unstable_method_table(ctx: Context) -> Section:
     gammas = list(ctx.budget.gammas)
     problem = build_problem(variant(ctx, "table_unstable_truth", {"cost.gamma": gammas}, base=base))
     radii = closed_loop_radius(problem, problem.ground_truth().K).tolist()
-    open_at = [f"{g:g}" for g, r in zip(gammas, radii) if r >= 1]
     section.numbers["closed_loop_radius_K_star"] = radii
+    runs = section.numbers["methods"].values()
+    grown = []
+    for e, (g, r) in enumerate(zip(gammas, radii)):
+        if r >= 1:
+            statuses = Counter(v["status"][e] for v in runs)
+            star = next((v["tracking_rms_star"][e] for v in runs), None)
+            grown.append(f"at gamma {g:g} K* itself does not stabilize the plant, so the noise-free evaluation "
+                         f"rollout grows under K* as under the learned K (tracking RMS under K* {_rms(star)} over "
+                         f"{ctx.budget.eval_steps} samples; statuses there: "
+                         + ", ".join(f"{k} {n}" for k, n in sorted(statuses.items())) + ")")
     section.text += (
         "\n\nUnder K* (the Riccati solution) the closed loop A - B K* has spectral radius "
         + ", ".join(f"{r:.3f} at gamma {g:g}" for g, r in zip(gammas, radii))
         + ". The discounted optimum guarantees only sqrt(gamma) (A - B K*) stable"
-        + (f"; at gamma {', '.join(open_at)} K* itself does not stabilize the plant, so the noise-free evaluation "
-           "rollout grows without bound (under K* as under the learned K) and those runs end `diverged` with "
-           "their K at K*." if open_at else ", and here K* stabilizes the plant at every gamma."))
+        + ("; " + "; ".join(grown) + "." if grown else ", and here K* stabilizes the plant at every gamma."))
     return section
 
 
