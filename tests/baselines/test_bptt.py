@@ -1,6 +1,7 @@
 """Gradient descent through the simulator (method bptt) against the Riccati ground truth."""
 
 import json
+import math
 
 import pytest
 import torch
@@ -9,7 +10,7 @@ import yaml
 import torch_msql as tm
 from conftest import max_abs, random_plants, sinusoid_reference
 from torch_msql.baselines.bptt import BPTTLearner, BPTTSettings
-from torch_msql.run.config import resolve_config
+from torch_msql.run.config import apply_overrides, resolve_config
 from torch_msql.system.evaluation import cost_ratio, excited_windows
 from torch_msql.run.experiment import run_experiment
 
@@ -76,3 +77,20 @@ def test_bptt_cli_run_writes_null_kernel(tmp_path):
     assert saved["method"] == "bptt" and saved["H_error"] == [None]
     assert saved["K_error"][0] < 1e-4
     assert saved["bptt"]["evaluations"] == result["bptt"]["evaluations"] > 0
+
+
+def test_bptt_tensorboard_log_has_no_nan_scalar(tmp_path):
+    """BPTT has no Q-kernel: its log leaves out H error and dH (NaN by construction) and logs
+    its rollout horizon under its own tag, not as the step count N_j."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    config = apply_overrides(yaml.safe_load(open("configs/bptt.yaml")),
+                             {"learner.max_iterations": 3, "learner.bptt.windows": 8})
+    run_experiment(config, tmp_path / "run", echo=False)
+    acc = EventAccumulator(str(tmp_path / "run"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"error/K_max", "data/rank_min", "schedule/bptt_horizon"} <= tags
+    assert not {"schedule/N_j", "error/H_max", "convergence/dH_max"} & tags
+    nan = [(tag, e.step) for tag in tags for e in acc.Scalars(tag) if not math.isfinite(e.value)]
+    assert nan == []

@@ -65,6 +65,8 @@ class BPTTLearner(IterativeLearner):
     transitions, status, state_dict)."""
 
     name = "bptt"
+    has_kernel = False                         # H and dH are NaN: see the module docstring
+    schedule_tag = "schedule/bptt_horizon"     # IterationInfo.N_j holds the rollout horizon
 
     def __init__(self, problem: TrackingProblem, settings: BPTTSettings, K0: torch.Tensor | None = None):
         if settings.optimizer not in OPTIMIZERS:

@@ -62,6 +62,11 @@ class IterativeLearner(abc.ABC):
     # Model rollouts (forward and backward passes) used, for learners that simulate the model
     # (BPTT); None for those that learn from data only.
     evaluations: int | None = None
+    # False for learners without a Q-kernel (BPTT): their H, H error and dH are NaN by
+    # construction, so the TensorBoard log leaves them out.
+    has_kernel: bool = True
+    # What IterationInfo.N_j holds, as its TensorBoard tag: the step count N_j (eq. 30) here.
+    schedule_tag: str = "schedule/N_j"
 
     @property
     def active(self) -> torch.Tensor:

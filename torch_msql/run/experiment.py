@@ -62,8 +62,9 @@ class RunInterrupted(Interrupted):
 class _Logger:
     """TensorBoard scalars grouped by phase (convergence/, error/, data/, schedule/, eval/)."""
 
-    def __init__(self, run_dir: Path, enabled: bool, config: dict):
+    def __init__(self, run_dir: Path, enabled: bool, config: dict, learner):
         self.writer = None
+        self.has_kernel, self.schedule_tag = learner.has_kernel, learner.schedule_tag
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
             self.writer = SummaryWriter(log_dir=str(run_dir))
@@ -73,11 +74,12 @@ class _Logger:
         if self.writer is None:
             return
         w = self.writer
-        for key, tag in (("dH", "convergence/dH"), ("H_error", "error/H"), ("K_error", "error/K")):
+        pairs = (("dH", "convergence/dH"), ("H_error", "error/H")) if self.has_kernel else ()
+        for key, tag in (*pairs, ("K_error", "error/K")):
             values = torch.tensor([v for v in record[key] if v is not None] or [math.nan])
             w.add_scalar(f"{tag}_max", values.max().item(), j)
             w.add_scalar(f"{tag}_median", values.median().item(), j)
-        w.add_scalar("schedule/N_j", record["N_j"], j)
+        w.add_scalar(self.schedule_tag, record["N_j"], j)
         if "phase" in record:     # hybrid: fraction of the active episodes that took a PI step
             taken = [p == "policy_iteration" for p in record["phase"] if p is not None]
             w.add_scalar("schedule/phase", sum(taken) / max(len(taken), 1), j)
@@ -224,7 +226,7 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
 def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, stop, fingerprint,
              echo, on_iteration) -> dict:
     """The iterations, each checkpointed, then result.json (under ``stop``'s signal handlers)."""
-    logger = _Logger(run_dir, config["logging"]["tensorboard"], config)
+    logger = _Logger(run_dir, config["logging"]["tensorboard"], config, learner)
     learner.attach_run_dir(run_dir, config["logging"]["tensorboard"])   # the critic's own logger
 
     start = time.perf_counter()
