@@ -175,7 +175,7 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
                     H, K = learner.H.clone(), learner.K.clone()
                     detector.reset()
                 continue
-            # run: one noise-free step of the policy, and the Bellman residual of the last one
+            # run: one step of the policy without probing (measured: the plant noise stays), and its Bellman residual
             state, u, nxt, U = learner.advance(K)
             zp = before.zp(state)
             z, z1 = torch.cat([zp, u], -1), torch.cat([before.zp(nxt), before.policy(K, nxt)], -1)
