@@ -16,6 +16,7 @@ Lightning import takes seconds). Options, exit statuses and Ctrl-C are shared, i
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import sys
 
@@ -48,8 +49,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        import difflib
-
         close = difflib.get_close_matches(name, COMMANDS, n=1)
         hint = f"; did you mean '{close[0]}'?" if close else f"; choose one of {', '.join(COMMANDS)}"
         print(f"error: unknown command '{name}'{hint}", file=sys.stderr)

@@ -12,6 +12,7 @@ Every norm is named as it is computed: max|.| is the largest absolute entry.
 from __future__ import annotations
 
 import functools
+import io
 from pathlib import Path
 
 import matplotlib
@@ -22,6 +23,8 @@ from matplotlib.lines import Line2D  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
+from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 __all__ = ["tracking_figure", "error_figure", "dH_figure", "gain_figure", "input_figure",
            "probing_figure", "ro_sweep_figure", "step_size_figure", "error_per_iteration_figure",
@@ -281,9 +284,6 @@ def save(fig, path: str | Path, close: bool = True) -> Path:
     """Write ``fig`` as ``path`` (a PNG at 300 dpi, 256-colour palette: line plots lose nothing
     visible and the file is about a third of the size) and beside it as a PDF of the same name
     (vector, for print); returns the PNG's path."""
-    import io
-
-    from PIL import Image
     path = Path(path).with_suffix(".png")
     path.parent.mkdir(parents=True, exist_ok=True)
     with plt.rc_context(SAVE_STYLE):
@@ -301,7 +301,6 @@ def save(fig, path: str | Path, close: bool = True) -> Path:
 def to_tensorboard(log_dir: str | Path, figures: dict, step: int = 0) -> None:
     """Add ``figures`` (tag -> Figure, or the path of a PNG already saved, which is not drawn
     again) to TensorBoard events in ``log_dir`` as images."""
-    from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(log_dir=str(log_dir))
     try:
         for tag, fig in figures.items():

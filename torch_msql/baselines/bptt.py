@@ -29,6 +29,7 @@ from ..system.evaluation import discounted_cost
 from ..learning.base import IterationInfo, IterativeLearner, max_abs, max_abs_error
 from ..system.evaluation import cost_horizon, excited_windows
 from ..system.problem import LoopState, TrackingProblem
+from ..system.reconstruction import Window
 from ..learning.lstsq import rank_cutoff
 from ..learning.status import Status, message, resolve
 
@@ -193,8 +194,6 @@ class BPTTLearner(IterativeLearner):
                 "windows": {"x": w.x, "w": w.w, "window": tuple(w.window)}}
 
     def load_state_dict(self, sd: dict) -> None:
-        from ..system.reconstruction import Window
-
         with torch.no_grad():
             self.param.copy_(sd["param"])
         self.load_progress(sd)

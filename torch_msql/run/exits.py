@@ -32,7 +32,7 @@ import threading
 import traceback
 import warnings
 
-from ..errors import MsqlInputError
+from ..errors import ConfigError, MsqlInputError
 
 __all__ = ["EXIT_CODES", "Interrupted", "StopNow", "one_line", "exit_status", "signal_name", "common_parser",
            "INTERRUPTS", "command_parser", "config_from_args", "run_main", "guard_startup", "end_startup"]
@@ -120,8 +120,7 @@ def command_parser(prog: str, description: str | None = None) -> argparse.Argume
 
 def config_from_args(args: argparse.Namespace, required: bool = True) -> dict | None:
     """The resolved config of ``--config`` with the ``--set`` overrides applied."""
-    from ..errors import ConfigError
-    from .config import apply_overrides, load_config
+    from .config import apply_overrides, load_config   # imports torch: not before guard_startup's work is done
 
     if args.config is None:
         if required:

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import torch
 import yaml
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 from .build import build_ground_truth, build_learner, build_problem, resolve_device
 from .checkpoint import (CHECKPOINT, GracefulStop, config_fingerprint, load_checkpoint, restore,
@@ -66,7 +68,6 @@ class _Logger:
         self.writer = None
         self.has_kernel, self.schedule_tag = learner.has_kernel, learner.schedule_tag
         if enabled:
-            from torch.utils.tensorboard import SummaryWriter
             self.writer = SummaryWriter(log_dir=str(run_dir))
             self.writer.add_text("config", "```yaml\n" + yaml.safe_dump(config, sort_keys=False) + "\n```")
 
@@ -103,7 +104,6 @@ def _progress(config: dict, total: int):
     show = mode == "always" or (mode == "auto" and sys.stderr.isatty() and total > 20)
     if not show:
         return None
-    from tqdm import tqdm
     return tqdm(total=total, desc="iterations", unit="it", leave=False)
 
 

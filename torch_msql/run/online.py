@@ -34,6 +34,7 @@ from pathlib import Path
 
 import torch
 import yaml
+from torch.utils.tensorboard import SummaryWriter
 
 from .build import build_learner, build_probing, build_problem
 from .config import resolve_config
@@ -236,8 +237,6 @@ def _scalars(run_dir: Path, history: list, series: dict, phases: list) -> None:
     (dH, K errors against both optima, N_j), ``run/`` per sample of the running policy (the
     detector statistic), ``error/`` per sample (the gain that ran against K* before and after);
     each the max over episodes."""
-    from torch.utils.tensorboard import SummaryWriter
-
     def worst(values):
         finite = [v for v in values if v is not None]
         return max(finite) if finite else math.nan
@@ -260,7 +259,7 @@ def _scalars(run_dir: Path, history: list, series: dict, phases: list) -> None:
 
 
 def _figure(result: dict, run_dir: Path, config: dict) -> None:
-    from ..figures import load_step_figure, save, to_tensorboard
+    from ..figures import load_step_figure, save, to_tensorboard   # matplotlib: 0.3 s, only for this figure
     path = save(load_step_figure(result), run_dir / "online.png")
     if config["logging"]["tensorboard"]:
         to_tensorboard(run_dir, {"online/load_step": path})
