@@ -28,6 +28,8 @@ from pathlib import Path
 
 import torch
 import yaml
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 from .build import build_ground_truth, build_learner, build_problem, resolve_device
 from .checkpoint import (CHECKPOINT, GracefulStop, config_fingerprint, load_checkpoint, restore,
@@ -62,10 +64,10 @@ class RunInterrupted(Interrupted):
 class _Logger:
     """TensorBoard scalars grouped by phase (convergence/, error/, data/, schedule/, eval/)."""
 
-    def __init__(self, run_dir: Path, enabled: bool, config: dict):
+    def __init__(self, run_dir: Path, enabled: bool, config: dict, learner):
         self.writer = None
+        self.has_kernel, self.schedule_tag = learner.has_kernel, learner.schedule_tag
         if enabled:
-            from torch.utils.tensorboard import SummaryWriter
             self.writer = SummaryWriter(log_dir=str(run_dir))
             self.writer.add_text("config", "```yaml\n" + yaml.safe_dump(config, sort_keys=False) + "\n```")
 
@@ -73,11 +75,12 @@ class _Logger:
         if self.writer is None:
             return
         w = self.writer
-        for key, tag in (("dH", "convergence/dH"), ("H_error", "error/H"), ("K_error", "error/K")):
+        pairs = (("dH", "convergence/dH"), ("H_error", "error/H")) if self.has_kernel else ()
+        for key, tag in (*pairs, ("K_error", "error/K")):
             values = torch.tensor([v for v in record[key] if v is not None] or [math.nan])
             w.add_scalar(f"{tag}_max", values.max().item(), j)
             w.add_scalar(f"{tag}_median", values.median().item(), j)
-        w.add_scalar("schedule/N_j", record["N_j"], j)
+        w.add_scalar(self.schedule_tag, record["N_j"], j)
         if "phase" in record:     # hybrid: fraction of the active episodes that took a PI step
             taken = [p == "policy_iteration" for p in record["phase"] if p is not None]
             w.add_scalar("schedule/phase", sum(taken) / max(len(taken), 1), j)
@@ -101,7 +104,6 @@ def _progress(config: dict, total: int):
     show = mode == "always" or (mode == "auto" and sys.stderr.isatty() and total > 20)
     if not show:
         return None
-    from tqdm import tqdm
     return tqdm(total=total, desc="iterations", unit="it", leave=False)
 
 
@@ -224,7 +226,7 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
 def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, stop, fingerprint,
              echo, on_iteration) -> dict:
     """The iterations, each checkpointed, then result.json (under ``stop``'s signal handlers)."""
-    logger = _Logger(run_dir, config["logging"]["tensorboard"], config)
+    logger = _Logger(run_dir, config["logging"]["tensorboard"], config, learner)
     learner.attach_run_dir(run_dir, config["logging"]["tensorboard"])   # the critic's own logger
 
     start = time.perf_counter()
