@@ -21,10 +21,12 @@ from .system.exosystem import Exosystem
 from .baselines.identify import IdentifyLearner
 from .learning.value_iteration import IterationInfo, LearnerSettings, MultistepQLearner, step_size
 from .system.plant import LinearPlant, zero_order_hold
+from .learning.hybrid import HybridLearner
 from .learning.policy_iteration import PolicyIterationLearner
 from .learning.probing import Probing
 from .system.problem import LoopState, TrackingProblem
 from .system.reconstruction import Window, WindowedReconstruction, observability_index, reconstruction_matrices
+from .learning.status import Status
 from .system.riccati import GroundTruth, ground_truth
 
 __all__ = [
@@ -33,7 +35,8 @@ __all__ = [
     "Window", "WindowedReconstruction", "observability_index", "reconstruction_matrices",
     "GroundTruth", "ground_truth", "Probing",
     "LearnerSettings", "IterationInfo", "MultistepQLearner", "step_size",
-    "PolicyIterationLearner", "IdentifyLearner", "BPTTLearner", "BPTTSettings", "CriticLearner",
+    "PolicyIterationLearner", "HybridLearner", "Status", "IdentifyLearner", "BPTTLearner", "BPTTSettings",
+    "CriticLearner",
     "rollout", "tracking_rms", "discounted_cost",
 ]
 __version__ = "0.1.0"

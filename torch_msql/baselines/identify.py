@@ -119,8 +119,7 @@ class IdentifyLearner(MultistepQLearner):
         # One scalar least squares per (episode, output): fold the outputs into the batch.
         Xf = X.unsqueeze(1).expand(batch, p, rows, d).reshape(batch * p, rows, d)
         Yf = Y.transpose(1, 2).reshape(batch * p, rows)
-        res = solve_bellman_lstsq(Xf, Yf, rank_rtol=self.settings.rank_rtol,
-                                  rcond=self.settings.rank_rtol if X.device.type == "cpu" else None)
+        res = solve_bellman_lstsq(Xf, Yf, rank_rtol=self.settings.rank_rtol)
         self.Theta = res.theta.reshape(batch, p, d)
         full = (res.rank.reshape(batch, p) == d).all(-1)
         finite = res.finite.reshape(batch, p).all(-1)

@@ -59,7 +59,7 @@ def rank_cutoff(s: torch.Tensor, rows: int, cols: int, rtol: float | None = None
 
 
 def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float | None = None,
-                        rcond: float | None = None, constraints: torch.Tensor | None = None,
+                        constraints: torch.Tensor | None = None,
                         ninputs: int | None = None, weak: bool = False) -> LstsqResult:
     """Solve every episode's system in one ``torch.linalg.lstsq`` call (two on CPU when some
     episodes lose rank beyond their invariants).
@@ -68,13 +68,11 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         Phi: ``(batch, rows, f)`` features; row r of episode b uses only episode b's data.
         Y: ``(batch, rows)`` targets.
         rank_rtol: override of the cut-off (:func:`rank_cutoff`); None: from precision.
-        rcond: unused (kept for callers of the earlier signature; the cut-off is rank_rtol's).
         constraints: ``(batch, f, e)`` exact invariants (unscaled theta coordinates, zero
             columns allowed) that the solution is made orthogonal to.
         ninputs: m, to tell which lost directions reach K (needed for ``null``).
         weak: also return the weakest kept directions.
     """
-    del rcond
     batch, rows, f = Phi.shape
     finite = torch.isfinite(Phi).all(-1).all(-1) & torch.isfinite(Y).all(-1)
     keep = finite.reshape(-1, 1, 1)
