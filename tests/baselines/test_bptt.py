@@ -68,6 +68,7 @@ def test_bptt_resumes_from_its_state_dict(paper_problem):
     assert resumed.transitions.tolist() == straight.transitions.tolist()
 
 
+@pytest.mark.slow
 def test_bptt_cli_run_writes_null_kernel(tmp_path):
     raw = yaml.safe_load(open("configs/bptt.yaml"))
     raw["learner"]["max_iterations"] = 20

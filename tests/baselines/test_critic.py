@@ -114,6 +114,7 @@ def test_critic_trains_its_loss_decreases_and_it_is_deterministic(paper_problem,
         assert tag in tags
 
 
+@pytest.mark.slow
 def test_critic_cli_run(tmp_path, monkeypatch):
     raw = yaml.safe_load(open("configs/critic.yaml"))
     raw["learner"].update(samples=64, max_iterations=2)

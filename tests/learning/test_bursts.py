@@ -50,6 +50,7 @@ def test_bursts_converge_on_the_paper_experiment(lead):
     assert problem.step_hooks == []                       # the guard is gone after each step
 
 
+@pytest.mark.slow
 def test_guard_trips_where_an_intermediate_policy_destabilizes():
     """Beta 4, lead N on one trajectory, five episodes (gamma 0.5 to 0.99): once the policy tracks
     well the bursts data lose rank and some iterates destabilize the plant. Judged afterwards with

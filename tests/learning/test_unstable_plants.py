@@ -35,6 +35,7 @@ def test_one_behaviour_trajectory_of_all_rows_diverges():
     assert learner.status() == ["diverged"] * 4
 
 
+@pytest.mark.slow
 def test_order_8_learns_from_zero_gain():
     """Seeds where an intermediate gain has closed-loop radius 1.47 (episode 0): with segments
     of 2 l rows that episode diverged at iteration 5. The rank cut-off is set below the default

@@ -34,6 +34,7 @@ def load_step(tmp_path_factory):
     return run_dir, run_online(cfg, run_dir, echo=False)
 
 
+@pytest.mark.slow
 def test_load_step_is_detected_and_relearned_to_the_new_optimum(load_step):
     run_dir, result = load_step
     assert result["false_alarms"] == 0
@@ -52,6 +53,7 @@ def test_load_step_is_detected_and_relearned_to_the_new_optimum(load_step):
     assert s["probe"][0, result["recovered_at"]:].abs().max() == 0
 
 
+@pytest.mark.slow
 def test_no_change_no_alarm(tmp_path):
     result = run_online(_config(Ro_after=50.0), tmp_path / "run", echo=False)
     assert result["false_alarms"] == 0 and result["detected_at"] is None

@@ -86,6 +86,7 @@ def test_bad_options_are_refused_with_exit_2(tmp_path, capsys):
     assert "--kinds" in _err(capsys)
 
 
+@pytest.mark.slow
 def test_noise_study_on_a_given_config(tmp_path, capsys):
     """--config replaces the presets; noise.md starts with the command that wrote it."""
     raw = yaml.safe_load((CONFIGS / "unstable.yaml").read_text())
@@ -120,6 +121,7 @@ def test_compare_writes_its_outputs(tmp_path):
     assert (out / "comparison.md").read_text() == text
 
 
+@pytest.mark.slow
 def test_set_reaches_the_noise_study_presets(tmp_path):
     """--set without --config applies to each default preset: the rows run with the rows per
     iteration it sets, noise-free at K* (the Riccati solution), and noise.md cites it."""
