@@ -210,6 +210,45 @@ def test_unstable_evaluation_is_never_ok():
     assert "does not stabilize" in out[0]["message"] and "does not stabilize" in out[1]["message"]
 
 
+def test_unstable_closed_loop_is_never_ok_but_an_unstable_optimum_is_not_blamed():
+    """Radius >= 1 where K*'s is below 1 demotes an ok episode (a slowly growing loop passes the
+    RMS limit over a short rollout); an evaluation that K* blows up too keeps its status."""
+    details = [{"status": "ok", "message": "converged"}, {"status": "ok", "message": "converged"},
+               {"status": "ok", "message": "converged"}]
+    out = flag_unstable_evaluation(copy.deepcopy(details), [0.5, math.inf, 0.5], 1e6,
+                                   tracking_rms_star=[0.5, 1e80, 0.5], radius=[1.02, 1.1, 0.9],
+                                   radius_star=[0.95, 1.1, 0.9])
+    assert [d["status"] for d in out] == ["diverged", "ok", "ok"]
+    assert "spectral radius 1.02" in out[0]["message"]
+    assert "grows under K* as well" in out[1]["message"]
+
+
+def test_evaluation_limit_of_a_learner_without_monitor_is_the_reference_amplitude():
+    """For BPTT and the critic the limit is divergence_limit times the reference's amplitude (the
+    paper's sine has r[0] = 0 but amplitude 1; taking r[0] made the limit 1e-302 and every such
+    run diverged), so a good BPTT run ends ok."""
+    from torch_msql.learning.status import DIVERGENCE_LIMIT, evaluation_limits
+    config = _config(learner__method="bptt", reference__amplitude=3.0)
+    problem = build_problem(config)
+    learner = build_learner(config, problem)
+    assert evaluation_limits(learner, problem) == pytest.approx([DIVERGENCE_LIMIT * 3.0], rel=1e-12)
+
+
+def test_unstable_optimum_learned_exactly_is_ok(tmp_path):
+    """configs/hybrid_unstable.yaml at gamma 0.009: K* has closed-loop radius 1.1 (the discount
+    only asks sqrt(gamma) 1.1 < 1), so the evaluation rollout grows under K* too; a run that
+    learns K* must still end ok (it was reported diverged)."""
+    from pathlib import Path
+    from torch_msql.run.config import apply_overrides, load_config
+    config = apply_overrides(load_config(Path(__file__).resolve().parents[2] / "configs" / "hybrid_unstable.yaml"),
+                             {"cost.gamma": 0.009, "logging.tensorboard": False})
+    result = train.run_experiment(config, tmp_path / "run", echo=False)
+    assert result["closed_loop_radius"]["optimal"][0] > 1.0
+    assert max(abs(a - b) for a, b in zip(result["K"][0][0], result["K_star"][0][0])) < 1e-8
+    assert result["status"] == ["ok"]
+    assert "grows under K* as well" in result["status_detail"][0]["message"]
+
+
 @pytest.mark.parametrize("name", ["paper.yaml", "ro_sweep.yaml"])
 def test_shipped_configs_ok(name):
     from pathlib import Path
@@ -284,5 +323,5 @@ def test_unstable_evaluation_is_flagged_for_every_learner(tmp_path, monkeypatch,
     cls = type(build_learner(config, problem))
     monkeypatch.setattr(cls, "step", step)
     result = train.run_experiment(config, tmp_path / "run", echo=False)
-    assert result["status"] == ["diverged"]
+    assert result["status"] == ["diverged"], (result["evaluation"], result["status_detail"][0]["message"])
     assert "does not stabilize the noise-free evaluation" in result["status_detail"][0]["message"]

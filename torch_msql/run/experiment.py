@@ -129,8 +129,12 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"]))
         evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms,
                       "tracking_rms_star": rms_star}
-        # a learned gain that blows up the rollout is never ok, whichever learner learned it
-        details = flag_unstable_evaluation(details, rms, evaluation_limits(learner, problem))
+        # a learned gain that blows up the rollout or the loop is never ok, whichever learner
+        # learned it; where K* blows it up too, the plant is to blame, not the learner
+        details = flag_unstable_evaluation(
+            details, rms, evaluation_limits(learner, problem), tracking_rms_star=rms_star,
+            radius=_floats(closed_loop_radius(problem, learner.K)),
+            radius_star=_floats(closed_loop_radius(problem, truth.K)))
     monitor = learner.monitor
     H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None else None
     result = {
