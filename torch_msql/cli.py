@@ -54,7 +54,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown command '{name}'{hint}", file=sys.stderr)
         return 2
     if name == "resume":
-        rest = ["--resume", *rest] if rest and not rest[0].startswith("-") else rest
+        if not rest or rest[0] in ("-h", "--help"):     # its own usage, not train's options
+            print("usage: torch-msql resume DIR [--debug]\n\ncontinue the interrupted run in DIR "
+                  "(its config.yaml and checkpoint.pt)", file=sys.stdout if rest else sys.stderr)
+            return 0 if rest else 2
+        rest = ["--resume", *rest] if not rest[0].startswith("-") else rest
     try:
         module = importlib.import_module(COMMANDS[name][0])
     except INTERRUPTS as exc:

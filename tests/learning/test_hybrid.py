@@ -203,3 +203,18 @@ def test_config_run_records_the_phase(tmp_path):
     values = [e.value for e in events.Scalars("schedule/phase")]
     assert values == [1.0 if p == "policy_iteration" else 0.0 for p in phases]
     assert math.isfinite(result["K_error"][0]) and result["K_error"][0] < 1e-6
+
+
+def test_relearn_starts_the_masked_episodes_over_in_value_iteration():
+    """After a plant change (online mode's relearn), the masked episode's phase, switch point and
+    fallbacks are reset, so its first horizon is value iteration's again; the other keeps its
+    own. Truth: the learner's contract (relearn resets iteration and convergence)."""
+    problem = tm.TrackingProblem(random_plants(2, 3, 1, 1, 1.1, seed=7), sinusoid_reference(1), 1.0, 0.1, 0.9, 3)
+    learner = _run(HybridLearner, problem)
+    assert (learner.switched_at > 0).all() and (learner.phase == PI).all()
+    before = (learner.phase.clone(), learner.switched_at.clone())
+    learner.relearn(torch.tensor([True, False]))
+    assert int(learner.phase[0]) == VI and int(learner.switched_at[0]) == 0 and int(learner.fallbacks[0]) == 0
+    assert int(learner.phase[1]) == int(before[0][1]) and int(learner.switched_at[1]) == int(before[1][1])
+    assert learner.iteration == 0 and not bool(learner.converged[0]) and bool(learner.converged[1])
+    assert learner.horizon() == tm.step_size(learner.settings.beta, 0)

@@ -171,6 +171,15 @@ class HybridLearner(MultistepQLearner):
         self.last = HybridIterationInfo(**vars(info), phase=took, admissible=ok, margin=margin)
         return self.last
 
+    def relearn(self, mask: torch.Tensor) -> None:
+        """As the base class; the masked episodes also start over in value iteration (their
+        last phase and switch point belong to the plant before the change)."""
+        super().relearn(mask)
+        mask = mask.cpu()
+        self.phase = torch.where(mask, torch.full_like(self.phase, VI), self.phase)
+        self.switched_at = torch.where(mask, torch.zeros_like(self.switched_at), self.switched_at)
+        self.fallbacks = torch.where(mask, torch.zeros_like(self.fallbacks), self.fallbacks)
+
     # -- reporting ----------------------------------------------------------------------------
     def status_details(self) -> list[dict]:
         """Value iteration's, plus per episode ``phase`` (of the last step), ``switched_at`` and

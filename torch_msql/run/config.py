@@ -372,7 +372,7 @@ def _resolve_section(section: Section, raw, where: str) -> dict:
     if raw is None:
         raw = {}
     if not isinstance(raw, dict):
-        raise ConfigError(f"{where or 'config'}: expected a mapping of keys, got {_type_name(raw)}")
+        raise ConfigError(f"{where.rstrip('.') or 'config'}: expected a mapping of keys, got {_type_name(raw)}")
     fields = dict(section.fields)
     if section.kinds:
         kind_field = fields["kind"]

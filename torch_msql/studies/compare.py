@@ -58,13 +58,14 @@ def _method(preset: str, gamma: float) -> dict:
 def cases(base: dict, gammas, critic_iterations: int) -> list[dict]:
     """Every run: gamma, label and the resolved config (None: K = 0), all from ``base``."""
     out = []
+    kernel = {"value_iteration": "kernel VI"}.get(base["learner"]["method"], base["learner"]["method"])
     for g in gammas:
         at = {"cost.gamma": g}
         critic, bptt = _method("critic", g), _method("bptt", g)
         bptt_cfg = apply_overrides(base, {**at, "learner": bptt, "name": f"bptt_gamma{g:g}"})
         out += [
-            (g, "kernel VI (the config's probing)", apply_overrides(base, {**at, "name": f"kernel_gamma{g:g}"})),
-            (g, "kernel VI (critic's probing)", apply_overrides(base, {
+            (g, f"{kernel} (the config's probing)", apply_overrides(base, {**at, "name": f"kernel_gamma{g:g}"})),
+            (g, f"{kernel} (critic's probing)", apply_overrides(base, {
                 **at, "learner.exploration": critic["exploration"], "name": f"kernel_critic_probing_gamma{g:g}"})),
             (g, "critic: MLP Q + linear actor", apply_overrides(base, {
                 **at, "learner": critic, "learner.max_iterations": critic_iterations, "name": f"critic_gamma{g:g}"})),
@@ -162,16 +163,17 @@ def _summary(results: list[dict]) -> list[str]:
     out = []
     for g in sorted({r["gamma"] for r in results}):
         rows = {r["label"]: r for r in results if r["gamma"] == g}
-        kernel, critic = rows["kernel VI (critic's probing)"], rows["critic: MLP Q + linear actor"]
+        kernel = next(r for label, r in rows.items() if label.endswith("(critic's probing)"))
+        critic = rows["critic: MLP Q + linear actor"]
         zero = rows["K = 0 (no learning)"]
         bp = rows["BPTT, L-BFGS (knows the model)"]
         out.append(
-            f"- gamma {g:g}: kernel VI reached max|K - K*| = {_fmt(kernel['K_error'])} with "
+            f"- gamma {g:g}: {kernel['label'].split(' (')[0]} reached max|K - K*| = {_fmt(kernel['K_error'])} with "
             f"{kernel['transitions']:,} transitions ({kernel['wall_s']:.1f} s); the critic "
             f"{_fmt(critic['K_error'])} with {critic['transitions']:,} ({critic['wall_s']:.1f} s, "
             f"status {critic['status']}), against {_fmt(zero['K_error'])} for K = 0; its excess cost "
             f"{_fmt(critic['excess_cost'])} against {_fmt(zero['excess_cost'])} for K = 0 and "
-            f"{_fmt(kernel['excess_cost'])} for kernel VI. BPTT (model known) reached "
+            f"{_fmt(kernel['excess_cost'])} for {kernel['label'].split(' (')[0]}. BPTT (model known) reached "
             f"{_fmt(bp['K_error'])} in {bp['iterations']} L-BFGS steps, {bp.get('evaluations', 0)} "
             f"rollouts, {bp['transitions']:,} simulated plant steps ({bp['wall_s']:.1f} s).")
     return out
