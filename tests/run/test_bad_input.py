@@ -122,7 +122,7 @@ CASES = [
     ("noise-list-length", UPS, {"plant.Ro": [40.0, 50.0], "noise.process": [0.0, 0.1, 0.2]},
      "(plant: 2, noise.process: 3); lists must have one entry per episode"),
     ("noise-unknown", UPS, {"noise.sigma": 0.1}, "noise.sigma: unknown key"),
-    ("section-not-mapping", UPS, {"learner": [1, 2]}, "learner.: expected a mapping of keys"),
+    ("section-not-mapping", UPS, {"learner": [1, 2]}, "learner: expected a mapping of keys"),
 ]
 
 
