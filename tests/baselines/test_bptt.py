@@ -80,6 +80,7 @@ def test_bptt_cli_run_writes_null_kernel(tmp_path):
     assert saved["bptt"]["evaluations"] == result["bptt"]["evaluations"] > 0
 
 
+@pytest.mark.slow
 def test_bptt_tensorboard_log_has_no_nan_scalar(tmp_path):
     """BPTT has no Q-kernel: its log leaves out H error and dH (NaN by construction) and logs
     its rollout horizon under its own tag, not as the step count N_j."""

@@ -96,6 +96,7 @@ def test_online_config_errors(tmp_path, change, key):
     assert not (tmp_path / "run").exists()                    # nothing written
 
 
+@pytest.mark.slow
 def test_result_keeps_the_gain_shapes_and_tensorboard_gets_scalars(load_step):
     """K, K_star_before, K_star_after keep (batch, m, nzp) as train's result.json does; the
     TensorBoard log has the detector statistic and the K errors, grouped by phase."""
