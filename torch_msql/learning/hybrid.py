@@ -140,7 +140,7 @@ class HybridLearner(MultistepQLearner):
             null_eval = self.null
         finally:
             self._evaluating = False
-        H_vi, res_vi = super().solve(data)
+        H_vi, res_vi = super().solve(data, self.invariants)     # the same rows: the same invariants
         null_vi = self.null
         ok, margin = admissible_kernel(H_eval, res_eval, null_eval, self.problem.plant.ninputs)
         self._test = (ok, margin)

@@ -26,7 +26,7 @@ import torch
 
 from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
                        theta_to_kernel)
-from .identifiability import exact_invariants, exosystem_invariants, gain_features, project_out, z_labels
+from .identifiability import Invariants, exact_invariants, exosystem_invariants, gain_features, project_out, z_labels
 from .lstsq import LstsqResult, solve_bellman_lstsq
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
@@ -127,13 +127,14 @@ class MultistepQLearner(IterativeLearner):
         (float32: about 1.2e-4; float64's floor 2.2e-13 is below every sensible tol)."""
         return max(self.settings.tol, TOL_EPS * torch.finfo(self.H.dtype).eps)
 
-    def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
-        """The new kernel ``(batch, l, l)`` from one batched least squares."""
+    def solve(self, data: Transitions, invariants: Invariants | None = None) -> tuple[torch.Tensor, LstsqResult]:
+        """The new kernel ``(batch, l, l)`` from one batched least squares. ``invariants``: those
+        of ``data.z`` if already computed (they depend on the rows' z alone, not the targets)."""
         Phi, Y = self.targets(data)
         m = self.problem.plant.ninputs
         # Exact invariants are removed (minimum norm) in the same QR solve; lost rank beyond
         # them is not solved for either, so H does not drift along what the data cannot fix.
-        self.invariants = exact_invariants(data.z, self.exo_invariants, m)
+        self.invariants = invariants if invariants is not None else exact_invariants(data.z, self.exo_invariants, m)
         res = solve_bellman_lstsq(Phi, Y, rank_rtol=self.settings.rank_rtol,
                                   constraints=self.invariants.basis, ninputs=m, weak=True)
         self.null = res.null

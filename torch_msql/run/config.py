@@ -99,21 +99,22 @@ def _array(value, where) -> np.ndarray:
     return arr
 
 
+def _one_or_batch(value, where, ndim: int, what: str):
+    """An array of ``ndim`` dimensions, or a list of them (one per episode), none of them empty."""
+    arr = _array(value, where)
+    if arr.ndim not in (ndim, ndim + 1) or 0 in arr.shape:
+        raise ConfigError(f"{where}: expected {what}, got an array of shape {arr.shape}")
+    return arr.tolist()
+
+
 def as_matrix_or_batch(value, where):
     """A matrix ``[[...]]`` or a list of matrices (one per episode)."""
-    arr = _array(value, where)
-    if arr.ndim not in (2, 3) or 0 in arr.shape:
-        raise ConfigError(f"{where}: expected a matrix [[...], ...] or a list of matrices, got an "
-                          f"array of shape {arr.shape}")
-    return arr.tolist()
+    return _one_or_batch(value, where, 2, "a matrix [[...], ...] or a list of matrices")
 
 
 def as_vector_or_batch(value, where):
-    arr = _array(value, where)
-    if arr.ndim not in (1, 2) or 0 in arr.shape:
-        raise ConfigError(f"{where}: expected a vector [...] or a list of vectors, got an array of "
-                          f"shape {arr.shape}")
-    return arr.tolist()
+    """A vector ``[...]`` or a list of vectors (one per episode)."""
+    return _one_or_batch(value, where, 1, "a vector [...] or a list of vectors")
 
 
 def as_weight(value, where):
