@@ -123,3 +123,19 @@ class LinearPlant(nn.Module):
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One step: ``x (batch, *S, n)``, ``u (batch, *S, m)`` -> ``x_next (batch, *S, n)``."""
         return batched_matvec(self.A, x) + batched_matvec(self.B, u)
+
+    # -- python-control (optional extra ``control``; see system/control_io.py) ------------------
+    sampling_period: float | None = None     # seconds, where known (set by from_control)
+
+    @classmethod
+    def from_control(cls, systems, T: float | None = None, dtype=torch.float64, device=None) -> "LinearPlant":
+        """One episode per ``control.StateSpace`` (one or a list; same n, m, p; D = 0). A continuous
+        system needs ``T`` and is discretized by zero-order hold; differing periods are refused."""
+        from .control_io import plant_from_control
+        return plant_from_control(systems, T, dtype=dtype, device=device)
+
+    def to_control(self, episode: int = 0, dt: float | None = None):
+        """Episode ``episode`` as a discrete ``control.StateSpace`` with ``dt`` (default the
+        ``sampling_period``, ``True`` when unknown)."""
+        from .control_io import plant_to_control
+        return plant_to_control(self, episode, dt)

@@ -1,0 +1,223 @@
+"""Conversions to and from python-control (the optional extra ``control``).
+
+- :func:`plant_from_control` / :func:`plant_to_control` (also ``LinearPlant.from_control`` and
+  ``LinearPlant.to_control``): a discrete ``control.StateSpace`` per episode, continuous ones
+  discretized by zero-order hold.
+- :func:`exosystem_to_control`: the reference generator, no inputs, outputs ``[w; r]``.
+- :func:`controller_to_control`: a gain ``u = -K zp`` as a discrete ``StateSpace`` whose state
+  is the window, with :func:`controller_state` giving that state from a project window.
+
+Timing convention of the exported controller (the same as :meth:`TrackingProblem.step`): at
+sample k the controller's inputs are y[k] = C x[k] and w[k]; its state holds only past samples,
+
+    s[k] = [ubar; ybar; wbar] = [u[k-1]; ...; u[k-N]; y[k-1]; ...; y[k-N]; w[k-1]; ...; w[k-N]]
+
+(each block newest first, as :class:`Window` keeps them, flattened sample by sample), and
+
+    u[k] = -K zp[k],  zp[k] = [ubar; ybar; w[k-N]]           (output: D = 0, strictly proper)
+    s[k+1] = s[k] shifted by one sample, with u[k], y[k], w[k] put in front.
+
+So u[k] does not depend on y[k] or w[k]: no algebraic loop when the loop is closed, and closing
+it with the plant and :func:`exosystem_to_control` repeats the project's own closed loop sample
+by sample from the same state (x[k], w[k] and the window).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..errors import MsqlInputError
+from .exosystem import Exosystem
+from .plant import LinearPlant, zero_order_hold
+from .reconstruction import Window
+
+__all__ = ["import_control", "plant_from_control", "plant_to_control", "exosystem_to_control",
+           "controller_to_control", "controller_state"]
+
+INSTALL_HINT = 'python-control is not installed; install the extra: pip install -e ".[control]"'
+
+
+def import_control():
+    """The ``control`` module, or one :class:`MsqlInputError` line that says what to install."""
+    try:
+        import control
+    except ImportError:
+        raise MsqlInputError(INSTALL_HINT) from None
+    return control
+
+
+def _names(prefix: str, count: int) -> list[str]:
+    return [f"{prefix}[{i}]" for i in range(count)]
+
+
+def _numpy(M: torch.Tensor) -> np.ndarray:
+    return M.detach().to("cpu", torch.float64).numpy()
+
+
+def _timebase(sys, index: int):
+    """``0`` (continuous), ``True`` (discrete, period unspecified) or the period (a float)."""
+    dt = sys.dt
+    if dt is None:
+        raise MsqlInputError(f"from_control: system {index} has no timebase (dt=None); build it with "
+                             "dt=0 (continuous, then give T) or a discrete dt")
+    if dt is True:
+        return True
+    dt = float(dt)
+    if dt == 0.0:
+        return 0
+    if not math.isfinite(dt) or dt < 0.0:
+        raise MsqlInputError(f"from_control: system {index} has dt = {dt}; expected 0, True or a period > 0")
+    return dt
+
+
+def _sampling_period(timebases: list, T) -> float | None:
+    """The one sampling period of all systems (``None``: unspecified), or a clear refusal."""
+    if T is not None:
+        T = float(T)
+        if not (math.isfinite(T) and T > 0.0):
+            raise MsqlInputError(f"from_control: T = {T}; expected a sampling period > 0 (seconds)")
+    periods = [(i, dt) for i, dt in enumerate(timebases) if dt is not True and dt != 0]
+    for i, dt in periods:
+        if T is not None and dt != T:
+            raise MsqlInputError(f"from_control: T = {T} disagrees with system {i}'s dt = {dt}; "
+                                 "leave T out for a discrete system, or give the same period")
+        if dt != periods[0][1]:
+            raise MsqlInputError(f"from_control: the systems' sampling periods differ (system "
+                                 f"{periods[0][0]}: dt = {periods[0][1]}, system {i}: dt = {dt}); "
+                                 "the episodes of one plant must share one dt")
+    if T is None:
+        continuous = [i for i, dt in enumerate(timebases) if dt is not True and dt == 0]
+        if continuous:
+            raise MsqlInputError(f"from_control: system {continuous[0]} is continuous (dt = 0); give T, "
+                                 "the sampling period of its zero-order-hold discretization")
+    return T if T is not None else (periods[0][1] if periods else None)
+
+
+def plant_from_control(systems, T: float | None = None, dtype=torch.float64, device=None) -> LinearPlant:
+    """A :class:`LinearPlant` with one episode per ``control.StateSpace`` in ``systems``.
+
+    ``systems``: one StateSpace or a sequence of them, all with the same n, m, p and with D = 0
+    (the method assumes y = C x). A discrete one is taken as it is; a continuous one (dt = 0)
+    needs ``T`` and is discretized by zero-order hold (:func:`zero_order_hold`). The sampling
+    periods must agree: between the discrete systems, and with ``T`` when both are given (dt =
+    True, "discrete, period unspecified", agrees with any). The plant's ``sampling_period`` is
+    that common period, or ``None`` when no system names one and ``T`` is not given.
+    """
+    control = import_control()
+    systems = list(systems) if isinstance(systems, Sequence) else [systems]
+    if not systems:
+        raise MsqlInputError("from_control: no systems given")
+    for i, sys in enumerate(systems):
+        if not isinstance(sys, control.StateSpace):
+            raise MsqlInputError(f"from_control: system {i} is a {type(sys).__name__}, not a "
+                                 "control.StateSpace; convert it with control.ss(sys)")
+    sizes = [(s.nstates, s.ninputs, s.noutputs) for s in systems]
+    for i, size in enumerate(sizes):
+        if size != sizes[0]:
+            raise MsqlInputError(f"from_control: system {i} has (n, m, p) = {size} but system 0 has "
+                                 f"{sizes[0]}; the episodes of one plant must share n, m and p")
+        if np.any(np.asarray(systems[i].D) != 0):
+            raise MsqlInputError(f"from_control: system {i} has a feedthrough D != 0; the method "
+                                 "assumes y = C x, so D must be zero")
+    timebases = [_timebase(s, i) for i, s in enumerate(systems)]
+    period = _sampling_period(timebases, T)
+    like = dict(dtype=dtype, device=device)
+    As, Bs, Cs = [], [], []
+    for i, (sys, dt) in enumerate(zip(systems, timebases)):
+        A, B, C = (torch.as_tensor(np.asarray(M, dtype=np.float64), **like) for M in (sys.A, sys.B, sys.C))
+        if not all(bool(torch.isfinite(M).all()) for M in (A, B, C)):
+            raise MsqlInputError(f"from_control: system {i} has NaN or Inf in A, B or C")
+        if dt is not True and dt == 0:
+            A, B = (M[0] for M in zero_order_hold(A.unsqueeze(0), B.unsqueeze(0), period))
+        As.append(A), Bs.append(B), Cs.append(C)
+    plant = LinearPlant(torch.stack(As), torch.stack(Bs), torch.stack(Cs))
+    plant.sampling_period = period
+    return plant
+
+
+def _episode(batch: int, episode: int) -> int:
+    if not -batch <= episode < batch:
+        raise IndexError(f"episode {episode} out of range for {batch} episodes")
+    return episode % batch
+
+
+def _dt(dt):
+    """python-control's timebase for a discrete system: the period, or True when unknown."""
+    return True if dt is None else dt
+
+
+def plant_to_control(plant: LinearPlant, episode: int = 0, dt: float | None = None):
+    """Episode ``episode`` of ``plant`` as a discrete ``control.StateSpace`` (D = 0).
+
+    ``dt``: the sampling period; default the plant's ``sampling_period``, and ``True``
+    (discrete, period unspecified) when that is not known. Signals ``u[i]``, ``y[i]``, ``x[i]``.
+    """
+    control = import_control()
+    b = _episode(plant.batch, episode)
+    dt = _dt(dt if dt is not None else getattr(plant, "sampling_period", None))
+    A, B, C = (_numpy(M[b]) for M in (plant.A, plant.B, plant.C))
+    return control.ss(A, B, C, np.zeros((C.shape[0], B.shape[1])), dt=dt, name="plant",
+                      inputs=_names("u", B.shape[1]), outputs=_names("y", C.shape[0]),
+                      states=_names("x", A.shape[0]))
+
+
+def exosystem_to_control(exo: Exosystem, episode: int = 0, dt: float | None = None):
+    """Episode ``episode`` of the reference generator as a discrete ``control.StateSpace``.
+
+    No inputs; state ``w`` (start it from ``w0``, or from the project's ``LoopState.w``);
+    outputs ``[w; r]`` named ``w[i]`` (for the controller) and ``r[i] = (Cr w)[i]``.
+    """
+    control = import_control()
+    b = _episode(exo.batch, episode)
+    F, Cr = _numpy(exo.F[b]), _numpy(exo.Cr[b])
+    q, p = F.shape[0], Cr.shape[0]
+    return control.ss(F, np.zeros((q, 0)), np.vstack([np.eye(q), Cr]), np.zeros((q + p, 0)), dt=_dt(dt),
+                      name="exosystem", outputs=_names("w", q) + _names("r", p), states=_names("w", q))
+
+
+def controller_to_control(K: torch.Tensor, window: int, noutputs: int, nexo: int, episode: int = 0,
+                          dt: float | None = None):
+    """The policy ``u = -K zp`` as a discrete ``control.StateSpace`` (timing: module docstring).
+
+    ``K (batch, m, nzp)`` or ``(m, nzp)`` with ``nzp = (m + p) N + q``; ``window`` N,
+    ``noutputs`` p, ``nexo`` q. Inputs ``y[i]`` (p) then ``w[i]`` (q), output ``u[i]`` (m),
+    state the window ``[ubar; ybar; wbar]`` (``N (m + p + q)``, see :func:`controller_state`).
+    ``dt``: the sampling period (default ``True``, unspecified).
+    """
+    control = import_control()
+    K = K if K.dim() == 3 else K.unsqueeze(0)
+    m, nzp = K.shape[-2:]
+    N, p, q = window, noutputs, nexo
+    if nzp != (m + p) * N + q:
+        raise MsqlInputError(f"controller: K has {nzp} columns but (m + p) N + q = ({m} + {p}) {N} + {q} "
+                             f"= {(m + p) * N + q}; check window, noutputs and nexo")
+    Kb = _numpy(K[_episode(K.shape[0], episode)])
+    ou, oy, ow = 0, N * m, N * (m + p)                   # offsets of ubar, ybar, wbar in s
+    ns = N * (m + p + q)
+    select = np.zeros((nzp, ns))                         # zp = select s
+    select[:ow, :ow] = np.eye(ow)
+    select[ow:, ow + (N - 1) * q:] = np.eye(q)
+    Cc = -Kb @ select                                    # u[k] = Cc s[k]
+    Ac, Bc = np.zeros((ns, ns)), np.zeros((ns, p + q))
+    Ac[ou:ou + m] = Cc                                   # ubar's newest sample is u[k]
+    for offset, size, column in ((ou, m, None), (oy, p, 0), (ow, q, p)):
+        block = np.eye((N - 1) * size)
+        Ac[offset + size:offset + N * size, offset:offset + (N - 1) * size] = block   # shift by one
+        if column is not None:                           # y[k], w[k] come in from the inputs
+            Bc[offset:offset + size, column:column + size] = np.eye(size)
+    states = [f"{s}[k-{j + 1}][{i}]" for s, size in (("u", m), ("y", p), ("w", q))
+              for j in range(N) for i in range(size)]
+    return control.ss(Ac, Bc, Cc, np.zeros((m, p + q)), dt=_dt(dt), name="controller",
+                      inputs=_names("y", p) + _names("w", q), outputs=_names("u", m), states=states)
+
+
+def controller_state(window: Window, episode: int = 0) -> np.ndarray:
+    """The exported controller's state ``(N (m + p + q),)`` for a project window (``ubar
+    (batch, N, m)``, ``ybar (batch, N, p)``, ``wbar (batch, N, q)``, for example
+    ``LoopState.window`` after :func:`~torch_msql.system.evaluation.warm_start`)."""
+    b = _episode(window.ubar.shape[0], episode)
+    return np.concatenate([_numpy(part[b]).reshape(-1) for part in window])
