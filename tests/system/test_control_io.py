@@ -8,6 +8,7 @@ project's own evaluation (rollout from its warm start, tracking RMS).
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from torch_msql.errors import MsqlInputError
 from torch_msql.run.build import build_problem
 from torch_msql.run.config import apply_overrides, load_config
 from torch_msql.system import control_io
-from torch_msql.system.evaluation import rollout, tracking_rms, warm_start
+from torch_msql.system.evaluation import closed_loop_matrix, rollout, tracking_rms, warm_start
 from torch_msql.system.plant import LinearPlant
 
 ct = pytest.importorskip("control")
@@ -205,9 +206,27 @@ def test_closed_loop_in_python_control_reproduces_the_tracking_rms(path, overrid
     rms_own = tracking_rms(own.unsqueeze(0), tail)
     assert abs(float(rms[0]) - float(rms_own[0])) <= 1e-9 * float(rms_own[0])
 
+    # the loop without reference (what margins are computed on), state [x; ubar; ybar; wbar] in
+    # both: python-control's positive feedback of the controller's y-channels is the project's map
+    ctrl = control_io.controller_to_control(K, N, p, problem.exo.nstates, episode)
+    loop_y = ct.feedback(problem.plant.to_control(episode), ctrl[:, :p], sign=1)
+    own_map = closed_loop_matrix(problem, K)[episode].numpy()
+    np.testing.assert_allclose(loop_y.A, own_map, rtol=0, atol=1e-13 * np.abs(own_map).max())
+
 
 def test_missing_control_is_one_line(monkeypatch):
     monkeypatch.setitem(sys.modules, "control", None)       # import control -> ImportError
     with pytest.raises(MsqlInputError) as info:
         LinearPlant.from_control([])
     assert str(info.value) == control_io.INSTALL_HINT and 'pip install -e ".[control]"' in str(info.value)
+
+
+def test_readme_snippet_runs(capsys):
+    """The README's python-control example runs and its two tracking RMS agree."""
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = readme.split("\n## python-control\n", 1)[1]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    exec(compile(code, "README.md (python-control)", "exec"), {})
+    first, second = capsys.readouterr().out.splitlines()[:2]
+    rms_control, rms_own = map(float, first.split())
+    assert abs(rms_control - rms_own) <= 1e-9 * rms_own and "phase margin" in second
