@@ -90,10 +90,10 @@ class PolicyIterationLearner(MultistepQLearner):
         Phi = quadratic_features(data.z) - data.discount.reshape(-1, 1, 1) * quadratic_features(z_next)
         return Phi, data.cost
 
-    def step(self) -> IterationInfo:
+    def learn(self, data: Transitions, N_j: int) -> IterationInfo:
         before = (self.H.clone(), self.K.clone(), self.converged.clone())
         active = self.active.clone()
-        info = super().step()
+        info = super().learn(data, N_j)
         eig = torch.linalg.eigvalsh(self.H)                          # ascending, (batch, l)
         bad = active & (eig[:, 0] < -ADMISSIBLE_RTOL * eig[:, -1].abs())
         if bad.any():

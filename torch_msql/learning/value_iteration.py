@@ -80,8 +80,9 @@ class MultistepQLearner(IterativeLearner):
 
     name = "value_iteration"
 
-    def __init__(self, problem: TrackingProblem, settings: LearnerSettings, probing: Probing,
-                 H0: torch.Tensor | None = None, K0: torch.Tensor | None = None):
+    def __init__(self, problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
+                 H0: torch.Tensor | None = None, K0: torch.Tensor | None = None,
+                 signal_scale: torch.Tensor | None = None):
         self.problem, self.settings, self.probing = problem, settings, probing
         batch, l, m = problem.batch, problem.nz, problem.plant.ninputs
         like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
@@ -93,14 +94,19 @@ class MultistepQLearner(IterativeLearner):
         self.iterations = torch.zeros(batch, dtype=torch.long)
         self.transitions = torch.zeros(batch, dtype=torch.long)
         self.last = None                                                         # IterationInfo
-        self.state, self.k = warm_up(problem, problem.initial_state(), 0, probing)
-        self.transitions += problem.window
+        if probing is None:     # rows from a recorded log (torch_msql.run.fit): nothing to simulate
+            self.state, self.k = None, 0
+        else:
+            self.state, self.k = warm_up(problem, problem.initial_state(), 0, probing)
+            self.transitions += problem.window
         self.null = None                                # NullSpace of the last solve, if any
         self.invariants = None                          # Invariants of the last solve
         r = problem.recon
         self.exo_invariants = exosystem_invariants(problem.exo.F, problem.exo.w0, l,
                                                    r.window * (r.ninputs + r.noutputs))
-        self.monitor = EpisodeMonitor(batch, num_features(l), problem.zp(self.state).abs().flatten(1).amax(-1),
+        if signal_scale is None:
+            signal_scale = problem.zp(self.state).abs().flatten(1).amax(-1)
+        self.monitor = EpisodeMonitor(batch, num_features(l), signal_scale,
                                       settings.divergence_limit,
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window), dtype=like["dtype"])
 
@@ -168,14 +174,19 @@ class MultistepQLearner(IterativeLearner):
         return torch.nan_to_num(rel, nan=0.0).amax(-1)
 
     def step(self) -> IterationInfo:
-        """Collect data under the current gain, solve, update the still-active episodes."""
+        """Collect data under the current gain, then :meth:`learn` from them."""
         N_j = self.horizon()
-        active = self.active.clone()
         if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
             self.restart_behaviour()
         data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
                                            self.K, self.probing, self.settings.samples, N_j,
                                            lead=self.settings.lead, segment=self.segment())
+        return self.learn(data, N_j)
+
+    def learn(self, data: Transitions, N_j: int) -> IterationInfo:
+        """Solve from ``data`` (rows of ``N_j`` steps) and update the still-active episodes: the
+        iteration's work after collection, also fed rows read from a log (torch_msql.run.fit)."""
+        active = self.active.clone()
         self.transitions += active.cpu().long() * data.steps
         grown = self.monitor.grown(data.z, active)     # behaviour beyond the divergence bound
         H_new, res = self.solve(data)
