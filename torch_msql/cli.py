@@ -3,6 +3,7 @@
     torch-msql train --config configs/paper.yaml      learn (also: python -m torch_msql.train)
     torch-msql resume DIR                             continue an interrupted run
     torch-msql online --config configs/online.yaml    learn, detect a plant change, relearn
+    torch-msql fit --config CFG --data log.csv        learn from a recorded log (also: python -m torch_msql.fit)
     torch-msql report --out docs                      regenerate docs/report.md and its figures
     torch-msql compare --out docs                     the methods side by side
     torch-msql noise-study --out docs                 learning under measurement noise
@@ -29,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("torch_msql.run.experiment", "learn a tracking controller from a config"),
     "resume": ("torch_msql.run.experiment", "continue an interrupted run: torch-msql resume DIR"),
     "online": ("torch_msql.run.online", "learn, detect a plant change and relearn"),
+    "fit": ("torch_msql.run.fit", "learn from a recorded log (CSV, NPZ, Parquet): --config CFG --data FILE"),
     "report": ("torch_msql.studies.report", "regenerate the reproduction report and figures"),
     "compare": ("torch_msql.studies.compare", "compare the learners side by side"),
     "noise-study": ("torch_msql.studies.noise_study", "learning under measurement noise"),

@@ -1,0 +1,336 @@
+"""Command line: learn a tracking controller from a recorded log, no simulator involved.
+
+    torch-msql fit --config CFG --data FILE [--run-dir DIR] [--set KEY=VALUE ...]
+    python -m torch_msql.fit ...          the same
+
+FILE: CSV, NPZ or Parquet (:mod:`.datafile`). The config needs only ``cost`` and ``learner``
+(window N, gamma, the method, its settings); ``plant`` (and ``reference``), when given, serve
+only as the validation truth: H*, K*, the errors and the noise-free evaluation of result.json.
+Without them ``H_star``, ``K_star`` and the errors are null and the summary says so. The
+reference generator the learners use (F for its invariants; identify also Cr) is fitted from the
+logged w and r.
+
+Methods that are correct off policy on one-step rows of logged data (:mod:`..learning.recorded`):
+``value_iteration`` with ``beta: 0`` (the default here: one-step value iteration with greedy
+targets, iterated on the same rows), ``policy_iteration`` from ``learner.initial_gain`` and
+``identify``. Multistep targets (``beta > 0``) need on-policy data and are refused.
+
+Before learning, each with one message, exit 2 and nothing written: the file's format, columns
+and numbers; enough samples for the l(l+1)/2 unknowns; the reference generator fits the logged
+w and r; the log excites every direction K needs (the missing ones are named). Then a fresh run
+folder (:mod:`.rundir`, never an existing one) gets ``config.yaml``, ``result.json`` (the keys of
+``torch-msql train``'s where they apply, plus ``data``) and TensorBoard scalars.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from ..baselines.identify import IdentifyLearner
+from ..errors import ConfigError
+from ..formatting import json_floats as _floats
+from ..learning.base import max_abs_error as _max_abs
+from ..learning.features import num_features
+from ..learning.policy_iteration import PolicyIterationLearner
+from ..learning.recorded import fit_exosystem, missing_excitation, recorded_problem, recorded_transitions
+from ..learning.status import evaluation_limits, flag_unstable_evaluation
+from ..learning.value_iteration import MultistepQLearner
+from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
+from ..system.problem import TrackingProblem
+from .build import DTYPES, build_problem, initial_guess, learner_settings, resolve_device
+from .config import apply_overrides, parse_override
+from .datafile import DataError, Recording, load_recording
+from .exits import command_parser, run_main
+from .experiment import _Logger
+from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
+from .summary import format_summary
+
+__all__ = ["main", "fit_recording", "resolve_fit_config", "FIT_METHODS", "EXOSYSTEM_RTOL"]
+
+FIT_METHODS = {"value_iteration": MultistepQLearner, "policy_iteration": PolicyIterationLearner,
+               "identify": IdentifyLearner}
+# The logged w and r must follow w[k+1] = F w[k], r = Cr w to this relative residual: a
+# simulated or generated reference leaves rounding (1e-15); six significant digits in a file, 1e-6.
+EXOSYSTEM_RTOL = 1e-5
+# plant kinds that carry a model (the validation truth); others (a simulator of the user's) none
+MODEL_KINDS = ("state_space", "continuous", "ups_inverter")
+
+
+def _given(raw: dict, *keys) -> bool:
+    """``raw[k1][k2]...`` is there and not null."""
+    node = raw
+    for key in keys:
+        if not isinstance(node, dict) or node.get(key) is None:
+            return False
+        node = node[key]
+    return True
+
+
+def resolve_fit_config(raw: dict, overrides: list[str] | None = None) -> tuple[dict, dict]:
+    """The resolved config and which of its parts the user gave: ``{"plant": bool, "reference":
+    bool}``. ``learner.beta`` defaults to 0 here; a multistep one is refused (module doc)."""
+    if not isinstance(raw, dict):
+        raise ConfigError("config: expected a mapping of keys")
+    overrides = list(overrides or [])
+    set_keys = {parse_override(o)[0] for o in overrides}
+    given = {s: _given(raw, s) or any(k.split(".")[0] == s for k in set_keys) for s in ("plant", "reference")}
+    explicit_beta = _given(raw, "learner", "beta") or "learner.beta" in set_keys
+    # the schema fills in a plant and a reference; without them they are placeholders, null after
+    stand_in = {s: {"kind": "ups_inverter"} if s == "plant" else {} for s in given if not given[s]}
+    config = apply_overrides({**raw, **stand_in},
+                             overrides if explicit_beta else ["learner.beta=0", *overrides])
+    for section in stand_in:
+        config[section] = None
+    method = config["learner"]["method"]
+    if method not in FIT_METHODS:
+        raise ConfigError(f"learner.method: {method} cannot learn from a recorded log; fit offers "
+                          f"{', '.join(FIT_METHODS)} (correct off policy on one-step rows)")
+    if method == "value_iteration" and config["learner"]["beta"] > 0:
+        raise ConfigError(f"learner.beta: {config['learner']['beta']:g} asks for multistep targets, which "
+                          "sum the costs of the next N_j logged actions as if the evaluated policy had "
+                          "taken them; a log holds the recorder's actions (off-policy data), so the targets "
+                          "would be biased. Set learner.beta: 0 (one-step value iteration, the default here)")
+    return config, given
+
+
+def _batch(rec: Recording, config: dict, like) -> tuple[int, torch.Tensor]:
+    gamma = torch.as_tensor(config["cost"]["gamma"], **like).reshape(-1)
+    E, G = len(rec.episodes), gamma.shape[0]
+    if E != G and 1 not in (E, G):
+        raise ConfigError(f"cost.gamma: gives {G} values but the log holds {E} episodes; give one "
+                          "gamma per episode or a single one")
+    batch = max(E, G)
+    return batch, gamma.expand(batch).clone()
+
+
+def _weight(value, size: int, key: str, signal: str, like) -> torch.Tensor:
+    W = torch.as_tensor(np.array(value, dtype=float), **like)
+    if W.dim() != 0 and tuple(W.shape) != (size, size):
+        raise ConfigError(f"{key}: expected a scalar or a ({size}, {size}) matrix (the log has {size} "
+                          f"{signal}), got {tuple(W.shape)}")
+    return W
+
+
+def _signals(rec: Recording, batch: int, like) -> dict[str, torch.Tensor]:
+    out = {}
+    for s in ("u", "y", "r", "w"):
+        t = torch.as_tensor(rec.signal(s), **like)
+        out[s] = t.expand(batch, *t.shape[1:]).clone() if t.shape[0] != batch else t
+    return out
+
+
+def _check_exosystem(res_w: torch.Tensor, res_r: torch.Tensor, rec: Recording, where: str) -> None:
+    for name, res, law in (("w", res_w, "w[k+1] = F w[k] (an autonomous reference generator)"),
+                           ("r", res_r, "r[k] = Cr w[k]")):
+        bad = torch.nonzero(~(res <= EXOSYSTEM_RTOL)).flatten().tolist()
+        if bad:
+            b = bad[0]
+            raise DataError(f"{where}: the logged {name} does not follow {law}: relative residual "
+                            f"{float(res[b]):.3g} > {EXOSYSTEM_RTOL:g} in episode "
+                            f"{rec.episodes[b % len(rec.episodes)]}; "
+                            "log the reference generator's state w and r = Cr w as the controller saw them")
+
+
+def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tuple, device):
+    """The validation problem (a :class:`TrackingProblem` from the config's plant) and its truth,
+    or (None, None) when the config gives no model. Without ``reference`` the one fitted from the
+    log stands in for it."""
+    if not given["plant"] or config["plant"]["kind"] not in MODEL_KINDS:
+        return None, None
+    cfg = apply_overrides(config, {"learner.samples": max(rows, 1)})
+    if not given["reference"]:
+        cfg = apply_overrides(cfg, {"reference": {"kind": "exosystem", "F": exo.F.tolist(),
+                                                  "w0": exo.w0.tolist(), "Cr": exo.Cr.tolist()}})
+    problem = build_problem(cfg, device)
+    m, p, q = problem.plant.ninputs, problem.plant.noutputs, problem.exo.nstates
+    if (m, p, q) != sizes:
+        raise ConfigError(f"plant: the validation model has m = {m}, p = {p}, q = {q} but the log has "
+                          f"m = {sizes[0]}, p = {sizes[1]}, q = {sizes[2]} (columns u, y, w)")
+    if problem.batch != batch:
+        if problem.batch != 1:
+            raise ConfigError(f"plant: the validation model gives {problem.batch} episodes but the log "
+                              f"{batch}; one model per episode or a single one")
+        problem = TrackingProblem(problem.plant, problem.exo, problem.Q, problem.R, problem.gamma,
+                                  problem.window, problem.x0, batch=batch)
+    return problem, problem.ground_truth()
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _nulls(batch: int) -> list:
+    return [None] * batch
+
+
+def _record(info, learner, truth) -> dict:
+    batch = learner.H.shape[0]
+    return {"iteration": info.iteration, "N_j": info.N_j, "dH": _floats(info.dH),
+            "H_error": _floats(_max_abs(learner.H, truth.H)) if truth is not None else _nulls(batch),
+            "K_error": _floats(_max_abs(learner.K, truth.K)) if truth is not None else _nulls(batch),
+            "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond)}
+
+
+def _result(config, rec: Recording, data_info: dict, learner, vproblem, truth, history, learn_time) -> dict:
+    """result.json: the keys of ``torch-msql train``'s result where they apply (null where they
+    need a model and the config gives none), plus ``data`` and ``exosystem_fit``."""
+    batch = learner.H.shape[0]
+    details = learner.status_details()
+    evaluation = radius = None
+    H_err = H_det = K_err = None
+    if truth is not None:
+        ev = config["evaluation"]
+        rms = _floats(tracking_rms(rollout(vproblem, learner.K, ev["steps"]).e, ev["tail"]))
+        rms_star = _floats(tracking_rms(rollout(vproblem, truth.K, ev["steps"]).e, ev["tail"]))
+        evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms, "tracking_rms_star": rms_star}
+        radius = {"learned": _floats(closed_loop_radius(vproblem, learner.K)),
+                  "optimal": _floats(closed_loop_radius(vproblem, truth.K))}
+        details = flag_unstable_evaluation(details, rms, evaluation_limits(learner, vproblem),
+                                           tracking_rms_star=rms_star, radius=radius["learned"],
+                                           radius_star=radius["optimal"])
+        H_err, K_err = _floats(_max_abs(learner.H, truth.H)), _floats(_max_abs(learner.K, truth.K))
+        H_det = _floats(learner.monitor.determined_error(learner.H, truth.H))
+    return {
+        "name": config["name"], "method": config["learner"]["method"], "schedule": "recorded",
+        "run_state": "completed", "episodes": batch, "iteration": int(learner.iteration),
+        "H": _floats(learner.H), "K": _floats(learner.K),
+        "H_star": _floats(truth.H) if truth is not None else None,
+        "K_star": _floats(truth.K) if truth is not None else None,
+        "H_error": H_err, "H_error_determined": H_det, "K_error": K_err,
+        "converged": learner.converged.cpu().tolist(),
+        "status": [d["status"] for d in details], "status_detail": details,
+        "iterations": learner.iterations.tolist(), "transitions": learner.transitions.tolist(),
+        "riccati_residual": _floats(truth.residual) if truth is not None else None,
+        "closed_loop_radius": radius, "history": history, "evaluation": evaluation,
+        "learn_time_s": learn_time, "data": data_info,
+        "validation": None if truth is None else {"plant": "config", "reference": data_info["reference"]},
+        **learner.result_extras(),
+    }
+
+
+def _summary(result: dict, run_dir) -> str:
+    """:func:`format_summary`, with n/a where there is no model to compare with."""
+    if result["K_star"] is not None:
+        return format_summary(result, run_dir)
+    n = result["episodes"]
+    shown = {**result, "H_error": _nulls(n), "K_error": _nulls(n), "H_error_determined": None,
+             "evaluation": {"tracking_rms": _nulls(n), "tracking_rms_star": _nulls(n)}}
+    return (format_summary(shown, run_dir) + "\nno model: H*, K* and the evaluation are n/a (give the "
+            "config a plant, and its reference, to validate against)")
+
+
+def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Path | None = None, *,
+                  root: str | Path = "runs", echo: bool = True) -> dict:
+    """Learn from the log ``data`` with the resolved ``config`` (``given``: see
+    :func:`resolve_fit_config`); returns the result written to ``run_dir``/result.json."""
+    start = time.perf_counter()
+    torch.manual_seed(config["seed"])
+    like = dict(dtype=DTYPES[config["dtype"]], device=resolve_device(config["device"]))
+    rec = load_recording(data)
+    where = f"--data {str(data)!r}"
+    batch, gamma = _batch(rec, config, like)
+    sig = _signals(rec, batch, like)
+    m, p, q = sig["u"].shape[-1], sig["y"].shape[-1], sig["w"].shape[-1]
+    N = config["learner"]["window"]
+    l = (m + p) * N + q + m
+    rows, f = rec.samples - N, num_features(l)
+    if rows < f:
+        raise DataError(f"{where}: {rec.samples} samples per episode give {max(rows, 0)} rows (T - N, "
+                        f"N = {N}), fewer than the {f} unknowns of H (l(l+1)/2, l = {l}); record at "
+                        f"least {f + N} samples per episode")
+    exo, res_w, res_r = fit_exosystem(sig["w"], sig["r"])
+    _check_exosystem(res_w, res_r, rec, where)
+    Q = _weight(config["cost"]["Q"], p, "cost.Q", "outputs", like)
+    R = _weight(config["cost"]["R"], m, "cost.R", "inputs", like)
+    problem = recorded_problem(exo, m, Q, R, gamma, N)
+    transitions, scale = recorded_transitions(problem, sig["u"], sig["y"], sig["r"], sig["w"])
+    missing = missing_excitation(problem, transitions)
+    if missing:
+        b, what = missing[0]
+        others = f" (and {len(missing) - 1} more episode(s))" if len(missing) > 1 else ""
+        raise DataError(f"{where}: episode {rec.episodes[b % len(rec.episodes)]} does not excite what K "
+                        f"needs{others}: {what}; record with an exciting input (for example white "
+                        "noise added to u)")
+    vproblem, truth = _validation(config, given, exo, batch, rows, (m, p, q), like["device"])
+    H0, K0 = initial_guess(config, problem)
+    learner = FIT_METHODS[config["learner"]["method"]](problem, learner_settings(config), None,
+                                                      H0=H0, K0=K0, signal_scale=scale)
+    learner.transitions[:] = rec.samples
+    data_info = {"path": str(data), "format": rec.format, "sha256": _sha256(str(data)),
+                 "episodes": rec.episodes, "samples": rec.samples, "rows": rows,
+                 "sizes": {"m": m, "p": p, "q": q},
+                 "reference": "config" if given["reference"] else "log",
+                 "exosystem_fit": {"F": _floats(exo.F), "Cr": _floats(exo.Cr),
+                                   "residual_w": _floats(res_w), "residual_r": _floats(res_r)}}
+
+    # every check passed: from here on a fresh folder is written
+    run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
+    atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+    logger = _Logger(run_dir, config["logging"]["tensorboard"], config, learner)
+    history = []
+    learning = time.perf_counter()
+    while not learner.done:
+        info = learner.learn(transitions, 1)
+        history.append(_record(info, learner, truth))
+        logger.iteration(info.iteration, history[-1])
+    learn_time = time.perf_counter() - learning
+    result = _result(config, rec, data_info, learner, vproblem, truth, history, learn_time)
+    result["wall_time_s"] = time.perf_counter() - start
+    atomic_write_json(run_dir / "result.json", result)
+    logger.close(result)
+    if echo:
+        print(_summary(result, run_dir))
+    return result
+
+
+def _read_raw(path: str) -> dict:
+    """The config as written (to tell which sections the user gave; resolved afterwards)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} " + ("is a folder" if path.is_dir() else "does not exist"))
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})".replace("\n", " ")) from None
+    except (UnicodeDecodeError, OSError) as exc:
+        raise ConfigError(f"config file {str(path)!r} cannot be read ({exc})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping of keys (cost, learner, ...), got "
+                          f"{type(raw).__name__}")
+    return raw
+
+
+def _parser():
+    p = command_parser("torch-msql fit", __doc__.split("\n\n")[0])
+    p.add_argument("--data", metavar="FILE", required=True, help="recorded log: .csv, .npz or .parquet "
+                   "(columns u1..um, y1..yp, r1..rp, w1..wq, optional episode)")
+    return p
+
+
+def _fit(args) -> int:
+    if args.config is None:
+        raise ConfigError("--config FILE is required (it needs only cost and learner)")
+    config, given = resolve_fit_config(_read_raw(args.config), args.overrides)
+    fit_recording(config, given, args.data, args.out)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``torch-msql fit`` / ``python -m torch_msql.fit``; the exit status (:mod:`.exits`)."""
+    return run_main(_fit, _parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
