@@ -136,8 +136,9 @@ def _linear_relations(z: torch.Tensor, m: int) -> list[torch.Tensor]:
     null = Vh[size <= torch.finfo(z.dtype).eps * max(rows, l) * s[0]] / scale     # (c, l)
     if not len(null):
         return []
-    # reduced row echelon form, pivoting on u[k] first, then the newest entries: "u(k) - u(k-1) = 0"
-    order = [*range(l - m, l), *range(l - m)]
+    # reduced row echelon form pivoting on u[k] first, then from the end of zp, so that what is
+    # left reads from u[k] and the newest inputs: "u1(k) - u1(k-1) = 0"
+    order = [*range(l - m, l), *reversed(range(l - m))]
     basis = null[:, order].clone()
     out, row = [], 0
     for col in range(l):
@@ -159,9 +160,10 @@ def _linear_relations(z: torch.Tensor, m: int) -> list[torch.Tensor]:
     return out
 
 
-def _describe_linear(n: torch.Tensor, labels: list[str]) -> str:
+def _describe_linear(n: torch.Tensor, labels: list[str], m: int) -> str:
     terms = []
-    for j in torch.nonzero(n.abs() > 1e-9 * n.abs().max()).flatten().tolist():
+    used = torch.nonzero(n.abs() > 1e-9 * n.abs().max()).flatten().tolist()
+    for j in sorted(used, key=lambda j: (j < len(labels) - m, j)):     # u[k] first
         c = float(n[j])
         mag = "" if abs(abs(c) - 1) < 1e-9 else f"{abs(c):.4g} "
         sign = "-" if c < 0 else "+"
@@ -185,7 +187,7 @@ def missing_excitation(problem: RecordedProblem, data: Transitions) -> list[tupl
     for b in range(problem.batch):
         rel = _linear_relations(data.z[b].detach().cpu().double(), m)
         if rel:
-            shown = "; ".join(_describe_linear(n, labels) for n in rel[:3])
+            shown = "; ".join(_describe_linear(n, labels, m) for n in rel[:3])
             out.append((b, f"the entries of z = [zp; u(k)] obey {len(rel)} exact linear relation(s) "
                         f"with u(k) on every row: {shown}"))
     if out:

@@ -1,0 +1,291 @@
+"""``torch-msql fit``: learning from a recorded log, checked against a Riccati K* computed here.
+
+The logs are simulated in numpy (white-noise input into configs/mimo.yaml's plant, 2 inputs and
+2 outputs); the truth is scipy's discounted DARE on the augmented system, mapped to the window
+by a least-squares fit of the simulated states X[k] = [x[k]; w[k]] on zp[k] (Lemma 1 says the
+map is exact, and the fit does not use the package's reconstruction formula).
+"""
+
+import csv
+import json
+import sys
+
+import numpy as np
+import pytest
+import scipy.linalg as sl
+import yaml
+
+from torch_msql import cli
+from torch_msql.run import fit
+
+A = np.array([[0.9, 0.3, 0.0, 0.1], [-0.3, 0.9, 0.1, 0.0], [0.0, 0.0, 0.8, 0.4], [0.05, 0.0, -0.4, 0.8]])
+B = np.array([[1.0, 0.0], [0.0, 0.5], [0.3, 1.0], [0.0, 0.2]])
+C = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+F = np.array([[0.998026728428272, 0.0627905195293134], [-0.0627905195293134, 0.998026728428272]])
+CR = np.eye(2)
+Q, R, GAMMA, N = np.diag([1.0, 2.0]), 0.1 * np.eye(2), 0.7, 2
+T = 200                     # samples per episode: 198 rows for the 78 unknowns (l = 12)
+COLUMNS = ["u1", "u2", "y1", "y2", "r1", "r2", "w1", "w2"]
+COST = {"Q": Q.tolist(), "R": R.tolist(), "gamma": GAMMA}
+PLANT = {"kind": "state_space", "A": A.tolist(), "B": B.tolist(), "C": C.tolist()}
+REFERENCE = {"kind": "exosystem", "F": F.tolist(), "w0": [0.0, 1.0], "Cr": CR.tolist()}
+# Value iteration on the same rows converges like gamma^j; K within 1e-6 relative is far above
+# the rounding that 198 well-excited rows leave (the run's own tol is 1e-12).
+K_RTOL = 1e-6
+
+
+def simulate(seed: int, samples: int = T):
+    """One log ``(samples, 8)`` in COLUMNS order and the states ``X (samples, 6)``."""
+    rng = np.random.default_rng(seed)
+    x, w = rng.standard_normal(4), np.array([0.0, 1.0])
+    rows, states = [], []
+    for _ in range(samples):
+        u = rng.standard_normal(2)
+        rows.append([*u, *(C @ x), *(CR @ w), *w])
+        states.append([*x, *w])
+        x, w = A @ x + B @ u, F @ w
+    return np.array(rows), np.array(states)
+
+
+def riccati_K(log: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """K* (2, 10) on zp = [u(k-1); u(k-2); y(k-1); y(k-2); w(k-2)]."""
+    Tm, B1 = sl.block_diag(A, F), np.vstack([B, np.zeros((2, 2))])
+    C1 = np.hstack([C, -CR])
+    P = sl.solve_discrete_are(np.sqrt(GAMMA) * Tm, np.sqrt(GAMMA) * B1, C1.T @ Q @ C1, R)
+    K_X = np.linalg.solve(R + GAMMA * B1.T @ P @ B1, GAMMA * B1.T @ P @ Tm)
+    u, y, w = log[:, 0:2], log[:, 2:4], log[:, 6:8]
+    k = np.arange(N, len(log))
+    zp = np.hstack([u[k - 1], u[k - 2], y[k - 1], y[k - 2], w[k - 2]])
+    M = np.linalg.lstsq(zp, states[k], rcond=None)[0].T              # X[k] = M zp[k]
+    return K_X @ M
+
+
+def write_csv(path, log, episodes=None):
+    with open(path, "w", newline="") as fh:
+        out = csv.writer(fh)
+        out.writerow(COLUMNS + (["episode"] if episodes is not None else []))
+        for i, row in enumerate(log):
+            out.writerow([repr(float(v)) for v in row] + ([episodes[i]] if episodes is not None else []))
+    return path
+
+
+def write_config(tmp_path, name="cfg.yaml", **sections):
+    cfg = {"name": "fit", "cost": COST, "learner": {"window": N, "max_iterations": 200, "tol": 1e-12},
+           **sections}
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def run_fit(capsys, config, data, run_dir, *extra):
+    code = fit.main(["--config", str(config), "--data", str(data), "--run-dir", str(run_dir), *extra])
+    out = capsys.readouterr()
+    return code, out
+
+
+def result(run_dir):
+    return json.loads((run_dir / "result.json").read_text())
+
+
+def rel_error(K, K_star):
+    return np.abs(np.array(K) - K_star).max() / np.abs(K_star).max()
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    log, states = simulate(seed=0)
+    return log, riccati_K(log, states)
+
+
+def test_csv_without_plant_recovers_the_riccati_gain(tmp_path, capsys, recorded):
+    log, K_star = recorded
+    data = write_csv(tmp_path / "log.csv", log)
+    code, out = run_fit(capsys, write_config(tmp_path), data, tmp_path / "run")
+    assert code == 0, out.err
+    res = result(tmp_path / "run")
+    assert res["status"] == ["ok"] and res["converged"] == [True]
+    assert rel_error(res["K"][0], K_star) < K_RTOL
+    assert res["H_star"] is None and res["K_star"] is None and res["K_error"] is None
+    assert res["evaluation"] is None and res["schedule"] == "recorded"
+    assert res["data"]["samples"] == T and res["data"]["rows"] == T - N and res["data"]["format"] == "csv"
+    assert "no model" in out.out and "max|K - K*|" in out.out
+    assert list((tmp_path / "run").glob("events.out.tfevents*")), "TensorBoard scalars"
+    saved = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())
+    assert saved["plant"] is None and saved["learner"]["beta"] == 0
+
+
+def test_config_plant_is_the_validation_truth(tmp_path, capsys, recorded):
+    log, K_star = recorded
+    data = write_csv(tmp_path / "log.csv", log)
+    cfg = write_config(tmp_path, plant=PLANT, reference=REFERENCE, evaluation={"steps": 400})
+    code, out = run_fit(capsys, cfg, data, tmp_path / "run")
+    assert code == 0, out.err
+    res = result(tmp_path / "run")
+    assert rel_error(res["K_star"][0], K_star) < 1e-9        # the package's truth agrees with scipy's
+    assert res["K_error"][0] < K_RTOL * np.abs(K_star).max()
+    assert res["validation"] == {"plant": "config", "reference": "config"}
+    assert res["evaluation"]["tracking_rms"][0] == pytest.approx(res["evaluation"]["tracking_rms_star"][0],
+                                                                 rel=1e-6)
+
+
+@pytest.mark.parametrize("method,extra", [("policy_iteration", {"initial_gain": np.zeros((2, 10)).tolist()}),
+                                          ("identify", {})])
+def test_policy_iteration_and_identify_from_the_log(tmp_path, capsys, recorded, method, extra):
+    log, K_star = recorded                       # the plant is open-loop stable: K0 = 0 is admissible
+    cfg = write_config(tmp_path, learner={"window": N, "method": method, "max_iterations": 50,
+                                          "tol": 1e-12, **extra})
+    code, out = run_fit(capsys, cfg, write_csv(tmp_path / "log.csv", log), tmp_path / "run")
+    assert code == 0, out.err
+    res = result(tmp_path / "run")
+    assert res["method"] == method and res["status"] == ["ok"]
+    assert rel_error(res["K"][0], K_star) < K_RTOL
+
+
+def _npz_arrays(logs):
+    """``{u, y, r, w}`` of one log ``(T, dim)`` or of several ``(episodes, T, dim)``."""
+    cols = dict(zip("uyrw", (0, 2, 4, 6)))
+    if len(logs) == 1:
+        return {s: logs[0][:, i:i + 2] for s, i in cols.items()}
+    return {s: np.stack([lg[:, i:i + 2] for lg in logs]) for s, i in cols.items()}
+
+
+@pytest.mark.parametrize("seeds", [(1,), (1, 2)])
+def test_npz_one_episode_and_episodes_first(tmp_path, capsys, seeds):
+    logs = [simulate(seed) for seed in seeds]
+    np.savez(tmp_path / "log.npz", **_npz_arrays([lg for lg, _ in logs]))
+    code, out = run_fit(capsys, write_config(tmp_path), tmp_path / "log.npz", tmp_path / "run")
+    assert code == 0, out.err
+    res = result(tmp_path / "run")
+    assert res["episodes"] == len(seeds) and res["data"]["format"] == "npz"
+    for b, pair in enumerate(logs):
+        assert rel_error(res["K"][b], riccati_K(*pair)) < K_RTOL
+
+
+def test_csv_episode_column(tmp_path, capsys):
+    logs = [simulate(seed) for seed in (3, 4)]
+    data = write_csv(tmp_path / "log.csv", np.vstack([logs[0][0], logs[1][0]]), episodes=[7] * T + [9] * T)
+    code, out = run_fit(capsys, write_config(tmp_path), data, tmp_path / "run")
+    assert code == 0, out.err
+    res = result(tmp_path / "run")
+    assert res["episodes"] == 2 and res["data"]["episodes"] == [7, 9]
+    for b, pair in enumerate(logs):
+        assert rel_error(res["K"][b], riccati_K(*pair)) < K_RTOL
+
+
+def test_parquet_round_trip(tmp_path, capsys, recorded):
+    pa = pytest.importorskip("pyarrow")
+    pq = pytest.importorskip("pyarrow.parquet")
+    log, K_star = recorded
+    pq.write_table(pa.table({name: log[:, i] for i, name in enumerate(COLUMNS)}), tmp_path / "log.parquet")
+    code, out = run_fit(capsys, write_config(tmp_path), tmp_path / "log.parquet", tmp_path / "run")
+    assert code == 0, out.err
+    res = result(tmp_path / "run")
+    assert res["data"]["format"] == "parquet" and rel_error(res["K"][0], K_star) < K_RTOL
+
+
+def test_parquet_without_pyarrow_names_the_extra(tmp_path, capsys, monkeypatch):
+    (tmp_path / "log.parquet").write_bytes(b"PAR1")
+    monkeypatch.setitem(sys.modules, "pyarrow", None)          # import pyarrow raises ImportError
+    monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
+    code, out = run_fit(capsys, write_config(tmp_path), tmp_path / "log.parquet", tmp_path / "run")
+    assert code == 2 and 'pip install -e ".[parquet]"' in out.err
+    assert not (tmp_path / "run").exists()
+
+
+def _nan(log):
+    rows = [list(map(repr, map(float, r))) for r in log]
+    rows[5][3] = "nan"
+    return rows
+
+
+def _ragged(log):
+    rows = [list(map(repr, map(float, r))) for r in log]
+    rows[7] = rows[7][:-1]
+    return rows
+
+
+def _constant_input(log):
+    rows = [list(map(repr, map(float, r))) for r in log]
+    for r in rows:
+        r[0] = "0.3"
+    return rows
+
+
+BAD = {
+    "nan": (_nan, "line 7, column y2 is NaN"),
+    "ragged": (_ragged, "line 9 has 7 fields but the header has 8"),
+    "too_short": (lambda log: [list(map(repr, map(float, r))) for r in log[:60]], "fewer than the 78 unknowns"),
+    "constant_input": (_constant_input, "u1(k) - u1(k-1) = 0"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_files_exit_2_with_one_line_and_nothing_written(tmp_path, capsys, monkeypatch, recorded, case):
+    make, expected = BAD[case]
+    path = tmp_path / f"{case}.csv"
+    with open(path, "w", newline="") as fh:
+        csv.writer(fh).writerows([COLUMNS, *make(recorded[0])])
+    monkeypatch.chdir(tmp_path)                                  # a fresh runs/ would appear here
+    cfg = write_config(tmp_path)
+    for run_dir in (["--run-dir", str(tmp_path / "run")], []):
+        code = fit.main(["--config", str(cfg), "--data", str(path), *run_dir])
+        err = capsys.readouterr().err
+        assert code == 2
+        assert err.count("\n") == 1 and err.startswith("error: ") and expected in err, err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "runs").exists()
+
+
+def test_more_bad_files(tmp_path, capsys, recorded):
+    log = recorded[0]
+    cfg = write_config(tmp_path)
+    cases = {}
+    np.savez(tmp_path / "short_y.npz", u=log[:, :2], y=log[:-1, 2:4], r=log[:, 4:6], w=log[:, 6:8])
+    cases["short_y.npz"] = "disagree on episodes and samples"
+    with open(tmp_path / "no_w.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows([COLUMNS[:6], *log[:, :6].tolist()])
+    cases["no_w.csv"] = "no w column"
+    write_csv(tmp_path / "unequal.csv", log[:150], episodes=[0] * 80 + [1] * 70)
+    cases["unequal.csv"] = "need equal lengths"
+    write_csv(tmp_path / "interleaved.csv", log[:4], episodes=[0, 1, 0, 1])
+    cases["interleaved.csv"] = "must be consecutive"
+    for name, expected in cases.items():
+        code, out = run_fit(capsys, cfg, tmp_path / name, tmp_path / "run")
+        assert code == 2 and out.err.count("\n") == 1 and expected in out.err, (name, out.err)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("how", ["config", "set"])
+def test_multistep_beta_refused(tmp_path, capsys, recorded, how):
+    data = write_csv(tmp_path / "log.csv", recorded[0])
+    if how == "config":
+        cfg, extra = write_config(tmp_path, learner={"window": N, "beta": 4.0}), []
+    else:
+        cfg, extra = write_config(tmp_path), ["--set", "learner.beta=1"]
+    code, out = run_fit(capsys, cfg, data, tmp_path / "run", *extra)
+    assert code == 2 and out.err.count("\n") == 1
+    assert "learner.beta" in out.err and "off-policy" in out.err and "beta: 0" in out.err
+    assert not (tmp_path / "run").exists()
+
+
+def test_methods_that_need_a_simulator_refused(tmp_path, capsys, recorded):
+    data = write_csv(tmp_path / "log.csv", recorded[0])
+    code, out = run_fit(capsys, write_config(tmp_path, learner={"window": N, "method": "bptt"}), data,
+                        tmp_path / "run")
+    assert code == 2 and "learner.method: bptt" in out.err and not (tmp_path / "run").exists()
+
+
+def test_existing_run_folder_is_never_overwritten(tmp_path, capsys, recorded):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "result.json").write_text("keep")
+    code, out = run_fit(capsys, write_config(tmp_path), write_csv(tmp_path / "log.csv", recorded[0]), run_dir)
+    assert code == 2 and "not empty" in out.err
+    assert (run_dir / "result.json").read_text() == "keep"
+
+
+def test_cli_subcommand(tmp_path, capsys, recorded):
+    data = write_csv(tmp_path / "log.csv", recorded[0])
+    code = cli.main(["fit", "--config", str(write_config(tmp_path)), "--data", str(data),
+                     "--run-dir", str(tmp_path / "run"), "--set", "logging.tensorboard=false"])
+    assert code == 0, capsys.readouterr().err
+    assert rel_error(result(tmp_path / "run")["K"][0], recorded[1]) < K_RTOL
