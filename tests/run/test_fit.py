@@ -8,7 +8,9 @@ map is exact, and the fit does not use the package's reconstruction formula).
 
 import csv
 import json
+import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,13 +36,14 @@ REFERENCE = {"kind": "exosystem", "F": F.tolist(), "w0": [0.0, 1.0], "Cr": CR.to
 K_RTOL = 1e-6
 
 
-def simulate(seed: int, samples: int = T):
-    """One log ``(samples, 8)`` in COLUMNS order and the states ``X (samples, 6)``."""
+def simulate(seed: int, samples: int = T, inputs=lambda rng: rng.standard_normal(2)):
+    """One log ``(samples, 8)`` in COLUMNS order and the states ``X (samples, 6)``;
+    ``inputs(rng)``: u[k] (default white noise)."""
     rng = np.random.default_rng(seed)
     x, w = rng.standard_normal(4), np.array([0.0, 1.0])
     rows, states = [], []
     for _ in range(samples):
-        u = rng.standard_normal(2)
+        u = inputs(rng)
         rows.append([*u, *(C @ x), *(CR @ w), *w])
         states.append([*x, *w])
         x, w = A @ x + B @ u, F @ w
@@ -192,30 +195,37 @@ def test_parquet_without_pyarrow_names_the_extra(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "run").exists()
 
 
+def _text(log):
+    return [[repr(float(v)) for v in row] for row in log]
+
+
 def _nan(log):
-    rows = [list(map(repr, map(float, r))) for r in log]
+    rows = _text(log)
     rows[5][3] = "nan"
     return rows
 
 
 def _ragged(log):
-    rows = [list(map(repr, map(float, r))) for r in log]
+    rows = _text(log)
     rows[7] = rows[7][:-1]
     return rows
 
 
-def _constant_input(log):
-    rows = [list(map(repr, map(float, r))) for r in log]
-    for r in rows:
-        r[0] = "0.3"
-    return rows
+def _constant_input(_):
+    return _text(simulate(0, inputs=lambda rng: np.array([0.3, rng.standard_normal()]))[0])
 
 
-BAD = {
+def _two_level_input(_):
+    """A PRBS-like input: u^2 is constant, so H's u(k)^2 and u(k-1)^2 entries cannot be told apart."""
+    return _text(simulate(0, inputs=lambda rng: rng.choice([-1.0, 1.0], size=2) * [1.0, 0.5])[0])
+
+
+BAD = {      # case: (rows from the white-noise log, what the one line must say)
     "nan": (_nan, "line 7, column y2 is NaN"),
     "ragged": (_ragged, "line 9 has 7 fields but the header has 8"),
-    "too_short": (lambda log: [list(map(repr, map(float, r))) for r in log[:60]], "fewer than the 78 unknowns"),
+    "too_short": (lambda log: _text(log[:60]), "fewer than the 78 unknowns"),
     "constant_input": (_constant_input, "u1(k) - u1(k-1) = 0"),
+    "two_level_input": (_two_level_input, "the quadratic features of z determine"),
 }
 
 
@@ -289,3 +299,26 @@ def test_cli_subcommand(tmp_path, capsys, recorded):
                      "--run-dir", str(tmp_path / "run"), "--set", "logging.tensorboard=false"])
     assert code == 0, capsys.readouterr().err
     assert rel_error(result(tmp_path / "run")["K"][0], recorded[1]) < K_RTOL
+
+
+def test_validation_reference_from_the_log_or_refused_when_it_differs(tmp_path, capsys, recorded):
+    log, K_star = recorded
+    data = write_csv(tmp_path / "log.csv", log)
+    code, out = run_fit(capsys, write_config(tmp_path, plant=PLANT, evaluation={"steps": 100}), data,
+                        tmp_path / "run")
+    assert code == 0, out.err
+    res = result(tmp_path / "run")
+    assert res["validation"]["reference"] == "log" and rel_error(res["K_star"][0], K_star) < 1e-9
+    other = {**REFERENCE, "F": sl.expm(0.5 * sl.logm(F)).real.tolist()}       # half the frequency
+    code, out = run_fit(capsys, write_config(tmp_path, plant=PLANT, reference=other), data, tmp_path / "run2")
+    assert code == 2 and "reference: its F differs" in out.err and not (tmp_path / "run2").exists()
+
+
+@pytest.mark.slow
+def test_python_dash_m_entry_point(tmp_path, recorded):
+    data = write_csv(tmp_path / "log.csv", recorded[0])
+    proc = subprocess.run([sys.executable, "-m", "torch_msql.fit", "--config", str(write_config(tmp_path)),
+                           "--data", str(data), "--run-dir", str(tmp_path / "run")],
+                          cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "no model" in proc.stdout and (tmp_path / "run" / "result.json").is_file()

@@ -205,5 +205,6 @@ def missing_excitation(problem: RecordedProblem, data: Transitions) -> list[tupl
         shown = [describe_direction(dirs[:, j], labels) for j in range(f) if bool((dirs[:, j] != 0).any())][:2]
         out.append((b, f"the quadratic features of z determine {f - count - int(inv.count[b])} of the "
                     f"{f - int(inv.count[b])} unknowns that the structure leaves (rank lost where it "
-                    f"reaches K); missing: {'; '.join(shown)}"))
+                    f"reaches K); missing: {'; '.join(shown)} (an input of two levels, such as a PRBS, keeps "
+                    "u^2 constant: one-step rows cannot tell those products apart)"))
     return out

@@ -153,6 +153,13 @@ def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tu
     if (m, p, q) != sizes:
         raise ConfigError(f"plant: the validation model has m = {m}, p = {p}, q = {q} but the log has "
                           f"m = {sizes[0]}, p = {sizes[1]}, q = {sizes[2]} (columns u, y, w)")
+    for key in ("F", "Cr"):      # K* of another reference generator would validate nothing
+        given_M, logged = getattr(problem.exo, key), getattr(exo, key).to(problem.exo.F.dtype)
+        gap = (given_M - logged).abs().flatten(1).amax(-1) / logged.abs().flatten(1).amax(-1).clamp_min(1e-300)
+        if bool((gap > EXOSYSTEM_RTOL).any()):
+            raise ConfigError(f"reference: its {key} differs from the one the logged w and r follow "
+                              f"(relative {float(gap.max()):.3g}); give the reference the log was recorded "
+                              "with, or leave reference out to validate with the logged one")
     if problem.batch != batch:
         if problem.batch != 1:
             raise ConfigError(f"plant: the validation model gives {problem.batch} episodes but the log "
