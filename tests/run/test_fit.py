@@ -258,6 +258,10 @@ def test_more_bad_files(tmp_path, capsys, recorded):
     cases["unequal.csv"] = "need equal lengths"
     write_csv(tmp_path / "interleaved.csv", log[:4], episodes=[0, 1, 0, 1])
     cases["interleaved.csv"] = "must be consecutive"
+    noisy = log.copy()
+    noisy[:, 6] += 1e-3 * np.random.default_rng(9).standard_normal(len(log))
+    write_csv(tmp_path / "noisy_w.csv", noisy)
+    cases["noisy_w.csv"] = "the logged w does not follow w[k+1] = F w[k]"
     for name, expected in cases.items():
         code, out = run_fit(capsys, cfg, tmp_path / name, tmp_path / "run")
         assert code == 2 and out.err.count("\n") == 1 and expected in out.err, (name, out.err)

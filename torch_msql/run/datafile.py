@@ -81,7 +81,7 @@ def load_recording(path: str | Path) -> Recording:
 # -- tables (CSV, Parquet): column name -> (values (rows,), file line of each row or None) -------
 def _read_csv(path: Path, where: str) -> tuple[dict[str, np.ndarray], list[int] | None]:
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:     # -sig: a spreadsheet's BOM
             rows = list(csv.reader(fh))
     except UnicodeDecodeError as exc:
         raise DataError(f"{where}: not a text file in UTF-8 (byte {exc.start})") from None

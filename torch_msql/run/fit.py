@@ -57,7 +57,8 @@ __all__ = ["main", "fit_recording", "resolve_fit_config", "FIT_METHODS", "EXOSYS
 FIT_METHODS = {"value_iteration": MultistepQLearner, "policy_iteration": PolicyIterationLearner,
                "identify": IdentifyLearner}
 # The logged w and r must follow w[k+1] = F w[k], r = Cr w to this relative residual: a
-# simulated or generated reference leaves rounding (1e-15); six significant digits in a file, 1e-6.
+# simulated or generated reference leaves rounding (1e-15), a file of six significant digits
+# about 1e-6; a reference that no linear F generates (noise, a hand-edited log) leaves order one.
 EXOSYSTEM_RTOL = 1e-5
 # plant kinds that carry a model (the validation truth); others (a simulator of the user's) none
 MODEL_KINDS = ("state_space", "continuous", "ups_inverter")
