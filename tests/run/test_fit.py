@@ -86,6 +86,13 @@ def run_fit(capsys, config, data, run_dir, *extra):
     return code, out
 
 
+def _scalar_tags(run_dir) -> set:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return set(acc.Tags()["scalars"])
+
+
 def result(run_dir):
     return json.loads((run_dir / "result.json").read_text())
 
@@ -112,7 +119,8 @@ def test_csv_without_plant_recovers_the_riccati_gain(tmp_path, capsys, recorded)
     assert res["evaluation"] is None and res["schedule"] == "recorded"
     assert res["data"]["samples"] == T and res["data"]["rows"] == T - N and res["data"]["format"] == "csv"
     assert "no model" in out.out and "max|K - K*|" in out.out
-    assert list((tmp_path / "run").glob("events.out.tfevents*")), "TensorBoard scalars"
+    tags = _scalar_tags(tmp_path / "run")
+    assert {"convergence/dH_max", "schedule/N_j", "data/rank_min"} <= tags and not any("error/" in t for t in tags)
     saved = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())
     assert saved["plant"] is None and saved["learner"]["beta"] == 0
 
@@ -127,6 +135,7 @@ def test_config_plant_is_the_validation_truth(tmp_path, capsys, recorded):
     assert rel_error(res["K_star"][0], K_star) < 1e-9        # the package's truth agrees with scipy's
     assert res["K_error"][0] < K_RTOL * np.abs(K_star).max()
     assert res["validation"] == {"plant": "config", "reference": "config"}
+    assert {"error/K_max", "error/H_max", "eval/tracking_rms_max"} <= _scalar_tags(tmp_path / "run")
     assert res["evaluation"]["tracking_rms"][0] == pytest.approx(res["evaluation"]["tracking_rms_star"][0],
                                                                  rel=1e-6)
 

@@ -25,6 +25,7 @@ folder (:mod:`.rundir`, never an existing one) gets ``config.yaml``, ``result.js
 from __future__ import annotations
 
 import hashlib
+import math
 import sys
 import time
 from pathlib import Path
@@ -170,6 +171,26 @@ def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tu
     return problem, problem.ground_truth()
 
 
+class _FitLogger(_Logger):
+    """``train``'s TensorBoard scalars; without a model no ``error/`` tags (nothing to measure
+    against) rather than NaN ones."""
+
+    def __init__(self, run_dir: Path, enabled: bool, config: dict, learner, has_truth: bool):
+        super().__init__(run_dir, enabled, config, learner)
+        self.has_truth = has_truth
+
+    def iteration(self, j: int, record: dict):
+        if self.has_truth or self.writer is None:
+            return super().iteration(j, record)
+        dH = torch.tensor([v for v in record["dH"] if v is not None] or [float("nan")])
+        self.writer.add_scalar("convergence/dH_max", dH.max().item(), j)
+        self.writer.add_scalar("convergence/dH_median", dH.median().item(), j)
+        self.writer.add_scalar(self.schedule_tag, record["N_j"], j)
+        self.writer.add_scalar("data/rank_min", min(record["rank"]), j)
+        conds = [c for c in record["cond"] if c is not None]
+        self.writer.add_scalar("data/log10_cond_max", math.log10(max(conds)) if conds else math.inf, j)
+
+
 def _sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -285,7 +306,7 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     # every check passed: from here on a fresh folder is written
     run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
     atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
-    logger = _Logger(run_dir, config["logging"]["tensorboard"], config, learner)
+    logger = _FitLogger(run_dir, config["logging"]["tensorboard"], config, learner, truth is not None)
     history = []
     learning = time.perf_counter()
     while not learner.done:
