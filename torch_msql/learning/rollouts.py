@@ -22,6 +22,10 @@ Three probing schedules:
     state x[k-N] is excited only by what is left of earlier probing, which a fast closed loop
     erases within the clean steps (rank loss); lead = 2N excites it too. Its guard is
     :mod:`torch_msql.guard`.
+
+A black-box plant (:mod:`..system.protocol`) runs one trajectory per episode: ``every_step`` and
+``bursts`` run on it as they are; ``window_start`` needs its ``save``/``restore`` and runs each
+row's branch on the plant itself, one row after another (:func:`_branch_rows`).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from typing import NamedTuple
 import torch
 
 from ..system.problem import LoopState, TrackingProblem, stack_states
+from ..system.protocol import is_black_box
 from ..system.reconstruction import Window
 from .probing import Probing
 
@@ -118,8 +123,8 @@ def _segmented_behaviour(problem, state, k, K, probing, rows: int, segment: int 
     excites x[k-N] of the piece's first row, which would otherwise be x0 again in every piece
     (ybar = W_N x0 + D_N ubar, the same linear relation repeated). Returns (Trajectory with the
     states after each step, final state, k, number of restarts)."""
-    count = 1 if segment is None else -(-rows // segment)
-    lengths = [rows // count + (i < rows % count) for i in range(count)]
+    lengths = _segment_lengths(rows, segment)
+    count = len(lengths)
     pieces = []
     for i, length in enumerate(lengths):
         if i > 0:
@@ -133,6 +138,37 @@ def _segmented_behaviour(problem, state, k, K, probing, rows: int, segment: int 
                       Window(*(cat(getattr(p.after.window, f) for p in pieces) for f in Window._fields)))
     traj = Trajectory(cat(p.zp for p in pieces), cat(p.u for p in pieces), cat(p.U for p in pieces), after)
     return traj, state, k, count - 1
+
+
+def _segment_lengths(rows: int, segment: int | None) -> list[int]:
+    count = 1 if segment is None else -(-rows // segment)
+    return [rows // count + (i < rows % count) for i in range(count)]
+
+
+def _branch_rows(problem, state, k, K, probing, rows: int, horizon: int, segment: int | None):
+    """``window_start`` on a black-box plant: the same rows as the batched branches, one at a
+    time. After each behaviour step the plant is saved, the row's N_j - 1 policy steps run on it,
+    and it is restored for the behaviour to go on. Returns (z, cost, zp_end, state, k, steps)."""
+    plant, gamma = problem.plant, problem.gamma
+    if not plant.branchable:
+        raise ValueError("window_start on a black-box plant needs its save() and restore(); use "
+                         "bursts or every_step")
+    zs, costs, ends, steps = [], [], [], 0
+    for i, length in enumerate(_segment_lengths(rows, segment)):
+        if i > 0:
+            state, k = restart(problem, state, k, probing, keep_w=True, steps=problem.window + 1)
+            steps += problem.window + 1
+        for _ in range(length):
+            head, state, k = run_behaviour(problem, state, k, K, probing, 1)
+            saved, branch, cost = plant.save(), state, head.U[:, 0]
+            for j in range(1, horizon):
+                branch, U, _ = problem.step(branch, problem.policy(K, branch), noisy=True)
+                cost = cost + gamma ** j * U
+            plant.restore(saved)
+            zs.append(torch.cat([head.zp[:, 0], head.u[:, 0]], -1))
+            costs.append(cost), ends.append(problem.zp(branch))
+            steps += horizon
+    return torch.stack(zs, 1), torch.stack(costs, 1), torch.stack(ends, 1), state, k, steps
 
 
 def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,
@@ -156,6 +192,8 @@ def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K
         z = torch.cat([zps[:, :rows], traj.u[:, :rows]], -1)
         zp_end = zps[:, horizon:horizon + rows]
         steps = rows + horizon - 1
+    elif schedule == "window_start" and is_black_box(problem.plant):
+        z, cost, zp_end, state, k, steps = _branch_rows(problem, state, k, K, probing, rows, horizon, segment)
     elif schedule == "window_start":
         traj, state, k, restarts = _segmented_behaviour(problem, state, k, K, probing, rows, segment)
         branch, cost = traj.after, traj.U.clone()

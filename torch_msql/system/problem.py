@@ -14,6 +14,7 @@ from torch import nn
 
 from .exosystem import Exosystem
 from .plant import LinearPlant, batched_matvec
+from .protocol import is_black_box
 from .reconstruction import Window, WindowedReconstruction
 from .riccati import GroundTruth, ground_truth
 
@@ -75,6 +76,9 @@ class TrackingProblem(nn.Module):
         if not {plant.batch, exo.batch} <= {1, batch}:
             raise ValueError(f"plant batch {plant.batch} and reference batch {exo.batch} differ "
                              f"({batch} episodes)")
+        if plant.batch != batch and is_black_box(plant):
+            raise ValueError(f"plant batch {plant.batch} and {batch} episodes differ; a black-box plant "
+                             "runs its own episodes")
         if plant.batch != batch:
             plant = LinearPlant(plant.A.expand(batch, -1, -1), plant.B.expand(batch, -1, -1),
                                 plant.C.expand(batch, -1, -1))
@@ -82,7 +86,7 @@ class TrackingProblem(nn.Module):
             exo = Exosystem(exo.F.expand(batch, -1, -1), exo.w0.expand(batch, -1),
                             exo.Cr.expand(batch, -1, -1))
         self.plant, self.exo = plant, exo
-        dtype, device = plant.A.dtype, plant.A.device
+        dtype, device = (plant.dtype, plant.device) if is_black_box(plant) else (plant.A.dtype, plant.A.device)
         as_batch = lambda M: torch.as_tensor(M, dtype=dtype, device=device)  # noqa: E731
         self.register_buffer("Q", self._weight(as_batch(Q), plant.noutputs, batch))
         self.register_buffer("R", self._weight(as_batch(R), plant.ninputs, batch))
@@ -117,9 +121,11 @@ class TrackingProblem(nn.Module):
 
     # -- simulation ----------------------------------------------------------------------------
     def initial_state(self) -> LoopState:
-        """x0, w0 and an empty window. The window is valid only after N steps (see ``warm_up``)."""
+        """x0, w0 and an empty window. The window is valid only after N steps (see ``warm_up``).
+        A black-box plant is reset: its x is the first measured y."""
         dtype, device = self.x0.dtype, self.x0.device
-        return LoopState(self.x0.clone(), self.exo.w0.clone(),
+        x0 = self.plant.start() if is_black_box(self.plant) else self.x0.clone()
+        return LoopState(x0, self.exo.w0.clone(),
                          self.recon.empty(self.batch, dtype=dtype, device=device))
 
     def zp(self, state: LoopState) -> torch.Tensor:

@@ -1,0 +1,162 @@
+"""Plants the learner cannot see into: the batched ``reset`` / ``step`` protocol and its adapter.
+
+A plant is anything with ``batch``, ``ninputs``, ``noutputs`` (and ``dtype``, ``device``) and
+
+    reset() -> y (batch, p)          the first measured output of each episode
+    step(u (batch, m)) -> y (batch, p)   apply u, return the next measured output
+    save() -> s, restore(s)          optional: the plant's whole state, so that rows of the
+                                     window_start schedule can branch off the behaviour
+
+The reference stays on the learner's side; the plant only maps u to y. :class:`LinearPlant`
+satisfies it too. :class:`BlackBoxPlant` lets :class:`TrackingProblem` drive such a plant: the
+loop's ``x`` is the last measured ``y (batch, p)`` (``output(x) = x``) and ``forward`` calls
+``step``, so the plant runs one trajectory per episode and nothing can be simulated in
+parallel rows (``x`` with extra dimensions is refused).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+from torch import nn
+
+from ..errors import PlantError
+from .plant import LinearPlant
+
+__all__ = ["Plant", "BlackBoxPlant", "LinearSimulator", "is_black_box", "can_branch"]
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """The batched plant protocol (see the module docstring); ``save``/``restore`` are optional."""
+
+    batch: int
+    ninputs: int
+    noutputs: int
+
+    def reset(self) -> torch.Tensor: ...
+
+    def step(self, u: torch.Tensor) -> torch.Tensor: ...
+
+
+def can_branch(plant: Any) -> bool:
+    """Whether ``plant`` offers ``save()`` and ``restore(s)``."""
+    return callable(getattr(plant, "save", None)) and callable(getattr(plant, "restore", None))
+
+
+def is_black_box(plant: Any) -> bool:
+    """A plant seen only through reset/step (an adapter), not through matrices."""
+    return isinstance(plant, BlackBoxPlant)
+
+
+class BlackBoxPlant(nn.Module):
+    """The :class:`LinearPlant` interface (``output``, ``forward``, sizes) over a protocol plant.
+
+    Args:
+        plant: an object with the protocol.
+        dtype, device: of the learner's tensors (the plant's outputs are converted to them).
+        name: the config key the plant came from, for messages (``plant``).
+
+    Every output is checked: shape ``(batch, p)`` and finite, else :class:`PlantError`.
+    """
+
+    def __init__(self, plant: Any, dtype: torch.dtype = torch.float64, device=None, name: str = "plant"):
+        super().__init__()
+        self.inner, self.name = plant, name
+        self.dtype, self.device = dtype, torch.device(device or "cpu")
+        self._batch, self._m, self._p = (int(getattr(plant, a)) for a in ("batch", "ninputs", "noutputs"))
+        self.steps = 0
+
+    @property
+    def batch(self) -> int:
+        return self._batch
+
+    @property
+    def ninputs(self) -> int:
+        return self._m
+
+    @property
+    def noutputs(self) -> int:
+        return self._p
+
+    @property
+    def nstates(self) -> int:
+        """The loop's ``x`` is the last measured y: p."""
+        return self._p
+
+    def _measured(self, y, what: str) -> torch.Tensor:
+        y = torch.as_tensor(y, dtype=self.dtype, device=self.device)
+        if tuple(y.shape) != (self._batch, self._p):
+            raise PlantError(f"{self.name}: {what} returned shape {tuple(y.shape)}; expected (batch, p) = "
+                             f"({self._batch}, {self._p})")
+        if not bool(torch.isfinite(y).all()):
+            raise PlantError(f"{self.name}: {what} returned a non-finite output after {self.steps} steps")
+        return y
+
+    def reset(self) -> torch.Tensor:
+        """``y (batch, p)`` of a fresh episode."""
+        self.steps = 0
+        return self._measured(self.inner.reset(), "reset()")
+
+    def step(self, u: torch.Tensor) -> torch.Tensor:
+        """``u (batch, m)`` -> ``y (batch, p)``."""
+        if tuple(u.shape) != (self._batch, self._m):
+            raise ValueError(f"{self.name}: a black-box plant steps one trajectory per episode: u must be "
+                             f"({self._batch}, {self._m}), got {tuple(u.shape)}")
+        y = self._measured(self.inner.step(u.detach()), "step()")
+        self.steps += 1
+        return y
+
+    def save(self):
+        return self.inner.save()
+
+    def restore(self, s) -> None:
+        self.inner.restore(s)
+
+    @property
+    def branchable(self) -> bool:
+        return can_branch(self.inner)
+
+    # -- the LinearPlant interface used by TrackingProblem ----------------------------------------
+    def start(self) -> torch.Tensor:
+        """The loop's initial ``x``: the output of :meth:`reset`."""
+        return self.reset()
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """The measured y is the loop's x."""
+        return x
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The next measured output; ``x`` (the last one) is the plant's own business."""
+        return self.step(u)
+
+
+class LinearSimulator:
+    """:class:`LinearPlant` as a protocol plant: it keeps the state ``x (batch, n)`` itself.
+
+    ``x0 (batch, n)`` or ``(n,)``: the state :meth:`reset` returns to (zeros if omitted).
+    ``save``/``restore`` copy ``x``, so every schedule works on it.
+    """
+
+    def __init__(self, plant: LinearPlant, x0: torch.Tensor | None = None):
+        self.plant = plant
+        self.dtype, self.device = plant.A.dtype, plant.A.device
+        x0 = torch.zeros(plant.nstates, dtype=self.dtype, device=self.device) if x0 is None else x0
+        self.x0 = torch.as_tensor(x0, dtype=self.dtype, device=self.device).expand(plant.batch, plant.nstates).clone()
+        self.x = self.x0.clone()
+        self.batch, self.ninputs, self.noutputs = plant.batch, plant.ninputs, plant.noutputs
+
+    def reset(self) -> torch.Tensor:
+        self.x = self.x0.clone()
+        return self.plant.output(self.x)
+
+    def step(self, u: torch.Tensor) -> torch.Tensor:
+        self.x = self.plant(self.x, u)
+        return self.plant.output(self.x)
+
+    def save(self) -> torch.Tensor:
+        return self.x.clone()
+
+    def restore(self, s: torch.Tensor) -> None:
+        self.x = s.clone()
