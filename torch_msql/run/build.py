@@ -28,6 +28,7 @@ from ..system.exosystem import Exosystem
 from ..system.noise import Noise
 from ..system.plant import LinearPlant
 from ..system.problem import TrackingProblem, weight_matrix
+from ..system.protocol import BlackBoxPlant, build_python_plant, is_black_box, model_problem
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
 
@@ -72,19 +73,36 @@ def _check_shape(t: torch.Tensor, expected: tuple, key: str, meaning: str):
         raise ConfigError(f"{key}: expected shape {expected} ({meaning}), got {tuple(t.shape[1:])}")
 
 
-def _build_plant(cfg: dict, like) -> tuple[LinearPlant, torch.Tensor | None]:
+BLACK_BOX_KINDS = ("gymnasium", "python")
+
+
+def _build_black_box(cfg: dict, seed: int, like) -> BlackBoxPlant:
+    """A plant without a model (plant.kind gymnasium or python) behind the protocol adapter."""
+    if cfg["kind"] == "gymnasium":
+        from ..system.gym_plant import build_gym_plant    # gymnasium: an optional extra
+        inner = build_gym_plant(cfg["env"], cfg["kwargs"], cfg["num_envs"], seed, **like)
+        return BlackBoxPlant(inner, name="plant.env", **like)
+    return BlackBoxPlant(build_python_plant(cfg["target"], cfg["kwargs"]), name="plant.target", **like)
+
+
+def _build_plant(cfg: dict, like, seed: int = 0,
+                 prefix: str = "plant.") -> tuple[LinearPlant | BlackBoxPlant, torch.Tensor | None]:
+    """The plant of config section ``cfg`` (plant or validation) and its sampling period (or None);
+    ``seed``: the first reset of a Gymnasium env."""
     kind = cfg["kind"]
+    if kind in BLACK_BOX_KINDS:
+        return _build_black_box(cfg, seed, like), None
     if kind == "ups_inverter":
-        _common_batch(_list_sizes(cfg, ("Lf", "Cf", "r", "Ro", "T"), "plant."))
+        _common_batch(_list_sizes(cfg, ("Lf", "Cf", "r", "Ro", "T"), prefix))
         plant = LinearPlant.ups_inverter(cfg["Lf"], cfg["Cf"], cfg["r"], cfg["Ro"], cfg["T"], **like)
         T = torch.as_tensor(cfg["T"], **like).reshape(-1)
         return plant, T
     if kind == "state_space":
-        A, B, C = (_batched(cfg[k], 2, f"plant.{k}", like) for k in ("A", "B", "C"))
-        prefix, T = "plant.", None
+        A, B, C = (_batched(cfg[k], 2, f"{prefix}{k}", like) for k in ("A", "B", "C"))
+        T = None
     else:
-        A, B, C = (_batched(cfg[k], 2, f"plant.{k}", like) for k in ("Ac", "Bc", "C"))
-        prefix, T = "plant.", torch.as_tensor([cfg["T"]], **like)
+        A, B, C = (_batched(cfg[k], 2, f"{prefix}{k}", like) for k in ("Ac", "Bc", "C"))
+        T = torch.as_tensor([cfg["T"]], **like)
     names = ("A", "B", "C") if kind == "state_space" else ("Ac", "Bc", "C")
     n = A.shape[-1]
     _check_shape(A, (n, n), prefix + names[0], "square, n x n")
@@ -155,11 +173,52 @@ def build_noise(config: dict, batch: int, like) -> Noise | None:
     return noise if noise.enabled else None
 
 
+def _check_black_box(config: dict, plant: BlackBoxPlant) -> None:
+    """What a plant seen only through reset/step cannot do, refused before anything runs."""
+    kind, lc = config["plant"]["kind"], config["learner"]
+    if lc["method"] in ("critic", "bptt"):
+        raise ConfigError(f"learner.method: {lc['method']} needs a plant it can simulate in parallel rows "
+                          f"(critic) or differentiate (bptt); a {kind} plant runs one trajectory per episode: "
+                          "use value_iteration, policy_iteration, hybrid or identify")
+    if lc["exploration"]["schedule"] == "window_start" and not plant.branchable:
+        raise ConfigError(f"learner.exploration.schedule: window_start branches every row off the behaviour "
+                          f"trajectory, which needs the plant's save() and restore(); this {kind} plant has "
+                          "none: use bursts (one trajectory, guarded) or every_step with learner.beta: 0")
+    if any(v != 0 for v in np.atleast_1d(config["noise"]["process"])):
+        raise ConfigError(f"noise.process: the learner cannot disturb the state of a {kind} plant (it sees "
+                          "only y); put the disturbance into the plant itself and set noise.process: 0")
+
+
+def _validation_problem(config: dict, plant, exo, Q, R, gamma, batch: int, like) -> TrackingProblem | None:
+    """The model problem of ``validation:`` (None: kind none), with the plant's sizes and episodes."""
+    vc = config["validation"]
+    if vc["kind"] == "none":
+        return None
+    if not is_black_box(plant):
+        raise ConfigError(f"validation: only for a plant without a model (plant.kind gymnasium or python); "
+                          f"a {config['plant']['kind']} plant is its own truth: remove validation")
+    model, _ = _build_plant(vc, like, prefix="validation.")
+    if (model.ninputs, model.noutputs) != (plant.ninputs, plant.noutputs):
+        raise ConfigError(f"validation: the model has m = {model.ninputs} inputs and p = {model.noutputs} "
+                          f"outputs but the plant has m = {plant.ninputs}, p = {plant.noutputs}")
+    if model.batch not in (1, batch):
+        raise ConfigError(f"validation: gives {model.batch} episodes but the plant gives {batch}; one model "
+                          "per episode or a single one")
+    return TrackingProblem(model, exo, Q, R, gamma, config["learner"]["window"], batch=batch)
+
+
 def build_problem(config: dict, device: torch.device | None = None) -> TrackingProblem:
-    """The tracking problem of a resolved config, checked against the method's assumptions."""
+    """The tracking problem of a resolved config, checked against the method's assumptions.
+
+    A plant without a model (``plant.kind`` gymnasium or python) gets the checks that need a
+    model on its ``validation`` model, if any (``problem.validation``; see :func:`model_problem`)."""
     device = device or resolve_device(config["device"])
     like = dict(dtype=DTYPES[config["dtype"]], device=device)
-    plant, T = _build_plant(config["plant"], like)
+    plant, T = _build_plant(config["plant"], like, config["seed"])
+    if is_black_box(plant):
+        _check_black_box(config, plant)
+        T_model = config["validation"].get("T")     # a sinusoid's default sampling period
+        T = torch.as_tensor(T_model, **like).reshape(-1) if T_model is not None else None
     exo = _build_reference(config["reference"], T, like)
     n, m, p = plant.nstates, plant.ninputs, plant.noutputs
     if exo.Cr.shape[-2] != p:
@@ -169,18 +228,34 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     Q = _weight(cost["Q"], p, "cost.Q", like)
     R = _weight(cost["R"], m, "cost.R", like)
     gamma = torch.as_tensor(cost["gamma"], **like).reshape(-1)
-    x0 = config["plant"]["x0"]
+    x0 = config["plant"].get("x0")
     if x0 is not None:
         x0 = _batched(x0, 1, "plant.x0", like)
         _check_shape(x0, (n,), "plant.x0", f"n = {n}")
     noise_sizes = _list_sizes(config["noise"], ("measurement", "process"), "noise.")
     batch = _common_batch({"plant": plant.batch, "reference": exo.batch, "cost.gamma": gamma.shape[0],
                            **({"plant.x0": x0.shape[0]} if x0 is not None else {}), **noise_sizes})
+    if is_black_box(plant) and batch != plant.batch:
+        raise ConfigError(f"plant: gives {plant.batch} episode(s) but other keys give {batch}; a "
+                          f"{config['plant']['kind']} plant sets the episodes (plant.num_envs, or its batch)")
     window = config["learner"]["window"]
     # the episodes may come from cost.gamma, plant.x0 or noise lists: the problem broadcasts all
     problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0, batch=batch)
-    plant, exo, gamma = problem.plant, problem.exo, problem.gamma
+    problem.validation = _validation_problem(config, plant, exo, Q, R, gamma, batch, like)
+    model = model_problem(problem)
+    if model is not None:
+        _check_model(model, window)
+    problem.noise = build_noise(config, batch, like)
+    nf = num_features(problem.nz)
+    if config["learner"]["samples"] < nf:
+        raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
+                          f"the {nf} unknowns of H (l = {problem.nz}); set learner.samples >= {nf}")
+    return problem
 
+
+def _check_model(problem: TrackingProblem, window: int) -> None:
+    """The method's assumptions, on the model: observability, window, discount, stabilizability."""
+    plant, exo, gamma = problem.plant, problem.exo, problem.gamma
     index = observability_index(plant.A, plant.C)
     if (index == 0).any():
         b = int(torch.nonzero(index == 0)[0])
@@ -196,17 +271,13 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
                          f"{float(rho[b]):.6f}); the discounted cost of tracking is infinite. Use "
                          "gamma < 1 for a persistent reference such as a sinusoid")
     _check_stabilizable(plant.A, plant.B, gamma)
-    problem.noise = build_noise(config, batch, like)
-    nf = num_features(problem.nz)
-    if config["learner"]["samples"] < nf:
-        raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
-                          f"the {nf} unknowns of H (l = {problem.nz}); set learner.samples >= {nf}")
-    return problem
 
 
-def build_ground_truth(problem: TrackingProblem) -> GroundTruth:
-    """H*, K* per episode (raises RiccatiError when no stabilizing solution exists)."""
-    return problem.ground_truth()
+def build_ground_truth(problem: TrackingProblem) -> GroundTruth | None:
+    """H*, K* per episode (raises RiccatiError when no stabilizing solution exists); None for a
+    plant without a model and no ``validation``."""
+    model = model_problem(problem)
+    return None if model is None else model.ground_truth()
 
 
 def settings_from(cls, *sections: dict, **values):
@@ -339,7 +410,9 @@ def _policy_iteration(config, problem, probing=None):
     _, K0 = initial_guess(config, problem)    # on the model side, like the observability check
     m, like = problem.plant.ninputs, dict(dtype=problem.x0.dtype, device=problem.x0.device)
     K_start = K0 if K0 is not None else torch.zeros(1, m, problem.nzp, **like)
-    check_stabilizing(problem, K_start.expand(problem.batch, m, problem.nzp))
+    model = model_problem(problem)      # without a model (and no validation) the user vouches for K0
+    if model is not None:
+        check_stabilizing(model, K_start.expand(problem.batch, m, problem.nzp))
     return kernel_learner(PolicyIterationLearner, config, problem, probing)
 
 

@@ -168,6 +168,23 @@ def as_sizes(value, where):
     return list(value)
 
 
+def as_kwargs(value, where):
+    """Keyword arguments: a mapping with string keys (may be empty)."""
+    if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+        raise ConfigError(f"{where}: expected a mapping of keyword arguments such as {{Ro: 50.0}}, got "
+                          f"{_type_name(value)} ({_short(value)})")
+    return dict(value)
+
+
+def as_kwargs_or_list(value, where):
+    """Keyword arguments, or a non-empty list of them (one per env)."""
+    if isinstance(value, list):
+        if not value:
+            raise ConfigError(f"{where}: the list is empty")
+        return [as_kwargs(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return as_kwargs(value, where)
+
+
 def optional(checker):
     def check(value, where):
         return None if value is None else checker(value, where)
@@ -192,6 +209,21 @@ class Section:
 
 PLANT_X0 = Field(optional(as_vector_or_batch), None, "initial plant state x[0] (zeros if omitted)")
 POS = (0.0, math.inf, True, True)
+# Plants without a model, seen only through reset() / step(u) (torch_msql.system.protocol).
+BLACK_BOX_KINDS = {
+    "gymnasium": {
+        "env": Field(as_str, doc="'module:Class' (or a factory, which may return a VectorEnv) or a registered "
+                     "Gymnasium id; observation = y, action = u, reward ignored"),
+        "kwargs": Field(as_kwargs_or_list, {}, "keyword arguments of the env, or a list of them (one env each)"),
+        "num_envs": Field(optional(as_int), None, "envs stepped together, one episode each (null: the length "
+                          "of a kwargs list, else 1)", bounds=(1, math.inf, False, True)),
+    },
+    "python": {
+        "target": Field(as_str, doc="'module:factory' returning a batched plant with batch, ninputs, noutputs, "
+                        "reset() -> y (batch, p), step(u (batch, m)) -> y, optional save()/restore(s)"),
+        "kwargs": Field(as_kwargs, {}, "keyword arguments of the factory"),
+    },
+}
 
 SCHEMA = Section(doc="top level", fields={
     "name": Field(as_str, "run", "run name; the run folder is runs/<name>-<time>"),
@@ -199,8 +231,9 @@ SCHEMA = Section(doc="top level", fields={
     "device": Field(as_str, "cpu", "where tensors live", choices=("cpu", "cuda", "auto")),
     "dtype": Field(as_str, "float64", "floating point type", choices=("float64", "float32")),
     "plant": Section(doc="the unknown plant", fields={
-        "kind": Field(as_str, "state_space", "how the plant is given",
-                      choices=("state_space", "continuous", "ups_inverter")),
+        "kind": Field(as_str, "state_space", "how the plant is given (gymnasium, python: a plant without "
+                      "a model, seen through reset/step)",
+                      choices=("state_space", "continuous", "ups_inverter", "gymnasium", "python")),
     }, kinds={
         "state_space": {
             "A": Field(as_matrix_or_batch, doc="discrete A (n, n), or a list of them"),
@@ -223,6 +256,7 @@ SCHEMA = Section(doc="top level", fields={
             "T": Field(as_number_or_list, 1e-4, "sampling period, s", bounds=POS),
             "x0": PLANT_X0,
         },
+        **BLACK_BOX_KINDS,
     }),
     "reference": Section(doc="the reference generator (exosystem)", fields={
         "kind": Field(as_str, "sinusoid", "how the reference is given", choices=("exosystem", "sinusoid")),
@@ -350,6 +384,18 @@ SCHEMA = Section(doc="top level", fields={
         "progress": Field(as_str, "auto", "progress bar", choices=("auto", "always", "never")),
     }),
 })
+
+
+# validation: a model of a plant without one (the plant kinds with matrices, x0 left out), the
+# truth the run is compared with; next to plant in the key order.
+_VALIDATION = Section(doc="the truth for a plant without a model (plant.kind gymnasium or python): H*, K*, the "
+                      "errors and the closed-loop radius come from it", fields={
+    "kind": Field(as_str, "none", "none: no truth (H_star, K_star null); else a model as in plant.kind",
+                  choices=("none", "state_space", "continuous", "ups_inverter")),
+}, kinds={"none": {}, **{kind: {k: f for k, f in fields.items() if k != "x0"}
+                         for kind, fields in SCHEMA.fields["plant"].kinds.items() if kind not in BLACK_BOX_KINDS}})
+SCHEMA.fields = {k: v for key, section in SCHEMA.fields.items()
+                 for k, v in ((key, section), *((("validation", _VALIDATION),) if key == "plant" else ()))}
 
 
 def _unknown_key(key, allowed, where):

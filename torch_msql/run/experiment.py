@@ -40,6 +40,7 @@ from .limits import check_data_size
 from ..errors import ConfigError
 from ..formatting import json_floats as _floats
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
+from ..system.protocol import is_black_box, model_problem
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.status import evaluation_limits, flag_unstable_evaluation
@@ -77,6 +78,8 @@ class _Logger:
         w = self.writer
         pairs = (("dH", "convergence/dH"), ("H_error", "error/H")) if self.has_kernel else ()
         for key, tag in (*pairs, ("K_error", "error/K")):
+            if record[key] is None:            # no truth (a plant without a model)
+                continue
             values = torch.tensor([v for v in record[key] if v is not None] or [math.nan])
             w.add_scalar(f"{tag}_max", values.max().item(), j)
             w.add_scalar(f"{tag}_median", values.median().item(), j)
@@ -92,7 +95,7 @@ class _Logger:
         if self.writer is None:
             return
         for key in ("tracking_rms", "tracking_rms_star") if result.get("evaluation") else ():
-            values = [v for v in result["evaluation"][key] if v is not None]
+            values = [v for v in result["evaluation"][key] or [] if v is not None]
             if values:
                 self.writer.add_scalar(f"eval/{key}_max", max(values), 0)
         self.writer.flush()
@@ -107,12 +110,22 @@ def _progress(config: dict, total: int):
     return tqdm(total=total, desc="iterations", unit="it", leave=False)
 
 
+def truth_error(learned: torch.Tensor, true: torch.Tensor | None):
+    """max|learned - true| per episode as JSON floats; None where there is no truth (no model)."""
+    return None if true is None else _floats(_max_abs(learned, true))
+
+
+def truth_part(truth, name: str):
+    """``truth.<name>`` as JSON floats, or None when there is no truth."""
+    return None if truth is None else _floats(getattr(truth, name))
+
+
 def _record(info, learner, truth) -> dict:
-    """One iteration's line of the history."""
+    """One iteration's line of the history (errors None without a truth)."""
     return {
         "iteration": info.iteration, "N_j": info.N_j, "dH": _floats(info.dH),
-        "H_error": _floats(_max_abs(learner.H, truth.H)),
-        "K_error": _floats(_max_abs(learner.K, truth.K)),
+        "H_error": truth_error(learner.H, truth and truth.H),
+        "K_error": truth_error(learner.K, truth and truth.K),
         "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond),
         **(info.history() if hasattr(info, "history") else {}),    # hybrid: its phase decisions
     }
@@ -124,19 +137,24 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
     ev = config["evaluation"]
     details = learner.status_details()
     evaluation = None
+    # the closed-loop radius needs a model: the plant's own, or validation's (else None)
+    model = model_problem(problem)
+    radius = _floats(closed_loop_radius(model, learner.K)) if model is not None else None
+    radius_star = _floats(closed_loop_radius(model, truth.K)) if truth is not None else None
     if evaluate:
+        # on the plant itself (a plant without a model: from its reset(), as it is, nonlinear too)
         rms = _floats(tracking_rms(rollout(problem, learner.K, ev["steps"]).e, ev["tail"]))
-        rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"]))
+        rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"])) \
+            if truth is not None else None
         evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms,
                       "tracking_rms_star": rms_star}
         # a learned gain that blows up the rollout or the loop is never ok, whichever learner
         # learned it; where K* blows it up too, the plant is to blame, not the learner
         details = flag_unstable_evaluation(
             details, rms, evaluation_limits(learner, problem), tracking_rms_star=rms_star,
-            radius=_floats(closed_loop_radius(problem, learner.K)),
-            radius_star=_floats(closed_loop_radius(problem, truth.K)))
+            radius=radius, radius_star=radius_star)
     monitor = learner.monitor
-    H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None else None
+    H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None and truth is not None else None
     result = {
         "name": config["name"],
         "method": config["learner"]["method"],
@@ -145,26 +163,33 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         "episodes": problem.batch,
         "iteration": int(learner.iteration),
         "H": _floats(learner.H), "K": _floats(learner.K),
-        "H_star": _floats(truth.H), "K_star": _floats(truth.K),
-        "H_error": _floats(_max_abs(learner.H, truth.H)),
+        "H_star": truth_part(truth, "H"), "K_star": truth_part(truth, "K"),
+        "H_error": truth_error(learner.H, truth and truth.H),
         "H_error_determined": _floats(H_det) if H_det is not None else None,
-        "K_error": _floats(_max_abs(learner.K, truth.K)),
+        "K_error": truth_error(learner.K, truth and truth.K),
         "converged": learner.converged.cpu().tolist(),
         "status": [d["status"] for d in details],
         "status_detail": details,
         "iterations": learner.iterations.tolist(),
         "transitions": learner.transitions.tolist(),
-        "riccati_residual": _floats(truth.residual),
+        "riccati_residual": truth_part(truth, "residual"),
         # Spectral radius of the undiscounted closed loop: a discounted optimum need not be
         # below 1 (the cost only asks sqrt(gamma) radius < 1), so it is reported, not assumed.
-        "closed_loop_radius": {"learned": _floats(closed_loop_radius(problem, learner.K)),
-                               "optimal": _floats(closed_loop_radius(problem, truth.K))},
+        "closed_loop_radius": {"learned": radius, "optimal": radius_star},
+        "truth": truth_source(config, truth),
         "history": history,
         "evaluation": evaluation,
         "learn_time_s": learn_time,
     }
     result.update(learner.result_extras())
     return result
+
+
+def truth_source(config: dict, truth) -> str | None:
+    """Where H*, K* come from: "plant" (its model), "validation" (validation.kind), or None."""
+    if truth is None:
+        return None
+    return "validation" if config.get("validation", {}).get("kind", "none") != "none" else "plant"
 
 
 def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learner, problem):
@@ -203,6 +228,9 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
         torch.manual_seed(config["seed"])
         device = resolve_device(config["device"])
         problem = build_problem(config, device)
+        if resume and is_black_box(problem.plant):
+            raise ConfigError(f"resume: a plant of kind {config['plant']['kind']} keeps its state to itself, "
+                              f"so {run_dir} cannot go on where it stopped; start a new run")
         check_data_size(config, problem)
         truth = build_ground_truth(problem)
         learner = build_learner(config, problem)

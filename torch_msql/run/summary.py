@@ -11,7 +11,8 @@ MAX_FLAGGED = 5          # episodes whose status message is printed
 
 
 def _stats(values) -> tuple[float, float, float]:
-    finite = sorted(v for v in values if v is not None and math.isfinite(v))
+    """min, median, max of the finite values; NaN (printed n/a) for none (or no list: no truth)."""
+    finite = sorted(v for v in values or [] if v is not None and math.isfinite(v))
     if not finite:
         return (math.nan,) * 3
     mid = len(finite) // 2
@@ -61,5 +62,9 @@ def format_summary(result: dict, run_dir) -> str:
     if unstable:
         lines += ["", f"note: K* itself does not stabilize the plant in episode(s) {unstable[:MAX_FLAGGED]}: "
                   "a discounted optimum only needs sqrt(gamma) radius < 1; raise cost.gamma"]
+    if result.get("K_star") is None:
+        lines += ["", "note: no model, no K*: the plant was seen only through reset/step, so H*, K*, the errors "
+                  "and the closed-loop radius are n/a; give validation: {kind: state_space, A, B, C} to "
+                  "compare with a model"]
     lines += ["", f"wall time  {result['wall_time_s']:.2f} s"]
     return "\n".join(lines)

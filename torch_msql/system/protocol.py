@@ -16,15 +16,17 @@ parallel rows (``x`` with extra dimensions is refused).
 
 from __future__ import annotations
 
+import importlib
 from typing import Any, Protocol, runtime_checkable
 
 import torch
 from torch import nn
 
-from ..errors import PlantError
+from ..errors import ConfigError, MsqlInputError, PlantError
 from .plant import LinearPlant
 
-__all__ = ["Plant", "BlackBoxPlant", "LinearSimulator", "is_black_box", "can_branch"]
+__all__ = ["Plant", "BlackBoxPlant", "LinearSimulator", "is_black_box", "can_branch", "load_target",
+           "call_factory", "build_python_plant", "model_problem"]
 
 
 @runtime_checkable
@@ -160,3 +162,51 @@ class LinearSimulator:
 
     def restore(self, s: torch.Tensor) -> None:
         self.x = s.clone()
+
+
+def load_target(spec: str, key: str):
+    """The object named by ``"package.module:attribute"`` (``key``: the config key, for messages)."""
+    module, sep, attr = spec.partition(":")
+    if not sep or not module or not attr:
+        raise ConfigError(f"{key}: expected 'module:name' (for example mypkg.plants:make), got {spec!r}")
+    try:
+        mod = importlib.import_module(module)
+    except Exception as exc:          # ImportError, or the module's own failure while importing
+        raise ConfigError(f"{key}: cannot import module {module!r} ({type(exc).__name__}: {exc})"
+                          .replace("\n", " ")) from None
+    obj = mod
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ConfigError(f"{key}: module {module!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise ConfigError(f"{key}: {spec!r} is not callable")
+    return obj
+
+
+def call_factory(factory, kwargs: dict, key: str):
+    """``factory(**kwargs)``; its failure is the user's plant refusing its arguments."""
+    try:
+        return factory(**kwargs)
+    except MsqlInputError:
+        raise
+    except Exception as exc:
+        raise PlantError(f"{key}: building the plant failed: {type(exc).__name__}: {exc}".replace("\n", " ")) from None
+
+
+def build_python_plant(target: str, kwargs: dict, key: str = "plant.target") -> Any:
+    """``plant: {kind: python, target: "module:factory", kwargs}``: the factory's object."""
+    plant = call_factory(load_target(target, key), dict(kwargs or {}), key)
+    missing = [a for a in ("batch", "ninputs", "noutputs", "reset", "step") if not hasattr(plant, a)]
+    if missing:
+        raise PlantError(f"{key}: {target!r} returned a {type(plant).__name__} without {', '.join(missing)}; "
+                         "a plant needs batch, ninputs, noutputs, reset() and step(u) (torch_msql.system."
+                         "protocol.Plant)")
+    return plant
+
+
+def model_problem(problem):
+    """The tracking problem with a model, for the truth and the model-side checks: ``problem``
+    itself when its plant is a :class:`LinearPlant`, else its ``validation`` problem (set by
+    the config's ``validation:``), or None when there is no model."""
+    return getattr(problem, "validation", None) if is_black_box(problem.plant) else problem
