@@ -36,7 +36,7 @@ import torch
 import yaml
 from torch.utils.tensorboard import SummaryWriter
 
-from .build import build_learner, build_probing, build_problem
+from .build import BLACK_BOX_KINDS, build_learner, build_probing, build_problem
 from .config import resolve_config
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .limits import check_data_size
@@ -89,6 +89,9 @@ class _Detector:
 
 def _check(config: dict) -> None:
     oc, lc = config["online"], config["learner"]
+    if config["plant"]["kind"] in BLACK_BOX_KINDS:
+        raise ConfigError(f"plant.kind: the online mode changes a plant given by its parameters "
+                          f"(online.plant_after); a {config['plant']['kind']} plant has none to change")
     if lc["exploration"]["schedule"] != "bursts":
         raise ConfigError("learner.exploration.schedule: the online mode runs one physical trajectory, "
                           f"so it needs bursts (got {lc['exploration']['schedule']!r}; window_start's "
