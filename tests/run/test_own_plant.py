@@ -172,3 +172,20 @@ def test_wrong_output_shape_from_step_writes_nothing(tmp_path):
     with pytest.raises(MsqlInputError, match=r"plant.target: step\(\) returned shape \(1, 0\)"):
         train.run_experiment(cfg, tmp_path / "run", echo=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_the_worked_example_builds(monkeypatch):
+    """examples/saturating_inverter.py: three envs (one per bus voltage) and the linear inverter as
+    validation; inside the limits the env is that linear plant, step for step."""
+    examples = Path(__file__).resolve().parents[2] / "examples"
+    monkeypatch.syspath_prepend(str(examples))
+    import saturating_inverter as ex
+    problem = build_problem(resolve_config(ex.CONFIG))
+    assert problem.batch == len(ex.BUS) and problem.validation is not None
+    env, model = ex.SaturatingInverterEnv(v_dc=1e9), LinearPlant.ups_inverter()
+    env.reset(seed=0)
+    x = torch.zeros(1, 2, dtype=torch.float64)
+    for u in (100.0, -50.0, 20.0):
+        y, *_ = env.step(np.array([u]))
+        x = model(x, torch.tensor([[u]], dtype=torch.float64))
+        assert abs(y[0] - float(model.output(x))) <= 1e-9 * abs(y[0])

@@ -48,7 +48,5 @@ def test_adapter_refuses_wrong_shapes_and_parallel_rows():
     box = BlackBoxPlant(Wrong())
     with pytest.raises(PlantError, match=r"reset\(\) returned shape \(2, 3\); expected \(batch, p\) = \(2, 1\)"):
         box.reset()
-    with pytest.raises(PlantError, match="non-finite"):
-        box.step(torch.zeros(2, 1, dtype=torch.float64))
     with pytest.raises(ValueError, match="one trajectory per episode"):
         box.step(torch.zeros(2, 5, 1, dtype=torch.float64))

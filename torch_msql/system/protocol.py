@@ -60,7 +60,9 @@ class BlackBoxPlant(nn.Module):
         dtype, device: of the learner's tensors (the plant's outputs are converted to them).
         name: the config key the plant came from, for messages (``plant``).
 
-    Every output is checked: shape ``(batch, p)`` and finite, else :class:`PlantError`.
+    Every output's shape is checked: ``(batch, p)``, else :class:`PlantError`. A non-finite
+    output is passed on: the learner's monitor flags that episode (diverged) and freezes it, as it
+    does for the project's own simulator.
     """
 
     def __init__(self, plant: Any, dtype: torch.dtype = torch.float64, device=None, name: str = "plant"):
@@ -92,8 +94,6 @@ class BlackBoxPlant(nn.Module):
         if tuple(y.shape) != (self._batch, self._p):
             raise PlantError(f"{self.name}: {what} returned shape {tuple(y.shape)}; expected (batch, p) = "
                              f"({self._batch}, {self._p})")
-        if not bool(torch.isfinite(y).all()):
-            raise PlantError(f"{self.name}: {what} returned a non-finite output after {self.steps} steps")
         return y
 
     def reset(self) -> torch.Tensor:
