@@ -9,10 +9,11 @@ grazed by the optimal loop's transients, cut into at every peak of the 311 V ref
 three episodes of one run, each learned on one trajectory (bursts) by policy iteration from
 K = 0 (the open-loop plant is stable). Run from the repository root:
 
-    python examples/saturating_inverter.py [--out examples/out] [--set learner.method=value_iteration]
+    python examples/saturating_inverter.py [--out examples] [--set learner.method=value_iteration]
 
-It prints the learned gains, K* and the tracking RMS of both on the saturating plant, and writes
-``saturating_inverter.png`` / ``.pdf`` (the tightest bus) and the run folder under ``--out``.
+It prints the learned gains, K* and the tracking RMS of both on the saturating plant, writes
+``saturating_inverter.png`` / ``.pdf`` (the tightest bus) into ``--out`` and the run folder
+(result.json, config.yaml) under runs/.
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     config = apply_overrides(CONFIG, args.overrides)
-    result = run_experiment(config, root=out, echo=True)      # a fresh run folder under --out
+    result = run_experiment(config, root=args.runs, echo=True)     # a fresh run folder
 
     K = np.array(result["K"])[:, 0]                  # (episodes, nzp)
     K_star = np.array(result["K_star"])[:, 0]
@@ -125,7 +126,8 @@ def _num(v) -> str:
 
 def _parser():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default=str(HERE / "out"), help="folder for the run and the figure")
+    p.add_argument("--out", default=str(HERE), help="folder for the figure")
+    p.add_argument("--runs", default="runs", help="folder for the run folder")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="change a config key, e.g. --set learner.method=hybrid")
     return p
