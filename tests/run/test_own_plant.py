@@ -95,6 +95,15 @@ def test_window_start_with_save_restore_learns_the_truth(tmp_path):
     assert _relative_K_error(result, seeds).max() < 1e-6
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("method, schedule, extra", [("identify", "bursts", {}), ("hybrid", "bursts", {}),
+                                                     ("value_iteration", "every_step", {"beta": 0.0})])
+def test_other_methods_and_every_step_on_a_python_plant(tmp_path, method, schedule, extra):
+    result = _run(_config(_python([12]), [12], schedule=schedule, method=method, **extra), tmp_path)
+    assert result["status"] == ["ok"]
+    assert _relative_K_error(result, [12]).max() < 1e-6
+
+
 @pytest.mark.parametrize("plant", [_gym([11]), _python([12], branchable=False)], ids=["gymnasium", "python"])
 def test_window_start_without_save_restore_exits_2_writing_nothing(tmp_path, capsys, plant):
     path = tmp_path / "cfg.yaml"
