@@ -198,3 +198,10 @@ def test_the_worked_example_builds(monkeypatch):
         y, *_ = env.step(np.array([u]))
         x = model(x, torch.tensor([[u]], dtype=torch.float64))
         assert abs(y[0] - float(model.output(x))) <= 1e-9 * abs(y[0])
+
+
+def test_resume_is_refused_for_a_plant_that_keeps_its_state(tmp_path):
+    (tmp_path / "old").mkdir()
+    with pytest.raises(MsqlInputError, match="resume: a plant of kind python keeps its state to itself"):
+        train.run_experiment(BASE, tmp_path / "old", resume=True, echo=False)
+    assert list((tmp_path / "old").iterdir()) == []
