@@ -50,3 +50,10 @@ def test_adapter_refuses_wrong_shapes_and_parallel_rows():
         box.reset()
     with pytest.raises(ValueError, match="one trajectory per episode"):
         box.step(torch.zeros(2, 5, 1, dtype=torch.float64))
+
+
+def test_a_black_box_problem_has_no_ground_truth():
+    problem = tm.TrackingProblem(BlackBoxPlant(LinearSimulator(random_plants(1, 2, 1, 1, 0.9, seed=0))),
+                                 sinusoid_reference(1), 0.1, 0.001, 0.5, 2)
+    with pytest.raises(PlantError, match="no model, hence no H\\*, K\\*; give validation"):
+        problem.ground_truth()

@@ -12,6 +12,7 @@ from typing import Callable, NamedTuple
 import torch
 from torch import nn
 
+from ..errors import PlantError
 from .exosystem import Exosystem
 from .plant import LinearPlant, batched_matvec
 from .protocol import is_black_box
@@ -190,5 +191,8 @@ class TrackingProblem(nn.Module):
 
     # -- ground truth --------------------------------------------------------------------------
     def ground_truth(self) -> GroundTruth:
+        if is_black_box(self.plant):
+            raise PlantError("plant: a plant seen only through reset/step has no model, hence no H*, K*; "
+                             "give validation: {kind: state_space, A, B, C} to compare with one")
         p, e = self.plant, self.exo
         return ground_truth(p.A, p.B, p.C, e.F, e.Cr, self.Q, self.R, self.gamma, self.window)
