@@ -110,9 +110,9 @@ def _progress(config: dict, total: int):
     return tqdm(total=total, desc="iterations", unit="it", leave=False)
 
 
-def truth_error(learned: torch.Tensor, true: torch.Tensor | None):
-    """max|learned - true| per episode as JSON floats; None where there is no truth (no model)."""
-    return None if true is None else _floats(_max_abs(learned, true))
+def truth_error(learned: torch.Tensor, truth, name: str):
+    """max|learned - truth.<name>| per episode as JSON floats; None without a truth (no model)."""
+    return None if truth is None else _floats(_max_abs(learned, getattr(truth, name)))
 
 
 def truth_part(truth, name: str):
@@ -124,8 +124,8 @@ def _record(info, learner, truth) -> dict:
     """One iteration's line of the history (errors None without a truth)."""
     return {
         "iteration": info.iteration, "N_j": info.N_j, "dH": _floats(info.dH),
-        "H_error": truth_error(learner.H, truth and truth.H),
-        "K_error": truth_error(learner.K, truth and truth.K),
+        "H_error": truth_error(learner.H, truth, "H"),
+        "K_error": truth_error(learner.K, truth, "K"),
         "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond),
         **(info.history() if hasattr(info, "history") else {}),    # hybrid: its phase decisions
     }
@@ -164,9 +164,9 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         "iteration": int(learner.iteration),
         "H": _floats(learner.H), "K": _floats(learner.K),
         "H_star": truth_part(truth, "H"), "K_star": truth_part(truth, "K"),
-        "H_error": truth_error(learner.H, truth and truth.H),
+        "H_error": truth_error(learner.H, truth, "H"),
         "H_error_determined": _floats(H_det) if H_det is not None else None,
-        "K_error": truth_error(learner.K, truth and truth.K),
+        "K_error": truth_error(learner.K, truth, "K"),
         "converged": learner.converged.cpu().tolist(),
         "status": [d["status"] for d in details],
         "status_detail": details,
