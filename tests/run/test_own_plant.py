@@ -205,3 +205,34 @@ def test_resume_is_refused_for_a_plant_that_keeps_its_state(tmp_path):
     with pytest.raises(MsqlInputError, match="resume: a plant of kind python keeps its state to itself"):
         train.run_experiment(BASE, tmp_path / "old", resume=True, echo=False)
     assert list((tmp_path / "old").iterdir()) == []
+
+
+def test_a_vector_env_a_registered_id_and_a_list_of_envs_step_alike():
+    """The three ways to give B envs (a factory returning a VectorEnv, a registered id with
+    num_envs, a 'module:Class' with one kwargs mapping per env) are the same plant."""
+    from torch_msql.system.gym_plant import build_gym_plant
+    if "HiddenLinear-v0" not in gym.registry:
+        gym.register("HiddenLinear-v0", entry_point="hidden_plants:HiddenLinearEnv")
+    like = dict(dtype=torch.float64, device="cpu")
+    plants = [build_gym_plant("hidden_plants:make_vector", {"seeds": [3, 3]}, None, 0, **like),
+              build_gym_plant("HiddenLinear-v0", {"seed": 3}, 2, 0, **like),
+              build_gym_plant("hidden_plants:HiddenLinearEnv", [{"seed": 3}, {"seed": 3}], None, 0, **like)]
+    u = torch.tensor([[1.0], [-2.0]], dtype=torch.float64)
+    outputs = []
+    for plant in plants:
+        assert (plant.batch, plant.ninputs, plant.noutputs) == (2, 1, 1)
+        plant.reset()
+        outputs.append(torch.stack([plant.step(u * k) for k in range(1, 5)]))
+    A, B, C = matrices(3)
+    x, expected = np.zeros(2), []
+    for k in range(1, 5):
+        x = A @ x + B[:, 0] * k
+        expected.append(C @ x)
+    for out in outputs:
+        assert torch.allclose(out[:, 0], torch.tensor(np.array(expected)), rtol=1e-12, atol=0)
+        assert torch.allclose(out[:, 1], -2 * out[:, 0], rtol=1e-12, atol=0)
+
+
+def test_num_envs_contradicting_a_kwargs_list_is_refused():
+    with pytest.raises(MsqlInputError, match="plant.num_envs: 3 but plant.kwargs lists 2 mappings"):
+        build_problem(apply_overrides(_config(_gym([1, 2]), [1, 2]), ["plant.num_envs=3"]))

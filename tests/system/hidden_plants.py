@@ -72,3 +72,8 @@ def make_batch(**kwargs) -> HiddenBatch:
 
 def broken_factory(**kwargs):
     raise RuntimeError("the simulator license expired")
+
+
+def make_vector(seeds=(0,)):
+    """The envs of ``seeds`` as one Gymnasium VectorEnv (the factory form of plant.env)."""
+    return gym.vector.SyncVectorEnv([lambda s=s: HiddenLinearEnv(seed=s) for s in seeds])
