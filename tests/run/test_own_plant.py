@@ -236,3 +236,13 @@ def test_a_vector_env_a_registered_id_and_a_list_of_envs_step_alike():
 def test_num_envs_contradicting_a_kwargs_list_is_refused():
     with pytest.raises(MsqlInputError, match="plant.num_envs: 3 but plant.kwargs lists 2 mappings"):
         build_problem(apply_overrides(_config(_gym([1, 2]), [1, 2]), ["plant.num_envs=3"]))
+
+
+def test_measurement_noise_reaches_the_learner_but_not_the_evaluation(tmp_path):
+    """noise.measurement acts on the measured y of a black-box plant as on a model plant: the
+    learned gain moves off the noise-free one; the (noise-free) evaluation still runs."""
+    clean = _run(_config(_python([12]), [12], max_iterations=3), tmp_path / "a")
+    noisy = _run(apply_overrides(_config(_python([12]), [12], max_iterations=3), ["noise.measurement=0.01"]),
+                 tmp_path / "b")
+    assert np.abs(np.array(noisy["K"]) - np.array(clean["K"])).max() > 1e-8
+    assert np.isfinite(noisy["evaluation"]["tracking_rms"]).all()
