@@ -1,0 +1,212 @@
+"""Plants the learner cannot see into: the batched ``reset`` / ``step`` protocol and its adapter.
+
+A plant is anything with ``batch``, ``ninputs``, ``noutputs`` (and ``dtype``, ``device``) and
+
+    reset() -> y (batch, p)          the first measured output of each episode
+    step(u (batch, m)) -> y (batch, p)   apply u, return the next measured output
+    save() -> s, restore(s)          optional: the plant's whole state, so that rows of the
+                                     window_start schedule can branch off the behaviour
+
+The reference stays on the learner's side; the plant only maps u to y. :class:`LinearPlant`
+satisfies it too. :class:`BlackBoxPlant` lets :class:`TrackingProblem` drive such a plant: the
+loop's ``x`` is the last measured ``y (batch, p)`` (``output(x) = x``) and ``forward`` calls
+``step``, so the plant runs one trajectory per episode and nothing can be simulated in
+parallel rows (``x`` with extra dimensions is refused).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+from torch import nn
+
+from ..errors import ConfigError, MsqlInputError, PlantError
+from .plant import LinearPlant
+
+__all__ = ["Plant", "BlackBoxPlant", "LinearSimulator", "is_black_box", "can_branch", "load_target",
+           "call_factory", "build_python_plant", "model_problem"]
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """The batched plant protocol (see the module docstring); ``save``/``restore`` are optional."""
+
+    batch: int
+    ninputs: int
+    noutputs: int
+
+    def reset(self) -> torch.Tensor: ...
+
+    def step(self, u: torch.Tensor) -> torch.Tensor: ...
+
+
+def can_branch(plant: Any) -> bool:
+    """Whether ``plant`` offers ``save()`` and ``restore(s)``."""
+    return callable(getattr(plant, "save", None)) and callable(getattr(plant, "restore", None))
+
+
+def is_black_box(plant: Any) -> bool:
+    """A plant seen only through reset/step (an adapter), not through matrices."""
+    return isinstance(plant, BlackBoxPlant)
+
+
+class BlackBoxPlant(nn.Module):
+    """The :class:`LinearPlant` interface (``output``, ``forward``, sizes) over a protocol plant.
+
+    Args:
+        plant: an object with the protocol.
+        dtype, device: of the learner's tensors (the plant's outputs are converted to them).
+        name: the config key the plant came from, for messages (``plant``).
+
+    Every output's shape is checked: ``(batch, p)``, else :class:`PlantError`. A non-finite
+    output is passed on: the learner's monitor flags that episode (diverged) and freezes it, as it
+    does for the project's own simulator.
+    """
+
+    def __init__(self, plant: Any, dtype: torch.dtype = torch.float64, device=None, name: str = "plant"):
+        super().__init__()
+        self.inner, self.name = plant, name
+        self.dtype, self.device = dtype, torch.device(device or "cpu")
+        self._batch, self._m, self._p = (int(getattr(plant, a)) for a in ("batch", "ninputs", "noutputs"))
+        self.steps = 0
+
+    @property
+    def batch(self) -> int:
+        return self._batch
+
+    @property
+    def ninputs(self) -> int:
+        return self._m
+
+    @property
+    def noutputs(self) -> int:
+        return self._p
+
+    @property
+    def nstates(self) -> int:
+        """The loop's ``x`` is the last measured y: p."""
+        return self._p
+
+    def _measured(self, y, what: str) -> torch.Tensor:
+        y = torch.as_tensor(y, dtype=self.dtype, device=self.device)
+        if tuple(y.shape) != (self._batch, self._p):
+            raise PlantError(f"{self.name}: {what} returned shape {tuple(y.shape)}; expected (batch, p) = "
+                             f"({self._batch}, {self._p})")
+        return y
+
+    def reset(self) -> torch.Tensor:
+        """``y (batch, p)`` of a fresh episode."""
+        self.steps = 0
+        return self._measured(self.inner.reset(), "reset()")
+
+    def step(self, u: torch.Tensor) -> torch.Tensor:
+        """``u (batch, m)`` -> ``y (batch, p)``."""
+        if tuple(u.shape) != (self._batch, self._m):
+            raise ValueError(f"{self.name}: a black-box plant steps one trajectory per episode: u must be "
+                             f"({self._batch}, {self._m}), got {tuple(u.shape)}")
+        y = self._measured(self.inner.step(u.detach()), "step()")
+        self.steps += 1
+        return y
+
+    def save(self):
+        return self.inner.save()
+
+    def restore(self, s) -> None:
+        self.inner.restore(s)
+
+    @property
+    def branchable(self) -> bool:
+        return can_branch(self.inner)
+
+    # -- the LinearPlant interface used by TrackingProblem ----------------------------------------
+    def start(self) -> torch.Tensor:
+        """The loop's initial ``x``: the output of :meth:`reset`."""
+        return self.reset()
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """The measured y is the loop's x."""
+        return x
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The next measured output; ``x`` (the last one) is the plant's own business."""
+        return self.step(u)
+
+
+class LinearSimulator:
+    """:class:`LinearPlant` as a protocol plant: it keeps the state ``x (batch, n)`` itself.
+
+    ``x0 (batch, n)`` or ``(n,)``: the state :meth:`reset` returns to (zeros if omitted).
+    ``save``/``restore`` copy ``x``, so every schedule works on it.
+    """
+
+    def __init__(self, plant: LinearPlant, x0: torch.Tensor | None = None):
+        self.plant = plant
+        self.dtype, self.device = plant.A.dtype, plant.A.device
+        x0 = torch.zeros(plant.nstates, dtype=self.dtype, device=self.device) if x0 is None else x0
+        self.x0 = torch.as_tensor(x0, dtype=self.dtype, device=self.device).expand(plant.batch, plant.nstates).clone()
+        self.x = self.x0.clone()
+        self.batch, self.ninputs, self.noutputs = plant.batch, plant.ninputs, plant.noutputs
+
+    def reset(self) -> torch.Tensor:
+        self.x = self.x0.clone()
+        return self.plant.output(self.x)
+
+    def step(self, u: torch.Tensor) -> torch.Tensor:
+        self.x = self.plant(self.x, u)
+        return self.plant.output(self.x)
+
+    def save(self) -> torch.Tensor:
+        return self.x.clone()
+
+    def restore(self, s: torch.Tensor) -> None:
+        self.x = s.clone()
+
+
+def load_target(spec: str, key: str):
+    """The object named by ``"package.module:attribute"`` (``key``: the config key, for messages)."""
+    module, sep, attr = spec.partition(":")
+    if not sep or not module or not attr:
+        raise ConfigError(f"{key}: expected 'module:name' (for example mypkg.plants:make), got {spec!r}")
+    try:
+        mod = importlib.import_module(module)
+    except Exception as exc:          # ImportError, or the module's own failure while importing
+        raise ConfigError(f"{key}: cannot import module {module!r} ({type(exc).__name__}: {exc})"
+                          .replace("\n", " ")) from None
+    obj = mod
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ConfigError(f"{key}: module {module!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise ConfigError(f"{key}: {spec!r} is not callable")
+    return obj
+
+
+def call_factory(factory, kwargs: dict, key: str):
+    """``factory(**kwargs)``; its failure is the user's plant refusing its arguments."""
+    try:
+        return factory(**kwargs)
+    except MsqlInputError:
+        raise
+    except Exception as exc:
+        raise PlantError(f"{key}: building the plant failed: {type(exc).__name__}: {exc}".replace("\n", " ")) from None
+
+
+def build_python_plant(target: str, kwargs: dict, key: str = "plant.target") -> Any:
+    """``plant: {kind: python, target: "module:factory", kwargs}``: the factory's object."""
+    plant = call_factory(load_target(target, key), dict(kwargs or {}), key)
+    missing = [a for a in ("batch", "ninputs", "noutputs", "reset", "step") if not hasattr(plant, a)]
+    if missing:
+        raise PlantError(f"{key}: {target!r} returned a {type(plant).__name__} without {', '.join(missing)}; "
+                         "a plant needs batch, ninputs, noutputs, reset() and step(u) (torch_msql.system."
+                         "protocol.Plant)")
+    return plant
+
+
+def model_problem(problem):
+    """The tracking problem with a model, for the truth and the model-side checks: ``problem``
+    itself when its plant is a :class:`LinearPlant`, else its ``validation`` problem (set by
+    the config's ``validation:``), or None when there is no model."""
+    return getattr(problem, "validation", None) if is_black_box(problem.plant) else problem
