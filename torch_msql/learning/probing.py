@@ -1,11 +1,15 @@
 """Probing (exploration) signals added to the policy's action while learning.
 
-Each signal maps the global step index k and a generator to an ``(batch, m)`` tensor.
+Each signal maps the global step index k to an ``(batch, m)`` tensor. The ``gaussian`` draws are
+keyed per episode (:mod:`torch_msql.system.draws`): episode i's probing at step k depends only on
+(seed, i, k), so a sweep gives the same numbers in any batch or shard that holds episode i.
 """
 
 from __future__ import annotations
 
 import torch
+
+from ..system.draws import STREAMS, keyed_normal
 
 __all__ = ["PROBING_SIGNALS", "Probing", "reference_size", "relative_scale"]
 
@@ -34,18 +38,20 @@ class Probing:
     are not copies of each other (the paper's plant has one input).
 
     ``scale``: a number, or ``(batch,)`` one per episode (:func:`relative_scale` makes it a
-    fraction of each episode's reference size)."""
+    fraction of each episode's reference size). ``episodes (batch,)``: the global indices of the
+    episodes (default 0 ... batch - 1), which key the draws."""
 
     def __init__(self, signal: str, scale, batch: int, ninputs: int, *, seed: int,
-                 dtype=torch.float64, device=None):
+                 dtype=torch.float64, device=None, episodes: torch.Tensor | None = None):
         if signal not in PROBING_SIGNALS:
             raise ValueError(f"unknown probing signal {signal!r}; choose one of {PROBING_SIGNALS}")
         self.signal = signal
         # (batch, 1), on the CPU beside the generator; the draws are scaled before moving
         self.scale = torch.as_tensor(scale, dtype=dtype).reshape(-1, 1).expand(batch, 1).cpu()
         self.batch, self.ninputs, self.dtype, self.device = batch, ninputs, dtype, device
-        # A CPU generator keeps the draws identical on every device.
-        self.generator = torch.Generator().manual_seed(seed)
+        # drawn on the CPU, so identical on every device; nothing to carry but (seed, episodes)
+        self.seed = seed
+        self.episodes = torch.arange(batch) if episodes is None else torch.as_tensor(episodes).reshape(-1).cpu()
 
     def __call__(self, k: int) -> torch.Tensor:
         """Probing at step ``k``: ``(batch, m)``."""
@@ -53,14 +59,16 @@ class Probing:
         if self.signal == "none" or not bool(self.scale.any()):
             return torch.zeros(shape, dtype=self.dtype, device=self.device)
         if self.signal == "gaussian":
-            draw = torch.randn(shape, generator=self.generator, dtype=self.dtype)
+            draw = keyed_normal(self.seed, STREAMS["probing"], self.episodes, k, (self.ninputs,), self.dtype)
             return (self.scale * draw).to(self.device)
         t = k * (1.0 + 0.37 * torch.arange(self.ninputs, dtype=self.dtype))
         value = 7 * torch.sin(t) + 5 * torch.cos(2 * t) + 9 * torch.sin(8 * t) + 2 * torch.cos(6 * t)
         return (self.scale * value).to(self.device)
 
     def state_dict(self) -> dict:
-        return {"generator": self.generator.get_state()}
+        """The draws are a function of (seed, episode, k): the learner's k is the whole state."""
+        return {"seed": self.seed}
 
     def load_state_dict(self, state: dict) -> None:
-        self.generator.set_state(state["generator"])
+        if state.get("seed", self.seed) != self.seed:
+            raise ValueError(f"probing checkpoint of seed {state['seed']}, not {self.seed}")

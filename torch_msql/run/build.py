@@ -260,7 +260,16 @@ def build_probing(config: dict, problem: TrackingProblem) -> Probing:
     check_excitation(ex["signal"], scale, problem.plant.ninputs, problem.exo, problem.window,
                      zero_initial_gain=K0 is None or not np.any(np.array(K0, dtype=float)))
     return Probing(ex["signal"], scale, problem.batch, problem.plant.ninputs,
-                   seed=config["seed"], dtype=problem.x0.dtype, device=problem.x0.device)
+                   seed=config["seed"], dtype=problem.x0.dtype, device=problem.x0.device,
+                   episodes=problem.episodes)
+
+
+def _own_episodes(t: torch.Tensor, problem: TrackingProblem) -> torch.Tensor:
+    """A per-episode ``(sweep batch, ...)`` tensor cut to the episodes of ``problem`` where it
+    is a shard or chunk of the sweep (:mod:`.episodes`); shared (one entry) or whole: unchanged."""
+    if problem.episodes is None or t.shape[0] == 1 or t.shape[0] <= int(problem.episodes.max()):
+        return t
+    return t[problem.episodes.to(t.device)]
 
 
 def initial_guess(config: dict, problem: TrackingProblem):
@@ -269,7 +278,7 @@ def initial_guess(config: dict, problem: TrackingProblem):
     l, m = problem.nz, problem.plant.ninputs
     K0 = config["learner"]["initial_gain"]
     if K0 is not None:
-        K0 = _batched(K0, 2, "learner.initial_gain", like)
+        K0 = _own_episodes(_batched(K0, 2, "learner.initial_gain", like), problem)
         _check_shape(K0, (m, problem.nzp), "learner.initial_gain",
                      f"m x (mN + pN + q) = {m} x {problem.nzp}")
         _common_batch({"learner.initial_gain": K0.shape[0], "episodes": problem.batch})
@@ -279,7 +288,7 @@ def initial_guess(config: dict, problem: TrackingProblem):
     H0 = config["learner"]["initial_kernel"]
     if H0 is not None:
         H0 = weight_matrix(torch.as_tensor(np.array(H0, dtype=float), **like), l)
-        H0 = H0 if H0.dim() == 3 else H0.unsqueeze(0)
+        H0 = _own_episodes(H0 if H0.dim() == 3 else H0.unsqueeze(0), problem)
         _check_shape(H0, (l, l), "learner.initial_kernel", f"l x l with l = mN + pN + q + m = {l}")
         if not torch.allclose(H0, H0.transpose(-1, -2)):
             raise ConfigError("learner.initial_kernel: must be symmetric")

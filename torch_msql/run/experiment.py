@@ -36,6 +36,7 @@ from .checkpoint import (CHECKPOINT, GracefulStop, config_fingerprint, load_chec
                          save_checkpoint, snapshot)
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .config import load_config
+from .episodes import select_episodes
 from .limits import check_data_size
 from ..errors import ConfigError
 from ..formatting import json_floats as _floats
@@ -191,10 +192,13 @@ def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learn
 
 
 def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str | Path = "runs",
-                   echo: bool = True, resume: bool = False, on_iteration=None) -> dict:
+                   echo: bool = True, resume: bool = False, on_iteration=None,
+                   episodes: tuple[int, int] | None = None) -> dict:
     """Run one resolved config end to end; returns the result dict written to result.json.
 
     ``resume``: ``run_dir`` is an interrupted run of this config; go on from its checkpoint.
+    ``episodes``: ``(start, stop)``, run only those episodes of the config's batch (a shard or
+    chunk, :mod:`.sharded`; their global indices key the random draws).
     ``on_iteration(learner, record)`` is called after each completed (and checkpointed)
     iteration. A signal before the run folder exists raises :class:`~.exits.Interrupted`
     (nothing written); once it exists, :class:`RunInterrupted` (the folder is resumable).
@@ -203,6 +207,8 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
         torch.manual_seed(config["seed"])
         device = resolve_device(config["device"])
         problem = build_problem(config, device)
+        if episodes is not None:
+            problem = select_episodes(problem, *episodes)
         check_data_size(config, problem)
         truth = build_ground_truth(problem)
         learner = build_learner(config, problem)

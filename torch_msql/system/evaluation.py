@@ -10,6 +10,7 @@ from typing import NamedTuple
 
 import torch
 
+from .draws import STREAMS, keyed_normal
 from .problem import LoopState, TrackingProblem
 from .reconstruction import Window
 
@@ -110,16 +111,17 @@ def excited_windows(problem: TrackingProblem, count: int, *, seed: int, state_sc
 
     ``x``, ``w`` and the N inputs are Gaussian with standard deviations ``state_scale |w0|``,
     ``|w0|`` and ``input_scale |w0|`` (``|w0|``: the reference amplitude, per episode). Drawn
-    from a CPU generator seeded with ``seed``, so identical on every device.
+    keyed per episode (:mod:`.draws`: seed, the episode's global index), so identical on every
+    device and in every batch or shard that holds the episode.
     """
     batch, S, N = problem.batch, count, problem.window
     n, m, q = problem.plant.nstates, problem.plant.ninputs, problem.exo.nstates
     dtype, device = problem.x0.dtype, problem.x0.device
-    gen = torch.Generator().manual_seed(seed)
-    draw = lambda *shape: torch.randn(*shape, generator=gen, dtype=dtype).to(device)  # noqa: E731
+    episodes = torch.arange(batch) if problem.episodes is None else problem.episodes
+    draw = lambda part, shape: keyed_normal(seed, STREAMS["windows"], episodes, part, shape).to(device, dtype)  # noqa: E731
     amp = problem.exo.w0.norm(dim=-1).clamp_min(torch.finfo(dtype).tiny).reshape(batch, 1, 1)
-    x, w = state_scale * amp * draw(batch, S, n), amp * draw(batch, S, q)
-    u = input_scale * amp.unsqueeze(-1) * draw(batch, S, N, m)
+    x, w = state_scale * amp * draw(0, (S, n)), amp * draw(1, (S, q))
+    u = input_scale * amp.unsqueeze(-1) * draw(2, (S, N, m))
     state = LoopState(x, w, problem.recon.empty(batch, S, dtype=dtype, device=device))
     for i in range(N):
         state, _, _ = problem.step(state, u[:, :, i])

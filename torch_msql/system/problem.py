@@ -133,6 +133,9 @@ class TrackingProblem(nn.Module):
     # Measurement noise and process disturbance of the learner's data (a .noise.Noise, set by
     # build_problem); only steps asked for with noisy=True see them, so evaluation is clean.
     noise = None
+    # The global indices (batch,) of these episodes in their sweep when it is one shard or chunk
+    # of a larger batch (set by torch_msql.run.episodes); None: 0 ... batch - 1. They key the draws.
+    episodes = None
 
     def step(self, state: LoopState, u: torch.Tensor, noisy: bool = False):
         """Apply ``u (batch, *S, m)``. Returns the next state, ``U (batch, *S)`` and the tracking

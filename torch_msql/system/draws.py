@@ -1,0 +1,69 @@
+"""Counter-based random draws keyed per episode: the numbers of episode i depend only on
+(seed, stream, i, step), never on the batch size or on how the episodes are sharded.
+
+Each draw hashes its key with the splitmix64 finalizer (int64 arithmetic, wrapping like uint64:
+the bits match the reference implementation on Python integers, tests/run/test_sharded.py), takes
+the top 53 bits as a uniform in (0, 1] and turns two uniforms into one N(0, 1) by Box-Muller
+(the cosine branch). The work is O(batch x draws per episode), elementwise, with no state to
+carry: a checkpoint only needs the step counters of the caller.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["STREAMS", "keyed_bits", "keyed_uniform", "keyed_normal"]
+
+# One stream per consumer, so that the probing, the noise and the evaluation windows never
+# share numbers even under the same seed.
+STREAMS = {"probing": 1, "measurement": 2, "process": 3, "windows": 4}
+
+_MASK64 = (1 << 64) - 1
+
+
+def _signed(c: int) -> int:
+    """A uint64 constant as the int64 with the same bits."""
+    return c - (1 << 64) if c >= 1 << 63 else c
+
+
+_GOLDEN, _M1, _M2 = _signed(0x9E3779B97F4A7C15), _signed(0xBF58476D1CE4E5B9), _signed(0x94D049BB133111EB)
+
+
+def _shr(z: torch.Tensor, s: int) -> torch.Tensor:
+    """Logical right shift of int64 bits (torch shifts signed values arithmetically)."""
+    return (z >> s) & ((1 << (64 - s)) - 1)
+
+
+def _mix(z: torch.Tensor) -> torch.Tensor:
+    """splitmix64: add the golden gamma, then its finalizer (a bijection of 64-bit words)."""
+    z = z + _GOLDEN
+    z = (z ^ _shr(z, 30)) * _M1
+    z = (z ^ _shr(z, 27)) * _M2
+    return z ^ _shr(z, 31)
+
+
+def keyed_bits(seed: int, stream: int, episodes: torch.Tensor, step: int, count: int) -> torch.Tensor:
+    """``(batch, count)`` int64 words for ``episodes (batch,)`` (global indices) at ``step``:
+    word j of episode i is a hash of (seed, stream, i, step, j) alone."""
+    head = _mix(_mix(torch.tensor([_signed(seed & _MASK64)], dtype=torch.int64)) + stream)
+    key = _mix(_mix(head + episodes.to(torch.int64).cpu()) + step)                 # (batch,)
+    return _mix(key.unsqueeze(-1) + torch.arange(count, dtype=torch.int64))
+
+
+def keyed_uniform(seed: int, stream: int, episodes: torch.Tensor, step: int, count: int,
+                  dtype=torch.float64) -> torch.Tensor:
+    """``(batch, count)`` uniforms in (0, 1]: the top 53 bits of :func:`keyed_bits`, plus one."""
+    top = _shr(keyed_bits(seed, stream, episodes, step, count), 11) + 1
+    return top.to(torch.float64).mul_(2.0 ** -53).to(dtype)
+
+
+def keyed_normal(seed: int, stream: int, episodes: torch.Tensor, step: int, shape: tuple[int, ...],
+                 dtype=torch.float64) -> torch.Tensor:
+    """``(batch, *shape)`` standard normals (Box-Muller on pairs of :func:`keyed_uniform`), on the
+    CPU: the same numbers on every device and in every batch that holds these episodes."""
+    count = math.prod(shape)
+    u = keyed_uniform(seed, stream, episodes, step, 2 * count)
+    z = torch.sqrt(-2.0 * torch.log(u[:, :count])) * torch.cos((2.0 * math.pi) * u[:, count:])
+    return z.reshape(-1, *shape).to(dtype)
