@@ -313,21 +313,32 @@ def _parser():
     p = command_parser("torch-msql train", __doc__.split("\n\n")[0])
     p.add_argument("--resume", metavar="DIR", default=None, help="continue an interrupted run in DIR "
                    "(torch-msql resume DIR)")
+    from .sharded import add_scale_out_options
+    add_scale_out_options(p)
     return p
 
 
 def _train(args) -> int:
+    from . import sharded
     if args.resume is None:
         if args.config is None:
             raise ConfigError("--config FILE (or --resume DIR) is required")
-        run_experiment(config_from_args(args), args.out)
+        config = config_from_args(args)
+        scale = sharded.scale_out_from_args(args, config)
+        if scale.active:
+            sharded.run_sharded(config, args.out, scale=scale)
+        else:
+            run_experiment(config, args.out)
         return 0
     for given, option in ((args.config, "--config"), (args.out, "--run-dir/--out"),
-                          (args.overrides, "--set")):
+                          (args.overrides, "--set"), (args.chunk_size, "--chunk-size")):
         if given:
             raise ConfigError(f"{option} cannot be used with --resume: the run goes on with the "
                               "config and folder it started with")
-    run_experiment(_resume_config(args.resume), args.resume, resume=True)
+    if Path(args.resume).is_dir() and sharded.is_sharded(args.resume):
+        sharded.resume_sharded(args.resume, load_config(Path(args.resume) / "config.yaml"), args)
+    else:
+        run_experiment(_resume_config(args.resume), args.resume, resume=True)
     return 0
 
 
