@@ -15,6 +15,7 @@ from torch_msql.studies import noise_study
 from torch_msql.run.build import build_ground_truth, build_learner, build_problem
 from torch_msql.run.config import resolve_config
 from torch_msql.system.evaluation import rollout
+from torch_msql.system.noise import Noise
 
 RAW = {
     "seed": 0,
@@ -88,8 +89,11 @@ def test_noise_is_seeded_and_apart_from_probing():
     assert torch.equal(a.z, b.z) and not torch.equal(a.z, c.z)
     problem = build_problem(_config(measurement=1e-3))
     learner = build_learner(_config(measurement=1e-3), problem)
-    # default noise seed is seed + 1: not the probing generator's stream
-    assert not torch.equal(problem.noise.generator.get_state(), learner.probing.generator.get_state())
+    # default noise seed is seed + 1, and a stream of its own: even under the probing's seed the
+    # noise draws other numbers than the probing
+    assert problem.noise.seed == learner.probing.seed + 1
+    same_seed = Noise(1.0, 0.0, 1, seed=learner.probing.seed)
+    assert not torch.equal(same_seed.measure(torch.zeros(1, 1)), learner.probing(0) / 0.5)
     assert build_problem(_config()).noise is None                  # zero noise: no generator at all
 
 

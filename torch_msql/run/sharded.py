@@ -236,13 +236,13 @@ def run_sharded(config: dict, run_dir=None, *, root="runs", scale: ScaleOut, res
         group.barrier()
     if group.rank != 0:            # rank 0 reports for all (a child exiting non-zero would
         return None                # make Fabric's launcher kill rank 0 before it merges)
-    if failure is not None:
-        raise failure
-    others = [(r, f) for r, f in enumerate(failures) if f is not None]
-    if others:
-        r, f = others[0]
-        if f["kind"] == "interrupted":
+    ended = [(r, f) for r, f in enumerate(failures) if f is not None]
+    if ended:
+        r, f = next(((r, f) for r, f in ended if f["kind"] == "error"), ended[0])
+        if f["kind"] == "interrupted":          # resumable as a whole: torch-msql resume RUN_DIR
             raise RunInterrupted(f["signal"], path, int(result.get("iteration") or 0))
+        if r == 0:
+            raise failure
         error = ConfigError if f["input"] else RuntimeError
         raise error(f"rank {r}: {f['type']}: {f['message']}")
     if echo:

@@ -1,0 +1,190 @@
+"""Keyed draws, shards over processes (Lightning Fabric, gloo), chunks, and their resume.
+
+Truths used: the splitmix64 hash on Python integers (the reference algorithm, mod 2^64); the
+standard normal's moments and tail mass; and, for shards and chunks, the single-process run of
+the same config (an episode's numbers may not depend on which other episodes share its batch,
+so the sharded result must equal the single run's bit for bit, not only to rounding).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torch_msql.run.sharded as sharded
+from torch_msql.errors import ConfigError
+from torch_msql.learning.probing import Probing
+from torch_msql.run import experiment
+from torch_msql.run.build import build_problem
+from torch_msql.run.config import apply_overrides, load_config
+from torch_msql.run.episodes import select_episodes
+from torch_msql.run.experiment import TIMING_FIELDS, RunInterrupted, run_experiment
+from torch_msql.run.sharded import ALIGN, ScaleOut, pieces, resume_sharded, run_sharded
+from torch_msql.system.draws import keyed_bits, keyed_normal
+from torch_msql.system.evaluation import excited_windows
+from torch_msql.system.noise import Noise
+
+ROOT = Path(__file__).resolve().parents[2]
+RO_SWEEP = ROOT / "configs" / "ro_sweep.yaml"
+MASK = (1 << 64) - 1
+
+
+def _splitmix(z: int) -> int:
+    z = (z + 0x9E3779B97F4A7C15) & MASK
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK
+    return z ^ (z >> 31)
+
+
+def test_keyed_bits_are_splitmix64_of_the_key():
+    episodes = [0, 3, 2 ** 40 + 7]
+    bits = keyed_bits(123, 2, torch.tensor(episodes), 99, 4)
+    for i, e in enumerate(episodes):
+        for j in range(4):
+            head = _splitmix((_splitmix(123) + 2) & MASK)
+            key = _splitmix((_splitmix((head + e) & MASK) + 99) & MASK)
+            assert int(bits[i, j]) & MASK == _splitmix((key + j) & MASK)
+
+
+def test_keyed_normals_are_standard_normal():
+    """200,000 draws: mean, variance, tail mass and lag correlation within 5 standard errors."""
+    z = keyed_normal(0, 1, torch.arange(20_000), 7, (10,)).flatten()
+    n = z.numel()
+    assert abs(float(z.mean())) < 5 / math.sqrt(n)
+    assert abs(float(z.var()) - 1) < 5 * math.sqrt(2 / n)
+    tail = float((z.abs() > 1.96).double().mean())
+    assert abs(tail - 0.05) < 5 * math.sqrt(0.05 * 0.95 / n)
+    assert abs(float((z[1:] * z[:-1]).mean())) < 5 / math.sqrt(n)
+    other_step = keyed_normal(0, 1, torch.arange(20_000), 8, (10,)).flatten()
+    assert abs(float((z * other_step).mean())) < 5 / math.sqrt(n)
+
+
+def test_episode_draws_do_not_depend_on_the_batch():
+    """Episode i's probing, noise and evaluation windows: the same in a batch of 4 (episodes
+    4..7 of the sweep) as in the batch of 16, bit for bit."""
+    small = Probing("gaussian", 0.5, 4, 2, seed=3, episodes=torch.arange(4, 8))
+    large = Probing("gaussian", 0.5, 16, 2, seed=3)
+    for k in (0, 1, 17):
+        assert torch.equal(small(k), large(k)[4:8])
+    noise_small = Noise(0.1, 0.2, 4, seed=5, episodes=torch.arange(4, 8))
+    noise_large = Noise(0.1, 0.2, 16, seed=5)
+    for shape in ((2,), (30, 2)):
+        y = torch.zeros(16, *shape, dtype=torch.float64)
+        assert torch.equal(noise_small.measure(y[4:8]), noise_large.measure(y)[4:8])
+        assert torch.equal(noise_small.disturb(y[4:8]), noise_large.disturb(y)[4:8])
+    config = apply_overrides(load_config(RO_SWEEP), [f"plant.Ro={[40.0 + i for i in range(16)]}"])
+    problem = build_problem(config)
+    part = select_episodes(problem, 4, 8)
+    whole, cut = excited_windows(problem, 3, seed=1), excited_windows(part, 3, seed=1)
+    assert torch.equal(whole.x[4:8], cut.x) and torch.equal(whole.window.ubar[4:8], cut.window.ubar)
+
+
+def test_noise_counters_resume_the_same_draws():
+    a = Noise(0.1, 0.1, 3, seed=2)
+    y = torch.zeros(3, 1, dtype=torch.float64)
+    a.measure(y), a.disturb(y), a.measure(y)
+    b = Noise(0.1, 0.1, 3, seed=2)
+    b.load_state_dict(a.state_dict())
+    assert torch.equal(a.measure(y), b.measure(y)) and torch.equal(a.disturb(y), b.disturb(y))
+
+
+@pytest.mark.parametrize("total,world,chunk", [(21, 2, None), (21, 3, 8), (5, 4, None), (100, 3, 16)])
+def test_pieces_cover_the_sweep_in_order(total, world, chunk):
+    scale = ScaleOut(devices=world, chunk_size=chunk)
+    parts = [p for r in range(world) for p in pieces(total, scale, r)]
+    assert [a for a, _, _ in parts] == [0] + [b for _, b, _ in parts[:-1]] and parts[-1][1] == total
+    assert all(a % ALIGN == 0 for a, _, _ in parts)
+    assert len({folder for _, _, folder in parts}) == len(parts)
+
+
+def _config(*overrides):
+    return apply_overrides(load_config(RO_SWEEP), ["logging.tensorboard=false", *overrides])
+
+
+def _without_timing(result: dict) -> dict:
+    return {k: v for k, v in result.items() if k not in (*TIMING_FIELDS, "shards")}
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one_process_bit_for_bit(tmp_path):
+    """`--devices 2` on configs/ro_sweep.yaml (21 episodes, two gloo processes): every episode's
+    H and K, and all of result.json but the timings, equal the single-process run's exactly."""
+    single = run_experiment(_config(), tmp_path / "single", echo=False)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch_msql.train", "--config", str(RO_SWEEP),
+                           "--set", "logging.tensorboard=false", "--run-dir", str(tmp_path / "two"),
+                           "--devices", "2"], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    merged = json.loads((tmp_path / "two" / "result.json").read_text())
+    assert [p["folder"] for p in merged["shards"]["pieces"]] == ["shards/rank_0", "shards/rank_1"]
+    assert merged["H"] == single["H"] and merged["K"] == single["K"]
+    assert _without_timing(merged) == _without_timing(json.loads(json.dumps(single)))
+
+
+def _npz(path):
+    with np.load(path) as z:
+        return {k: z[k] for k in z}
+
+
+def test_chunks_equal_the_unchunked_run(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    config = _config()
+    single = run_experiment(config, tmp_path / "single", echo=False)
+    summary = run_sharded(config, tmp_path / "chunked", scale=ScaleOut(chunk_size=8), echo=False)
+    assert summary["run_state"] == "completed" and summary["episodes"] == 21
+    assert summary["status_counts"] == {"ok": 21}
+    assert len(summary["shards"]["pieces"]) == 3
+    arrays = _npz(tmp_path / "chunked" / "arrays.npz")
+    for key in ("H", "K", "H_star", "K_star"):
+        assert np.array_equal(arrays[key], np.array(single[key]))
+    table = pq.read_table(tmp_path / "chunked" / "episodes.parquet").to_pydict()
+    assert table["episode"] == list(range(21)) and table["plant.Ro"] == config["plant"]["Ro"]
+    for key in ("status", "K_error", "H_error", "iterations", "transitions"):
+        assert table[key] == single[key]
+    assert table["evaluation.tracking_rms"] == single["evaluation"]["tracking_rms"]
+    assert summary["K_error_max"] == max(single["K_error"])
+
+
+def test_interrupted_chunk_resumes_to_the_same_result(tmp_path, monkeypatch):
+    """SIGINT in chunk 1 (episodes 8..15) after its first iteration: chunk 0 is kept, chunk 1
+    resumes from its own checkpoint, chunk 2 starts; the result equals the uninterrupted run."""
+    pytest.importorskip("pyarrow")
+    config = _config()
+    single = run_experiment(config, tmp_path / "single", echo=False)
+    real = sharded.run_experiment
+
+    def interrupt_chunk_1(cfg, path, **kwargs):
+        def stop(learner, record):
+            if learner.iteration == 1:
+                os.kill(os.getpid(), signal.SIGINT)
+        hook = stop if kwargs["episodes"] == (8, 16) and not kwargs["resume"] else None
+        return real(cfg, path, on_iteration=hook, **kwargs)
+
+    monkeypatch.setattr(sharded, "run_experiment", interrupt_chunk_1)
+    run_dir = tmp_path / "chunked"
+    with pytest.raises(RunInterrupted):
+        run_sharded(config, run_dir, scale=ScaleOut(chunk_size=8), echo=False)
+    assert json.loads((run_dir / "result.json").read_text())["run_state"] == "interrupted"
+    assert json.loads((run_dir / "shards/rank_0/chunk_1/result.json").read_text())["run_state"] == "interrupted"
+    assert not (run_dir / "shards/rank_0/chunk_2").exists()
+    assert experiment.main(["--resume", str(run_dir)]) == 0          # the CLI's resume path
+    with pytest.raises(ConfigError, match="complete"):
+        resume_sharded(run_dir, config)
+    arrays = _npz(run_dir / "arrays.npz")
+    assert np.array_equal(arrays["H"], np.array(single["H"])) and np.array_equal(arrays["K"], np.array(single["K"]))
+
+
+def test_chunks_without_pyarrow_say_how_to_install_it(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    with pytest.raises(ConfigError, match=r'pip install -e "\.\[parquet\]"'):
+        run_sharded(_config(), tmp_path / "run", scale=ScaleOut(chunk_size=8), echo=False)
+    assert not (tmp_path / "run").exists()
