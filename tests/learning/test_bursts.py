@@ -102,6 +102,7 @@ def test_guard_trips_where_an_intermediate_policy_destabilizes():
 def test_guard_report_in_result_json(tmp_path):
     from torch_msql.run.experiment import run_experiment
     config = resolve_config({
+        "seed": 6,                  # the keyed draws of seeds 6, 8 and 11 (of 0..11) trip it
         "plant": {"kind": "ups_inverter"}, "cost": {"gamma": [0.009, 0.9]},
         "learner": {"max_iterations": 8, "rank_rtol": 1e-10,      # a tripping case, as above
                     "exploration": {"schedule": "bursts", "signal": "gaussian", "scale": 0.05}},
