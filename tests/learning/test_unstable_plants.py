@@ -1,6 +1,7 @@
 """Open-loop unstable plants of order 6 and 8 learn from K = 0 (short restarted behaviours)."""
 
 import pytest
+import torch
 
 import torch_msql as tm
 from conftest import random_plants, sinusoid_reference
@@ -40,7 +41,9 @@ def test_order_8_learns_from_zero_gain():
     """Seeds where an intermediate gain has closed-loop radius 1.47 (episode 0): with segments
     of 2 l rows that episode diverged at iteration 5. The rank cut-off is set below the default
     1e-10, which cuts weakly excited but real directions of these 190-unknown systems (the
-    numerics side of issue 9); the data themselves determine K to 1e-6."""
+    numerics side of issue 9); the data themselves determine K to 1e-6, or to the resolution
+    eps cond of the episode's least squares where that is coarser (cond up to 4e10 here)."""
     learner, error = _learn(8, seed=18, max_iterations=25, rank_rtol=1e-13)
     assert not any(s in ("diverged", "non_finite") for s in learner.status())
-    assert (error < 1e-6).all(), error
+    cond = torch.tensor([d["cond"] for d in learner.status_details()], dtype=torch.float64)
+    assert (error < torch.clamp(torch.finfo(torch.float64).eps * cond, min=1e-6)).all(), error
