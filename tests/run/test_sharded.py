@@ -130,6 +130,43 @@ def test_two_processes_equal_one_process_bit_for_bit(tmp_path):
     assert _without_timing(merged) == _without_timing(json.loads(json.dumps(single)))
 
 
+def _sigint_at(iteration: int):
+    def hook(learner, record):
+        if learner.iteration == iteration:
+            os.kill(os.getpid(), signal.SIGINT)
+    return hook
+
+
+@pytest.mark.slow
+def test_interrupted_shard_resumes_in_two_processes(tmp_path):
+    """A 2-device run whose shard 1 (episodes 16..20) was interrupted after its first iteration
+    and shard 0 completed: `torch-msql resume` keeps shard 0, resumes shard 1 from its own
+    checkpoint in the second process, and merges the single-process result."""
+    config = _config()
+    single = run_experiment(config, tmp_path / "single", echo=False)
+    scale = ScaleOut(devices=2)
+    run_dir = sharded._open(config, tmp_path / "two", "runs", scale, 21)
+    (a0, b0, f0), (a1, b1, f1) = pieces(21, scale, 0) + pieces(21, scale, 1)
+    run_experiment(config, run_dir / f0, echo=False, episodes=(a0, b0))
+    with pytest.raises(RunInterrupted):
+        run_experiment(config, run_dir / f1, echo=False, episodes=(a1, b1), on_iteration=_sigint_at(1))
+    kept = (run_dir / f0 / "result.json").read_text()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch_msql.train", "--resume", str(run_dir)],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (run_dir / f0 / "result.json").read_text() == kept            # not run again
+    merged = json.loads((run_dir / "result.json").read_text())
+    assert merged["H"] == single["H"] and merged["K"] == single["K"]
+    assert merged["status"] == single["status"] and merged["run_state"] == "completed"
+
+
+def test_several_processes_need_the_command_line(tmp_path):
+    with pytest.raises(ConfigError, match="need the command line"):
+        run_sharded(_config(), tmp_path / "run", scale=ScaleOut(devices=2), echo=False)
+    assert not (tmp_path / "run").exists()
+
+
 def _npz(path):
     with np.load(path) as z:
         return {k: z[k] for k in z}
@@ -163,10 +200,7 @@ def test_interrupted_chunk_resumes_to_the_same_result(tmp_path, monkeypatch):
     real = sharded.run_experiment
 
     def interrupt_chunk_1(cfg, path, **kwargs):
-        def stop(learner, record):
-            if learner.iteration == 1:
-                os.kill(os.getpid(), signal.SIGINT)
-        hook = stop if kwargs["episodes"] == (8, 16) and not kwargs["resume"] else None
+        hook = _sigint_at(1) if kwargs["episodes"] == (8, 16) and not kwargs["resume"] else None
         return real(cfg, path, on_iteration=hook, **kwargs)
 
     monkeypatch.setattr(sharded, "run_experiment", interrupt_chunk_1)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 import zipfile
 from collections import Counter
@@ -151,15 +152,19 @@ class _Group:
 
     def __init__(self, scale: ScaleOut):
         self.fabric = None
-        self.rank, self.size, self.device = 0, 1, None
+        self.rank, self.size = 0, 1
         if scale.world_size > 1:
+            if not _command_line():
+                raise ConfigError("--devices/--num-nodes above 1 need the command line (torch-msql train or "
+                                  "python -m torch_msql.train): Fabric starts the other processes by running it again")
             from lightning.fabric import Fabric      # loads slowly: only for a multi-process run
 
+            # each process's CUDA device is its current one (Fabric sets it), so the config's
+            # device "cuda" puts every shard on its own GPU
             self.fabric = Fabric(accelerator=scale.accelerator, strategy=scale.strategy,
                                  devices=scale.devices, num_nodes=scale.num_nodes)
             self.fabric.launch()        # re-runs this command line for the other local ranks
             self.rank, self.size = self.fabric.global_rank, self.fabric.world_size
-            self.device = None if self.fabric.device.type == "cpu" else str(self.fabric.device)
 
     def broadcast(self, obj):
         return obj if self.fabric is None else self.fabric.broadcast(obj, src=0)
@@ -174,6 +179,14 @@ class _Group:
     def barrier(self) -> None:
         if self.fabric is not None:
             self.fabric.barrier()
+
+
+def _command_line() -> bool:
+    """Started as ``torch-msql ...`` or ``python -m torch_msql...`` (what Fabric can run again)."""
+    import __main__
+    spec = getattr(__main__, "__spec__", None)
+    return (spec is not None and spec.name.startswith("torch_msql")) or \
+        os.path.basename(sys.argv[0] if sys.argv else "").startswith("torch-msql")
 
 
 def _failure(exc: BaseException) -> dict:
@@ -216,8 +229,6 @@ def run_sharded(config: dict, run_dir=None, *, root="runs", scale: ScaleOut, res
     if isinstance(opened, dict):                     # rank 0 raises it
         return None
     path = Path(opened)
-    if group.device is not None:
-        config = {**config, "device": group.device}
     start = time.perf_counter()
     failure = None
     try:
