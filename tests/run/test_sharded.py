@@ -24,7 +24,7 @@ import torch_msql.run.sharded as sharded
 from torch_msql.errors import ConfigError
 from torch_msql.learning.probing import Probing
 from torch_msql.run import experiment
-from torch_msql.run.build import build_problem
+from torch_msql.run.build import build_learner, build_problem
 from torch_msql.run.config import apply_overrides, load_config
 from torch_msql.run.episodes import select_episodes
 from torch_msql.run.experiment import TIMING_FIELDS, RunInterrupted, run_experiment
@@ -86,6 +86,27 @@ def test_episode_draws_do_not_depend_on_the_batch():
     part = select_episodes(problem, 4, 8)
     whole, cut = excited_windows(problem, 3, seed=1), excited_windows(part, 3, seed=1)
     assert torch.equal(whole.x[4:8], cut.x) and torch.equal(whole.window.ubar[4:8], cut.window.ubar)
+
+
+@pytest.mark.slow
+def test_noisy_learning_does_not_depend_on_the_shards():
+    """Gaussian probing, measurement noise and process disturbance on configs/ro_sweep.yaml (the
+    noise makes episodes diverge, stall or lose conditioning): the three shards of a 3-process
+    run learn every episode's H and K exactly as the whole batch does."""
+    config = _config("learner.exploration.signal=gaussian", "learner.exploration.scale=0.01",
+                     "noise.measurement=1e-6", "noise.process=1e-6", "learner.max_iterations=10")
+
+    def learn(start, stop):
+        learner = build_learner(config, select_episodes(build_problem(config), start, stop))
+        while not learner.done:
+            learner.step()
+        return learner
+
+    whole = learn(0, 21)
+    assert len(set(whole.status())) > 1                       # not one easy case repeated
+    parts = [learn(a, b) for r in range(3) for a, b, _ in pieces(21, ScaleOut(devices=3), r)]
+    assert torch.equal(torch.cat([p.H for p in parts]), whole.H)
+    assert torch.equal(torch.cat([p.K for p in parts]), whole.K)
 
 
 def test_noise_counters_resume_the_same_draws():
@@ -172,6 +193,7 @@ def _npz(path):
         return {k: z[k] for k in z}
 
 
+@pytest.mark.slow
 def test_chunks_equal_the_unchunked_run(tmp_path):
     pq = pytest.importorskip("pyarrow.parquet")
     config = _config()
@@ -191,6 +213,7 @@ def test_chunks_equal_the_unchunked_run(tmp_path):
     assert summary["K_error_max"] == max(single["K_error"])
 
 
+@pytest.mark.slow
 def test_interrupted_chunk_resumes_to_the_same_result(tmp_path, monkeypatch):
     """SIGINT in chunk 1 (episodes 8..15) after its first iteration: chunk 0 is kept, chunk 1
     resumes from its own checkpoint, chunk 2 starts; the result equals the uninterrupted run."""
