@@ -1,8 +1,8 @@
 """No run lost: a checkpoint after every completed iteration, and a graceful stop on a signal.
 
 ``<run>/checkpoint.pt`` holds everything a run needs to go on exactly where it stopped: the
-learner's :meth:`state_dict` (H, K, flags, the behaviour trajectory's state, the probing
-generator, the per-episode monitor), the noise generator, the history of iterations and the
+learner's :meth:`state_dict` (H, K, flags, the behaviour trajectory's state and step k that key
+the probing, the per-episode monitor), the noise's step counters, the history of iterations and the
 learning time so far, plus a fingerprint of the resolved config. It is written atomically
 (temporary file, then rename) and read with ``torch.load(weights_only=True)``: tensors and plain
 containers only, never arbitrary pickles.
@@ -32,7 +32,7 @@ __all__ = ["CHECKPOINT", "FORMAT", "config_fingerprint", "snapshot", "save_check
            "load_checkpoint", "restore", "GracefulStop", "EXIT_CODES"]
 
 CHECKPOINT = "checkpoint.pt"
-FORMAT = 1
+FORMAT = 2          # 2: keyed draws (probing and noise carry step counters, not generator states)
 
 
 def config_fingerprint(config: dict) -> str:
