@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import yaml
 
-from ..errors import ConfigError
+from ..errors import ConfigError, MsqlInputError
 from .build import build_problem, initial_guess
 from .checkpoint import CHECKPOINT
 from .episodes import split_range
@@ -194,7 +194,7 @@ def _failure(exc: BaseException) -> dict:
     if isinstance(exc, (Interrupted, *INTERRUPTS)):
         name = exc.signal_name if isinstance(exc, Interrupted) else signal_name(exc)
         return {"kind": "interrupted", "signal": name, "message": str(exc)}
-    return {"kind": "error", "type": type(exc).__name__, "message": str(exc), "input": isinstance(exc, ValueError)}
+    return {"kind": "error", "type": type(exc).__name__, "message": str(exc), "input": isinstance(exc, MsqlInputError)}
 
 
 def _open(config: dict, run_dir, root, scale: ScaleOut, total: int) -> Path:
