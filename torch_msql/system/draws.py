@@ -3,8 +3,8 @@
 
 Each draw hashes its key with the splitmix64 finalizer (int64 arithmetic, wrapping like uint64:
 the bits match the reference implementation on Python integers, tests/run/test_sharded.py), takes
-the top 53 bits as a uniform in (0, 1] and turns two uniforms into one N(0, 1) by Box-Muller
-(the cosine branch). The work is O(batch x draws per episode), elementwise, with no state to
+the top 53 bits as a uniform in (0, 1] and turns each pair of uniforms into two N(0, 1) by
+Box-Muller. The work is O(batch x draws per episode), elementwise, with no state to
 carry: a checkpoint only needs the step counters of the caller.
 """
 
@@ -61,9 +61,13 @@ def keyed_uniform(seed: int, stream: int, episodes: torch.Tensor, step: int, cou
 
 def keyed_normal(seed: int, stream: int, episodes: torch.Tensor, step: int, shape: tuple[int, ...],
                  dtype=torch.float64) -> torch.Tensor:
-    """``(batch, *shape)`` standard normals (Box-Muller on pairs of :func:`keyed_uniform`), on the
-    CPU: the same numbers on every device and in every batch that holds these episodes."""
+    """``(batch, *shape)`` standard normals (Box-Muller: each pair of :func:`keyed_uniform` gives
+    two), on the CPU: the same numbers on every device and in every batch that holds these
+    episodes."""
     count = math.prod(shape)
-    u = keyed_uniform(seed, stream, episodes, step, 2 * count)
-    z = torch.sqrt(-2.0 * torch.log(u[:, :count])) * torch.cos((2.0 * math.pi) * u[:, count:])
+    pairs = -(-count // 2)
+    u = keyed_uniform(seed, stream, episodes, step, 2 * pairs)
+    radius = u[:, :pairs].log_().mul_(-2.0).sqrt_()
+    angle = u[:, pairs:].mul_(2.0 * math.pi)
+    z = torch.cat([radius * torch.cos(angle), radius * torch.sin(angle)], -1)[:, :count]
     return z.reshape(-1, *shape).to(dtype)
