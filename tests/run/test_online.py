@@ -27,8 +27,9 @@ def _truth(Ro):
 
 @pytest.fixture(scope="module")
 def load_step(tmp_path_factory):
-    """One online run of the load step 50 -> 40 ohm, TensorBoard on: (run folder, result)."""
-    cfg = _config()
+    """One online run of the load step 50 -> 40 ohm, TensorBoard on: (run folder, result). With
+    the keyed draws of seed 0 the re-learning ends at sample 3032 (1830 samples after the step)."""
+    cfg = _config(steps=3400)
     cfg["logging"]["tensorboard"] = True
     run_dir = tmp_path_factory.mktemp("online") / "run"
     return run_dir, run_online(cfg, run_dir, echo=False)
