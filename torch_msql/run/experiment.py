@@ -36,6 +36,7 @@ from .checkpoint import (CHECKPOINT, GracefulStop, config_fingerprint, load_chec
                          save_checkpoint, snapshot)
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .config import load_config
+from .episodes import select_episodes
 from .limits import check_data_size
 from ..errors import ConfigError
 from ..formatting import json_floats as _floats
@@ -216,10 +217,13 @@ def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learn
 
 
 def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str | Path = "runs",
-                   echo: bool = True, resume: bool = False, on_iteration=None) -> dict:
+                   echo: bool = True, resume: bool = False, on_iteration=None,
+                   episodes: tuple[int, int] | None = None) -> dict:
     """Run one resolved config end to end; returns the result dict written to result.json.
 
     ``resume``: ``run_dir`` is an interrupted run of this config; go on from its checkpoint.
+    ``episodes``: ``(start, stop)``, run only those episodes of the config's batch (a shard or
+    chunk, :mod:`.sharded`; their global indices key the random draws).
     ``on_iteration(learner, record)`` is called after each completed (and checkpointed)
     iteration. A signal before the run folder exists raises :class:`~.exits.Interrupted`
     (nothing written); once it exists, :class:`RunInterrupted` (the folder is resumable).
@@ -231,6 +235,8 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
         if resume and is_black_box(problem.plant):
             raise ConfigError(f"resume: a plant of kind {config['plant']['kind']} keeps its state to itself, "
                               f"so {run_dir} cannot go on where it stopped; start a new run")
+        if episodes is not None:
+            problem = select_episodes(problem, *episodes)
         check_data_size(config, problem)
         truth = build_ground_truth(problem)
         learner = build_learner(config, problem)
@@ -335,21 +341,32 @@ def _parser():
     p = command_parser("torch-msql train", __doc__.split("\n\n")[0])
     p.add_argument("--resume", metavar="DIR", default=None, help="continue an interrupted run in DIR "
                    "(torch-msql resume DIR)")
+    from .sharded import add_scale_out_options
+    add_scale_out_options(p)
     return p
 
 
 def _train(args) -> int:
+    from . import sharded
     if args.resume is None:
         if args.config is None:
             raise ConfigError("--config FILE (or --resume DIR) is required")
-        run_experiment(config_from_args(args), args.out)
+        config = config_from_args(args)
+        scale = sharded.scale_out_from_args(args, config)
+        if scale.active:
+            sharded.run_sharded(config, args.out, scale=scale)
+        else:
+            run_experiment(config, args.out)
         return 0
     for given, option in ((args.config, "--config"), (args.out, "--run-dir/--out"),
-                          (args.overrides, "--set")):
+                          (args.overrides, "--set"), (args.chunk_size, "--chunk-size")):
         if given:
             raise ConfigError(f"{option} cannot be used with --resume: the run goes on with the "
                               "config and folder it started with")
-    run_experiment(_resume_config(args.resume), args.resume, resume=True)
+    if Path(args.resume).is_dir() and sharded.is_sharded(args.resume):
+        sharded.resume_sharded(args.resume, load_config(Path(args.resume) / "config.yaml"), args)
+    else:
+        run_experiment(_resume_config(args.resume), args.resume, resume=True)
     return 0
 
 
