@@ -20,7 +20,9 @@ from torch_msql.run.build import build_problem
 from torch_msql.run.config import apply_overrides, load_config
 from torch_msql.system import control_io
 from torch_msql.system.evaluation import closed_loop_matrix, rollout, tracking_rms, warm_start
+from torch_msql.system.exosystem import Exosystem
 from torch_msql.system.plant import LinearPlant
+from torch_msql.system.problem import TrackingProblem
 
 ct = pytest.importorskip("control")
 
@@ -139,6 +141,24 @@ def test_to_control_round_trip():
         inverters.to_control(2)
 
 
+def test_discretized_plants_keep_their_sampling_period():
+    """from_continuous and ups_inverter record T, per episode where it differs; to_control gives it
+    as dt (checked against c2d at that dt), and so does the plant a TrackingProblem broadcasts."""
+    inverter = LinearPlant.ups_inverter(Ro=[40.0, 60.0], T=[1e-4, 2e-4])
+    assert inverter.sampling_period == (1e-4, 2e-4)
+    for b, (Ro, T) in enumerate(((40.0, 1e-4), (60.0, 2e-4))):
+        sys_d, ref = inverter.to_control(b), ct.c2d(_inverter_continuous(Ro), T, "zoh")
+        assert sys_d.dt == T and _rel(sys_d.A, ref.A) <= _expm_tolerance(_inverter_continuous(Ro), T)
+    sys_c = _random_continuous(np.random.default_rng(RNG_SEED))
+    plant = LinearPlant.from_continuous(*(torch.as_tensor(M) for M in (sys_c.A, sys_c.B, sys_c.C)), 0.05)
+    assert plant.sampling_period == 0.05 and plant.to_control().dt == 0.05
+    assert LinearPlant(plant.A, plant.B, plant.C).to_control().dt is True     # plain matrices: unknown
+    ref = Exosystem.sinusoid(freq_hz=[40.0, 50.0, 60.0], amplitude=1.0, phase=0.0, T=1e-4)     # 3 episodes
+    problem = TrackingProblem(LinearPlant.ups_inverter(), ref, Q=0.1, R=1e-3, gamma=0.009, window=2)
+    assert problem.plant.batch == 3 and problem.plant.to_control(2).dt == 1e-4
+    assert build_problem(load_config("configs/paper.yaml")).plant.to_control().dt == 1e-4
+
+
 # -- the exported controller ---------------------------------------------------------------------
 
 def test_controller_is_the_window_policy():
@@ -168,8 +188,9 @@ def test_controller_refuses_a_gain_of_the_wrong_size():
 def _closed_loop(problem, K, episode):
     p = problem.plant.noutputs
     plant = problem.plant.to_control(episode)
-    exo = control_io.exosystem_to_control(problem.exo, episode)
-    ctrl = control_io.controller_to_control(K, problem.window, p, problem.exo.nstates, episode)
+    dt = problem.plant.period(episode)       # the inverter's T; None (unspecified) for matrices
+    exo = control_io.exosystem_to_control(problem.exo, episode, dt)
+    ctrl = control_io.controller_to_control(K, problem.window, p, problem.exo.nstates, episode, dt)
     error = ct.summing_junction(inputs=["y", "-r"], output="e", dimension=p, name="error")
     # outputs e and u (python-control 0.10.2 cannot build a loop with no inputs and one output)
     return ct.interconnect([plant, exo, ctrl, error], inplist=[], outlist=["e", "u"])
@@ -199,7 +220,8 @@ def test_closed_loop_in_python_control_reproduces_the_tracking_rms(path, overrid
     loop = _closed_loop(problem, K, episode)
     assert loop.nstates == X0.size and loop.ninputs == 0
     p = problem.plant.noutputs
-    e = ct.forced_response(loop, T=np.arange(steps), X0=X0).outputs[:p].T                    # (steps, p)
+    dt = problem.plant.period(episode) or 1.0
+    e = ct.forced_response(loop, T=np.arange(steps) * dt, X0=X0).outputs[:p].T               # (steps, p)
     own = rollout(problem, K, steps).e[episode]
     np.testing.assert_allclose(e, own.numpy(), rtol=0, atol=1e-9 * float(own.abs().max()))
     rms = tracking_rms(torch.as_tensor(e).unsqueeze(0), tail)
@@ -208,7 +230,7 @@ def test_closed_loop_in_python_control_reproduces_the_tracking_rms(path, overrid
 
     # the loop without reference (what margins are computed on), state [x; ubar; ybar; wbar] in
     # both: python-control's positive feedback of the controller's y-channels is the project's map
-    ctrl = control_io.controller_to_control(K, N, p, problem.exo.nstates, episode)
+    ctrl = control_io.controller_to_control(K, N, p, problem.exo.nstates, episode, problem.plant.period(episode))
     loop_y = ct.feedback(problem.plant.to_control(episode), ctrl[:, :p], sign=1)
     own_map = closed_loop_matrix(problem, K)[episode].numpy()
     np.testing.assert_allclose(loop_y.A, own_map, rtol=0, atol=1e-13 * np.abs(own_map).max())

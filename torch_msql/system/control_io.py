@@ -153,12 +153,12 @@ def _dt(dt):
 def plant_to_control(plant: LinearPlant, episode: int = 0, dt: float | None = None):
     """Episode ``episode`` of ``plant`` as a discrete ``control.StateSpace`` (D = 0).
 
-    ``dt``: the sampling period; default the plant's ``sampling_period``, and ``True``
+    ``dt``: the sampling period; default the plant's (episode's) ``sampling_period``, and ``True``
     (discrete, period unspecified) when that is not known. Signals ``u[i]``, ``y[i]``, ``x[i]``.
     """
     control = import_control()
     b = _episode(plant.batch, episode)
-    dt = _dt(dt if dt is not None else getattr(plant, "sampling_period", None))
+    dt = _dt(dt if dt is not None else plant.period(b))
     A, B, C = (_numpy(M[b]) for M in (plant.A, plant.B, plant.C))
     return control.ss(A, B, C, np.zeros((C.shape[0], B.shape[1])), dt=dt, name="plant",
                       inputs=_names("u", B.shape[1]), outputs=_names("y", C.shape[0]),

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["LinearPlant", "zero_order_hold", "ups_inverter_continuous", "batched_matvec"]
+__all__ = ["LinearPlant", "zero_order_hold", "ups_inverter_continuous", "batched_matvec", "common_period"]
 
 
 def batched_matvec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -35,6 +35,14 @@ def zero_order_hold(Ac: torch.Tensor, Bc: torch.Tensor, T: torch.Tensor | float)
     block[:, :n, n:] = Bc
     E = torch.linalg.matrix_exp(block * T)
     return E[:, :n, :n], E[:, :n, n:]
+
+
+def common_period(T, batch: int) -> float | tuple[float, ...]:
+    """The sampling period of ``batch`` episodes from ``T`` (scalar or ``(batch,)``): one float when
+    the episodes share it, else a tuple with one per episode."""
+    T = T.detach().cpu() if isinstance(T, torch.Tensor) else torch.as_tensor(T, dtype=torch.float64)
+    values = [float(v) for v in T.reshape(-1).expand(batch)]
+    return values[0] if all(v == values[0] for v in values) else tuple(values)
 
 
 def _as_batch(values, dtype, device) -> torch.Tensor:
@@ -84,13 +92,16 @@ class LinearPlant(nn.Module):
 
     @classmethod
     def from_continuous(cls, Ac, Bc, C, T) -> "LinearPlant":
-        """Discretize ``(Ac, Bc)`` by zero-order hold with sampling period ``T`` (seconds)."""
+        """Discretize ``(Ac, Bc)`` by zero-order hold with sampling period ``T`` (seconds; scalar or
+        one per episode), kept as :attr:`sampling_period`."""
         Ac, Bc = (M if M.dim() == 3 else M.unsqueeze(0) for M in (Ac, Bc))
         batch = max(Ac.shape[0], Bc.shape[0])
         A, B = zero_order_hold(
             Ac.expand(batch, *Ac.shape[1:]), Bc.expand(batch, *Bc.shape[1:]), T
         )
-        return cls(A, B, C)
+        plant = cls(A, B, C)
+        plant.sampling_period = common_period(T, plant.batch)
+        return plant
 
     @classmethod
     def ups_inverter(cls, Lf=3.56e-3, Cf=9.92e-6, r=0.4, Ro=50.0, T=1e-4,
@@ -125,7 +136,14 @@ class LinearPlant(nn.Module):
         return batched_matvec(self.A, x) + batched_matvec(self.B, u)
 
     # -- python-control (optional extra ``control``; see system/control_io.py) ------------------
-    sampling_period: float | None = None     # seconds, where known (set by from_control)
+    # seconds, where known (from_continuous, ups_inverter, from_control): one float, or a tuple with
+    # one per episode when the episodes' periods differ; None for plain matrices
+    sampling_period: float | tuple[float, ...] | None = None
+
+    def period(self, episode: int = 0) -> float | None:
+        """The sampling period of episode ``episode`` (None when not known)."""
+        T = self.sampling_period
+        return T[episode] if isinstance(T, tuple) else T
 
     @classmethod
     def from_control(cls, systems, T: float | None = None, dtype=torch.float64, device=None) -> "LinearPlant":

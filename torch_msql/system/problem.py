@@ -81,8 +81,10 @@ class TrackingProblem(nn.Module):
             raise ValueError(f"plant batch {plant.batch} and {batch} episodes differ; a black-box plant "
                              "runs its own episodes")
         if plant.batch != batch:
+            period = plant.sampling_period
             plant = LinearPlant(plant.A.expand(batch, -1, -1), plant.B.expand(batch, -1, -1),
                                 plant.C.expand(batch, -1, -1))
+            plant.sampling_period = period         # one plant's period: one float, shared
         if exo.batch != batch:
             exo = Exosystem(exo.F.expand(batch, -1, -1), exo.w0.expand(batch, -1),
                             exo.Cr.expand(batch, -1, -1))
