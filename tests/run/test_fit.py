@@ -335,3 +335,31 @@ def test_python_dash_m_entry_point(tmp_path, recorded):
                           cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "no model" in proc.stdout and (tmp_path / "run" / "result.json").is_file()
+
+
+def test_validation_section_is_the_truth_without_a_plant(tmp_path, capsys, recorded):
+    """``validation:`` as in train: the model when the plant is absent or has none (a simulator of
+    the user's, never built by fit: its target need not even import)."""
+    log, K_star = recorded
+    data = write_csv(tmp_path / "log.csv", log)
+    validation = {**PLANT}
+    for i, plant in enumerate([None, {"kind": "python", "target": "not_a_module_here:make_plant"}]):
+        cfg = write_config(tmp_path, f"cfg{i}.yaml", validation=validation, evaluation={"steps": 100},
+                           **({"plant": plant} if plant else {}))
+        code, out = run_fit(capsys, cfg, data, tmp_path / f"run{i}")
+        assert code == 0, out.err
+        res = result(tmp_path / f"run{i}")
+        assert res["truth"] == "validation" and res["validation"] == {"plant": "validation", "reference": "log"}
+        assert rel_error(res["K_star"][0], K_star) < 1e-9                 # scipy's K* of those matrices
+        assert res["K_error"][0] == pytest.approx(np.abs(np.array(res["K"][0]) - K_star).max(), rel=1e-6)
+        assert res["K_error"][0] < K_RTOL * np.abs(K_star).max() and "no model" not in out.out
+
+
+def test_validation_refused_next_to_a_model_or_of_other_sizes(tmp_path, capsys, recorded):
+    data = write_csv(tmp_path / "log.csv", recorded[0])
+    code, out = run_fit(capsys, write_config(tmp_path, plant=PLANT, validation=PLANT), data, tmp_path / "run")
+    assert code == 2 and "validation: only for" in out.err and "its own truth" in out.err
+    assert len(out.err.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+    siso = {"kind": "state_space", "A": [[0.5]], "B": [[1.0]], "C": [[1.0]]}
+    code, out = run_fit(capsys, write_config(tmp_path, validation=siso), data, tmp_path / "run")
+    assert code == 2 and "validation: the validation model has m = 1" in out.err and not (tmp_path / "run").exists()

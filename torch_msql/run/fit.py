@@ -4,11 +4,12 @@
     python -m torch_msql.fit ...          the same
 
 FILE: CSV, NPZ or Parquet (:mod:`.datafile`). The config needs only ``cost`` and ``learner``
-(window N, gamma, the method, its settings); ``plant`` (and ``reference``), when given, serve
-only as the validation truth: H*, K*, the errors and the noise-free evaluation of result.json.
-Without them ``H_star``, ``K_star`` and the errors are null and the summary says so. The
-reference generator the learners use (F for its invariants; identify also Cr) is fitted from the
-logged w and r.
+(window N, gamma, the method, its settings). The validation truth (H*, K*, the errors and the
+noise-free evaluation of result.json), as in ``train``: ``plant`` when it has a model, else the
+``validation:`` model (for a log of a plant without one, or no ``plant`` at all), with
+``reference`` or else the logged one. Without a model ``H_star``, ``K_star`` and the errors are
+null and the summary says so. The reference generator the learners use (F for its invariants;
+identify also Cr) is fitted from the logged w and r.
 
 Methods that are correct off policy on one-step rows of logged data (:mod:`..learning.recorded`):
 ``value_iteration`` with ``beta: 0`` (the default here: one-step value iteration with greedy
@@ -45,7 +46,7 @@ from ..learning.status import evaluation_limits, flag_unstable_evaluation
 from ..learning.value_iteration import MultistepQLearner
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
 from ..system.problem import TrackingProblem
-from .build import DTYPES, build_problem, initial_guess, learner_settings, resolve_device
+from .build import DTYPES, _build_plant, build_problem, initial_guess, learner_settings, resolve_device
 from .config import apply_overrides, parse_override
 from .datafile import DataError, Recording, load_recording
 from .exits import command_parser, run_main
@@ -77,19 +78,25 @@ def _given(raw: dict, *keys) -> bool:
 
 def resolve_fit_config(raw: dict, overrides: list[str] | None = None) -> tuple[dict, dict]:
     """The resolved config and which of its parts the user gave: ``{"plant": bool, "reference":
-    bool}``. ``learner.beta`` defaults to 0 here; a multistep one is refused (module doc)."""
+    bool}``; the parts not given are null. ``learner.beta`` defaults to 0 here; a multistep one is
+    refused (module doc)."""
     if not isinstance(raw, dict):
         raise ConfigError("config: expected a mapping of keys")
     overrides = list(overrides or [])
     set_keys = {parse_override(o)[0] for o in overrides}
     given = {s: _given(raw, s) or any(k.split(".")[0] == s for k in set_keys) for s in ("plant", "reference")}
     explicit_beta = _given(raw, "learner", "beta") or "learner.beta" in set_keys
-    # the schema fills in a plant and a reference; without them they are placeholders, null after
+    # The schema has no "no plant" (plant.kind defaults to state_space, whose A, B, C are required,
+    # and train needs that), so a section left out resolves as a placeholder, null afterwards.
     stand_in = {s: {"kind": "ups_inverter"} if s == "plant" else {} for s in given if not given[s]}
     config = apply_overrides({**raw, **stand_in},
                              overrides if explicit_beta else ["learner.beta=0", *overrides])
     for section in stand_in:
         config[section] = None
+    if given["plant"] and config["plant"]["kind"] in MODEL_KINDS and config["validation"]["kind"] != "none":
+        raise ConfigError(f"validation: only for a log of a plant without a model (no plant, or plant.kind "
+                          f"gymnasium or python); a {config['plant']['kind']} plant is its own truth: remove "
+                          "validation")
     method = config["learner"]["method"]
     if method not in FIT_METHODS:
         raise ConfigError(f"learner.method: {method} cannot learn from a recorded log; fit offers "
@@ -140,20 +147,36 @@ def _check_exosystem(res_w: torch.Tensor, res_r: torch.Tensor, rec: Recording, w
                             "log the reference generator's state w and r = Cr w as the controller saw them")
 
 
+def truth_model(config: dict, given: dict) -> tuple[dict | None, str | None]:
+    """The model section the run is validated against and where it is from: ``plant`` when it
+    has a model, else ``validation`` unless its kind is none; ``(None, None)`` without a model."""
+    if given["plant"] and config["plant"]["kind"] in MODEL_KINDS:
+        return config["plant"], "plant"
+    if config["validation"]["kind"] != "none":
+        return config["validation"], "validation"
+    return None, None
+
+
 def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tuple, device):
-    """The validation problem (a :class:`TrackingProblem` from the config's plant) and its truth,
+    """The validation problem (a :class:`TrackingProblem` of :func:`truth_model`) and its truth,
     or (None, None) when the config gives no model. Without ``reference`` the one fitted from the
     log stands in for it."""
-    if not given["plant"] or config["plant"]["kind"] not in MODEL_KINDS:
+    model, source = truth_model(config, given)
+    if model is None:
         return None, None
-    cfg = apply_overrides(config, {"learner.samples": max(rows, 1)})
+    plant, _ = _build_plant(model, dict(dtype=DTYPES[config["dtype"]], device=device), prefix=f"{source}.")
+    if (plant.ninputs, plant.noutputs) != sizes[:2]:     # before the reference is checked against it
+        raise ConfigError(f"{source}: the validation model has m = {plant.ninputs}, p = {plant.noutputs} "
+                          f"but the log has m = {sizes[0]}, p = {sizes[1]} (columns u, y)")
+    # the model as the plant of a train config (a black-box plant is never built here)
+    cfg = apply_overrides(config, {"learner.samples": max(rows, 1), "plant": model, "validation": None})
     if not given["reference"]:
         cfg = apply_overrides(cfg, {"reference": {"kind": "exosystem", "F": exo.F.tolist(),
                                                   "w0": exo.w0.tolist(), "Cr": exo.Cr.tolist()}})
     problem = build_problem(cfg, device)
     m, p, q = problem.plant.ninputs, problem.plant.noutputs, problem.exo.nstates
     if (m, p, q) != sizes:
-        raise ConfigError(f"plant: the validation model has m = {m}, p = {p}, q = {q} but the log has "
+        raise ConfigError(f"{source}: the validation model has m = {m}, p = {p}, q = {q} but the log has "
                           f"m = {sizes[0]}, p = {sizes[1]}, q = {sizes[2]} (columns u, y, w)")
     for key in ("F", "Cr"):      # K* of another reference generator would validate nothing
         given_M, logged = getattr(problem.exo, key), getattr(exo, key).to(problem.exo.F.dtype)
@@ -164,7 +187,7 @@ def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tu
                               "with, or leave reference out to validate with the logged one")
     if problem.batch != batch:
         if problem.batch != 1:
-            raise ConfigError(f"plant: the validation model gives {problem.batch} episodes but the log "
+            raise ConfigError(f"{source}: the validation model gives {problem.batch} episodes but the log "
                               f"{batch}; one model per episode or a single one")
         problem = TrackingProblem(problem.plant, problem.exo, problem.Q, problem.R, problem.gamma,
                                   problem.window, problem.x0, batch=batch)
@@ -211,9 +234,10 @@ def _record(info, learner, truth) -> dict:
             "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond)}
 
 
-def _result(config, rec: Recording, data_info: dict, learner, vproblem, truth, history, learn_time) -> dict:
+def _result(config, data_info: dict, learner, vproblem, truth, source, history, learn_time) -> dict:
     """result.json: the keys of ``torch-msql train``'s result where they apply (null where they
-    need a model and the config gives none), plus ``data`` and ``exosystem_fit``."""
+    need a model and the config gives none; ``truth``: the section the model is from, as in
+    train), plus ``data`` and ``exosystem_fit``."""
     batch = learner.H.shape[0]
     details = learner.status_details()
     evaluation = radius = None
@@ -243,7 +267,9 @@ def _result(config, rec: Recording, data_info: dict, learner, vproblem, truth, h
         "riccati_residual": _floats(truth.residual) if truth is not None else None,
         "closed_loop_radius": radius, "history": history, "evaluation": evaluation,
         "learn_time_s": learn_time, "data": data_info,
-        "validation": None if truth is None else {"plant": "config", "reference": data_info["reference"]},
+        "truth": source if truth is not None else None,
+        "validation": None if truth is None else {"plant": "config" if source == "plant" else source,
+                                                  "reference": data_info["reference"]},
         **learner.result_extras(),
     }
 
@@ -256,7 +282,7 @@ def _summary(result: dict, run_dir) -> str:
     shown = {**result, "H_error": _nulls(n), "K_error": _nulls(n), "H_error_determined": None,
              "evaluation": {"tracking_rms": _nulls(n), "tracking_rms_star": _nulls(n)}}
     return (format_summary(shown, run_dir) + "\nno model: H*, K* and the evaluation are n/a (give the "
-            "config a plant, and its reference, to validate against)")
+            "config validation: {kind: state_space, A, B, C}, or a plant with a model, to validate against)")
 
 
 def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Path | None = None, *,
@@ -314,7 +340,8 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
         history.append(_record(info, learner, truth))
         logger.iteration(info.iteration, history[-1])
     learn_time = time.perf_counter() - learning
-    result = _result(config, rec, data_info, learner, vproblem, truth, history, learn_time)
+    result = _result(config, data_info, learner, vproblem, truth, truth_model(config, given)[1], history,
+                     learn_time)
     result["wall_time_s"] = time.perf_counter() - start
     atomic_write_json(run_dir / "result.json", result)
     logger.close(result)
