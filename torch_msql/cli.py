@@ -4,6 +4,7 @@
     torch-msql resume DIR                             continue an interrupted run
     torch-msql online --config configs/online.yaml    learn, detect a plant change, relearn
     torch-msql fit --config CFG --data log.csv        learn from a recorded log (also: python -m torch_msql.fit)
+    torch-msql export --run-dir D --out K.npz         a run's learned controller as state-space matrices
     torch-msql report --out docs                      regenerate docs/report.md and its figures
     torch-msql compare --out docs                     the methods side by side
     torch-msql noise-study --out docs                 learning under measurement noise
@@ -31,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "resume": ("torch_msql.run.experiment", "continue an interrupted run: torch-msql resume DIR"),
     "online": ("torch_msql.run.online", "learn, detect a plant change and relearn"),
     "fit": ("torch_msql.run.fit", "learn from a recorded log (CSV, NPZ, Parquet): --config CFG --data FILE"),
+    "export": ("torch_msql.run.export", "a run's learned controller as NPZ matrices: --run-dir D --out FILE.npz"),
     "report": ("torch_msql.studies.report", "regenerate the reproduction report and figures"),
     "compare": ("torch_msql.studies.compare", "compare the learners side by side"),
     "noise-study": ("torch_msql.studies.noise_study", "learning under measurement noise"),

@@ -363,3 +363,15 @@ def test_validation_refused_next_to_a_model_or_of_other_sizes(tmp_path, capsys, 
     siso = {"kind": "state_space", "A": [[0.5]], "B": [[1.0]], "C": [[1.0]]}
     code, out = run_fit(capsys, write_config(tmp_path, validation=siso), data, tmp_path / "run")
     assert code == 2 and "validation: the validation model has m = 1" in out.err and not (tmp_path / "run").exists()
+
+
+def test_export_of_a_fit_run_takes_its_sizes_from_the_log(tmp_path, capsys, recorded):
+    """No plant or reference in the config: q from result.json's data sizes, no period."""
+    from torch_msql.run.export import load_run_controller
+    code, out = run_fit(capsys, write_config(tmp_path), write_csv(tmp_path / "log.csv", recorded[0]),
+                        tmp_path / "run", "--set", "logging.tensorboard=false")
+    assert code == 0, out.err
+    c = load_run_controller(tmp_path / "run")
+    assert (c.window, c.noutputs, c.nexo, c.dt) == (N, 2, 2, None)
+    np.testing.assert_array_equal(c.K.numpy(), np.array(result(tmp_path / "run")["K"][0]))
+    assert rel_error(c.K.numpy(), recorded[1]) < K_RTOL

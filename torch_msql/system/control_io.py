@@ -5,7 +5,8 @@
   discretized by zero-order hold.
 - :func:`exosystem_to_control`: the reference generator, no inputs, outputs ``[w; r]``.
 - :func:`controller_to_control`: a gain ``u = -K zp`` as a discrete ``StateSpace`` whose state
-  is the window, with :func:`controller_state` giving that state from a project window.
+  is the window, with :func:`controller_state` giving that state from a project window;
+  :func:`controller_matrices`: its matrices in numpy, without python-control.
 
 Timing convention of the exported controller (the same as :meth:`TrackingProblem.step`): at
 sample k the controller's inputs are y[k] = C x[k] and w[k]; its state holds only past samples,
@@ -25,7 +26,7 @@ by sample from the same state (x[k], w[k] and the window).
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -36,7 +37,7 @@ from .plant import LinearPlant, zero_order_hold
 from .reconstruction import Window
 
 __all__ = ["import_control", "plant_from_control", "plant_to_control", "exosystem_to_control",
-           "controller_to_control", "controller_state"]
+           "controller_to_control", "controller_matrices", "ControllerMatrices", "controller_state"]
 
 INSTALL_HINT = 'python-control is not installed; install the extra: pip install -e ".[control]"'
 
@@ -179,6 +180,19 @@ def exosystem_to_control(exo: Exosystem, episode: int = 0, dt: float | None = No
                       name="exosystem", outputs=_names("w", q) + _names("r", p), states=_names("w", q))
 
 
+class ControllerMatrices(NamedTuple):
+    """The exported controller without python-control: ``s[k+1] = A s[k] + B [y[k]; w[k]]``,
+    ``u[k] = C s[k] + D [y[k]; w[k]]`` (D = 0), with its signal names."""
+
+    A: np.ndarray             # (N (m + p + q), N (m + p + q))
+    B: np.ndarray             # (N (m + p + q), p + q)
+    C: np.ndarray             # (m, N (m + p + q))
+    D: np.ndarray             # (m, p + q), zeros
+    inputs: list[str]         # y[0..p-1], w[0..q-1]
+    outputs: list[str]        # u[0..m-1]
+    states: list[str]         # u[k-1][0], ..., w[k-N][q-1]
+
+
 def controller_to_control(K: torch.Tensor, window: int, noutputs: int, nexo: int, episode: int = 0,
                           dt: float | None = None):
     """The policy ``u = -K zp`` as a discrete ``control.StateSpace`` (timing: module docstring).
@@ -189,6 +203,14 @@ def controller_to_control(K: torch.Tensor, window: int, noutputs: int, nexo: int
     ``dt``: the sampling period (default ``True``, unspecified).
     """
     control = import_control()
+    M = controller_matrices(K, window, noutputs, nexo, episode)
+    return control.ss(M.A, M.B, M.C, M.D, dt=_dt(dt), name="controller",
+                      inputs=M.inputs, outputs=M.outputs, states=M.states)
+
+
+def controller_matrices(K: torch.Tensor, window: int, noutputs: int, nexo: int,
+                        episode: int = 0) -> ControllerMatrices:
+    """:func:`controller_to_control`'s matrices and names, in numpy (no python-control needed)."""
     K = K if K.dim() == 3 else K.unsqueeze(0)
     m, nzp = K.shape[-2:]
     N, p, q = window, noutputs, nexo
@@ -211,8 +233,8 @@ def controller_to_control(K: torch.Tensor, window: int, noutputs: int, nexo: int
             Bc[offset:offset + size, column:column + size] = np.eye(size)
     states = [f"{s}[k-{j + 1}][{i}]" for s, size in (("u", m), ("y", p), ("w", q))
               for j in range(N) for i in range(size)]
-    return control.ss(Ac, Bc, Cc, np.zeros((m, p + q)), dt=_dt(dt), name="controller",
-                      inputs=_names("y", p) + _names("w", q), outputs=_names("u", m), states=states)
+    return ControllerMatrices(Ac, Bc, Cc, np.zeros((m, p + q)), _names("y", p) + _names("w", q),
+                              _names("u", m), states)
 
 
 def controller_state(window: Window, episode: int = 0) -> np.ndarray:
