@@ -11,6 +11,10 @@ A small public API over the modules underneath:
     ...                                problem.batch, 1, seed=0))
     >>> while not learner.done:
     ...     info = learner.step()
+
+A plant of your own behind the batched ``reset() -> y`` / ``step(u) -> y`` protocol (:class:`Plant`)
+enters as ``TrackingProblem(BlackBoxPlant(my_plant), ...)``; ``controller_from_result(run_dir)``
+gives a finished run's learned controller as a python-control ``StateSpace``.
 """
 
 from . import _startup  # noqa: F401  (first: Ctrl-C while torch loads, under a command line)
@@ -25,13 +29,16 @@ from .learning.hybrid import HybridLearner
 from .learning.policy_iteration import PolicyIterationLearner
 from .learning.probing import Probing
 from .system.problem import LoopState, TrackingProblem
+from .system.protocol import BlackBoxPlant, LinearSimulator, Plant
 from .system.reconstruction import Window, WindowedReconstruction, observability_index, reconstruction_matrices
 from .learning.status import Status
 from .system.riccati import GroundTruth, ground_truth
+from .run.export import controller_from_result
 
 __all__ = [
     "ConfigError", "MsqlInputError", "NumericalError", "PlantError", "RiccatiError",
     "Exosystem", "LinearPlant", "zero_order_hold", "TrackingProblem", "LoopState",
+    "Plant", "BlackBoxPlant", "LinearSimulator", "controller_from_result",
     "Window", "WindowedReconstruction", "observability_index", "reconstruction_matrices",
     "GroundTruth", "ground_truth", "Probing",
     "LearnerSettings", "IterationInfo", "MultistepQLearner", "step_size",
