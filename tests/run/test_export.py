@@ -127,3 +127,15 @@ def test_missing_python_control_is_one_line(monkeypatch, runs):
     with pytest.raises(MsqlInputError) as info:
         controller_from_result(runs["paper"])
     assert str(info.value) == INSTALL_HINT
+
+
+def test_public_api_names():
+    import torch
+
+    import torch_msql as tm
+    assert tm.controller_from_result is controller_from_result
+    assert {"Plant", "BlackBoxPlant", "LinearSimulator", "controller_from_result"} <= set(tm.__all__)
+    sim = tm.LinearSimulator(tm.LinearPlant.ups_inverter(Ro=[40.0, 60.0]))
+    assert isinstance(sim, tm.Plant)
+    wrapped = tm.BlackBoxPlant(sim)
+    assert wrapped.batch == 2 and torch.equal(wrapped.reset(), torch.zeros(2, 1))
