@@ -59,6 +59,7 @@ class RecordedProblem:
     recon: WindowedReconstruction
     x0: torch.Tensor
     noise: None = None
+    episodes: None = None          # global episode indices (keyed draws): the log's own order
 
     @property
     def batch(self) -> int:
