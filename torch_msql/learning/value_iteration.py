@@ -27,6 +27,7 @@ import torch
 from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
                        theta_to_kernel)
 from .identifiability import Invariants, exact_invariants, exosystem_invariants, gain_features, project_out, z_labels
+from .instruments import instrumental_system, instruments
 from .lstsq import LstsqResult, solve_bellman_lstsq
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
@@ -72,6 +73,9 @@ class LearnerSettings:
     # window_start with restart only: rows per behaviour trajectory, restarted from x0 between
     # (None: automatic, see MultistepQLearner.segment; 0: one trajectory per iteration).
     segment: int | None = None
+    # lstsq: least squares on the rows; iv: instrumental variables (.instruments), consistent
+    # under measurement noise.
+    estimator: str = "lstsq"
 
 
 class MultistepQLearner(IterativeLearner):
@@ -132,6 +136,9 @@ class MultistepQLearner(IterativeLearner):
         of ``data.z`` if already computed (they depend on the rows' z alone, not the targets)."""
         Phi, Y = self.targets(data)
         m = self.problem.plant.ninputs
+        if self.settings.estimator == "iv":        # the behaviour's gain K is still self.K here
+            r = self.problem.recon
+            Phi, Y = instrumental_system(Phi, Y, instruments(data.z, self.K, r.window, m, r.noutputs))
         # Exact invariants are removed (minimum norm) in the same QR solve; lost rank beyond
         # them is not solved for either, so H does not drift along what the data cannot fix.
         self.invariants = invariants if invariants is not None else exact_invariants(data.z, self.exo_invariants, m)

@@ -229,6 +229,9 @@ def settings_from(cls, *sections: dict, **values):
 def learner_settings(config: dict) -> LearnerSettings:
     """``learner`` and ``learner.exploration``: the value-iteration family's settings."""
     lc = config["learner"]
+    if lc["estimator"] == "iv" and lc["exploration"]["schedule"] == "bursts":
+        raise ConfigError("learner.estimator: iv needs rows that follow each other on one trajectory "
+                          "(window_start or every_step), not bursts; use learner.estimator: lstsq")
     return settings_from(LearnerSettings, lc, lc["exploration"])
 
 

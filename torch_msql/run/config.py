@@ -261,6 +261,9 @@ SCHEMA = Section(doc="top level", fields={
         "rank_rtol": Field(optional(as_float), None, "override of the rank cut-off: singular values of the "
                            "scaled features below rank_rtol s_max count as lost rank; null (auto): below "
                            "eps max(rows, features) s_max, what the dtype can resolve", bounds=POS),
+        "estimator": Field(as_str, "lstsq", "Bellman least squares: lstsq (ordinary), iv (instrumental "
+                           "variables: lagged windows and the probing; consistent under measurement noise, "
+                           "needs window_start or every_step)", choices=("lstsq", "iv")),
         "cond_limit": Field(as_float, 1e12, "condition number above which an episode is flagged", bounds=POS),
         "divergence_limit": Field(as_float, 1e6, "an episode whose measured signals exceed this many times "
                                   "their size after the warm-up is flagged diverged and frozen",
