@@ -6,7 +6,6 @@ import warnings
 from pathlib import Path
 
 import pytest
-import yaml
 
 from torch_msql.run.config import apply_overrides, load_config
 from torch_msql.studies import compare, noise_study
@@ -86,27 +85,6 @@ def test_bad_options_are_refused_with_exit_2(tmp_path, capsys):
     assert "--kinds" in _err(capsys)
 
 
-@pytest.mark.slow
-def test_noise_study_on_a_given_config(tmp_path, capsys):
-    """--config replaces the presets; noise.md starts with the command that wrote it."""
-    raw = yaml.safe_load((CONFIGS / "unstable.yaml").read_text())
-    raw["name"] = "mine"
-    path = tmp_path / "mine.yaml"
-    path.write_text(yaml.safe_dump(raw))
-    out = tmp_path / "out"
-    argv = ["--out", str(out), "--config", str(path), "--levels", "0,1e-4", "--replicas", "2", "--kinds",
-            "measurement", "--max-iterations", "40"]
-    assert noise_study.main(argv) == 0
-    text = (out / "noise.md").read_text()
-    assert text.startswith(noise_study.TITLE)
-    assert "torch-msql noise-study " + " ".join(argv) in text
-    rows = json.loads((out / "noise.json").read_text())["rows"]
-    assert [r["plant"] for r in rows] == ["mine", "mine"]
-    assert rows[0]["status"] == {"ok": 2} and rows[0]["K_error_median"] < 1e-8     # noise-free: K*
-    assert rows[1]["K_error_median"] > rows[0]["K_error_median"]
-    assert noise_study.main(argv) == 0                      # its own earlier outputs are replaced
-
-
 @slow
 def test_compare_writes_its_outputs(tmp_path):
     out = tmp_path / "out"
@@ -119,21 +97,6 @@ def test_compare_writes_its_outputs(tmp_path):
     assert kernel["K_error"] < 1e-8 and kernel["status"] == "ok"
     assert compare.main(["--out", str(out), "--replot"]) == 0
     assert (out / "comparison.md").read_text() == text
-
-
-@pytest.mark.slow
-def test_set_reaches_the_noise_study_presets(tmp_path):
-    """--set without --config applies to each default preset: the rows run with the rows per
-    iteration it sets, noise-free at K* (the Riccati solution), and noise.md cites it."""
-    out = tmp_path / "out"
-    argv = ["--out", str(out), "--set", "learner.samples=60", "--levels", "0", "--replicas", "1",
-            "--kinds", "measurement", "--samples", "1", "--max-iterations", "40"]
-    assert noise_study.main(argv) == 0
-    rows = json.loads((out / "noise.json").read_text())["rows"]
-    assert [(r["plant"], r["samples"]) for r in rows] == [("paper", 60), ("unstable", 60)]
-    assert all(r["status"] == {"ok": 1} and r["K_error_median"] < 1e-8 for r in rows)
-    text = (out / "noise.md").read_text()
-    assert text.count("`--set learner.samples=60`") == 2 and "--set learner.samples=60 --levels" in text
 
 
 def test_set_reaches_the_compare_base(tmp_path, monkeypatch, capsys):

@@ -1,19 +1,25 @@
-"""Noise study: the learned gain's error against the level of measurement noise and process
-disturbance, from real runs of the training pipeline, written as a markdown table.
+"""Noise study: the excess cost J(K)/J(K*) - 1 a user pays for learning from noisy measurements,
+against the noise level and against the rows per iteration, from real runs of the training
+pipeline, written as docs/noise.md with its figures.
 
-    torch-msql noise-study --out DIR [--config PATH ...] [--set KEY=VALUE ...] [--replicas 5]
+    torch-msql noise-study --out DIR [--full] [--config PATH ...] [--set KEY=VALUE ...]
 
-For every (config, noise kind, sample count) one batched run holds all levels times all
-replicas as episodes (each episode draws its own noise), through :func:`run_experiment`
-exactly as the command line runs it. The evaluation stays noise-free. Reported per level:
-median and largest max|K - K*| over the replicas, and the statuses they ended with. Default
-configs: the shipped presets ``paper`` and ``unstable`` (equal to configs/paper.yaml and
-configs/unstable.yaml). Writes ``noise.md`` and ``noise.json`` into DIR (which may be docs/:
-only the files of an earlier noise study are replaced).
+For every (plant, method, rows per iteration) one batched run holds all noise levels times all
+replicas as episodes (each episode draws its own noise), through :func:`run_experiment` exactly
+as the command line runs it; the evaluation stays noise-free. The excess cost of each learned K
+is the discounted cost from 64 excited windows (:func:`torch_msql.system.evaluation.cost_ratio`)
+over K*'s, less one. Methods: value iteration (``learner.estimator`` iv, and lstsq beside it),
+hybrid and policy iteration (iv), identify-then-design and the critic (a small budget). Default
+plants: the paper's at gamma 0.9 and the open-loop unstable preset. A third part solves one
+Bellman least squares from H* and K* (a policy-evaluation step whose noise-free fixed point is
+H*) at growing rows, so its K error is the estimator's alone: the error-against-rows figure.
+Writes ``noise.md``, ``noise.json`` and ``figures/noise_*.{png,pdf}`` into DIR (which may be
+docs/: only the files of an earlier noise study are replaced).
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 import sys
 import tempfile
@@ -23,80 +29,185 @@ from pathlib import Path
 
 import torch
 
-from ..errors import ConfigError
+from ..errors import ConfigError, PlantError
+from ..run.build import build_learner, build_probing, build_problem
 from ..run.config import apply_overrides, load_config
 from ..run.exits import command_parser, run_main
 from ..run.experiment import run_experiment
 from ..run.rundir import atomic_write_json, atomic_write_text
+from ..system.evaluation import cost_horizon, cost_ratio, excited_windows
 from .describe import describe
 from .outputs import claim_outputs
 from .presets import load_preset
 
-__all__ = ["PLANTS", "TITLE", "format_table", "main", "study"]
+__all__ = ["TITLE", "METHODS", "PLANTS", "plant_config", "excess_cost", "sweep", "estimator_errors",
+           "format_table", "main"]
 
-TITLE = "# Noise against the learned gain"
-LEVELS = (0.0, 1e-10, 1e-8, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
-# preset, max_iterations (a noise floor keeps dH from reaching tol), row multiples to try (the
-# unstable plant runs K^0 = 0 open loop in iteration 1: 3x its 40 rows is growth 1.1^120 ~ 1e5
-# and more, which intermediate policies push past the divergence bound even without noise)
-PLANTS = {"paper": (20, (1, 4)), "unstable": (40, (1,))}
+TITLE = "# Noise against the excess cost"
+# noise std in units of the reference amplitude (1 V in both plants)
+LEVELS, FULL_LEVELS = (1e-6, 1e-4, 1e-3, 1e-2, 1e-1), (1e-6, 1e-5, 1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
+ROWS, FULL_ROWS = (100, 1000), (100, 300, 1000, 3000, 10000)
+ROWS_LEVEL = 1e-3                          # the noise level of the sweep over rows
+ERROR_ROWS, FULL_ERROR_ROWS = (300, 1000, 3000), (300, 1000, 3000, 10000)
+ERROR_LEVEL = 1e-2                         # the noise level of the estimator-error figure
+DEFAULT_ROWS = 1000                        # rows per iteration of the sweep over noise levels
+# method label -> overrides. The critic's budget is kept small (it is the slowest by far).
+METHODS = {
+    "value_iteration (iv)": {"learner.method": "value_iteration", "learner.estimator": "iv"},
+    "value_iteration (lstsq)": {"learner.method": "value_iteration", "learner.estimator": "lstsq"},
+    "hybrid (iv)": {"learner.method": "hybrid", "learner.estimator": "iv"},
+    "policy_iteration (iv)": {"learner.method": "policy_iteration", "learner.estimator": "iv"},
+    # identify re-fits on all rows so far: 5 iterations hold 5 times the rows
+    "identify": {"learner.method": "identify", "learner.max_iterations": 5},
+    "critic": {"learner.method": "critic", "learner.max_iterations": 4, "learner.critic.epochs": 20,
+               "learner.critic.replay": 1},
+}
+# plant -> (preset, overrides, methods it skips: why)
+PLANTS = {
+    "paper_gamma09": ("paper", {"cost.gamma": 0.9, "learner.exploration.signal": "gaussian",
+                                "learner.exploration.scale": 0.2, "learner.exploration.segment": 0}, {}),
+    "unstable": ("unstable", {}, {"policy_iteration (iv)": "needs a stabilizing initial gain (K0 = 0 is not)"}),
+}
+MAX_ITERATIONS = 12
 
 
-def study(plant: str | dict, kind: str, levels, replicas: int, samples: int = 1, seed: int = 0,
-          max_iterations: int | None = None, overrides: list[str] | dict | None = None) -> list[dict]:
-    """One batched run; a row per level: level, K errors over the replicas, statuses.
-    ``plant``: a preset name of :data:`PLANTS` or a resolved config; ``samples``: rows per
-    iteration as a multiple of the config's; ``max_iterations``: default the preset's (for a
-    config: its own); ``overrides`` (``--set``): applied to a preset before the study's own
-    settings (a config comes with them applied)."""
-    if isinstance(plant, str):
-        config, label, iterations = apply_overrides(load_preset(plant), overrides), plant, PLANTS[plant][0]
-    else:
-        config, label, iterations = plant, plant["name"], plant["learner"]["max_iterations"]
+def plant_config(name: str, overrides: list[str] | None = None) -> dict:
+    """The resolved base config of a plant of :data:`PLANTS` (``--set`` overrides applied last)."""
+    preset, own, _ = PLANTS[name]
+    return apply_overrides(apply_overrides(load_preset(preset), {**own, "name": name}), overrides)
+
+
+def excess_cost(config: dict, K: torch.Tensor) -> torch.Tensor:
+    """``J(K)/J(K*) - 1 (batch,)`` of ``K (batch, m, nzp)`` on the noise-free plant of ``config``
+    (inf where K is not finite or the cost blows up)."""
+    problem = build_problem(config)
+    truth = problem.ground_truth()
+    finite = torch.isfinite(K).flatten(1).all(-1)
+    ratio = cost_ratio(problem, torch.where(finite.reshape(-1, 1, 1), K, truth.K), truth.K,
+                       excited_windows(problem, 64, seed=123), cost_horizon(problem.gamma)) - 1
+    return torch.where(finite & torch.isfinite(ratio), ratio, torch.full_like(ratio, math.inf))
+
+
+def sweep(config: dict, label: str, method: str, levels, rows: int, replicas: int,
+          max_iterations: int = MAX_ITERATIONS, seed: int = 0) -> list[dict]:
+    """One batched run of ``method`` (a :data:`METHODS` label) at ``rows`` per iteration; a row
+    of results per noise level (median and worst excess cost and K error, statuses)."""
     config = apply_overrides(config, {
-        "name": f"noise-{label}-{kind}", "seed": seed,
-        f"noise.{kind}": [float(level) for level in levels for _ in range(replicas)],
-        "learner.max_iterations": max_iterations or iterations,
-        "learner.samples": config["learner"]["samples"] * samples,
+        "learner.max_iterations": max_iterations, **METHODS[method],
+        "name": f"noise-{label}", "seed": seed, "learner.samples": int(rows),
+        "noise.measurement": [float(level) for level in levels for _ in range(replicas)],
         "logging.tensorboard": False, "logging.progress": "never"})
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         result = run_experiment(config, Path(tmp) / "run", echo=False)
         seconds = time.perf_counter() - start
-    rows = []
+    K = torch.tensor([[[math.nan if v is None else v for v in row] for row in k] for k in result["K"]],
+                     dtype=torch.float64)
+    excess = excess_cost(config, K).tolist()
+    out = []
     for i, level in enumerate(levels):
         part = slice(i * replicas, (i + 1) * replicas)
-        errors = [e if e is not None else float("inf") for e in result["K_error"][part]]
-        conds = [d["cond"] if d["cond"] is not None else float("inf") for d in result["status_detail"][part]]
-        rows.append({
-            "plant": label, "kind": kind, "level": float(level),
-            "samples": config["learner"]["samples"], "replicas": replicas,
-            "max_iterations": config["learner"]["max_iterations"],
-            "K_error_median": statistics.median(errors), "K_error_max": max(errors),
-            "status": dict(Counter(result["status"][part])),
-            "iterations_median": statistics.median(result["iterations"][part]),
-            "cond_median": statistics.median(conds),
-            "seconds": seconds,
-        })
-    return rows
+        errors = [e if e is not None else math.inf for e in result["K_error"][part]]
+        out.append({"plant": label, "method": method, "level": float(level), "rows": int(rows),
+                    "replicas": replicas, "max_iterations": config["learner"]["max_iterations"],
+                    "excess_median": statistics.median(excess[part]), "excess_max": max(excess[part]),
+                    "K_error_median": statistics.median(errors),
+                    "status": dict(Counter(result["status"][part])), "seconds": seconds})
+    return out
+
+
+def estimator_errors(config: dict, label: str, estimator: str, rows: int, level: float, replicas: int,
+                     seed: int = 0) -> dict:
+    """Relative K error ``max|K - K*| / max|K*|`` of one Bellman solve (beta 0) from H* and K*
+    at ``rows`` rows and noise ``level``: the estimator's own error (noise-free: rounding)."""
+    config = apply_overrides(config, {"learner.method": "value_iteration", "learner.estimator": estimator,
+                                      "learner.beta": 0.0, "learner.samples": int(rows), "seed": seed,
+                                      "noise.measurement": [float(level)] * replicas})
+    problem = build_problem(config)
+    truth = problem.ground_truth()
+    learner = build_learner(config, problem, build_probing(config, problem))
+    learner.H, learner.K = truth.H.clone(), truth.K.clone()
+    learner.step()
+    rel = ((learner.K - truth.K).abs().flatten(1).amax(-1) / truth.K.abs().flatten(1).amax(-1)).tolist()
+    return {"plant": label, "estimator": estimator, "rows": int(rows), "level": level,
+            "median": statistics.median(rel), "errors": rel}
 
 
 def _e(x: float) -> str:
-    return "inf" if x == float("inf") else f"{x:.2e}"
+    return "inf" if x == math.inf else f"{x:.1e}"
 
 
-def format_table(rows: list[dict]) -> str:
-    lines = ["| plant | noise | std | rows/iter | median max\\|K-K*\\| | worst | median / std | "
-             "statuses | median iterations | median cond |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+def format_table(rows: list[dict], by: str) -> str:
+    """Median excess cost, one line per (plant, method), one column per ``by`` (level or rows)."""
+    keys = sorted({r[by] for r in rows})
+    lines = [f"| plant | method | {' | '.join(f'{k:g}' for k in keys)} | statuses |",
+             "| --- | --- |" + " --- |" * (len(keys) + 1)]
+    groups = {}
     for r in rows:
-        status = ", ".join(f"{k} {v}" for k, v in sorted(r["status"].items()))
-        ratio = _e(r["K_error_median"] / r["level"]) if r["level"] > 0 else ""
-        lines.append(f"| {r['plant']} | {r['kind']} | {r['level']:g} | {r['samples']} | "
-                     f"{_e(r['K_error_median'])} | {_e(r['K_error_max'])} | {ratio} | {status} | "
-                     f"{r['iterations_median']:g} | {_e(r['cond_median'])} |")
+        groups.setdefault((r["plant"], r["method"]), {})[r[by]] = r
+    for (plant, method), cells in groups.items():
+        status = Counter()
+        for r in cells.values():
+            status.update(r["status"])
+        values = " | ".join(_e(cells[k]["excess_median"]) + (f" ({_e(cells[k]['excess_max'])})" if k in cells
+                                                              else "") if k in cells else "" for k in keys)
+        lines.append(f"| {plant} | {method} | {values} | "
+                     + ", ".join(f"{k} {v}" for k, v in sorted(status.items())) + " |")
     return "\n".join(lines)
 
+
+def _figures(out: Path, by_level: list[dict], by_rows: list[dict], errors: list[dict]) -> list[str]:
+    from .. import figures as fg   # matplotlib loads slowly
+    names = []
+    for key, rows, xlabel, name, title in (
+            ("level", by_level, "measurement noise std / reference amplitude", "noise_excess",
+             f"Excess cost against the noise level ({DEFAULT_ROWS} rows per iteration)"),
+            ("rows", by_rows, "rows per iteration", "noise_rows",
+             f"Excess cost against the rows per iteration (noise {ROWS_LEVEL:g})")):
+        plants = list(dict.fromkeys(r["plant"] for r in rows))
+        with fg.plt.rc_context(fg.STYLE):
+            fig, axes = fg.plt.subplots(1, len(plants), figsize=fg.TALL, layout="constrained", squeeze=False)
+            fig.suptitle(title)
+            for ax, plant in zip(axes[0], plants):
+                methods = list(dict.fromkeys(r["method"] for r in rows if r["plant"] == plant))
+                for i, method in enumerate(methods):
+                    pts = sorted((r[key], r["excess_median"]) for r in rows if r["plant"] == plant
+                                 and r["method"] == method and math.isfinite(r["excess_median"]))
+                    if pts:
+                        ax.loglog(*zip(*pts), marker=fg.MARKERS[i % 5], ms=3, lw=1.2, ls=fg.STYLES[i % 4],
+                                  color=fg.COLORS[i % 10], label=method)
+                ax.axhline(1e-2, color="0.5", lw=0.8, ls=":")
+                ax.set_title(plant)
+                ax.set_xlabel(xlabel)
+                ax.set_ylabel("median J(K)/J(K*) - 1")
+            handles, labels = axes[0][0].get_legend_handles_labels()
+            fig.legend(handles, labels, loc="outside lower center", ncol=3)
+            fg.save(fig, out / "figures" / name)
+        names.append(name)
+    plants = list(dict.fromkeys(r["plant"] for r in errors))
+    with fg.plt.rc_context(fg.STYLE):
+        fig, axes = fg.plt.subplots(1, len(plants), figsize=fg.TALL, layout="constrained", squeeze=False)
+        fig.suptitle(f"One Bellman solve from H*, K*: K error against rows (noise {ERROR_LEVEL:g})")
+        for ax, plant in zip(axes[0], plants):
+            for i, est in enumerate(("lstsq", "iv")):
+                pts = sorted((r["rows"], r["median"]) for r in errors if r["plant"] == plant and r["estimator"] == est)
+                ax.loglog(*zip(*pts), marker=fg.MARKERS[i], ms=3, lw=1.2, color=fg.COLORS[i], label=f"estimator {est}")
+                if est == "iv":
+                    x0, y0 = pts[0]
+                    xs = [p[0] for p in pts]
+                    ax.loglog(xs, [y0 * math.sqrt(x0 / x) for x in xs], color="0.4", lw=0.9, ls="--",
+                              label="1/sqrt(rows) through iv's first point")
+            ax.set_title(plant)
+            ax.set_xlabel("rows")
+            ax.set_ylabel("median max|K - K*| / max|K*|")
+        handles, labels = axes[0][0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncol=3)
+        fg.save(fig, out / "figures" / "noise_error_rows")
+    return names + ["noise_error_rows"]
+
+
+OUTPUTS = ("noise.json",) + tuple(f"figures/{n}.{ext}" for n in ("noise_excess", "noise_rows", "noise_error_rows")
+                                  for ext in ("png", "pdf"))
 
 HEADER = """{title}
 
@@ -104,41 +215,38 @@ Produced by
 
     {command}
 
-in {seconds:.0f} s ({threads} CPU threads, torch {torch}). Measurement noise (std of Gaussian noise added
-to every measured y) and process disturbance (std of Gaussian noise added to every state x[k+1]) in
-the learner's data only; the noise-free evaluation and the model-based K* are unchanged. Each row:
-{replicas} episodes with their own noise draws, in one batched run of the training pipeline
-(`run_experiment`), seed 0. Statuses are those the runs report (see README, statuses). "median
-cond": condition number of the (equilibrated) least-squares features in each episode's last
-active iteration. The configs:
+in {seconds:.0f} s ({threads} CPU threads, torch {torch}). Measurement noise: Gaussian, std given in
+units of the reference amplitude (1 V here), on every measured y of the learner's data only; the
+evaluation and the model-based K* are noise-free. The figure of merit is the excess discounted cost
+J(K)/J(K*) - 1 of the learned gain, from 64 excited initial windows (`cost_ratio` of
+`torch_msql.system.evaluation`); inf: the gain blows the cost up. Each cell: the median over {replicas}
+episodes with their own noise draws (the worst in brackets), all of one (plant, method, rows) in one
+batched run of the training pipeline (`run_experiment`), seed 0, at most {iterations} iterations
+(identify: 5, on all rows so far; the critic: 4 of 20 epochs). Statuses are those the runs
+report, summed over the row. The configs:
 
 {configs}
-
-How to read it: value iteration on noisy data never meets its tolerance, so a noisy run ends
-`not_converged` (flagged, with the K it reached) unless the noise is so small that dH still
-falls below tol; where the noise makes an intermediate gain destabilize the plant, the run
-ends `diverged` with the H and K of the last iteration inside the divergence bound. Each
-status's one-line message and numbers are in result.json (`status_detail`).
 
 """
 
 
 def _parser():
-    # --out required and --config repeatable, in place of the shared ones
     p = command_parser("torch-msql noise-study", __doc__.split("\n\n")[0], conflict_handler="resolve")
     p.add_argument("--out", "--run-dir", dest="out", metavar="DIR", required=True,
-                   help="folder for noise.md and noise.json (may be docs/)")
+                   help="folder for noise.md, noise.json and figures/ (may be docs/)")
     p.add_argument("--config", action="append", default=None, metavar="FILE",
-                   help="a config to study (repeatable); default: the presets paper and unstable; the --set "
-                   "overrides apply to each")
-    p.add_argument("--replicas", type=int, default=5)
-    p.add_argument("--levels", default=",".join(f"{x:g}" for x in LEVELS))
-    p.add_argument("--kinds", default="measurement,process")
-    p.add_argument("--samples", default=None,
-                   help="rows per iteration, as multiples of the config's (comma separated); default: per "
-                   "preset (paper 1,4; unstable 1), 1 for a --config")
-    p.add_argument("--max-iterations", type=int, default=None,
-                   help="iteration limit; default: per preset (paper 20, unstable 40), a --config's own")
+                   help="a config to study (repeatable) in place of the default plants; the --set overrides apply")
+    p.add_argument("--full", action="store_true", help="the full grid (more levels, rows up to 10^4, 5 replicas)")
+    p.add_argument("--replicas", type=int, default=None, help="episodes per cell (default 2, --full 5)")
+    p.add_argument("--levels", default=None, help="noise levels, comma separated (default: "
+                   + ",".join(f"{x:g}" for x in LEVELS) + ")")
+    p.add_argument("--rows", default=None, help="rows per iteration of the sweep over rows (default: "
+                   + ",".join(str(x) for x in ROWS) + ")")
+    p.add_argument("--error-rows", default=None, help="rows of the estimator-error part (default: "
+                   + ",".join(str(x) for x in ERROR_ROWS) + ")")
+    p.add_argument("--methods", default=None, help="comma separated, of: " + ", ".join(METHODS))
+    p.add_argument("--kinds", default="measurement", help="noise kinds (measurement only)")
+    p.add_argument("--max-iterations", type=int, default=MAX_ITERATIONS)
     return p
 
 
@@ -154,35 +262,67 @@ def _numbers(text: str, what: str, kind=float) -> list:
 
 def _noise_study(args, given: list[str]) -> int:
     """What the options ask for (see the module doc)."""
-    levels = _numbers(args.levels, "levels")
-    kinds = args.kinds.split(",")
-    bad = [k for k in kinds if k not in ("measurement", "process")]
+    if args.kinds != "measurement":
+        raise ConfigError(f"--kinds: {args.kinds!r}: this study varies measurement noise only")
+    levels = _numbers(args.levels, "levels") if args.levels else list(FULL_LEVELS if args.full else LEVELS)
+    rows_list = _numbers(args.rows, "rows", int) if args.rows else list(FULL_ROWS if args.full else ROWS)
+    error_rows = (_numbers(args.error_rows, "error-rows", int) if args.error_rows else
+                  list(FULL_ERROR_ROWS if args.full else ERROR_ROWS))
+    methods = args.methods.split(",") if args.methods else list(METHODS)
+    bad = [m for m in methods if m not in METHODS]
     if bad:
-        raise ConfigError(f"--kinds: {bad[0]!r} is not a noise kind; choose measurement or process")
-    if args.replicas < 1 or (args.max_iterations is not None and args.max_iterations < 1):
+        raise ConfigError(f"--methods: {bad[0]!r} is not one of: " + ", ".join(METHODS))
+    replicas = args.replicas or (5 if args.full else 2)
+    if replicas < 1 or args.max_iterations < 1:
         raise ConfigError("--replicas and --max-iterations must be at least 1")
-    multiples = _numbers(args.samples, "samples", int) if args.samples else None
-    out = claim_outputs(args.out, "noise.md", TITLE, ("noise.json",))
-    overrides = args.overrides
-    plants = ([(path, apply_overrides(load_config(path), overrides)) for path in args.config] if args.config else
-              [(f"the preset {name}", name) for name in PLANTS])
+    out = claim_outputs(args.out, "noise.md", TITLE, OUTPUTS)
+    if args.config:
+        plants = [(load_config(path)["name"], apply_overrides(load_config(path), args.overrides), {})
+                  for path in args.config]
+    else:
+        plants = [(name, plant_config(name, args.overrides), PLANTS[name][2]) for name in PLANTS]
     start = time.perf_counter()
-    rows, described = [], []
-    for label, plant in plants:
-        config = apply_overrides(load_preset(plant), overrides) if isinstance(plant, str) else plant
-        described.append(f"- `{config['name'] if isinstance(plant, dict) else plant}` ({label}"
-                         + "".join(f", `--set {o}`" for o in overrides) + f"): {describe(config)}.")
-        for kind in kinds:
-            for samples in multiples or (PLANTS[plant][1] if isinstance(plant, str) else (1,)):
-                rows += study(plant, kind, levels, args.replicas, samples, max_iterations=args.max_iterations,
-                              overrides=overrides)
-                print(format_table(rows[-len(levels):]).split("\n", 2)[-1], flush=True)
+    by_level, by_rows, errors, described = [], [], [], []
+    for label, config, skip in plants:
+        described.append(f"- `{label}`: {describe(config)}"
+                         + "".join(f"; `--set {o}`" for o in args.overrides)
+                         + "".join(f"; {m} skipped: {why}" for m, why in skip.items() if m in methods) + ".")
+        for method in (m for m in methods if m not in skip):
+            try:
+                part = sweep(config, label, method, levels, DEFAULT_ROWS, replicas, args.max_iterations)
+            except PlantError as exc:                # policy iteration from a K0 that does not stabilize
+                described[-1] = described[-1][:-1] + f"; {method} refused: {exc}."
+                continue
+            by_level += part
+            by_rows += [r for r in part if r["level"] == ROWS_LEVEL]
+            for rows in (r for r in rows_list if r != DEFAULT_ROWS or ROWS_LEVEL not in levels):
+                by_rows += sweep(config, label, method, [ROWS_LEVEL], rows, replicas, args.max_iterations)
+            print(f"{label} {method}: {time.perf_counter() - start:.0f} s", flush=True)
+        for est in ("lstsq", "iv"):
+            for rows in error_rows:
+                errors.append(estimator_errors(config, label, est, rows, ERROR_LEVEL, max(replicas, 3)))
+    figures = _figures(out, by_level, by_rows, errors)
     seconds = time.perf_counter() - start
-    text = HEADER.format(title=TITLE, replicas=args.replicas, command=" ".join(["torch-msql noise-study", *given]),
+    text = HEADER.format(title=TITLE, replicas=replicas, command=" ".join(["torch-msql noise-study", *given]),
                          seconds=seconds, threads=torch.get_num_threads(), torch=torch.__version__,
-                         configs="\n".join(described))
-    atomic_write_text(out / "noise.md", text + format_table(rows) + "\n")
-    atomic_write_json(out / "noise.json", {"seconds": seconds, "rows": rows})
+                         iterations=args.max_iterations, configs="\n".join(described))
+    err_lines = ["| plant | estimator | " + " | ".join(str(r) for r in sorted({e["rows"] for e in errors})) + " |",
+                 "| --- | --- |" + " --- |" * len({e["rows"] for e in errors})]
+    for plant in dict.fromkeys(e["plant"] for e in errors):
+        for est in ("lstsq", "iv"):
+            cells = sorted((e["rows"], e["median"]) for e in errors if e["plant"] == plant and e["estimator"] == est)
+            err_lines.append(f"| {plant} | {est} | " + " | ".join(_e(v) for _, v in cells) + " |")
+    body = (f"## Excess cost against the noise level ({DEFAULT_ROWS} rows per iteration)\n\n"
+            + format_table(by_level, "level") + "\n\n![excess cost against noise](figures/noise_excess.png)\n\n"
+            + f"## Excess cost against the rows per iteration (noise {ROWS_LEVEL:g})\n\n"
+            + format_table(by_rows, "rows") + "\n\n![excess cost against rows](figures/noise_rows.png)\n\n"
+            + f"## The estimator alone: one Bellman solve from H*, K* (noise {ERROR_LEVEL:g})\n\n"
+            + "Median relative K error max|K - K*| / max|K*| over the replicas after one value-iteration "
+            + "step (beta 0) from H* and K*, whose noise-free result is H* itself; columns: rows.\n\n"
+            + "\n".join(err_lines) + "\n\n![K error against rows](figures/noise_error_rows.png)\n")
+    atomic_write_text(out / "noise.md", text + body)
+    atomic_write_json(out / "noise.json", {"seconds": seconds, "by_level": by_level, "by_rows": by_rows,
+                                           "estimator_errors": errors, "figures": figures})
     print(f"wrote {out / 'noise.md'}")
     return 0
 
