@@ -59,7 +59,7 @@ METHODS = {
     "policy_iteration (iv)": {"learner.method": "policy_iteration", "learner.estimator": "iv"},
     # identify re-fits on all rows so far: 5 iterations hold 5 times the rows
     "identify": {"learner.method": "identify", "learner.max_iterations": 5},
-    "critic": {"learner.method": "critic", "learner.max_iterations": 4, "learner.critic.epochs": 20,
+    "critic": {"learner.method": "critic", "learner.max_iterations": 3, "learner.critic.epochs": 20,
                "learner.critic.replay": 1},
 }
 # plant -> (preset, overrides, methods it skips: why)
@@ -68,7 +68,7 @@ PLANTS = {
                                 "learner.exploration.scale": 0.2, "learner.exploration.segment": 0}, {}),
     "unstable": ("unstable", {}, {"policy_iteration (iv)": "needs a stabilizing initial gain (K0 = 0 is not)"}),
 }
-MAX_ITERATIONS = 12
+MAX_ITERATIONS = 10
 
 
 def plant_config(name: str, overrides: list[str] | None = None) -> dict:
@@ -117,19 +117,21 @@ def sweep(config: dict, label: str, method: str, levels, rows: int, replicas: in
 
 
 def estimator_errors(config: dict, label: str, estimator: str, rows: int, level: float, replicas: int,
-                     seed: int = 0) -> dict:
-    """Relative K error ``max|K - K*| / max|K*|`` of one Bellman solve (beta 0) from H* and K*
-    at ``rows`` rows and noise ``level``: the estimator's own error (noise-free: rounding)."""
+                     seed: int = 0, horizon: int = 1) -> dict:
+    """Relative K error ``max|K - K*| / max|K*|`` of one Bellman solve of ``horizon`` steps
+    (N_j) from H* and K* at ``rows`` rows and noise ``level``: the estimator's own error (its
+    noise-free result is H*, to rounding)."""
     config = apply_overrides(config, {"learner.method": "value_iteration", "learner.estimator": estimator,
-                                      "learner.beta": 0.0, "learner.samples": int(rows), "seed": seed,
-                                      "noise.measurement": [float(level)] * replicas})
+                                      "learner.beta": float(horizon - 1), "learner.samples": int(rows),
+                                      "seed": seed, "noise.measurement": [float(level)] * replicas})
     problem = build_problem(config)
     truth = problem.ground_truth()
     learner = build_learner(config, problem, build_probing(config, problem))
     learner.H, learner.K = truth.H.clone(), truth.K.clone()
+    learner.iteration = 0 if horizon == 1 else 1            # N_1 = 1 + floor(beta) = horizon
     learner.step()
     rel = ((learner.K - truth.K).abs().flatten(1).amax(-1) / truth.K.abs().flatten(1).amax(-1)).tolist()
-    return {"plant": label, "estimator": estimator, "rows": int(rows), "level": level,
+    return {"plant": label, "estimator": estimator, "rows": int(rows), "level": level, "horizon": horizon,
             "median": statistics.median(rel), "errors": rel}
 
 
@@ -222,7 +224,7 @@ J(K)/J(K*) - 1 of the learned gain, from 64 excited initial windows (`cost_ratio
 `torch_msql.system.evaluation`); inf: the gain blows the cost up. Each cell: the median over {replicas}
 episodes with their own noise draws (the worst in brackets), all of one (plant, method, rows) in one
 batched run of the training pipeline (`run_experiment`), seed 0, at most {iterations} iterations
-(identify: 5, on all rows so far; the critic: 4 of 20 epochs). Statuses are those the runs
+(identify: 5, on all rows so far; the critic: 3 of 20 epochs). Statuses are those the runs
 report, summed over the row. The configs:
 
 {configs}
