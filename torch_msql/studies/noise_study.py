@@ -69,6 +69,7 @@ PLANTS = {
     "unstable": ("unstable", {}, {"policy_iteration (iv)": "needs a stabilizing initial gain (K0 = 0 is not)"}),
 }
 MAX_ITERATIONS = 10
+CLIP = 1e2                                 # excess costs plotted at most this (blown up: inf or huge)
 
 
 def plant_config(name: str, overrides: list[str] | None = None) -> dict:
@@ -171,18 +172,24 @@ def _figures(out: Path, by_level: list[dict], by_rows: list[dict], errors: list[
             fig, axes = fg.plt.subplots(1, len(plants), figsize=fg.TALL, layout="constrained", squeeze=False)
             fig.suptitle(title)
             for ax, plant in zip(axes[0], plants):
-                methods = list(dict.fromkeys(r["method"] for r in rows if r["plant"] == plant))
-                for i, method in enumerate(methods):
-                    pts = sorted((r[key], r["excess_median"]) for r in rows if r["plant"] == plant
-                                 and r["method"] == method and math.isfinite(r["excess_median"]))
+                for i, method in enumerate(METHODS):        # one colour per method in every panel
+                    pts = sorted((r[key], min(r["excess_median"], CLIP)) for r in rows
+                                 if r["plant"] == plant and r["method"] == method)
                     if pts:
                         ax.loglog(*zip(*pts), marker=fg.MARKERS[i % 5], ms=3, lw=1.2, ls=fg.STYLES[i % 4],
                                   color=fg.COLORS[i % 10], label=method)
                 ax.axhline(1e-2, color="0.5", lw=0.8, ls=":")
+                ax.set_ylim(top=CLIP * 10)
                 ax.set_title(plant)
+                ax.xaxis.set_minor_formatter(fg.matplotlib.ticker.NullFormatter())
                 ax.set_xlabel(xlabel)
-                ax.set_ylabel("median J(K)/J(K*) - 1")
-            handles, labels = axes[0][0].get_legend_handles_labels()
+                ax.set_ylabel(f"median J(K)/J(K*) - 1 (clipped at {CLIP:g})")
+            handles, labels = {}, []
+            for ax in axes[0]:
+                for h, lab in zip(*ax.get_legend_handles_labels()):
+                    handles.setdefault(lab, h)
+            labels = list(handles)
+            handles = [handles[lab] for lab in labels]
             fig.legend(handles, labels, loc="outside lower center", ncol=3)
             fg.save(fig, out / "figures" / name)
         names.append(name)
@@ -200,6 +207,7 @@ def _figures(out: Path, by_level: list[dict], by_rows: list[dict], errors: list[
                     ax.loglog(xs, [y0 * math.sqrt(x0 / x) for x in xs], color="0.4", lw=0.9, ls="--",
                               label="1/sqrt(rows) through iv's first point")
             ax.set_title(plant)
+            ax.xaxis.set_minor_formatter(fg.matplotlib.ticker.NullFormatter())
             ax.set_xlabel("rows")
             ax.set_ylabel("median max|K - K*| / max|K*|")
         handles, labels = axes[0][0].get_legend_handles_labels()
