@@ -233,9 +233,18 @@ J(K)/J(K*) - 1 of the learned gain, from 64 excited initial windows (`cost_ratio
 episodes with their own noise draws (the worst in brackets), all of one (plant, method, rows) in one
 batched run of the training pipeline (`run_experiment`), seed 0, at most {iterations} iterations
 (identify: 5, on all rows so far; the critic: 3 of 20 epochs). Statuses are those the runs
-report, summed over the row. The configs:
+report, summed over the row. The configs (rows per iteration: as each section says):
 
 {configs}
+
+How to read it: `value_iteration (iv)` and `hybrid (iv)` estimate with instrumental variables
+(`learner.estimator: iv`, consistent under noise), `value_iteration (lstsq)` with least squares.
+Where the hybrid's row equals value iteration's, its data-side admissibility test never passed
+on the noisy data, so it never switched to policy iteration; `not_admissible` in policy iteration
+is the same test failing on noise. `diverged` and blown-up costs come from the early iterations
+of value iteration from H^0 = 0, where Huu is about R while the noise moves H_u,zp. The last
+section isolates the estimator: there least squares keeps its bias as the rows grow on the
+paper's plant, and the instrumental-variable error falls.
 
 """
 
@@ -294,7 +303,7 @@ def _noise_study(args, given: list[str]) -> int:
     start = time.perf_counter()
     by_level, by_rows, errors, described = [], [], [], []
     for label, config, skip in plants:
-        described.append(f"- `{label}`: {describe(config)}"
+        described.append(f"- `{label}`: {describe(apply_overrides(config, {'learner.samples': DEFAULT_ROWS}))}"
                          + "".join(f"; `--set {o}`" for o in args.overrides)
                          + "".join(f"; {m} skipped: {why}" for m, why in skip.items() if m in methods) + ".")
         for method in (m for m in methods if m not in skip):
