@@ -114,10 +114,11 @@ def test_noisy_episodes_are_flagged_and_the_clean_one_unharmed():
 
 def test_K_error_grows_with_noise():
     """Seeded runs of the study itself: the median K error increases with the noise level."""
-    rows = noise_study.study("unstable", "measurement", [1e-8, 1e-5], replicas=2, max_iterations=15)
+    rows = noise_study.sweep(noise_study.plant_config("unstable"), "unstable", "value_iteration (lstsq)",
+                             [1e-8, 1e-5], rows=40, replicas=2, max_iterations=15)
     errors = [r["K_error_median"] for r in rows]
-    assert errors[0] < errors[1]
+    assert errors[0] < errors[1] and rows[0]["excess_median"] < rows[1]["excess_median"]
     assert all(sum(r["status"].values()) == 2 for r in rows)
-    table = noise_study.format_table(rows)
-    assert table.count("\n| unstable | measurement |") == 2
+    table = noise_study.format_table(rows, "level")
+    assert table.count("\n| unstable | value_iteration (lstsq) |") == 1
     assert statistics.median(errors) > 0
