@@ -13,9 +13,11 @@ is known, so p is read off the data exactly. The clean ``z[k]`` is a linear func
 up to the noise's own contribution (Lemma 1 on the lagged window: x[k-N] from it, then N steps of
 known inputs), so the quadratic features ``zbar(zeta)`` (and a constant) span what ``zbar(z)``
 needs. Every noise term in the residual is either independent of the instruments (zero mean) or
-a product of two noise values, whose mean is a constant; a constant residual lands, as in
-noise-free least squares, along a constant combination of features if there is one (a sinusoid's
-``w1^2 + w2^2``, which does not reach K), and the estimate is consistent otherwise.
+a product of two noise values, whose mean is a constant. A constant residual lands along a
+constant combination of the features where there is one (a sinusoid's ``w1^2 + w2^2``: H_ww's
+trace, which does not reach K), so on sinusoidal references the gain is consistent. Where the
+features hold no constant combination (a decaying reference), that constant biases the estimate
+by an amount of the order of the noise variance: an intercept column would absorb it (not done).
 
 Two-stage least squares: with ``U (rows, r)`` an orthonormal basis of the (equilibrated)
 instruments, the estimate solves ``U'Phi theta = U'Y`` in least squares, an ``r x f`` system that
