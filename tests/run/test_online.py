@@ -44,6 +44,10 @@ def test_load_step_is_detected_and_relearned_to_the_new_optimum(load_step):
     assert (K - _truth(40.0).K).abs().max() <= 1e-6           # the issue's bar
     assert (K - _truth(40.0).K).abs().max() < 1e-8            # what it reaches here
     assert (K - _truth(50.0).K).abs().max() > 1e-3            # it did move
+    # what the relearned gain costs on the new plant: about K*'s (quadratic in a K error of 1e-8)
+    assert result["closed_loop_stable_after"] == [True] and 0 <= result["excess_cost_after"][0] < 1e-10
+    first = result["history"][0]["excess_cost_after"][0]       # the gain of plant 50 ohm on plant 40
+    assert first is not None and first > result["excess_cost_after"][0]
     assert result["recovery_s"] == pytest.approx((result["recovered_at"] - result["step_at"]) * 1e-4)
     assert (run_dir / "online.png").is_file() and (run_dir / "result.json").is_file()
     s = result["_series"]

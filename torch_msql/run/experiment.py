@@ -40,6 +40,7 @@ from .limits import check_data_size
 from ..errors import ConfigError
 from ..formatting import json_floats as _floats
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
+from ..system.policy_cost import cost_report
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.status import evaluation_limits, flag_unstable_evaluation
@@ -62,7 +63,7 @@ class RunInterrupted(Interrupted):
 
 
 class _Logger:
-    """TensorBoard scalars grouped by phase (convergence/, error/, data/, schedule/, eval/)."""
+    """TensorBoard scalars grouped by phase (convergence/, error/, cost/, data/, schedule/, eval/)."""
 
     def __init__(self, run_dir: Path, enabled: bool, config: dict, learner):
         self.writer = None
@@ -80,6 +81,11 @@ class _Logger:
             values = torch.tensor([v for v in record[key] if v is not None] or [math.nan])
             w.add_scalar(f"{tag}_max", values.max().item(), j)
             w.add_scalar(f"{tag}_median", values.median().item(), j)
+        if record.get("excess_cost") is not None:     # null: infinite cost
+            excess = torch.tensor([math.inf if v is None else v for v in record["excess_cost"]])
+            w.add_scalar("cost/excess_max", excess.max().item(), j)
+            w.add_scalar("cost/excess_median", excess.median().item(), j)
+            w.add_scalar("cost/stable_fraction", sum(record["closed_loop_stable"]) / len(excess), j)
         w.add_scalar(self.schedule_tag, record["N_j"], j)
         if "phase" in record:     # hybrid: fraction of the active episodes that took a PI step
             taken = [p == "policy_iteration" for p in record["phase"] if p is not None]
@@ -95,6 +101,9 @@ class _Logger:
             values = [v for v in result["evaluation"][key] if v is not None]
             if values:
                 self.writer.add_scalar(f"eval/{key}_max", max(values), 0)
+        if result.get("excess_cost") is not None:
+            excess = [math.inf if v is None else v for v in result["excess_cost"]]
+            self.writer.add_scalar("eval/excess_cost_max", max(excess), 0)
         self.writer.flush()
         self.writer.close()
 
@@ -107,12 +116,33 @@ def _progress(config: dict, total: int):
     return tqdm(total=total, desc="iterations", unit="it", leave=False)
 
 
+# The initial-state distribution of the excess cost (system/policy_cost.py), as result.json states it.
+COST_INITIAL_STATE = ("consistent windows: x ~ N(0, a^2 I), w ~ N(0, a^2 I), the N inputs filling the window "
+                      "~ N(0, a^2 I), a = |w0| (the reference amplitude)")
+
+
+def cost_fields(problem, K, truth, full: bool = True) -> dict:
+    """The excess discounted cost J(K)/J(K*) - 1 (null: infinite, sqrt(gamma) rho >= 1) and the
+    closed-loop stability (spectral radius below 1) per episode, exact from the model; ``full``:
+    also J(K), J(K*) and the initial-state distribution (result.json). None without a truth."""
+    if truth is None:
+        return {"excess_cost": None, "closed_loop_stable": None}
+    m = problem.plant.ninputs
+    report = cost_report(problem, K, truth.K, truth.H[:, -m:, -m:])
+    out = {"excess_cost": _floats(report.excess), "closed_loop_stable": report.stable.cpu().tolist()}
+    if full:
+        out["policy_cost"] = {"cost": _floats(report.cost), "cost_star": _floats(report.cost_star),
+                              "finite": report.finite.cpu().tolist(), "initial_state": COST_INITIAL_STATE}
+    return out
+
+
 def _record(info, learner, truth) -> dict:
     """One iteration's line of the history."""
     return {
         "iteration": info.iteration, "N_j": info.N_j, "dH": _floats(info.dH),
         "H_error": _floats(_max_abs(learner.H, truth.H)),
         "K_error": _floats(_max_abs(learner.K, truth.K)),
+        **cost_fields(learner.problem, learner.K, truth, full=False),
         "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond),
         **(info.history() if hasattr(info, "history") else {}),    # hybrid: its phase decisions
     }
@@ -149,6 +179,7 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         "H_error": _floats(_max_abs(learner.H, truth.H)),
         "H_error_determined": _floats(H_det) if H_det is not None else None,
         "K_error": _floats(_max_abs(learner.K, truth.K)),
+        **cost_fields(problem, learner.K, truth),
         "converged": learner.converged.cpu().tolist(),
         "status": [d["status"] for d in details],
         "status_detail": details,

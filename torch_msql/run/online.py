@@ -21,7 +21,8 @@ tripped, or ``learner.max_iterations``) leaves its last (safe) gain running and 
 detector for that episode (``detector_armed`` in result.json). If the plant changes while the
 controller is learning, that iteration mixes data of both plants. Writes ``config.yaml``,
 ``result.json`` (events, times, gain errors against K* of the plant before and after),
-``online.png`` and TensorBoard events (scalars by phase, see :func:`_scalars`).
+``online.png`` and TensorBoard events (and the excess cost J(K)/J(K*) - 1 of the gain on
+the plant after the step, per learning iteration and at the end) (scalars by phase, see :func:`_scalars`).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from .build import build_learner, build_probing, build_problem
 from .config import resolve_config
+from .experiment import cost_fields
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .limits import check_data_size
 from ..errors import ConfigError
@@ -164,7 +166,8 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
                 history.append({"sample": learner.k, "iteration": info.iteration, "N_j": info.N_j,
                                 "dH": _floats(info.dH),
                                 "K_error_before": _floats(_max_abs(learner.K, truth_before.K)),
-                                "K_error_after": _floats(_max_abs(learner.K, truth_after.K))})
+                                "K_error_after": _floats(_max_abs(learner.K, truth_after.K)),
+                                "excess_cost_after": _excess(after, learner.K, truth_after)})
                 if learner.done:
                     phases.append(("learn", mode_start, learner.k))
                     ok = bool(learner.converged.all())
@@ -215,6 +218,8 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
         "K_star_after": _floats(truth_after.K),
         "K_error_after": _floats(_max_abs(learner.K, truth_after.K)),
         "H_error_after": _floats(_max_abs(learner.H, truth_after.H)),
+        # what the final gain costs on the plant after the step (null: infinite), and its stability there
+        **{f"{key}_after": value for key, value in cost_fields(after, learner.K, truth_after, full=False).items()},
         "status": learner.status(), "history": history,
         "detector_armed": armed.tolist(),
         **learner.result_extras(),
@@ -232,11 +237,16 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
     return result
 
 
+def _excess(problem, K, truth) -> list:
+    """J(K)/J(K*) - 1 of ``K`` on ``problem`` (null: infinite), per episode."""
+    return cost_fields(problem, K, truth, full=False)["excess_cost"]
+
+
 def _scalars(run_dir: Path, history: list, series: dict, phases: list) -> None:
     """TensorBoard scalars against the sample index, grouped by phase: ``learn/`` per iteration
-    (dH, K errors against both optima, N_j), ``run/`` per sample of the running policy (the
-    detector statistic), ``error/`` per sample (the gain that ran against K* before and after);
-    each the max over episodes."""
+    (dH, K errors against both optima, the excess cost on the plant after the step, N_j), ``run/``
+    per sample of the running policy (the detector statistic), ``error/`` per sample (the gain that
+    ran against K* before and after); each the max over episodes."""
     def worst(values):
         finite = [v for v in values if v is not None]
         return max(finite) if finite else math.nan
@@ -246,6 +256,8 @@ def _scalars(run_dir: Path, history: list, series: dict, phases: list) -> None:
             w.add_scalar("learn/dH_max", worst(h["dH"]), h["sample"])
             w.add_scalar("learn/K_error_before_max", worst(h["K_error_before"]), h["sample"])
             w.add_scalar("learn/K_error_after_max", worst(h["K_error_after"]), h["sample"])
+            w.add_scalar("learn/excess_cost_after_max",
+                         max(math.inf if v is None else v for v in h["excess_cost_after"]), h["sample"])
             w.add_scalar("learn/N_j", h["N_j"], h["sample"])
         stat = series["stat"].amax(0)                                   # (T,)
         err_before, err_after = series["K_err_before"].amax(0), series["K_err_after"].amax(0)

@@ -1,4 +1,5 @@
-"""The printed summary of a run."""
+"""The printed summary of a run. The excess cost is J(K)/J(K*) - 1 (``inf``: the learned loop's
+discounted cost is infinite, sqrt(gamma) rho >= 1; result.json writes it null)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,9 @@ __all__ = ["format_summary"]
 MAX_FLAGGED = 5          # episodes whose status message is printed
 
 
-def _stats(values) -> tuple[float, float, float]:
-    finite = sorted(v for v in values if v is not None and math.isfinite(v))
+def _stats(values, keep_inf: bool = False) -> tuple[float, float, float]:
+    """min, median, max of the finite values (``keep_inf``: +inf counts too)."""
+    finite = sorted(v for v in values if v is not None and (math.isfinite(v) or keep_inf and v == math.inf))
     if not finite:
         return (math.nan,) * 3
     mid = len(finite) // 2
@@ -25,6 +27,8 @@ def format_summary(result: dict, run_dir) -> str:
     rows = [
         ("max|H - H*|", result["H_error"], "{:.3e}"),
         ("max|K - K*|", result["K_error"], "{:.3e}"),
+        *([("excess cost J(K)/J(K*)-1", [math.inf if v is None else v for v in result["excess_cost"]],
+            "{:.3e}")] if result.get("excess_cost") is not None else []),
         *([("  ... determined part of H", result["H_error_determined"], "{:.3e}")]
           if result.get("H_error_determined") and result["H_error_determined"] != result["H_error"] else []),
         ("iterations", result["iterations"], "{:.0f}"),
@@ -47,8 +51,14 @@ def format_summary(result: dict, run_dir) -> str:
         f"{'':26s}{'min':>12s}{'median':>12s}{'max':>12s}",
     ]
     for label, values, fmt in rows:
-        cells = [fmt.format(v) if math.isfinite(v) else "n/a" for v in _stats(values)]
+        cells = [fmt.format(v) if math.isfinite(v) else "inf" if v == math.inf else "n/a"
+                 for v in _stats(values, keep_inf=label.startswith("excess"))]
         lines.append(f"{label:26s}" + "".join(f"{c:>12s}" for c in cells))
+    stable = result.get("closed_loop_stable")
+    if stable is not None:
+        excess = result.get("excess_cost") or []
+        lines.append(f"closed loop stable        {sum(stable)}/{n} episode(s) (spectral radius < 1); excess cost "
+                     f"infinite in {sum(v is None for v in excess)}")
     flagged = [(b, d) for b, d in enumerate(result.get("status_detail") or []) if d["status"] != "ok"]
     if flagged:
         lines.append("")
