@@ -11,7 +11,9 @@ least squares on it, per episode:
 
 The admissibility test reads only the evaluated kernel, never the model: ``K^j`` counts as
 admissible (``sqrt(gamma) (closed loop)`` stable) when the evaluation is finite, determines the
-gain, and its kernel is positive semidefinite with ``Huu`` positive definite. That is the
+gain, and its kernel is positive semidefinite (to within the statistical margin of its
+smallest eigenvalue on noisy data) with ``Huu`` positive definite: :func:`.safety.admissible_kernel`,
+the same test as policy iteration's. That is the
 Lyapunov test: the discounted Lyapunov equation of a policy that is not admissible has no
 positive semidefinite solution (the cost sees every mode, since R > 0 and (A, C) is
 observable), while an admissible policy's Q-kernel is. An episode whose ``K^j`` passes takes
@@ -36,8 +38,9 @@ import torch
 from .base import IterationInfo, step_size
 from .identifiability import NullSpace
 from .lstsq import LstsqResult
-from .policy_iteration import ADMISSIBLE_RTOL, PolicyIterationLearner
+from .policy_iteration import PolicyIterationLearner
 from .rollouts import Transitions
+from .safety import admissible_kernel, eigenvalue_error
 from .value_iteration import MultistepQLearner
 
 __all__ = ["PHASES", "HybridIterationInfo", "HybridLearner", "admissible_kernel"]
@@ -65,27 +68,6 @@ class HybridIterationInfo(IterationInfo):
             "admissible": [bool(v) if a else None for v, a in zip(self.admissible.cpu().tolist(), act)],
             "admissibility_margin": [v if a and math.isfinite(v) else None for v, a in zip(margin, act)],
         }
-
-
-def admissible_kernel(H: torch.Tensor, res: LstsqResult, null: NullSpace | None,
-                      ninputs: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The data-side test on an evaluated kernel ``H (batch, l, l)`` and its least squares.
-
-    Returns ``admissible (batch,)`` bool and ``margin (batch,)`` = lambda_min(H) / lambda_max(H)
-    (NaN where H is not finite). Admissible: finite, the gain determined by the data, lambda_min
-    >= -ADMISSIBLE_RTOL lambda_max (rounding of the structural zero eigenvalues) and
-    lambda_min(Huu) > ADMISSIBLE_RTOL lambda_max.
-    """
-    finite = res.finite & torch.isfinite(H).flatten(1).all(-1)
-    Hs = torch.where(finite.reshape(-1, 1, 1), H, torch.eye(H.shape[-1], dtype=H.dtype, device=H.device))
-    eig = torch.linalg.eigvalsh(Hs)                                   # ascending, (batch, l)
-    top = eig[:, -1]
-    uu = torch.linalg.eigvalsh(Hs[:, -ninputs:, -ninputs:])[:, 0]
-    ok = finite & (top > 0) & (eig[:, 0] >= -ADMISSIBLE_RTOL * top) & (uu > ADMISSIBLE_RTOL * top)
-    if null is not None:
-        ok = ok & null.gain_determined.to(ok.device)
-    margin = torch.where(finite, eig[:, 0] / top, torch.full_like(top, float("nan")))
-    return ok, margin
 
 
 def _pick(take: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -138,11 +120,12 @@ class HybridLearner(MultistepQLearner):
         try:
             H_eval, res_eval = super().solve(data)
             null_eval = self.null
+            se = eigenvalue_error(*self.targets(data), H_eval, res_eval.rank)   # the evaluation's rows
         finally:
             self._evaluating = False
         H_vi, res_vi = super().solve(data, self.invariants)     # the same rows: the same invariants
         null_vi = self.null
-        ok, margin = admissible_kernel(H_eval, res_eval, null_eval, self.problem.plant.ninputs)
+        ok, margin = admissible_kernel(H_eval, res_eval, null_eval, self.problem.plant.ninputs, se)
         self._test = (ok, margin)
         null = None
         if null_eval is not None or null_vi is not None:

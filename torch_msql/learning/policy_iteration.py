@@ -12,9 +12,14 @@ no meaning, and on a physical plant the policy has to be survived as well. That 
   * from the model, on the ground-truth side, before anything runs (:func:`check_stabilizing`,
     called by :func:`torch_msql.run.build.build_learner`): a :class:`PlantError` naming
     ``learner.initial_gain``;
-  * from the data, as it learns: the Q-kernel of a stabilizing policy is positive
-    semidefinite, so an evaluated kernel with a clearly negative eigenvalue means the evaluated
-    policy was not admissible; that episode is frozen and reported ``not_admissible``.
+  * from the data, as it learns: the Q-kernel of an admissible policy is positive
+    semidefinite, so an evaluated kernel with a clearly negative eigenvalue (beyond its
+    statistical margin on noisy data: :func:`.safety.admissible_kernel`, the hybrid's test too)
+    means the evaluated policy was not admissible. Where an earlier gain passed, the gain backs
+    off halfway towards it and is evaluated again on fresh data (:mod:`.safety`; the episode
+    ends ``held_gain`` if the last update was held); where the initial gain itself fails, it is
+    evaluated again, and after MAX_BACKTRACKS + 1 failures in a row the episode is frozen and
+    reported ``not_admissible``.
 """
 
 from __future__ import annotations
@@ -25,19 +30,15 @@ from ..errors import PlantError
 from ..system.evaluation import closed_loop_matrix, closed_loop_radius
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
-from .base import IterationInfo
 from .features import quadratic_features
+from .lstsq import LstsqResult
 from .rollouts import Transitions
+from .safety import ADMISSIBLE_RTOL, MAX_BACKTRACKS, admissible_kernel, eigenvalue_error, growth_reason
 from .status import Status, message
 from .value_iteration import MultistepQLearner
 
 __all__ = ["PolicyIterationLearner", "closed_loop_matrix", "closed_loop_radius",
            "check_stabilizing", "ADMISSIBLE_RTOL"]
-
-# A learned kernel counts as indefinite when its smallest eigenvalue is below -ADMISSIBLE_RTOL
-# times its largest: far below what float64 least squares leaves on H* here (about 1e-12
-# relative) and far above it for the kernel of a destabilizing policy (order one).
-ADMISSIBLE_RTOL = 1e-6
 
 
 def check_stabilizing(problem: TrackingProblem, K: torch.Tensor, key: str = "learner.initial_gain"):
@@ -65,9 +66,10 @@ class PolicyIterationLearner(MultistepQLearner):
     """Algorithm 1 (policy iteration on the Q-kernel), one-step data, batched over episodes.
 
     Same protocol as :class:`MultistepQLearner` (``step``, ``done``, ``H``, ``K``, ``status``,
-    ``state_dict``...); ``learner.beta`` is ignored (every row is one step). Episodes whose
-    evaluated kernel is indefinite are frozen with their previous H and K and reported
-    ``not_admissible``.
+    ``state_dict``...); ``learner.beta`` is ignored (every row is one step). A gain whose
+    evaluated kernel fails the admissibility test is backed off towards the last admissible
+    one (:meth:`judge`, :meth:`hold`); episodes whose initial gain fails it are frozen with
+    their previous H and K and reported ``not_admissible``.
     """
 
     name = "policy_iteration"
@@ -90,30 +92,54 @@ class PolicyIterationLearner(MultistepQLearner):
         Phi = quadratic_features(data.z) - data.discount.reshape(-1, 1, 1) * quadratic_features(z_next)
         return Phi, data.cost
 
-    def step(self) -> IterationInfo:
-        before = (self.H.clone(), self.K.clone(), self.converged.clone())
-        active = self.active.clone()
-        info = super().step()
-        eig = torch.linalg.eigvalsh(self.H)                          # ascending, (batch, l)
-        bad = active & (eig[:, 0] < -ADMISSIBLE_RTOL * eig[:, -1].abs())
-        if bad.any():
-            keep = bad.reshape(-1, 1, 1)
-            self.H = torch.where(keep, before[0], self.H)
-            self.K = torch.where(keep, before[1], self.K)
-            self.converged = torch.where(bad, before[2], self.converged)
-            self.inadmissible |= bad
-        return info
+    def solve(self, data: Transitions, invariants=None) -> tuple[torch.Tensor, LstsqResult]:
+        """The evaluated kernel of the running gain, and the admissibility test on it."""
+        H, res = super().solve(data, invariants)
+        Phi, Y = self.targets(data)
+        self._test = admissible_kernel(H, res, self.null, self.problem.plant.ninputs,
+                                       eigenvalue_error(Phi, Y, H, res.rank))
+        return H, res
 
-    def status(self) -> list[str]:
-        out = super().status()
-        return [Status.NOT_ADMISSIBLE if bool(self.inadmissible[b]) else s for b, s in enumerate(out)]
+    def judge(self, active, ran, grown, H_new, res) -> tuple[torch.Tensor, torch.Tensor]:
+        """The running gain is unsafe where its signals grew or its evaluation fails the test:
+        with an admissible gain before it, the update is held (:meth:`hold`); the initial gain
+        failing the test is not admissible. A gain that passes is safe, its evaluation beside it."""
+        ok = self._test[0].to(active.device)
+        known = self.safety.known
+        failed = active & ~grown & ~ok
+        back = active & (grown & self.restarts | failed) & known
+        # K^0 itself: nothing to go back to; it is evaluated again on fresh data (noise can fail
+        # one test), and not admissible once it failed MAX_BACKTRACKS + 1 times in a row
+        first = failed & ~known
+        retry = first & (self.safety.streak.to(first.device) < MAX_BACKTRACKS)
+        self.inadmissible |= first & ~retry
+        self.safety.keep(active & ~grown & ok, H_new, ran[1])
+        growth, limit = self.monitor.growth, self.settings.divergence_limit
+        margin = self._test[1]
+        reasons = {b: growth_reason(float(growth[b]), limit) if bool(grown[b]) else
+                   f"the evaluated kernel of the running gain is indefinite (lambda_min / lambda_max "
+                   f"{float(margin[b]):.3g}, beyond its statistical margin), so that gain is not admissible"
+                   for b in torch.nonzero((back | retry).cpu()).flatten().tolist()}
+        self._fraction = self.safety.held(active, back | retry, self.iteration + 1, reasons)
+        self._back = back
+        return back | first, grown & ~back
+
+    def hold(self, held: torch.Tensor) -> None:
+        """Back off in K, halfway towards the last admissible gain; H is that gain's evaluation."""
+        if bool(self._back.any()):
+            back = self._back.reshape(-1, 1, 1)
+            self.K = self.safety.back_off(self._back, self.K, self.safety.K, self._fraction)
+            self.H = torch.where(back, self.safety.H, self.H)
+
+    def status_flags(self) -> dict:
+        return {**super().status_flags(), Status.NOT_ADMISSIBLE: self.inadmissible.cpu()}
 
     def status_details(self) -> list[dict]:
         out = super().status_details()
-        for b, d in enumerate(out):
-            if bool(self.inadmissible[b]):
-                d["status"] = Status.NOT_ADMISSIBLE
-                d["message"] = message(Status.NOT_ADMISSIBLE, detail="H and K are those before it",
+        for d in out:
+            if d["status"] == Status.NOT_ADMISSIBLE:
+                d["message"] = message(Status.NOT_ADMISSIBLE, detail="the initial gain's evaluation fails "
+                                       "the test, H and K are those before it",
                                        advice="Give a stabilizing learner.initial_gain")
         return out
 

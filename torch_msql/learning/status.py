@@ -15,6 +15,9 @@ learner-specific detail and advice.
     rank_deficient    the data do not determine K (no or too little excitation)
     precision_limited the working precision (float32) cannot resolve the problem; float64 can
     ill_conditioned   the determined part of the features is worse conditioned than cond_limit
+    held_gain         the last update was not adopted: the data showed the gain it would run (or
+                      the one running) unsafe, so the learner backed off towards, or holds, the
+                      last safe gain (learning/safety.py), and it did not converge
     not_converged     the stopping rule did not fire within max_iterations
     ok                converged (H may be undetermined along exact invariants of the data,
                       which do not reach K; they are listed)
@@ -51,6 +54,7 @@ class Status(enum.StrEnum):
     RANK_DEFICIENT = "rank_deficient"
     PRECISION_LIMITED = "precision_limited"
     ILL_CONDITIONED = "ill_conditioned"
+    HELD_GAIN = "held_gain"
     NOT_CONVERGED = "not_converged"
     OK = "ok"
 
@@ -71,6 +75,7 @@ MESSAGES = {
                               "{advice}",
     Status.ILL_CONDITIONED: "condition number {cond} of the scaled features exceeds learner.cond_limit "
                             "{cond_limit} at iteration {iteration}; H and K may be inaccurate: {advice}",
+    Status.HELD_GAIN: "the update of iteration {iteration} was not adopted: {detail}. {advice}",
     Status.NOT_CONVERGED: "not converged in {iteration} iterations: {detail}; {advice}",
     Status.OK: "converged at iteration {iteration} ({detail})",
 }
@@ -245,10 +250,13 @@ class EpisodeMonitor:
         where the learner does not say)."""
         return torch.where(torch.isfinite(self.gain_res), self.gain_res, self.eps * self.cond)
 
-    def status(self, converged: torch.Tensor, cond_limit: float) -> list[Status]:
+    def status(self, converged: torch.Tensor, cond_limit: float, flags: dict | None = None) -> list[Status]:
+        """Per episode, by :func:`resolve`; ``flags``: the learner's own (status -> ``(batch,)``
+        bool, e.g. not_admissible, held_gain), resolved with the monitor's in one precedence."""
         conv = converged.cpu()
         short = (self.resolution() > RESOLUTION_LIMIT) & (self.eps > torch.finfo(torch.float64).eps)
         return resolve(self.fault.shape[0], {
+            **{s: torch.as_tensor(f).cpu() for s, f in (flags or {}).items()},
             Status.NON_FINITE: self.fault == NON_FINITE,
             Status.DIVERGED: self.fault == DIVERGED,
             Status.RANK_DEFICIENT: (self.fault == NO_GAIN) | ~self.gain_determined,
@@ -258,12 +266,13 @@ class EpisodeMonitor:
         })
 
     def details(self, converged: torch.Tensor, *, tol: float, cond_limit: float,
-                max_iterations: int, noise: bool = False) -> list[dict]:
+                max_iterations: int, noise: bool = False, flags: dict | None = None) -> list[dict]:
         """Per episode: status, message and the numbers behind them (JSON-ready). ``tol``: the
         tolerance the stopping rule used; ``noise``: the data carry measurement noise or a
-        process disturbance (only then is it named as a cause)."""
+        process disturbance (only then is it named as a cause); ``flags``: the learner's own
+        (:meth:`status`; the learner writes the messages of those statuses)."""
         out = []
-        for b, status in enumerate(self.status(converged, cond_limit)):
+        for b, status in enumerate(self.status(converged, cond_limit, flags)):
             j = int(self.iteration[b])
             rank, f = int(self.rank[b]), self.nfeatures
             cond, dH, Hmax, dK, Kmax, growth = (float(t[b]) for t in (

@@ -32,7 +32,8 @@ from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
 from .rollouts import Transitions, collect, default_segment, warm_up
-from .status import EpisodeMonitor, Status
+from .safety import MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, positive_definite
+from .status import EpisodeMonitor, Status, message
 
 from .base import IterationInfo, IterativeLearner, step_size
 
@@ -103,6 +104,7 @@ class MultistepQLearner(IterativeLearner):
         self.monitor = EpisodeMonitor(batch, num_features(l), problem.zp(self.state).abs().flatten(1).amax(-1),
                                       settings.divergence_limit,
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window), dtype=like["dtype"])
+        self.safety = SafeGain(self.H, self.K)          # the last safe kernel and gain (.safety)
 
     # -- one iteration ------------------------------------------------------------------------
     def horizon(self) -> int:
@@ -171,6 +173,7 @@ class MultistepQLearner(IterativeLearner):
         """Collect data under the current gain, solve, update the still-active episodes."""
         N_j = self.horizon()
         active = self.active.clone()
+        ran = (self.H.clone(), self.K.clone())         # the kernel and gain this iteration runs
         if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
             self.restart_behaviour()
         data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
@@ -186,14 +189,19 @@ class MultistepQLearner(IterativeLearner):
         # Below float64 an iteration whose K the precision cannot resolve is not used (its gain
         # would be mostly rounding); the episode stops as precision_limited.
         unresolved = (resolution > UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
+        # A gain the data show to be unsafe is not adopted (.safety): held episodes back off
+        # towards the last safe kernel instead of diverging; grown without one is a fault.
+        held, grown = self.judge(active, ran, grown, H_new, res)
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
         dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
         dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
         dK = (K_new - self.K).abs().flatten(1).amax(-1)
-        update = active & finite
+        dH = torch.where(held, torch.full_like(dH, float("nan")), dH)
+        update = active & finite & ~held
         self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
+        self.hold(held)
         scale = H_new.abs().flatten(1).amax(-1)
         Kmax = K_new.abs().flatten(1).amax(-1)
         # Settled: the determined part of H and K changed by at most tol, or by what the solve
@@ -210,6 +218,37 @@ class MultistepQLearner(IterativeLearner):
         self.iteration += 1
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
+
+    # -- safe adoption (issue 13, .safety) -------------------------------------------------------
+    def judge(self, active, ran, grown, H_new, res) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(held, grown)`` per episode: the update is not adopted where the running gain made
+        the signals grow and a safe kernel is known, or where the new kernel's H_uu is not
+        positive definite; ``grown`` is what is left a fault (no safe kernel to go back to). The
+        gain that ran counts as safe where its signals stayed within the bound. Holding needs
+        restarted behaviour (window_start with restart): on one trajectory the grown state stays,
+        and the guard (bursts) is what protects it."""
+        m = self.problem.plant.ninputs
+        back = active & grown & self.safety.known & self.restarts
+        refused = active & ~grown & torch.isfinite(H_new).flatten(1).all(-1) & \
+            ~positive_definite(H_new[:, -m:, -m:]) & self.restarts
+        self.safety.keep(active & ~grown, *ran)
+        growth, limit = self.monitor.growth, self.settings.divergence_limit
+        reasons = {b: growth_reason(float(growth[b]), limit) for b in torch.nonzero(back.cpu()).flatten().tolist()}
+        reasons.update({b: NOT_PD_REASON for b in torch.nonzero(refused.cpu()).flatten().tolist()})
+        self._fraction = self.safety.held(active, back | refused, self.iteration + 1, reasons)
+        self._back = back
+        return back | refused, grown & ~back
+
+    @property
+    def restarts(self) -> bool:
+        """Each iteration's behaviour starts afresh from x0 (window_start with restart)."""
+        return self.settings.schedule == "window_start" and self.settings.restart
+
+    def hold(self, held: torch.Tensor) -> None:
+        """The held episodes: where the running gain grew, H halfway back to the safe kernel
+        (K its greedy gain); a refused update leaves H and K as they ran."""
+        if bool(self._back.any()):
+            self.H, self.K = self.safety.kernel_back_off(self._back, self.H, self._fraction, self.problem.plant.ninputs)
 
     def gain_resolution(self, res: LstsqResult) -> torch.Tensor:
         """``(batch,)`` relative accuracy to which the working precision resolves K: the solve's
@@ -243,10 +282,15 @@ class MultistepQLearner(IterativeLearner):
         return theta_to_kernel(theta, dH.shape[-1])
 
     # -- status -------------------------------------------------------------------------------
+    def status_flags(self) -> dict:
+        """The learner's own statuses, resolved with the monitor's (held_gain: the last update
+        was not adopted and the episode did not converge)."""
+        return {Status.HELD_GAIN: self.safety.last & ~self.converged.cpu()}
+
     def status(self) -> list[str]:
-        """Per episode: ok, not_converged, rank_deficient, ill_conditioned, diverged or
+        """Per episode: ok, not_converged, held_gain, rank_deficient, ill_conditioned, diverged or
         non_finite (see :mod:`torch_msql.status`)."""
-        return self.monitor.status(self.converged, self.settings.cond_limit)
+        return self.monitor.status(self.converged, self.settings.cond_limit, self.status_flags())
 
     def status_details(self) -> list[dict]:
         """Per episode: the status, a one-line message and the numbers behind it (rank,
@@ -254,7 +298,18 @@ class MultistepQLearner(IterativeLearner):
         st = self.settings
         details = self.monitor.details(self.converged, tol=self.tolerance(), cond_limit=st.cond_limit,
                                        max_iterations=st.max_iterations,
-                                       noise=self.problem.noise is not None)
+                                       noise=self.problem.noise is not None, flags=self.status_flags())
+        for b, d in enumerate(details):
+            if d["status"] == Status.HELD_GAIN:
+                at_safe = int(self.safety.streak[b]) > MAX_BACKTRACKS
+                d["message"] = message(
+                    Status.HELD_GAIN, iteration=int(self.safety.iteration[b]), detail=self.safety.reason[b],
+                    advice=("K is the last safe gain" if at_safe else "K was backed off halfway towards the last "
+                            "safe gain") + "; raise learner.samples (more rows average the noise out) or "
+                    "learner.max_iterations")
+            elif int(self.safety.count[b]):
+                d["message"] += "; " + self.safety.note(b)
+            d["held"] = int(self.safety.count[b])
         if st.schedule == "every_step" and st.beta > 0:
             for d in details:
                 if d["status"] == Status.NOT_CONVERGED:
@@ -266,7 +321,7 @@ class MultistepQLearner(IterativeLearner):
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {"H": self.H, **self.progress_state(), **self.behaviour_state(),
-                "monitor": self.monitor.state_dict()}
+                "monitor": self.monitor.state_dict(), "safety": self.safety.state_dict()}
 
     def load_state_dict(self, sd: dict) -> None:
         self.H = sd["H"]
@@ -274,3 +329,5 @@ class MultistepQLearner(IterativeLearner):
         self.load_behaviour(sd)
         if "monitor" in sd:
             self.monitor.load_state_dict(sd["monitor"])
+        if "safety" in sd:
+            self.safety.load_state_dict(sd["safety"])
