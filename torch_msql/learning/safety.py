@@ -29,20 +29,23 @@ relative floor of :data:`ADMISSIBLE_RTOL` separates the two. On noisy data the s
 eigenvalues of the kernel (the directions of zp the state does not depend on) scatter around
 zero by the estimation error, so the smallest eigenvalue is compared with its own standard
 error from the least squares (:func:`eigenvalue_error`): admissible where ``lambda_min >=
--(ADMISSIBLE_RTOL lambda_max + ADMISSIBLE_SIGMAS se(lambda_min))`` and ``H_uu`` is positive
-definite beyond the floor. The standard error shrinks as 1/sqrt(rows); a bias of the estimator
+-(ADMISSIBLE_RTOL lambda_max + ADMISSIBLE_SIGMAS se(lambda_min))``, the margin is at most
+``ADMISSIBLE_MAX_SLACK lambda_max`` (an evaluation less precise shows nothing) and ``H_uu`` is
+positive definite beyond the floor. The standard error shrinks as 1/sqrt(rows); a bias of the estimator
 that does not (errors in variables) eventually exceeds it, which is what a noise-consistent
 estimator removes.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .features import greedy_gain, kernel_to_theta, quadratic_features
 
-__all__ = ["ADMISSIBLE_RTOL", "ADMISSIBLE_SIGMAS", "MAX_BACKTRACKS", "eigenvalue_error", "admissible_kernel",
-           "positive_definite", "SafeGain", "growth_reason", "NOT_PD_REASON"]
+__all__ = ["ADMISSIBLE_RTOL", "ADMISSIBLE_SIGMAS", "ADMISSIBLE_MAX_SLACK", "MAX_BACKTRACKS", "eigenvalue_error",
+           "admissible_kernel", "positive_definite", "SafeGain", "growth_reason", "NOT_PD_REASON"]
 
 # A learned kernel counts as indefinite when its smallest eigenvalue is below -ADMISSIBLE_RTOL
 # times its largest (beyond the statistical margin): far below what float64 least squares leaves
@@ -52,6 +55,10 @@ ADMISSIBLE_RTOL = 1e-6
 # paper's plant at gamma 0.9, measurement noise 1e-4..1e-2, 400..4000 rows: admissible gains
 # within 4 of them; tests/learning/test_safety.py).
 ADMISSIBLE_SIGMAS = 6.0
+# The statistical margin is capped at this fraction of lambda_max: an evaluation whose smallest
+# eigenvalue is uncertain by more cannot show that the gain is admissible (safety needs positive
+# evidence), and no estimation noise in a usable evaluation reaches that far below zero.
+ADMISSIBLE_MAX_SLACK = 0.25
 # Consecutive halvings towards the last safe kernel before holding it.
 MAX_BACKTRACKS = 6
 
@@ -100,7 +107,8 @@ def admissible_kernel(H: torch.Tensor, res, null, ninputs: int, se: torch.Tensor
     Returns ``admissible (batch,)`` bool and ``margin (batch,)`` = lambda_min(H) / lambda_max(H)
     (NaN where H is not finite). Admissible: finite, the gain determined by the data, lambda_min
     >= -(ADMISSIBLE_RTOL lambda_max + ADMISSIBLE_SIGMAS se) (``se (batch,)``: the standard error
-    of lambda_min, :func:`eigenvalue_error`; None: exact data) and lambda_min(H_uu) >
+    of lambda_min, :func:`eigenvalue_error`; None: exact data) with ``ADMISSIBLE_SIGMAS se <=
+    ADMISSIBLE_MAX_SLACK lambda_max`` (precise enough to decide) and lambda_min(H_uu) >
     ADMISSIBLE_RTOL lambda_max.
     """
     finite = res.finite & torch.isfinite(H).flatten(1).all(-1)
@@ -108,9 +116,12 @@ def admissible_kernel(H: torch.Tensor, res, null, ninputs: int, se: torch.Tensor
     eig = torch.linalg.eigvalsh(Hs)                                   # ascending, (batch, l)
     top = eig[:, -1]
     slack = ADMISSIBLE_RTOL * top
+    decided = torch.ones_like(finite)
     if se is not None:
-        slack = slack + ADMISSIBLE_SIGMAS * torch.nan_to_num(se.to(top), nan=0.0)
-    ok = finite & (top > 0) & (eig[:, 0] >= -slack) & positive_definite(Hs[:, -ninputs:, -ninputs:],
+        stat = ADMISSIBLE_SIGMAS * torch.nan_to_num(se.to(top), nan=math.inf)
+        decided = stat <= ADMISSIBLE_MAX_SLACK * top
+        slack = slack + stat
+    ok = finite & decided & (top > 0) & (eig[:, 0] >= -slack) & positive_definite(Hs[:, -ninputs:, -ninputs:],
                                                                         ADMISSIBLE_RTOL, top)
     if null is not None:
         ok = ok & null.gain_determined.to(ok.device)

@@ -211,7 +211,8 @@ class MultistepQLearner(IterativeLearner):
         self.converged |= update & (dH <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
         self.failed |= active & ~finite
         weak = self.weak_limit(res, H_new, K_new)
-        self.monitor.record(self.iteration + 1, active, res, self.invariants, undetermined, dH, scale,
+        # a held iteration's data (from a gain shown unsafe) are discarded: not recorded either
+        self.monitor.record(self.iteration + 1, active & ~held, res, self.invariants, undetermined, dH, scale,
                             dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol,
                             resolution, unresolved)
         self.iterations += active.cpu().long()

@@ -1,0 +1,211 @@
+"""Safe adoption and the noise-robust admissibility test (learning/safety.py, issue 13).
+
+Truth: the model-based H*, K* and closed-loop radii (riccati.py, evaluation.py), a Monte-Carlo
+spread for the standard error, and the exact back-off arithmetic."""
+
+import copy
+
+import pytest
+import torch
+
+import torch_msql as tm
+from torch_msql.learning.features import greedy_gain, kernel_to_theta, quadratic_features
+from torch_msql.learning.policy_iteration import PolicyIterationLearner
+from torch_msql.learning.safety import MAX_BACKTRACKS, eigenvalue_error
+from torch_msql.learning.status import Status
+from torch_msql.run.build import build_learner, build_problem
+from torch_msql.run.config import apply_overrides, load_config
+from torch_msql.system.evaluation import closed_loop_radius
+
+DT = torch.float64
+
+
+def test_eigenvalue_error_matches_the_monte_carlo_spread():
+    """200 replications of one least squares (a PSD kernel with a zero eigenvalue, Gaussian
+    target noise): the standard error the formula gives from one replication's residual matches
+    the spread of lambda_min over all of them (to the accuracy 200 samples allow)."""
+    g = torch.Generator().manual_seed(0)
+    l, rows, reps = 4, 300, 200
+    V = torch.linalg.qr(torch.randn(l, l, generator=g, dtype=DT))[0]
+    H = V @ torch.diag(torch.tensor([0.0, 0.5, 1.0, 2.0], dtype=DT)) @ V.T
+    z = torch.randn(1, rows, l, generator=g, dtype=DT).expand(reps, -1, -1)
+    Phi = quadratic_features(z)
+    Y = (Phi * kernel_to_theta(H)).sum(-1) + 0.05 * torch.randn(reps, rows, generator=g, dtype=DT)
+    theta = torch.linalg.lstsq(Phi, Y.unsqueeze(-1)).solution.squeeze(-1)
+    Hs = torch.stack([tm.learning.features.theta_to_kernel(t, l) for t in theta])
+    lam = torch.linalg.eigvalsh(Hs)[:, 0]
+    se = eigenvalue_error(Phi, Y, Hs)
+    spread = float(lam.std())
+    assert 0.8 < float(se.median()) / spread < 1.25, (float(se.median()), spread)
+    # exact data: no residual, no margin
+    exact = (Phi * kernel_to_theta(H)).sum(-1)
+    assert float(eigenvalue_error(Phi[:1], exact[:1], H.unsqueeze(0))[0]) < 1e-12
+
+
+def _gamma09(method, noise, seed=0, samples=1000, iterations=12, episodes=3, **extra):
+    """The paper's plant at gamma 0.9 (configs/paper_gamma09.yaml), gaussian probing 0.05 of the
+    reference, beta 0, measurement noise ``noise`` of the 1 V reference in every episode."""
+    return apply_overrides(load_config("configs/paper_gamma09.yaml"), {
+        "seed": seed, "learner.method": method, "learner.samples": samples, "learner.beta": 0.0,
+        "learner.exploration.signal": "gaussian", "learner.exploration.scale": 0.05,
+        "learner.max_iterations": iterations, "noise.measurement": [noise] * episodes,
+        "evaluation.steps": 200, "logging.tensorboard": False, "logging.progress": "never", **extra})
+
+
+def _learn(config):
+    problem = build_problem(config)
+    learner = build_learner(config, problem)
+    while not learner.done:
+        learner.step()
+    return problem, learner
+
+
+def test_admissibility_test_passes_a_stabilizing_gain_on_noisy_data_and_fails_a_destabilizing_one():
+    """One policy evaluation at measurement noise 1e-3 (the issue: every noise level used to be
+    not_admissible for K0 = 0): K0 = 0 (radius 0.899) passes in at least half of 8 episodes
+    (one that fails is evaluated again on fresh data, up to 7 times); a gain with sqrt(gamma)
+    radius > 1 fails in every episode, on the same kind of data."""
+    config = _gamma09("policy_iteration", 1e-3, samples=2000, iterations=1, episodes=8)
+    problem = build_problem(config)
+    learner = build_learner(config, problem)
+    learner.step()
+    assert int(learner._test[0].sum()) >= 4, learner._test
+    bad = torch.full((problem.batch, 1, problem.nzp), 0.0, dtype=DT)
+    bad[..., 2] = -1.5                                                   # feedback of y[k-1]
+    radius = closed_loop_radius(problem, bad)
+    assert bool((radius * 0.9 ** 0.5 > 1.0).all()), radius
+    other = PolicyIterationLearner(problem, learner.settings, learner.probing, K0=bad)
+    other.step()
+    assert not bool(other._test[0].any()), other._test
+    # exact data: K0 = 0 passes as well
+    exact = _gamma09("policy_iteration", 0.0, samples=200, iterations=1, episodes=1)
+    problem0 = build_problem(exact)
+    pi0 = build_learner(exact, problem0)
+    pi0.step()
+    assert bool(pi0._test[0].all())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["value_iteration", "hybrid", "policy_iteration"])
+def test_noise_1e3_at_gamma09_never_diverges_and_policy_iteration_is_admissible(method):
+    """The issue's must-show: the paper's plant at gamma 0.9 with measurement noise 1e-3 of the
+    reference, two seeds of three episodes each: no episode diverged (nor not_admissible, nor
+    non_finite), every final gain stabilizes the loop (model-side check) and costs little."""
+    for seed in (0, 1):
+        problem, learner = _learn(_gamma09(method, 1e-3, seed=seed))
+        status = learner.status()
+        assert not {"diverged", "not_admissible", "non_finite"} & set(status), (seed, status)
+        radius = closed_loop_radius(problem, learner.K)
+        assert bool((radius < 1.0).all()), (seed, radius)
+        truth = problem.ground_truth()
+        from torch_msql.system.policy_cost import excess_cost
+        excess = excess_cost(problem, learner.K, truth.K, truth.H[:, -1:, -1:])
+        assert bool((excess < 0.1).all()), (seed, excess)
+
+
+def _stable_start(config):
+    """A VI (or PI) learner stepped twice on exact data, and a gain that destabilizes the plant
+    (feedback of -10 y[k-1]: radius 2.07)."""
+    problem = build_problem(config)
+    learner = build_learner(config, problem)
+    learner.step()
+    learner.step()
+    m, nzp = 1, problem.nzp
+    K_bad = torch.zeros(problem.batch, m, nzp, dtype=DT)
+    K_bad[..., 2] = -10.0
+    assert bool((closed_loop_radius(problem, K_bad) > 2).all())
+    return problem, learner, K_bad
+
+
+def test_a_destabilizing_value_iteration_update_is_held_and_the_status_says_so():
+    """Exact data: the kernel handed to value iteration has a destabilizing greedy gain; the
+    next iteration's restarted behaviour grows past the divergence bound, so that update is not
+    adopted: H goes halfway back to the last safe kernel (exactly), K is its greedy gain, and
+    the episode ends held_gain (not diverged) with the growth in its message."""
+    config = _gamma09("value_iteration", 0.0, samples=60, iterations=3, episodes=1,
+                      **{"learner.divergence_limit": 1e3, "learner.exploration.segment": 30})
+    problem, learner, K_bad = _stable_start(config)
+    H_safe = learner.safety.H.clone()            # its gain ran iteration 2 within the bound
+    assert bool(learner.safety.known.all())
+    H_bad = learner.H.clone()
+    Huu = H_bad[:, -1:, -1:]
+    H_bad[:, -1:, :-1] = Huu @ K_bad
+    H_bad[:, :-1, -1:] = H_bad[:, -1:, :-1].mT
+    assert torch.allclose(greedy_gain(H_bad, 1), K_bad)
+    learner.H, learner.K = H_bad, K_bad.clone()
+    learner.step()                               # iteration 3 runs K_bad
+    assert learner.monitor.growth[0] > 1e3
+    expected = H_safe + 0.5 * (H_bad - H_safe)
+    assert torch.allclose(learner.H, expected, rtol=0, atol=1e-15)
+    assert torch.allclose(learner.K, greedy_gain(expected, 1))
+    detail = learner.status_details()[0]
+    assert detail["status"] == Status.HELD_GAIN == learner.status()[0]
+    assert "not adopted" in detail["message"] and "grew to" in detail["message"]
+    assert "backed off halfway" in detail["message"] and detail["held"] == 1
+    assert not bool(learner.failed.any())        # it goes on learning
+
+
+def test_held_value_iteration_goes_on_and_recovers():
+    """After the hold the learner runs on from the backed-off kernel and converges to K* (exact
+    data), with the hold counted in an ok message."""
+    config = _gamma09("value_iteration", 0.0, samples=60, iterations=60, episodes=1,
+                      **{"learner.divergence_limit": 1e3, "learner.beta": 4.0, "learner.exploration.segment": 30})
+    problem, learner, K_bad = _stable_start(config)
+    H_bad = learner.H.clone()
+    H_bad[:, -1:, :-1] = H_bad[:, -1:, -1:] @ K_bad
+    H_bad[:, :-1, -1:] = H_bad[:, -1:, :-1].mT
+    learner.H, learner.K = H_bad, K_bad.clone()
+    while not learner.done:
+        learner.step()
+    detail = learner.status_details()[0]
+    assert detail["status"] == Status.OK and detail["held"] >= 1 and "not adopted" in detail["message"]
+    truth = problem.ground_truth()
+    assert float((learner.K - truth.K).abs().max()) < 1e-6
+
+
+def test_a_destabilizing_policy_iteration_gain_is_backed_off_towards_the_admissible_one():
+    """Policy iteration evaluates a destabilizing gain: its evaluation fails the test, K backs
+    off halfway towards the last admissible gain (exactly), H is that gain's evaluation, and the
+    status is held_gain (not not_admissible, which is kept for the initial gain)."""
+    config = _gamma09("policy_iteration", 0.0, samples=60, iterations=3, episodes=1)
+    problem, learner, K_bad = _stable_start(config)
+    K_safe, H_safe = learner.safety.K.clone(), learner.safety.H.clone()
+    assert bool(learner.safety.known.all())
+    learner.K = K_bad.clone()
+    learner.step()
+    assert not bool(learner._test[0].any())
+    assert torch.allclose(learner.K, K_safe + 0.5 * (K_bad - K_safe), rtol=0, atol=1e-15)
+    assert torch.equal(learner.H, H_safe)
+    assert learner.status() == [Status.HELD_GAIN]
+    assert "not admissible" in learner.status_details()[0]["message"]
+
+
+def test_an_inadmissible_initial_gain_is_retried_then_not_admissible():
+    """K0 itself destabilizing (built directly, past the model-side check): evaluated
+    MAX_BACKTRACKS + 1 times on fresh data, then frozen not_admissible with K0 kept."""
+    config = _gamma09("policy_iteration", 0.0, samples=60, iterations=20, episodes=1)
+    problem = build_problem(config)
+    template = build_learner(config, problem)
+    bad = torch.zeros(1, 1, problem.nzp, dtype=DT)
+    bad[..., 2] = -1.5
+    learner = PolicyIterationLearner(problem, template.settings, template.probing, K0=bad)
+    while not learner.done:
+        learner.step()
+    assert learner.iteration == MAX_BACKTRACKS + 1
+    assert learner.status() == [Status.NOT_ADMISSIBLE]
+    assert torch.equal(learner.K, bad)
+    assert "initial gain" in learner.status_details()[0]["message"]
+
+
+def test_safety_state_round_trips_through_state_dict():
+    config = _gamma09("policy_iteration", 1e-3, samples=200, iterations=4, episodes=2)
+    problem = build_problem(config)
+    a = build_learner(config, problem)
+    a.step()
+    a.step()
+    sd = copy.deepcopy(a.state_dict())
+    b = build_learner(config, build_problem(config))
+    b.load_state_dict(sd)
+    for key in ("H", "K", "known", "count", "streak", "last", "iteration"):
+        assert torch.equal(getattr(a.safety, key), getattr(b.safety, key))
+    assert a.safety.reason == b.safety.reason
