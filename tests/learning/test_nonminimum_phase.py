@@ -86,18 +86,29 @@ def test_exact_value_iteration_destabilizes_the_plant():
     assert radii[-1] < 1
 
 
-@pytest.mark.parametrize("beta", [0.0, 1.0])
-def test_one_step_value_iteration_diverges_and_says_what_works(beta):
-    """Value iteration with short horizons follows the model: K^2 destabilizes, the run stops
-    diverged in iteration 3 with K^2 frozen, and the message names the hybrid method, policy
-    iteration from a known stabilizing gain and a larger beta (each tested below)."""
-    learner, _, problem = _learn(tm.MultistepQLearner, beta)
+def test_one_step_value_iteration_is_held_and_says_what_works():
+    """One-step value iteration follows the model: K^2 destabilizes and its behaviour grows past
+    the bound, so that gain is not adopted (learning/safety.py): H backs off towards the last
+    kernel whose gain ran within the bound, where the one-step update keeps being refused (H_uu
+    not positive definite). The run ends held_gain, not diverged; the held gain is no
+    stabilizing one (growth within restarted pieces cannot show that), and the message names
+    the hybrid method, policy iteration from a known stabilizing gain and a larger beta."""
+    learner, _, problem = _learn(tm.MultistepQLearner, 0.0)
     detail = learner.status_details()[0]
-    assert detail["status"] == Status.DIVERGED and detail["iteration"] == 3
+    assert detail["status"] == Status.HELD_GAIN and detail["held"] > 1
     assert float(closed_loop_radius(problem, learner.K)[0]) > 1
     for key in ("learner.method: hybrid", "learner.method: policy_iteration", "stabilizing learner.initial_gain",
                 "larger learner.beta"):
         assert key in detail["message"], detail["message"]
+
+
+def test_backing_off_carries_beta_1_past_the_destabilizing_gain():
+    """At beta 1 (diverged in iteration 3 before the safety layer) the held updates back off
+    and value iteration goes on to K* within 1e-6."""
+    learner, error, problem = _learn(tm.MultistepQLearner, 1.0)
+    detail = learner.status_details()[0]
+    assert detail["status"] == Status.OK and detail["held"] >= 1 and "not adopted" in detail["message"]
+    assert error < 1e-6 and float(closed_loop_radius(problem, learner.K)[0]) < 1
 
 
 @pytest.mark.parametrize("method", ["hybrid", "policy_iteration"])
@@ -120,17 +131,17 @@ def test_default_beta_reaches_K_star():
 
 
 def test_following_the_advice_through_the_config(tmp_path):
-    """The user's path: a state_space config at beta 1 ends diverged, its message names
+    """The user's path: a state_space config at beta 0 ends held_gain, its message names
     `learner.method: hybrid`, and the same config with that key set reaches K* within 1e-6."""
     problem = _problem()
     l = problem.nz
     raw = {"name": "nmp", "plant": {"kind": "state_space", **{k: getattr(problem.plant, k)[0].tolist() for k in "ABC"}},
            "reference": {"kind": "sinusoid", "freq_hz": 50.0, "T": 1e-3}, "cost": {"Q": 1.0, "R": 1.0, "gamma": GAMMA},
-           "learner": {"window": WINDOW, "beta": 1.0, "samples": l * (l + 1) // 2 + 10, "max_iterations": 40},
+           "learner": {"window": WINDOW, "beta": 0.0, "samples": l * (l + 1) // 2 + 10, "max_iterations": 40},
            "evaluation": {"steps": 50}, "logging": {"tensorboard": False}}
     config = resolve_config(raw)
     first = run_experiment(config, tmp_path / "vi", echo=False)
-    assert first["status"] == [Status.DIVERGED]
+    assert first["status"] == [Status.HELD_GAIN]
     assert "learner.method: hybrid" in first["status_detail"][0]["message"]
     second = run_experiment(apply_overrides(config, {"learner.method": "hybrid"}), tmp_path / "hybrid", echo=False)
     K_star = problem.ground_truth().K[0]

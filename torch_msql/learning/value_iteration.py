@@ -33,7 +33,7 @@ from ..system.problem import TrackingProblem
 from .probing import Probing
 from .rollouts import Transitions, collect, default_segment, warm_up
 from .safety import MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, positive_definite
-from .status import EpisodeMonitor, Status, message
+from .status import DIVERGED_ADVICE, EpisodeMonitor, Status, message
 
 from .base import IterationInfo, IterativeLearner, step_size
 
@@ -306,8 +306,8 @@ class MultistepQLearner(IterativeLearner):
                 d["message"] = message(
                     Status.HELD_GAIN, iteration=int(self.safety.iteration[b]), detail=self.safety.reason[b],
                     advice=("K is the last safe gain" if at_safe else "K was backed off halfway towards the last "
-                            "safe gain") + "; raise learner.samples (more rows average the noise out) or "
-                    "learner.max_iterations")
+                            "safe gain") + " (the last that ran a whole iteration within the bound). Raise "
+                    "learner.samples if the data are noisy (more rows average the noise out). " + DIVERGED_ADVICE)
             elif int(self.safety.count[b]):
                 d["message"] += "; " + self.safety.note(b)
             d["held"] = int(self.safety.count[b])
