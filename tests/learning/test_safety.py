@@ -177,7 +177,8 @@ def test_a_destabilizing_policy_iteration_gain_is_backed_off_towards_the_admissi
     assert torch.allclose(learner.K, K_safe + 0.5 * (K_bad - K_safe), rtol=0, atol=1e-15)
     assert torch.equal(learner.H, H_safe)
     assert learner.status() == [Status.HELD_GAIN]
-    assert "not admissible" in learner.status_details()[0]["message"]
+    message = learner.status_details()[0]["message"]     # its growth or its evaluation says so
+    assert "not adopted" in message and ("not admissible" in message or "grew to" in message)
 
 
 def test_an_inadmissible_initial_gain_is_retried_then_not_admissible():

@@ -108,7 +108,7 @@ def test_noisy_episodes_are_flagged_and_the_clean_one_unharmed():
     assert status[0] == "ok" and float(K_err[0]) < 1e-10
     assert status[1] == "not_converged" and float(K_err[1]) < 1e-2
     assert "measurement noise keeps dH from reaching tol" in learner.status_details()[1]["message"]
-    assert status[2] in ("diverged", "not_converged", "rank_deficient", "ill_conditioned")
+    assert status[2] in ("held_gain", "not_converged", "rank_deficient", "ill_conditioned")   # never diverged
     assert torch.isfinite(learner.H).all() and torch.isfinite(learner.K).all()
 
 

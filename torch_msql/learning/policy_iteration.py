@@ -33,7 +33,8 @@ from ..system.problem import TrackingProblem
 from .features import quadratic_features
 from .lstsq import LstsqResult
 from .rollouts import Transitions
-from .safety import ADMISSIBLE_RTOL, MAX_BACKTRACKS, admissible_kernel, eigenvalue_error, growth_reason
+from .safety import (ADMISSIBLE_RTOL, MAX_BACKTRACKS, admissible_kernel, eigenvalue_error, growth_reason,
+                     hold_limit)
 from .status import Status, message
 from .value_iteration import MultistepQLearner
 
@@ -100,23 +101,24 @@ class PolicyIterationLearner(MultistepQLearner):
                                        eigenvalue_error(Phi, Y, H, res.rank))
         return H, res
 
-    def judge(self, active, ran, grown, H_new, res) -> tuple[torch.Tensor, torch.Tensor]:
+    def judge(self, active, ran, grown, H_new, res, size) -> tuple[torch.Tensor, torch.Tensor]:
         """The running gain is unsafe where its signals grew or its evaluation fails the test:
         with an admissible gain before it, the update is held (:meth:`hold`); the initial gain
         failing the test is not admissible. A gain that passes is safe, its evaluation beside it."""
         ok = self._test[0].to(active.device)
         known = self.safety.known
-        failed = active & ~grown & ~ok
-        back = active & (grown & self.restarts | failed) & known
+        grew = active & (size.to(active.device) > hold_limit(self.settings.divergence_limit))
+        failed = active & ~grew & ~ok
+        back = active & (grew & self.restarts | failed) & known
         # K^0 itself: nothing to go back to; it is evaluated again on fresh data (noise can fail
         # one test), and not admissible once it failed MAX_BACKTRACKS + 1 times in a row
         first = failed & ~known
         retry = first & (self.safety.streak.to(first.device) < MAX_BACKTRACKS)
         self.inadmissible |= first & ~retry
-        self.safety.keep(active & ~grown & ok, H_new, ran[1])
-        growth, limit = self.monitor.growth, self.settings.divergence_limit
+        self.safety.keep(active & ~grew & ok, H_new, ran[1])
+        limit = hold_limit(self.settings.divergence_limit)
         margin = self._test[1]
-        reasons = {b: growth_reason(float(growth[b]), limit) if bool(grown[b]) else
+        reasons = {b: growth_reason(float(size[b]), limit) if bool(grew[b]) else
                    f"the evaluated kernel of the running gain is indefinite (lambda_min / lambda_max "
                    f"{float(margin[b]):.3g}, beyond its statistical margin), so that gain is not admissible"
                    for b in torch.nonzero((back | retry).cpu()).flatten().tolist()}

@@ -3,9 +3,9 @@ adopted, and the admissibility test of policy iteration and the hybrid, one test
 
 What the data can show, per episode and iteration (no model involved):
 
-  * the behaviour signals under the running gain grew beyond ``learner.divergence_limit`` times
-    their initial size (value iteration, hybrid, policy iteration): that gain destabilizes the
-    loop;
+  * the behaviour signals under the running gain (restarted from x0 every few rows) grew beyond
+    :func:`hold_limit` times their initial size (value iteration, hybrid, policy iteration):
+    that gain destabilizes the loop;
   * the new kernel's ``H_uu`` is not positive definite (value iteration, hybrid): its greedy
     gain minimizes nothing, the update is noise;
   * the evaluated kernel of the running gain fails :func:`admissible_kernel` (policy iteration):
@@ -45,7 +45,8 @@ import torch
 from .features import greedy_gain, kernel_to_theta, quadratic_features
 
 __all__ = ["ADMISSIBLE_RTOL", "ADMISSIBLE_SIGMAS", "ADMISSIBLE_MAX_SLACK", "MAX_BACKTRACKS", "eigenvalue_error",
-           "admissible_kernel", "positive_definite", "SafeGain", "growth_reason", "NOT_PD_REASON"]
+           "admissible_kernel", "positive_definite", "SafeGain", "growth_reason", "hold_limit", "HOLD_GROWTH",
+           "NOT_PD_REASON"]
 
 # A learned kernel counts as indefinite when its smallest eigenvalue is below -ADMISSIBLE_RTOL
 # times its largest (beyond the statistical margin): far below what float64 least squares leaves
@@ -59,6 +60,11 @@ ADMISSIBLE_SIGMAS = 6.0
 # eigenvalue is uncertain by more cannot show that the gain is admissible (safety needs positive
 # evidence), and no estimation noise in a usable evaluation reaches that far below zero.
 ADMISSIBLE_MAX_SLACK = 0.25
+# Growth of the restarted behaviour (max|z| over its size after the warm-up) beyond which a gain
+# counts as unsafe. Measured on the paper's plant at gamma 0.9, noise 1e-3 (1000 rows, 12
+# iterations of value iteration, /tmp script in the report): stabilizing gains 1 to 4, radius
+# 1.06 to 1.4: 4 to 18 (so a mildly unstable gain can pass), radius 2.7 to 4: 300 to 4e4.
+HOLD_GROWTH = 10.0
 # Consecutive halvings towards the last safe kernel before holding it.
 MAX_BACKTRACKS = 6
 
@@ -201,10 +207,16 @@ class SafeGain:
         self.reason = list(sd["reason"])
 
 
+def hold_limit(divergence_limit: float) -> float:
+    """The growth beyond which a gain's data show it unsafe: HOLD_GROWTH, or the divergence
+    limit where that is smaller."""
+    return min(HOLD_GROWTH, float(divergence_limit))
+
+
 def growth_reason(growth: float, limit: float) -> str:
     """The reason of a hold for signals that grew ``growth`` times (bound ``limit``)."""
     return (f"the behaviour signals under the running gain grew to {growth:.3g} times their initial size "
-            f"(learner.divergence_limit {limit:g})")
+            f"(hold bound {limit:g})")
 
 
 NOT_PD_REASON = "H_uu of the new kernel is not positive definite, so its greedy gain minimizes nothing"

@@ -162,12 +162,16 @@ class EpisodeMonitor:
         self.basis: torch.Tensor | None = None      # (batch, f, f) undetermined directions
 
     # -- per iteration --------------------------------------------------------------------------
+    def size(self, z: torch.Tensor) -> torch.Tensor:
+        """``(batch,)`` max|z| of ``z (batch, rows, l)`` over the initial size (NaN counts as 0,
+        Inf stays)."""
+        size = z.detach().abs().flatten(1).cpu().double()
+        return torch.where(torch.isnan(size), torch.zeros_like(size), size).amax(-1) / self.scale
+
     def grown(self, z: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
         """``(batch,)`` True where an active episode's data ``z (batch, rows, l)`` exceed the
         divergence bound (Inf counts as beyond it; NaN is left to the finiteness check)."""
-        size = z.detach().abs().flatten(1).cpu().double()
-        size = torch.where(torch.isnan(size), torch.zeros_like(size), size).amax(-1)
-        ratio = size / self.scale
+        ratio = self.size(z)
         act = active.cpu()
         self.growth = torch.where(act, torch.maximum(self.growth, ratio), self.growth)
         return (act & (ratio > self.divergence_limit)).to(z.device)

@@ -32,7 +32,7 @@ from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
 from .rollouts import Transitions, collect, default_segment, warm_up
-from .safety import MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, positive_definite
+from .safety import MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, hold_limit, positive_definite
 from .status import DIVERGED_ADVICE, EpisodeMonitor, Status, message
 
 from .base import IterationInfo, IterativeLearner, step_size
@@ -191,7 +191,7 @@ class MultistepQLearner(IterativeLearner):
         unresolved = (resolution > UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
         # A gain the data show to be unsafe is not adopted (.safety): held episodes back off
         # towards the last safe kernel instead of diverging; grown without one is a fault.
-        held, grown = self.judge(active, ran, grown, H_new, res)
+        held, grown = self.judge(active, ran, grown, H_new, res, self.monitor.size(data.z))
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
         dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
@@ -211,8 +211,8 @@ class MultistepQLearner(IterativeLearner):
         self.converged |= update & (dH <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
         self.failed |= active & ~finite
         weak = self.weak_limit(res, H_new, K_new)
-        # a held iteration's data (from a gain shown unsafe) are discarded: not recorded either
-        self.monitor.record(self.iteration + 1, active & ~held, res, self.invariants, undetermined, dH, scale,
+        # the data of a gain shown unsafe are discarded: not recorded either
+        self.monitor.record(self.iteration + 1, active & ~self._back, res, self.invariants, undetermined, dH, scale,
                             dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol,
                             resolution, unresolved)
         self.iterations += active.cpu().long()
@@ -221,20 +221,22 @@ class MultistepQLearner(IterativeLearner):
         return self.last
 
     # -- safe adoption (issue 13, .safety) -------------------------------------------------------
-    def judge(self, active, ran, grown, H_new, res) -> tuple[torch.Tensor, torch.Tensor]:
+    def judge(self, active, ran, grown, H_new, res, size) -> tuple[torch.Tensor, torch.Tensor]:
         """``(held, grown)`` per episode: the update is not adopted where the running gain made
-        the signals grow and a safe kernel is known, or where the new kernel's H_uu is not
-        positive definite; ``grown`` is what is left a fault (no safe kernel to go back to). The
-        gain that ran counts as safe where its signals stayed within the bound. Holding needs
-        restarted behaviour (window_start with restart): on one trajectory the grown state stays,
-        and the guard (bursts) is what protects it."""
+        the signals grow past the hold bound (:func:`.safety.hold_limit`; ``size (batch,)``: this
+        iteration's max|z| over the initial size) and a safe kernel is known, or where the new
+        kernel's H_uu is not positive definite; ``grown`` is what is left a fault (no safe kernel
+        to go back to). The gain that ran counts as safe where its signals stayed within the hold
+        bound. Holding needs restarted behaviour (window_start with restart): on one trajectory
+        the grown state stays, and the guard (bursts) is what protects it."""
         m = self.problem.plant.ninputs
-        back = active & grown & self.safety.known & self.restarts
-        refused = active & ~grown & torch.isfinite(H_new).flatten(1).all(-1) & \
+        unsafe = active & (size.to(active.device) > hold_limit(self.settings.divergence_limit))
+        back = unsafe & self.safety.known & self.restarts
+        refused = active & ~unsafe & torch.isfinite(H_new).flatten(1).all(-1) & \
             ~positive_definite(H_new[:, -m:, -m:]) & self.restarts
-        self.safety.keep(active & ~grown, *ran)
-        growth, limit = self.monitor.growth, self.settings.divergence_limit
-        reasons = {b: growth_reason(float(growth[b]), limit) for b in torch.nonzero(back.cpu()).flatten().tolist()}
+        self.safety.keep(active & ~unsafe, *ran)
+        reasons = {b: growth_reason(float(size[b]), hold_limit(self.settings.divergence_limit))
+                   for b in torch.nonzero(back.cpu()).flatten().tolist()}
         reasons.update({b: NOT_PD_REASON for b in torch.nonzero(refused.cpu()).flatten().tolist()})
         self._fraction = self.safety.held(active, back | refused, self.iteration + 1, reasons)
         self._back = back
