@@ -129,15 +129,17 @@ def test_policy_iteration_from_a_stabilizing_gain_on_an_unstable_plant():
 
 def test_policy_iteration_flags_an_inadmissible_policy_from_the_data():
     """Bypassing the model check: evaluating K = 0 where sqrt(gamma) A is unstable gives an
-    indefinite kernel; the learner freezes that episode as not_admissible."""
+    indefinite kernel; the learner evaluates it again on fresh data (noise can fail one test),
+    then freezes that episode as not_admissible."""
     A = torch.tensor([[1.2, 0.1], [0.0, 0.5]], dtype=DT)
     plant = tm.LinearPlant(A, torch.tensor([[0.0], [1.0]], dtype=DT), torch.tensor([[1.0, 0.0]], dtype=DT))
     problem = tm.TrackingProblem(plant, sinusoid_reference(1), 1.0, 0.1, 0.99, 2)
-    learner = PolicyIterationLearner(problem, tm.LearnerSettings(samples=38, max_iterations=5),
+    learner = PolicyIterationLearner(problem, tm.LearnerSettings(samples=38, max_iterations=20),
                                      tm.Probing("gaussian", 0.5, 1, 1, seed=0))
-    learner.step()
+    while not learner.done:
+        learner.step()
     assert learner.status() == ["not_admissible"]
-    assert learner.done
+    assert learner.iteration == 7                     # MAX_BACKTRACKS + 1 evaluations
     assert (learner.K == 0).all()                     # frozen at the gain before it
 
 
