@@ -181,17 +181,19 @@ class SafeGain:
         f = fraction.to(X).reshape(shape)
         return torch.where(mask.to(X.device).reshape(shape), X_safe + f * (X - X_safe), X)
 
-    def kernel_back_off(self, mask: torch.Tensor, H: torch.Tensor, fraction: torch.Tensor,
+    def kernel_back_off(self, mask: torch.Tensor, H: torch.Tensor, K: torch.Tensor, fraction: torch.Tensor,
                         ninputs: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Value iteration's back-off: H halfway (``fraction``) to the safe kernel and its greedy
-        gain; the safe kernel and gain themselves at fraction 0, or where the halfway kernel's
-        H_uu is not positive definite (its greedy gain would be no minimizer, or none)."""
+        """Value iteration's back-off of the learner's ``H``, ``K`` where ``mask``: H halfway
+        (``fraction``) to the safe kernel and its greedy gain; the safe kernel and gain
+        themselves at fraction 0, or where the halfway kernel's H_uu is not positive definite
+        (its greedy gain would be no minimizer, or none). Elsewhere ``H``, ``K`` unchanged."""
+        current = K
         Hb = self.back_off(mask, H, self.H, fraction)
         K = greedy_gain(Hb, ninputs)
         usable = positive_definite(Hb[:, -ninputs:, -ninputs:]) & torch.isfinite(K).flatten(1).all(-1)
         at_safe = ((fraction == 0).to(mask.device) | ~usable) & mask
         Hb = torch.where(at_safe.reshape(-1, 1, 1), self.H, Hb)
-        return Hb, torch.where(at_safe.reshape(-1, 1, 1), self.K, torch.where(mask.reshape(-1, 1, 1), K, self.K))
+        return Hb, torch.where(at_safe.reshape(-1, 1, 1), self.K, torch.where(mask.reshape(-1, 1, 1), K, current))
 
     def note(self, b: int) -> str:
         """A clause on what was held in episode ``b`` ('' if nothing)."""

@@ -251,7 +251,8 @@ class MultistepQLearner(IterativeLearner):
         """The held episodes: where the running gain grew, H halfway back to the safe kernel
         (K its greedy gain); a refused update leaves H and K as they ran."""
         if bool(self._back.any()):
-            self.H, self.K = self.safety.kernel_back_off(self._back, self.H, self._fraction, self.problem.plant.ninputs)
+            self.H, self.K = self.safety.kernel_back_off(self._back, self.H, self.K, self._fraction,
+                                                         self.problem.plant.ninputs)
 
     def gain_resolution(self, res: LstsqResult) -> torch.Tensor:
         """``(batch,)`` relative accuracy to which the working precision resolves K: the solve's
