@@ -60,6 +60,7 @@ def _learn(config):
     return problem, learner
 
 
+@pytest.mark.slow
 def test_admissibility_test_passes_a_stabilizing_gain_on_noisy_data_and_fails_a_destabilizing_one():
     """One policy evaluation at measurement noise 1e-3 (the issue: every noise level used to be
     not_admissible for K0 = 0): K0 = 0 (radius 0.899) passes in at least half of 8 episodes
@@ -122,30 +123,35 @@ def _stable_start(config):
 
 
 def test_a_destabilizing_value_iteration_update_is_held_and_the_status_says_so():
-    """Exact data: the kernel handed to value iteration has a destabilizing greedy gain; the
-    next iteration's restarted behaviour grows past the divergence bound, so that update is not
+    """Exact data, two episodes: the kernel handed to episode 0 has a destabilizing greedy gain;
+    the next iteration's restarted behaviour grows past the hold bound, so that update is not
     adopted: H goes halfway back to the last safe kernel (exactly), K is its greedy gain, and
-    the episode ends held_gain (not diverged) with the growth in its message."""
-    config = _gamma09("value_iteration", 0.0, samples=60, iterations=3, episodes=1,
-                      **{"learner.divergence_limit": 1e3, "learner.exploration.segment": 30})
+    the episode ends held_gain (not diverged) with the growth in its message. Episode 1 beside
+    it takes its ordinary update."""
+    config = _gamma09("value_iteration", 0.0, samples=60, iterations=3, episodes=2,
+                      **{"learner.exploration.segment": 30})
     problem, learner, K_bad = _stable_start(config)
     H_safe = learner.safety.H.clone()            # its gain ran iteration 2 within the bound
     assert bool(learner.safety.known.all())
     H_bad = learner.H.clone()
-    Huu = H_bad[:, -1:, -1:]
-    H_bad[:, -1:, :-1] = Huu @ K_bad
-    H_bad[:, :-1, -1:] = H_bad[:, -1:, :-1].mT
-    assert torch.allclose(greedy_gain(H_bad, 1), K_bad)
-    learner.H, learner.K = H_bad, K_bad.clone()
-    learner.step()                               # iteration 3 runs K_bad
+    Huu = H_bad[:1, -1:, -1:]
+    H_bad[:1, -1:, :-1] = Huu @ K_bad[:1]
+    H_bad[:1, :-1, -1:] = H_bad[:1, -1:, :-1].mT
+    K_start = greedy_gain(H_bad, 1)
+    assert torch.allclose(K_start[0], K_bad[0])
+    learner.H, learner.K = H_bad, K_start.clone()
+    learner.step()                               # iteration 3 runs K_bad in episode 0
     assert learner.monitor.growth[0] > 1e3
-    expected = H_safe + 0.5 * (H_bad - H_safe)
-    assert torch.allclose(learner.H, expected, rtol=0, atol=1e-15)
-    assert torch.allclose(learner.K, greedy_gain(expected, 1))
+    expected = H_safe[0] + 0.5 * (H_bad[0] - H_safe[0])
+    assert torch.allclose(learner.H[0], expected, rtol=0, atol=1e-15)
+    assert torch.allclose(learner.K[0], greedy_gain(expected.unsqueeze(0), 1)[0])
+    assert torch.allclose(learner.K[1], greedy_gain(learner.H[1:], 1)[0])      # episode 1: its own update
+    assert not torch.equal(learner.K[1], K_start[1])
     detail = learner.status_details()[0]
     assert detail["status"] == Status.HELD_GAIN == learner.status()[0]
     assert "not adopted" in detail["message"] and "grew to" in detail["message"]
     assert "backed off halfway" in detail["message"] and detail["held"] == 1
+    assert learner.status()[1] != Status.HELD_GAIN and learner.status_details()[1]["held"] == 0
     assert not bool(learner.failed.any())        # it goes on learning
 
 
@@ -153,7 +159,7 @@ def test_held_value_iteration_goes_on_and_recovers():
     """After the hold the learner runs on from the backed-off kernel and converges to K* (exact
     data), with the hold counted in an ok message."""
     config = _gamma09("value_iteration", 0.0, samples=60, iterations=60, episodes=1,
-                      **{"learner.divergence_limit": 1e3, "learner.beta": 4.0, "learner.exploration.segment": 30})
+                      **{"learner.beta": 4.0, "learner.exploration.segment": 30})
     problem, learner, K_bad = _stable_start(config)
     H_bad = learner.H.clone()
     H_bad[:, -1:, :-1] = H_bad[:, -1:, -1:] @ K_bad
