@@ -61,9 +61,10 @@ ADMISSIBLE_SIGMAS = 6.0
 # evidence), and no estimation noise in a usable evaluation reaches that far below zero.
 ADMISSIBLE_MAX_SLACK = 0.25
 # Growth of the restarted behaviour (max|z| over its size after the warm-up) beyond which a gain
-# counts as unsafe. Measured on the paper's plant at gamma 0.9, noise 1e-3 (1000 rows, 12
-# iterations of value iteration, /tmp script in the report): stabilizing gains 1 to 4, radius
-# 1.06 to 1.4: 4 to 18 (so a mildly unstable gain can pass), radius 2.7 to 4: 300 to 4e4.
+# counts as unsafe. Measured on the paper's plant at gamma 0.9, noise 1e-3 (the configuration of
+# test_noise_1e3_at_gamma09_..., value iteration, seed 0, growth of each iteration's rows against
+# the closed-loop radius of the gain that ran): stabilizing gains 1 to 4, radius 1.06 to 1.4: 4
+# to 18 (so a mildly unstable gain can pass), radius 2.7 to 4: 300 to 4e4.
 HOLD_GROWTH = 10.0
 # Consecutive halvings towards the last safe kernel before holding it.
 MAX_BACKTRACKS = 6
