@@ -33,7 +33,8 @@ from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
 from .rollouts import Transitions, collect, default_segment, warm_up
-from .status import EpisodeMonitor, Status
+from .safety import MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, hold_limit, positive_definite
+from .status import DIVERGED_ADVICE, EpisodeMonitor, Status, message
 
 from .base import IterationInfo, IterativeLearner, step_size
 
@@ -113,6 +114,7 @@ class MultistepQLearner(IterativeLearner):
         self.monitor = EpisodeMonitor(batch, num_features(l), signal_scale,
                                       settings.divergence_limit,
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window), dtype=like["dtype"])
+        self.safety = SafeGain(self.H, self.K)          # the last safe kernel and gain (.safety)
 
     # -- one iteration ------------------------------------------------------------------------
     def horizon(self) -> int:
@@ -194,6 +196,7 @@ class MultistepQLearner(IterativeLearner):
         """Solve from ``data`` (rows of ``N_j`` steps) and update the still-active episodes: the
         iteration's work after collection, also fed rows read from a log (torch_msql.run.fit)."""
         active = self.active.clone()
+        ran = (self.H.clone(), self.K.clone())         # the kernel and gain the data ran under
         self.transitions += active.cpu().long() * data.steps
         grown = self.monitor.grown(data.z, active)     # behaviour beyond the divergence bound
         H_new, res = self.solve(data)
@@ -204,14 +207,19 @@ class MultistepQLearner(IterativeLearner):
         # Below float64 an iteration whose K the precision cannot resolve is not used (its gain
         # would be mostly rounding); the episode stops as precision_limited.
         unresolved = (resolution > UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
+        # A gain the data show to be unsafe is not adopted (.safety): held episodes back off
+        # towards the last safe kernel instead of diverging; grown without one is a fault.
+        held, grown = self.judge(active, ran, grown, H_new, res, self.monitor.size(data.z))
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
         dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
         dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
         dK = (K_new - self.K).abs().flatten(1).amax(-1)
-        update = active & finite
+        dH = torch.where(held, torch.full_like(dH, float("nan")), dH)
+        update = active & finite & ~held
         self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
+        self.hold(held)
         scale = H_new.abs().flatten(1).amax(-1)
         Kmax = K_new.abs().flatten(1).amax(-1)
         # Settled: the determined part of H and K changed by at most tol, or by what the solve
@@ -221,13 +229,48 @@ class MultistepQLearner(IterativeLearner):
         self.converged |= update & (dH <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
         self.failed |= active & ~finite
         weak = self.weak_limit(res, H_new, K_new)
-        self.monitor.record(self.iteration + 1, active, res, self.invariants, undetermined, dH, scale,
+        # the data of a gain shown unsafe are discarded: not recorded either
+        self.monitor.record(self.iteration + 1, active & ~self._back, res, self.invariants, undetermined, dH, scale,
                             dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol,
                             resolution, unresolved)
         self.iterations += active.cpu().long()
         self.iteration += 1
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
+
+    # -- safe adoption (issue 13, .safety) -------------------------------------------------------
+    def judge(self, active, ran, grown, H_new, res, size) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(held, grown)`` per episode: the update is not adopted where the running gain made
+        the signals grow past the hold bound (:func:`.safety.hold_limit`; ``size (batch,)``: this
+        iteration's max|z| over the initial size) and a safe kernel is known, or where the new
+        kernel's H_uu is not positive definite; ``grown`` is what is left a fault (no safe kernel
+        to go back to). The gain that ran counts as safe where its signals stayed within the hold
+        bound. Holding needs restarted behaviour (window_start with restart): on one trajectory
+        the grown state stays, and the guard (bursts) is what protects it."""
+        m = self.problem.plant.ninputs
+        unsafe = active & (size.to(active.device) > hold_limit(self.settings.divergence_limit))
+        back = unsafe & self.safety.known & self.restarts
+        refused = active & ~unsafe & torch.isfinite(H_new).flatten(1).all(-1) & \
+            ~positive_definite(H_new[:, -m:, -m:]) & self.restarts
+        self.safety.keep(active & ~unsafe, *ran)
+        reasons = {b: growth_reason(float(size[b]), hold_limit(self.settings.divergence_limit))
+                   for b in torch.nonzero(back.cpu()).flatten().tolist()}
+        reasons.update({b: NOT_PD_REASON for b in torch.nonzero(refused.cpu()).flatten().tolist()})
+        self._fraction = self.safety.held(active, back | refused, self.iteration + 1, reasons)
+        self._back = back
+        return back | refused, grown & ~back
+
+    @property
+    def restarts(self) -> bool:
+        """Each iteration's behaviour starts afresh from x0 (window_start with restart)."""
+        return self.settings.schedule == "window_start" and self.settings.restart
+
+    def hold(self, held: torch.Tensor) -> None:
+        """The held episodes: where the running gain grew, H halfway back to the safe kernel
+        (K its greedy gain); a refused update leaves H and K as they ran."""
+        if bool(self._back.any()):
+            self.H, self.K = self.safety.kernel_back_off(self._back, self.H, self.K, self._fraction,
+                                                         self.problem.plant.ninputs)
 
     def gain_resolution(self, res: LstsqResult) -> torch.Tensor:
         """``(batch,)`` relative accuracy to which the working precision resolves K: the solve's
@@ -261,10 +304,15 @@ class MultistepQLearner(IterativeLearner):
         return theta_to_kernel(theta, dH.shape[-1])
 
     # -- status -------------------------------------------------------------------------------
+    def status_flags(self) -> dict:
+        """The learner's own statuses, resolved with the monitor's (held_gain: the last update
+        was not adopted and the episode did not converge)."""
+        return {Status.HELD_GAIN: self.safety.last & ~self.converged.cpu()}
+
     def status(self) -> list[str]:
-        """Per episode: ok, not_converged, rank_deficient, ill_conditioned, diverged or
+        """Per episode: ok, not_converged, held_gain, rank_deficient, ill_conditioned, diverged or
         non_finite (see :mod:`torch_msql.status`)."""
-        return self.monitor.status(self.converged, self.settings.cond_limit)
+        return self.monitor.status(self.converged, self.settings.cond_limit, self.status_flags())
 
     def status_details(self) -> list[dict]:
         """Per episode: the status, a one-line message and the numbers behind it (rank,
@@ -272,7 +320,18 @@ class MultistepQLearner(IterativeLearner):
         st = self.settings
         details = self.monitor.details(self.converged, tol=self.tolerance(), cond_limit=st.cond_limit,
                                        max_iterations=st.max_iterations,
-                                       noise=self.problem.noise is not None)
+                                       noise=self.problem.noise is not None, flags=self.status_flags())
+        for b, d in enumerate(details):
+            if d["status"] == Status.HELD_GAIN:
+                at_safe = int(self.safety.streak[b]) > MAX_BACKTRACKS
+                d["message"] = message(
+                    Status.HELD_GAIN, iteration=int(self.safety.iteration[b]), detail=self.safety.reason[b],
+                    advice=("K is the last safe gain" if at_safe else "K was backed off halfway towards the last "
+                            "safe gain") + " (the last that ran a whole iteration within the bound). Raise "
+                    "learner.samples if the data are noisy (more rows average the noise out). " + DIVERGED_ADVICE)
+            elif int(self.safety.count[b]):
+                d["message"] += "; " + self.safety.note(b)
+            d["held"] = int(self.safety.count[b])
         if st.schedule == "every_step" and st.beta > 0:
             for d in details:
                 if d["status"] == Status.NOT_CONVERGED:
@@ -284,7 +343,7 @@ class MultistepQLearner(IterativeLearner):
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {"H": self.H, **self.progress_state(), **self.behaviour_state(),
-                "monitor": self.monitor.state_dict()}
+                "monitor": self.monitor.state_dict(), "safety": self.safety.state_dict()}
 
     def load_state_dict(self, sd: dict) -> None:
         self.H = sd["H"]
@@ -292,3 +351,5 @@ class MultistepQLearner(IterativeLearner):
         self.load_behaviour(sd)
         if "monitor" in sd:
             self.monitor.load_state_dict(sd["monitor"])
+        if "safety" in sd:
+            self.safety.load_state_dict(sd["safety"])
