@@ -9,6 +9,7 @@ import scipy.linalg
 import torch
 
 import torch_msql as tm
+from torch_msql.system.draws import STREAMS, keyed_normal
 from torch_msql.system.evaluation import discounted_cost, excited_windows
 from torch_msql.system.policy_cost import (cost_report, flat_state, improvement_gap, initial_map, initial_moment,
                                            loop_maps, policy_cost, stein)
@@ -62,13 +63,13 @@ def test_stein_matches_scipy_lyapunov(paper3):
 
 
 def test_initial_map_reproduces_the_excited_windows(paper3):
-    """S0 = L v for the very draws excited_windows makes (its generator, its order)."""
+    """S0 = L v for the very draws excited_windows makes (its keyed streams, its order)."""
     count, seed = 5, 11
     windows = excited_windows(paper3, count, seed=seed, state_scale=0.5, input_scale=2.0)
     n, q, m, N = 2, 2, 1, 2
-    gen = torch.Generator().manual_seed(seed)
-    draw = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
-    v = torch.cat([draw(3, count, n), draw(3, count, q), draw(3, count, N, m).flatten(-2)], -1)
+    episodes = torch.arange(3)
+    draw = lambda part, shape: keyed_normal(seed, STREAMS["windows"], episodes, part, shape)  # noqa: E731
+    v = torch.cat([draw(0, (count, n)), draw(1, (count, q)), draw(2, (count, N, m)).flatten(-2)], -1)
     L = initial_map(paper3, state_scale=0.5, input_scale=2.0)
     assert torch.allclose(torch.einsum("bdv,bsv->bsd", L, v), flat_state(windows), rtol=1e-13, atol=1e-15)
     Sigma0 = initial_moment(paper3, 0.5, 2.0)
