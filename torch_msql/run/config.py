@@ -198,6 +198,9 @@ SCHEMA = Section(doc="top level", fields={
     "seed": Field(as_int, 0, "seed of every random draw (probing noise)"),
     "device": Field(as_str, "cpu", "where tensors live", choices=("cpu", "cuda", "auto")),
     "dtype": Field(as_str, "float64", "floating point type", choices=("float64", "float32")),
+    "threads": Field(as_int, 1, "intra-op CPU threads (torch.set_num_threads) set at start-up; 0: torch's own "
+                     "default. 1 was measured fastest for these small matrices (benchmarks/bench_threads.py)",
+                     bounds=(0, 1024, False, False)),
     "plant": Section(doc="the unknown plant", fields={
         "kind": Field(as_str, "state_space", "how the plant is given",
                       choices=("state_space", "continuous", "ups_inverter")),

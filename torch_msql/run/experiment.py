@@ -167,6 +167,14 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
     return result
 
 
+def set_threads(threads: int) -> None:
+    """Intra-op threads for this process (0: leave torch's default). The small batched matrices
+    of a run are 2-7x slower with 2 threads than with 1 (OpenMP barriers, torch and OpenBLAS
+    oversubscribing the cores; benchmarks/bench_threads.py), hence the default of 1."""
+    if threads and threads != torch.get_num_threads():
+        torch.set_num_threads(threads)
+
+
 def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learner, problem):
     """The run folder, its history and time so far, and the checkpoint to fall back on.
 
@@ -201,6 +209,7 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
     """
     try:                                      # nothing is written before the run folder opens
         torch.manual_seed(config["seed"])
+        set_threads(config.get("threads", 0))
         device = resolve_device(config["device"])
         problem = build_problem(config, device)
         check_data_size(config, problem)
