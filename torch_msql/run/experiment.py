@@ -39,7 +39,7 @@ from .config import load_config
 from .limits import check_data_size
 from ..errors import ConfigError
 from ..formatting import json_floats as _floats
-from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
+from ..system.evaluation import closed_loop_radius, evaluation_rms
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.status import evaluation_limits, flag_unstable_evaluation
@@ -125,8 +125,8 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
     details = learner.status_details()
     evaluation = None
     if evaluate:
-        rms = _floats(tracking_rms(rollout(problem, learner.K, ev["steps"]).e, ev["tail"]))
-        rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"]))
+        rms = _floats(evaluation_rms(problem, learner.K, ev["steps"], ev["tail"]))
+        rms_star = _floats(evaluation_rms(problem, truth.K, ev["steps"], ev["tail"]))
         evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms,
                       "tracking_rms_star": rms_star}
         # a learned gain that blows up the rollout or the loop is never ok, whichever learner

@@ -10,10 +10,11 @@ from typing import NamedTuple
 
 import torch
 
+from .fused import closed_loop, flatten_state, fusable, subproblem
 from .problem import LoopState, TrackingProblem
 from .reconstruction import Window
 
-__all__ = ["Rollout", "rollout", "tracking_rms", "discounted_cost", "warm_start",
+__all__ = ["Rollout", "rollout", "tracking_rms", "evaluation_rms", "closed_form_rms", "gramian", "discounted_cost", "warm_start",
            "closed_loop_matrix", "closed_loop_radius", "excited_windows", "cost_horizon", "cost_ratio"]
 
 
@@ -51,9 +52,62 @@ def rollout(problem: TrackingProblem, K: torch.Tensor, steps: int,
 
 def tracking_rms(e: torch.Tensor, tail: float = 0.5) -> torch.Tensor:
     """RMS of ``e (batch, T, p)`` over the last ``tail`` fraction of the samples -> ``(batch,)``."""
-    T = e.shape[1]
-    start = min(T - 1, int(round(T * (1.0 - tail))))
-    return e[:, start:].pow(2).sum(-1).mean(-1).sqrt()
+    return e[:, _tail_start(e.shape[1], tail):].pow(2).sum(-1).mean(-1).sqrt()
+
+
+def _tail_start(steps: int, tail: float) -> int:
+    """The first sample :func:`tracking_rms` averages over, of ``steps``."""
+    return min(steps - 1, int(round(steps * (1.0 - tail))))
+
+
+def gramian(G: torch.Tensor, W: torch.Tensor, count: int) -> torch.Tensor:
+    """``sum_{j<count} (G^j)' W G^j`` for ``G, W (batch, D, D)`` by doubling: ``O(log count)``
+    batched products (``X_2a = X_a + (G^a)' X_a G^a``; the binary digits of ``count`` pick the
+    blocks, each shifted by the powers already summed)."""
+    total = torch.zeros_like(W)
+    shift = torch.eye(G.shape[-1], dtype=G.dtype, device=G.device).expand_as(G)     # G^(summed)
+    P, X = G, W                                                      # G^(2^b), its block's sum
+    while count:
+        if count & 1:
+            total = total + shift.transpose(-1, -2) @ X @ shift
+            shift = shift @ P
+        count >>= 1
+        if count:
+            X = X + P.transpose(-1, -2) @ X @ P
+            P = P @ P
+    return total
+
+
+def closed_form_rms(problem: TrackingProblem, K: torch.Tensor, steps: int, tail: float = 0.5,
+                    state: LoopState | None = None) -> torch.Tensor:
+    """:func:`tracking_rms` of :func:`rollout` ``(batch,)`` without stepping: with the closed
+    loop ``s[k+1] = Gcl s[k]``, ``e[k] = Ce s[k]`` (:mod:`.fused`, a :class:`LinearPlant`),
+    the tail's sum of squares is ``s[a]' (sum_j (Gcl^j)' Ce'Ce Gcl^j) s[a]`` from one matrix
+    power and one :func:`gramian`. Agrees with the rollout to rounding (tests/system/
+    test_evaluation.py); where the loop grows past the range of the dtype it gives Inf or NaN
+    (:func:`evaluation_rms` falls back to the rollout there)."""
+    state = warm_start(problem) if state is None else state
+    Gcl, parts = closed_loop(problem, K)
+    start = _tail_start(steps, tail)
+    s = torch.linalg.matrix_power(Gcl, start) @ flatten_state(state).unsqueeze(-1)     # (batch, D, 1)
+    X = gramian(Gcl, parts.Ce.transpose(-1, -2) @ parts.Ce, steps - start)
+    sumsq = (s.transpose(-1, -2) @ X @ s)[:, 0, 0]
+    return (sumsq.clamp_min(0.0) / (steps - start)).sqrt()
+
+
+def evaluation_rms(problem: TrackingProblem, K: torch.Tensor, steps: int, tail: float = 0.5) -> torch.Tensor:
+    """The tracking RMS of the noise-free evaluation rollout of ``K (batch, m, nzp)`` from the
+    warm start ``(batch,)``: in closed form where the plant is linear (:func:`.fused.fusable`),
+    step by step for the episodes where that is not finite (a loop that overflows) and for
+    every other plant."""
+    with torch.no_grad():
+        if not fusable(problem):
+            return tracking_rms(rollout(problem, K, steps).e, tail)
+        rms = closed_form_rms(problem, K, steps, tail)
+        bad = torch.nonzero(~torch.isfinite(rms)).flatten()
+        if len(bad):
+            rms[bad] = tracking_rms(rollout(subproblem(problem, bad), K[bad], steps).e, tail)
+        return rms
 
 
 def discounted_cost(problem: TrackingProblem, K: torch.Tensor, horizon: int,
