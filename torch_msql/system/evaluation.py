@@ -14,7 +14,8 @@ from .fused import closed_loop, flatten_state, fusable, subproblem
 from .problem import LoopState, TrackingProblem
 from .reconstruction import Window
 
-__all__ = ["Rollout", "rollout", "tracking_rms", "evaluation_rms", "closed_form_rms", "gramian", "discounted_cost", "warm_start",
+__all__ = ["Rollout", "rollout", "tracking_rms", "evaluation_rms", "closed_form_rms", "gramian",
+           "discounted_cost", "warm_start",
            "closed_loop_matrix", "closed_loop_radius", "excited_windows", "cost_horizon", "cost_ratio"]
 
 
