@@ -17,7 +17,7 @@ import torch
 from ..errors import RiccatiError
 from .reconstruction import reconstruction_matrices
 
-__all__ = ["GroundTruth", "augmented_system", "solve_discounted_are", "ground_truth"]
+__all__ = ["GroundTruth", "augmented_system", "solve_discounted_are", "sda_dare", "dare_check", "ground_truth"]
 
 
 @dataclass
@@ -46,15 +46,82 @@ def augmented_system(A, B, C, F, Cr, Q):
     return Tm, B1, C1, Pi
 
 
+# Doubling steps at most: SDA converges quadratically where a stabilizing solution exists (about
+# 10-20 steps here); an episode that has not settled by then is left to scipy.
+SDA_STEPS = 80
+
+
+def sda_dare(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, steps: int = SDA_STEPS):
+    """Stabilizing ``X`` of ``X = A'XA - A'XB (R + B'XB)^-1 B'XA + Q`` for a batch at once, by the
+    structure-preserving doubling algorithm (Chu, Fan, Lin 2005): with ``A_0 = A``,
+    ``G_0 = B R^-1 B'``, ``H_0 = Q`` and ``W = I + G_k H_k``,
+
+        A_k+1 = A_k W^-1 A_k,   G_k+1 = G_k + A_k W^-1 G_k A_k',   H_k+1 = H_k + A_k' H_k W^-1 A_k
+
+    ``H_k`` converges to X. ``A (batch, d, d)``, ``B (batch, d, m)``, ``Q (batch, d, d)``, ``R (batch,
+    m, m)``. Returns ``X (batch, d, d)``; where an episode did not settle (no stabilizing
+    solution, or too slow) it is whatever the last step left, NaN included: the caller checks."""
+    Ak, Hk = A, Q
+    Gk = B @ torch.linalg.solve(R, B.transpose(-1, -2))
+    eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+    settled = torch.zeros(A.shape[0], dtype=torch.bool, device=A.device)
+    for _ in range(steps):
+        W = eye + Gk @ Hk
+        WA = torch.linalg.solve(W, Ak)                                # W^-1 A_k
+        WG = torch.linalg.solve(W, Gk)                                # W^-1 G_k
+        H_next = Hk + Ak.transpose(-1, -2) @ Hk @ WA
+        Gk = Gk + Ak @ WG @ Ak.transpose(-1, -2)
+        Ak = Ak @ WA
+        change = (H_next - Hk).abs().flatten(1).amax(-1)
+        settled = settled | (change <= 4 * torch.finfo(A.dtype).eps * H_next.abs().flatten(1).amax(-1))
+        Hk = 0.5 * (H_next + H_next.transpose(-1, -2))
+        if bool(settled.all()) or not bool(torch.isfinite(Hk).any()):
+            break
+    return Hk
+
+
+def dare_check(a, b, pi, r, P):
+    """Relative residual ``(batch,)`` of the DARE ``(a, b, pi, r)`` at ``P`` (max|residual| / max|P|) and
+    the spectral radius ``(batch,)`` of its closed loop ``a - b (r + b'Pb)^-1 b'P a``."""
+    aT, bT = a.transpose(-1, -2), b.transpose(-1, -2)
+    G = r + bT @ P @ b
+    gain = torch.linalg.solve(G, bT @ P @ a)
+    residual = pi + aT @ P @ a - aT @ P @ b @ gain - P
+    rel = residual.abs().flatten(1).amax(-1) / P.abs().flatten(1).amax(-1).clamp_min(torch.finfo(P.dtype).tiny)
+    radius = torch.linalg.eigvals(a - b @ gain).abs().amax(-1)
+    return rel, radius
+
+
 def solve_discounted_are(Tm, B1, Pi, R, gamma, *, residual_tol: float = 1e-8):
     """Stabilizing P of ``P = Pi + g Tm'P Tm - g^2 Tm'P B1 (R + g B1'P B1)^-1 B1'P Tm``.
 
-    Solved as the standard DARE of ``(sqrt(g) Tm, sqrt(g) B1, Pi, R)`` per episode with scipy.
-    Raises :class:`RiccatiError` naming the episode when no stabilizing solution exists or the
+    Solved as the standard DARE of ``(sqrt(g) Tm, sqrt(g) B1, Pi, R)``, all episodes at once by
+    :func:`sda_dare`; an episode whose solution fails the checks (relative residual above
+    ``residual_tol``, closed loop not stable, not finite) is solved again by scipy. Raises
+    :class:`RiccatiError` naming the episode when no stabilizing solution exists or the
     residual is too large. Returns ``P (batch, n+q, n+q)`` and the relative residual ``(batch,)``.
     """
+    root = gamma.to(Tm.dtype).sqrt().reshape(-1, 1, 1)
+    a, bb = root * Tm.detach(), root * B1.detach()
+    pi, r = Pi.detach(), R.detach()
+    with torch.no_grad():
+        P = sda_dare(a, bb, pi, r)
+        P_ok = torch.isfinite(P).flatten(1).all(-1)
+        P = torch.where(P_ok.reshape(-1, 1, 1), P, torch.zeros_like(P))
+        rel, radius = dare_check(a, bb, pi, r, P)
+    ok = P_ok & torch.isfinite(rel) & (rel <= residual_tol) & (radius < 1.0)
+    bad = torch.nonzero(~ok).flatten().tolist()
+    if bad:
+        P_bad, rel_bad = _solve_scipy(Tm, B1, Pi, R, gamma, bad, residual_tol)
+        P, rel = P.clone(), rel.clone()
+        P[bad], rel[bad] = P_bad, rel_bad
+    return P, rel.cpu()
+
+
+def _solve_scipy(Tm, B1, Pi, R, gamma, episodes: list[int], residual_tol: float):
+    """:func:`solve_discounted_are` by scipy, episode by episode, for ``episodes`` (indices)."""
     P_list, res_list = [], []
-    for b in range(Tm.shape[0]):
+    for b in episodes:
         g = float(gamma[b])
         a = np.sqrt(g) * Tm[b].detach().cpu().numpy()
         bb = np.sqrt(g) * B1[b].detach().cpu().numpy()
@@ -90,7 +157,7 @@ def solve_discounted_are(Tm, B1, Pi, R, gamma, *, residual_tol: float = 1e-8):
         P_list.append(P)
         res_list.append(rel)
     P = torch.as_tensor(np.stack(P_list), dtype=Tm.dtype, device=Tm.device)
-    return P, torch.as_tensor(res_list, dtype=Tm.dtype)
+    return P, torch.as_tensor(res_list, dtype=Tm.dtype, device=Tm.device)
 
 
 def ground_truth(A, B, C, F, Cr, Q, R, gamma, window: int) -> GroundTruth:
