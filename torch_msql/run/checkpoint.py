@@ -7,6 +7,13 @@ learning time so far, plus a fingerprint of the resolved config. It is written a
 (temporary file, then rename) and read with ``torch.load(weights_only=True)``: tensors and plain
 containers only, never arbitrary pickles.
 
+The history grows by one record per iteration, so it is not in ``checkpoint.pt`` (rewriting it
+every iteration cost iterations^2 x episodes): each new record is appended as one JSON line to
+``<run>/history.jsonl`` (flushed and synced) before the checkpoint that counts it is renamed
+into place. The checkpoint holds the number of records it covers; on resume the file is read up
+to that count, so a record appended by an iteration whose checkpoint never landed is dropped
+(and cut off the file by the next save).
+
 :class:`GracefulStop` turns the first SIGINT (Ctrl-C) or SIGTERM into a request to stop after
 the iteration in progress; a second one interrupts at once (:class:`~.exits.StopNow`).
 """
@@ -16,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import signal
 import sys
 import threading
@@ -28,11 +36,12 @@ from ..errors import ConfigError
 from .exits import EXIT_CODES, StopNow
 from .rundir import atomic_write_bytes
 
-__all__ = ["CHECKPOINT", "FORMAT", "config_fingerprint", "snapshot", "save_checkpoint",
+__all__ = ["CHECKPOINT", "HISTORY", "FORMAT", "config_fingerprint", "snapshot", "save_checkpoint",
            "load_checkpoint", "restore", "GracefulStop", "EXIT_CODES"]
 
 CHECKPOINT = "checkpoint.pt"
-FORMAT = 1
+HISTORY = "history.jsonl"
+FORMAT = 2                      # 1: the history inside the checkpoint, as JSON text (still read)
 
 
 def config_fingerprint(config: dict) -> str:
@@ -59,15 +68,86 @@ def snapshot(fingerprint: str, learner, problem, history: list, elapsed: float) 
         "format": FORMAT, "config_sha256": fingerprint,
         "iteration": int(learner.iteration), "learner": _clone(learner.state_dict()),
         "noise": None if noise is None else _clone(noise.state_dict()),
-        # JSON text: saved every iteration, a growing list of floats pickles slowly
-        "history": json.dumps(history), "elapsed": float(elapsed),
+        # the records themselves go to history.jsonl (save_checkpoint); they are never changed
+        # after their iteration, so a shallow copy of the list is the history at this point
+        "history": list(history), "history_len": len(history), "elapsed": float(elapsed),
     }
 
 
+def _history_lines(path: Path) -> list[bytes]:
+    """The complete lines of ``path`` (none if it does not exist); a torn last line is left out."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return []
+    return data.split(b"\n")[:-1]
+
+
+def _stamp(path: Path) -> tuple[int, int] | None:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_size, st.st_mtime_ns
+
+
+# history file -> (records in it, its size and mtime then): the next save appends without
+# reading the file again while neither has changed
+_WRITTEN: dict[str, tuple[int, tuple[int, int] | None]] = {}
+
+
+def _append_history(run_dir: Path, history: list) -> None:
+    """Make ``run_dir/history.jsonl`` hold exactly the records of ``history``, one JSON line each,
+    appending only the new ones. A file found holding anything else (a record of an iteration
+    whose checkpoint never landed, a torn line) is cut back to the records that match first."""
+    path = run_dir / HISTORY
+    key, stamp = str(path.absolute()), _stamp(path)
+    known = _WRITTEN.get(key)
+    if stamp is None:
+        count = 0
+    elif known is not None and known[1] == stamp:
+        count = known[0]
+    else:                     # first save of this process (a resume): keep what matches
+        data = path.read_bytes()
+        lines = data.split(b"\n")
+        count = 0
+        while count < min(len(lines) - 1, len(history)) and lines[count] == json.dumps(history[count]).encode():
+            count += 1
+        if count != len(lines) - 1 or not data.endswith(b"\n"):
+            atomic_write_bytes(path, b"".join(line + b"\n" for line in lines[:count]))
+    new = history[count:]
+    if new:
+        with open(path, "ab") as fh:
+            fh.write("".join(json.dumps(record) + "\n" for record in new).encode())
+            fh.flush()
+            os.fsync(fh.fileno())
+    _WRITTEN[key] = (len(history), _stamp(path))
+
+
 def save_checkpoint(run_dir: str | Path, snap: dict) -> None:
+    """Append the history's new records to ``history.jsonl``, then write ``checkpoint.pt``
+    (atomically) with everything else."""
+    run_dir = Path(run_dir)
+    _append_history(run_dir, snap["history"])
     buffer = io.BytesIO()
-    torch.save(snap, buffer)
-    atomic_write_bytes(Path(run_dir) / CHECKPOINT, buffer.getvalue())
+    torch.save({k: v for k, v in snap.items() if k != "history"}, buffer)
+    atomic_write_bytes(run_dir / CHECKPOINT, buffer.getvalue())
+
+
+def _load_history(run_dir: Path, snap: dict) -> list:
+    """The records a checkpoint covers: format 1 holds them as JSON text, format 2 counts the
+    lines of ``history.jsonl`` that belong to it."""
+    if snap["format"] == 1:
+        return json.loads(snap["history"])
+    count = int(snap["history_len"])
+    lines = _history_lines(run_dir / HISTORY)
+    if len(lines) < count:
+        raise ConfigError(f"--resume: {str(run_dir / HISTORY)!r} holds {len(lines)} records but the "
+                          f"checkpoint counts {count}; the run folder is incomplete")
+    try:
+        return [json.loads(line) for line in lines[:count]]
+    except ValueError as exc:
+        raise ConfigError(f"--resume: {str(run_dir / HISTORY)!r} cannot be read ({exc})") from None
 
 
 def load_checkpoint(run_dir: str | Path, config: dict) -> dict:
@@ -81,11 +161,13 @@ def load_checkpoint(run_dir: str | Path, config: dict) -> dict:
     except Exception as exc:  # a truncated or foreign file; weights_only refuses pickled code
         raise ConfigError(f"--resume: {str(path)!r} cannot be read as a checkpoint "
                           f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
-    if not isinstance(snap, dict) or snap.get("format") != FORMAT:
+    if not isinstance(snap, dict) or snap.get("format") not in (1, FORMAT):
         raise ConfigError(f"--resume: {str(path)!r} is not a torch_msql checkpoint of format {FORMAT}")
     if snap.get("config_sha256") != config_fingerprint(config):
         raise ConfigError(f"--resume: {str(Path(run_dir) / 'config.yaml')!r} was changed after the run "
                           "started; resume needs the config it ran with (start a new run instead)")
+    snap["history"] = _load_history(Path(run_dir), snap)
+    snap["format"], snap["history_len"] = FORMAT, len(snap["history"])
     return snap
 
 
@@ -112,7 +194,7 @@ def restore(snap: dict, learner, problem) -> tuple[list, float]:
     noise = getattr(problem, "noise", None)
     if noise is not None and snap["noise"] is not None:
         noise.load_state_dict(snap["noise"])
-    return json.loads(snap["history"]), float(snap["elapsed"])
+    return list(snap["history"]), float(snap["elapsed"])
 
 
 class GracefulStop:

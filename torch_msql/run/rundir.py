@@ -90,7 +90,7 @@ def discard_run_dir(path: str | Path, keep_folder: bool) -> None:
     """Undo a run folder that never started: the files written into it, and the folder itself
     unless it was there before (``keep_folder``). Only ever called on a folder found empty."""
     path = Path(path)
-    for name in ("config.yaml", "checkpoint.pt"):
+    for name in ("config.yaml", "checkpoint.pt", "history.jsonl"):
         (path / name).unlink(missing_ok=True)
     if not keep_folder:
         try:

@@ -1,0 +1,105 @@
+"""Incremental checkpoints (run/checkpoint.py): the history is appended, never rewritten, and
+resume stays exact, also from a folder whose history file holds a record its checkpoint does not
+count (a crash between the two writes) or from a checkpoint of format 1."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+
+from torch_msql.run import checkpoint
+from torch_msql.run import experiment as train
+from torch_msql.run.config import resolve_config
+
+RAW = {
+    "name": "incremental", "seed": 3,
+    "plant": {"kind": "ups_inverter", "Ro": [45.0, 55.0]},
+    "reference": {"kind": "sinusoid", "freq_hz": 50.0},
+    "cost": {"Q": 0.1, "R": 0.001, "gamma": 0.5},
+    "learner": {"samples": 30, "max_iterations": 6,
+                "exploration": {"schedule": "window_start", "signal": "gaussian", "scale": 0.01}},
+    "noise": {"measurement": [0.0, 1e-6], "process": 1e-7},
+    "evaluation": {"steps": 100}, "logging": {"tensorboard": False},
+}
+
+
+def _strip(result: dict) -> dict:
+    return {k: v for k, v in result.items() if k not in train.TIMING_FIELDS}
+
+
+def _read(run_dir: Path) -> dict:
+    return json.loads((run_dir / "result.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("full") / "run"
+    train.run_experiment(resolve_config(RAW), run_dir, echo=False)
+    return run_dir
+
+
+def _interrupted(run_dir: Path, j: int, on_saved=None):
+    """Run until iteration j, record each checkpoint's size, then stop by SIGINT."""
+    sizes = []
+
+    def hook(learner, record):
+        sizes.append((run_dir / checkpoint.CHECKPOINT).stat().st_size)
+        if record["iteration"] == j:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(train.RunInterrupted):
+        train.run_experiment(resolve_config(RAW), run_dir, echo=False, on_iteration=hook)
+    return sizes
+
+
+def test_history_is_appended_one_line_per_iteration(full):
+    lines = (full / checkpoint.HISTORY).read_text().splitlines()
+    result = _read(full)
+    assert [json.loads(line) for line in lines] == result["history"]
+    snap = torch.load(full / checkpoint.CHECKPOINT, weights_only=True)
+    assert "history" not in snap and snap["history_len"] == len(lines) == result["iteration"]
+
+
+def test_checkpoint_size_does_not_grow_with_the_history(tmp_path):
+    sizes = _interrupted(tmp_path / "run", 5)
+    assert max(sizes) - min(sizes) < 512          # the same tensors each time; no history inside
+
+
+def test_resume_drops_a_record_its_checkpoint_does_not_count(tmp_path, full, capsys):
+    run_dir = tmp_path / "run"
+    _interrupted(run_dir, 3)
+    with open(run_dir / checkpoint.HISTORY, "a") as fh:       # an iteration 4 whose checkpoint never landed
+        fh.write(json.dumps({"iteration": 4, "stray": True}) + "\n{\"torn")
+    assert train.main(["--resume", str(run_dir)]) == 0
+    capsys.readouterr()
+    assert _strip(_read(run_dir)) == _strip(_read(full))
+    lines = (run_dir / checkpoint.HISTORY).read_text().splitlines()
+    assert [json.loads(line) for line in lines] == _read(full)["history"]
+
+
+def test_a_format_1_checkpoint_still_resumes(tmp_path, full, capsys):
+    run_dir = tmp_path / "run"
+    _interrupted(run_dir, 2)
+    path = run_dir / checkpoint.CHECKPOINT
+    snap = torch.load(path, weights_only=True)
+    history = [json.loads(line) for line in (run_dir / checkpoint.HISTORY).read_text().splitlines()]
+    old = {k: v for k, v in snap.items() if k != "history_len"}
+    old.update(format=1, history=json.dumps(history))
+    torch.save(old, path)
+    (run_dir / checkpoint.HISTORY).unlink()
+    assert train.main(["--resume", str(run_dir)]) == 0
+    capsys.readouterr()
+    assert _strip(_read(run_dir)) == _strip(_read(full))
+
+
+def test_a_history_shorter_than_the_checkpoint_is_refused(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    _interrupted(run_dir, 2)
+    (run_dir / checkpoint.HISTORY).write_text("")
+    assert train.main(["--resume", str(run_dir)]) == 2
+    assert "holds 0 records but the checkpoint counts 2" in capsys.readouterr().err
