@@ -27,7 +27,10 @@ import torch
 from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
                        theta_to_kernel)
 from .identifiability import Invariants, exact_invariants, exosystem_invariants, gain_features, project_out, z_labels
+from . import active as active_mod
+from .active import ActiveSubset, scatter_result
 from .lstsq import LstsqResult, solve_bellman_lstsq
+from ..system.fused import fusable
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
@@ -173,12 +176,27 @@ class MultistepQLearner(IterativeLearner):
         active = self.active.clone()
         if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
             self.restart_behaviour()
-        data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
-                                           self.K, self.probing, self.settings.samples, N_j,
-                                           lead=self.settings.lead, segment=self.segment())
+        idx = self.active_only(active)
+        if idx is None:
+            data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
+                                               self.K, self.probing, self.settings.samples, N_j,
+                                               lead=self.settings.lead, segment=self.segment())
+            H_new, res = self.solve(data)
+            z = data.z
+        else:                          # finished episodes leave the batch (learning/active.py)
+            with ActiveSubset(self, idx):
+                data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
+                                                   self.K, self.probing, self.settings.samples, N_j,
+                                                   lead=self.settings.lead, segment=self.segment())
+                H_sub, res = self.solve(data)
+            batch = self.problem.batch
+            H_new = self.H.clone()
+            H_new[idx] = H_sub
+            res = scatter_result(res, idx, batch, self.monitor.rank, self.monitor.cond)
+            z = data.z.new_zeros(batch, *data.z.shape[1:])
+            z[idx] = data.z
         self.transitions += active.cpu().long() * data.steps
-        grown = self.monitor.grown(data.z, active)     # behaviour beyond the divergence bound
-        H_new, res = self.solve(data)
+        grown = self.monitor.grown(z, active)          # behaviour beyond the divergence bound
         K_new = greedy_gain(H_new, self.problem.plant.ninputs)
         finite_H = torch.isfinite(H_new).flatten(1).all(-1)
         finite_K = torch.isfinite(K_new).flatten(1).all(-1)
@@ -208,8 +226,22 @@ class MultistepQLearner(IterativeLearner):
                             resolution, unresolved)
         self.iterations += active.cpu().long()
         self.iteration += 1
+        if idx is not None:            # no new data for the finished episodes: no dH either
+            dH = torch.where(active, dH, torch.full_like(dH, float("nan")))
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
+
+    def active_only(self, active: torch.Tensor) -> torch.Tensor | None:
+        """The active episodes' indices where the finished ones can leave the batch without
+        changing a result (:mod:`.active`), else None: plain value iteration (a subclass solves
+        its own way), a linear plant without step hooks, a behaviour restarted every iteration."""
+        st = self.settings
+        if not active_mod.ENABLED or bool(active.all()) or not bool(active.any()) \
+                or type(self).solve is not MultistepQLearner.solve \
+                or type(self).targets is not MultistepQLearner.targets \
+                or st.schedule != "window_start" or not st.restart or not fusable(self.problem):
+            return None
+        return torch.nonzero(active).flatten()
 
     def gain_resolution(self, res: LstsqResult) -> torch.Tensor:
         """``(batch,)`` relative accuracy to which the working precision resolves K: the solve's
