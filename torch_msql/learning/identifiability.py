@@ -119,7 +119,8 @@ def exact_invariants(z: torch.Tensor, exo: torch.Tensor, ninputs: int) -> Invari
     z = torch.where(torch.isfinite(z), z, torch.zeros_like(z))
     scale = z.abs().amax(1)                                                 # (batch, l)
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    _, s, Vh = torch.linalg.svd(z / scale.unsqueeze(1), full_matrices=True)
+    # all of V is needed (its null columns); U only as far as rows < l forces full matrices
+    _, s, Vh = torch.linalg.svd(z / scale.unsqueeze(1), full_matrices=rows < l)
     size = torch.cat([s, torch.zeros(batch, max(0, l - s.shape[-1]), dtype=s.dtype, device=s.device)], -1)
     # rounding of the entries of z: relative eps each, times the number of terms in a row or
     # column of the SVD (the rank cut-off of numpy and LAPACK's drivers)
@@ -160,9 +161,21 @@ def lost_directions(Vh: torch.Tensor, col_scale: torch.Tensor, rank: torch.Tenso
 
 
 def project_out(theta: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
-    """``theta (batch, f)`` without its component in the span of ``basis (batch, f, e)``."""
-    coef = torch.linalg.pinv(basis) @ theta.unsqueeze(-1)
-    return theta - (basis @ coef)[..., 0]
+    """``theta (batch, f)`` without its component in the span of ``basis (batch, f, e)``.
+
+    Only the episodes with a nonzero column and only the columns nonzero in one of them enter
+    the pseudo-inverse (a zero column adds nothing to the span; bases are mostly zero padding,
+    up to f x f where lost rank is allowed for)."""
+    nonzero = basis != 0
+    rows = torch.nonzero(nonzero.any(-1).any(-1)).flatten()
+    if not len(rows):
+        return theta
+    cols = torch.nonzero(nonzero[rows].any(0).any(0)).flatten()
+    part = basis[rows][..., cols]
+    coef = torch.linalg.pinv(part) @ theta[rows].unsqueeze(-1)
+    out = theta.clone()
+    out[rows] = theta[rows] - (part @ coef)[..., 0]
+    return out
 
 
 def z_labels(ninputs: int, noutputs: int, nexo: int, window: int) -> list[str]:

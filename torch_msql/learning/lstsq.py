@@ -99,9 +99,19 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         idx = torch.nonzero(full).flatten()
         sol[idx] = torch.linalg.lstsq(A[idx], b[idx].unsqueeze(-1), driver="gels").solution[..., 0]
     null = None
-    if bool((~full & finite).any()):
-        idx = torch.nonzero(~full & finite).flatten()
-        U, sv, Vh = torch.linalg.svd(A[idx], full_matrices=True)
+    # One SVD with vectors, only for the episodes that need one: those that lose rank (their
+    # minimum-norm solution and lost directions) and, if asked, those with a weak direction.
+    # V is needed whole (f x f); U only as far as rows < f forces full matrices.
+    deficient = ~full & finite
+    weak_rows = _weak_rows(s, rank) & finite if weak else torch.zeros_like(finite)
+    svd_idx = torch.nonzero(deficient | weak_rows).flatten()
+    if len(svd_idx):
+        U_all, sv_all, Vh_all = torch.linalg.svd(A[svd_idx], full_matrices=A.shape[1] < f)
+        slot = torch.full((batch,), -1, dtype=torch.long, device=A.device)
+        slot[svd_idx] = torch.arange(len(svd_idx), device=A.device)
+    if bool(deficient.any()):
+        idx = torch.nonzero(deficient).flatten()
+        U, sv, Vh = (t[slot[idx]] for t in (U_all, sv_all, Vh_all))
         inv = torch.where(sv > cut[idx], 1.0 / sv.clamp_min(tiny), torch.zeros_like(sv))
         k = sv.shape[-1]
         coef = inv * (U[..., :k].transpose(-1, -2) @ b[idx].unsqueeze(-1))[..., 0]
@@ -128,24 +138,29 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     theta = torch.where(finite.unsqueeze(-1), theta, torch.zeros_like(theta))
     weak_dirs = weak_size = None
     if weak:
-        weak_dirs, weak_size = _weakest(A, s, rank, col_scale, finite)
+        idx = torch.nonzero(weak_rows).flatten()
+        svd = (sv_all[slot[idx]], Vh_all[slot[idx]]) if len(idx) else None
+        weak_dirs, weak_size = _weakest(A, rank, col_scale, idx, svd)
     sol = torch.where(finite.unsqueeze(-1), sol, torch.zeros_like(sol))
     return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size, sol)
 
 
-def _weakest(A, s, rank, col_scale, finite):
-    """The ``MAX_WEAK`` weakest kept directions of episodes with one below ``WEAK_RTOL``."""
-    batch, _, f = A.shape
+def _weak_rows(s: torch.Tensor, rank: torch.Tensor) -> torch.Tensor:
+    """``(batch,)`` True where a kept singular value of ``s (batch, k)`` is below ``WEAK_RTOL s_max``."""
     rel = s / s[..., :1].clamp_min(torch.finfo(s.dtype).tiny)
-    pos = torch.arange(s.shape[-1], device=s.device).unsqueeze(0)
-    kept = pos < rank.unsqueeze(-1)
-    weak = kept & (rel < WEAK_RTOL)
+    kept = torch.arange(s.shape[-1], device=s.device).unsqueeze(0) < rank.unsqueeze(-1)
+    return (kept & (rel < WEAK_RTOL)).any(-1)
+
+
+def _weakest(A, rank, col_scale, idx, svd):
+    """The ``MAX_WEAK`` weakest kept directions of the episodes ``idx`` (those with one below
+    ``WEAK_RTOL``), from their singular values and right vectors ``svd = (sv, Vh)``."""
+    batch, _, f = A.shape
     dirs = torch.zeros(batch, f, MAX_WEAK, dtype=A.dtype, device=A.device)
     size = torch.full((batch, MAX_WEAK), float("nan"), dtype=A.dtype, device=A.device)
-    idx = torch.nonzero(weak.any(-1) & finite).flatten()
     if not len(idx):
         return dirs, size
-    _, sv, Vh = torch.linalg.svd(A[idx], full_matrices=False)
+    sv, Vh = svd
     r = rank[idx]
     for c in range(MAX_WEAK):               # the c-th weakest kept: index rank - 1 - c
         j = (r - 1 - c).clamp_min(0)

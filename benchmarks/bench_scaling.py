@@ -1,0 +1,106 @@
+"""Benchmark: one learner iteration against its floor, the bare batched least squares and rank
+check of the same size, measured side by side in one process; scaling in the batch and in the
+plant order.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_scaling.py [--batches 1 16 256 4096] [--orders 2 4 6 8]
+        [--order-batch 256] [--iterations 3]
+
+Batch: the paper's inverter (n 2, l 7, 28 features, 30 rows), Ro spread over 40..60 ohm,
+gamma 0.5. Order: random stable plants (spectral radius 0.9, seed 0) of order n with m = p = 1
+(n 2-8: l = 2n + 3) and MIMO ones with m = p = 2 (window ceil(n / 2)), a 50 Hz reference,
+gamma 0.5, rows = features + 10, Gaussian probing. Per setting: CPU seconds per iteration of
+``MultistepQLearner.step`` (the first ``--iterations`` iterations, every episode still active:
+data collection, targets, invariants, least squares, rank, status bookkeeping), and of the floor
+``torch.linalg.lstsq(A, b, driver="gels")`` plus ``torch.linalg.svdvals(A)`` on ``A (batch,
+rows, features)``, and their ratio. Larger batches (up to 16,384 and beyond) by ``--batches``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import torch
+
+import torch_msql as tm
+from torch_msql.learning.features import num_features
+
+
+def cpu(fn, repeat: int = 1) -> float:
+    """Least CPU seconds of ``repeat`` calls (after one warm-up)."""
+    fn()
+    best = math.inf
+    for _ in range(repeat):
+        start = time.process_time()
+        fn()
+        best = min(best, time.process_time() - start)
+    return best
+
+
+def inverter(batch: int) -> tm.TrackingProblem:
+    Ro = torch.linspace(40.0, 60.0, batch).tolist() if batch > 1 else [50.0]
+    plant = tm.LinearPlant.ups_inverter(Ro=Ro)
+    return tm.TrackingProblem(plant, tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4), 0.1, 0.001, 0.5, 2)
+
+
+def random_problem(batch: int, n: int, m: int, p: int) -> tm.TrackingProblem:
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(batch, n, n, generator=g, dtype=torch.float64)
+    A = 0.9 * A / torch.linalg.eigvals(A).abs().amax(-1).reshape(-1, 1, 1)
+    plant = tm.LinearPlant(A, torch.randn(batch, n, m, generator=g, dtype=torch.float64),
+                           torch.randn(batch, p, n, generator=g, dtype=torch.float64))
+    ref = tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-3)
+    if p > 1:
+        ref = tm.Exosystem(ref.F, ref.w0, torch.eye(2, dtype=torch.float64)[:p])
+    return tm.TrackingProblem(plant, ref, 1.0, 0.1, 0.5, -(-n // p))
+
+
+def per_iteration(problem: tm.TrackingProblem, rows: int, iterations: int, signal: str, scale: float) -> float:
+    probing = tm.Probing(signal, scale, problem.batch, problem.plant.ninputs, seed=0)
+    learner = tm.MultistepQLearner(problem, tm.LearnerSettings(samples=rows, max_iterations=iterations), probing)
+    start = time.process_time()
+    for _ in range(iterations):
+        learner.step()
+    return (time.process_time() - start) / iterations
+
+
+def floor(batch: int, rows: int, f: int) -> float:
+    g = torch.Generator().manual_seed(1)
+    A = torch.randn(batch, rows, f, generator=g, dtype=torch.float64)
+    b = torch.randn(batch, rows, 1, generator=g, dtype=torch.float64)
+    return cpu(lambda: (torch.linalg.lstsq(A, b, driver="gels"), torch.linalg.svdvals(A)))
+
+
+def line(label: str, batch: int, rows: int, f: int, t: float, t_floor: float) -> str:
+    return (f"{label:>18s} {batch:7d} {rows:5d} {f:5d} {1e3 * t:11.2f} {1e3 * t_floor:11.2f} "
+            f"{t / t_floor:7.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096])
+    ap.add_argument("--orders", type=int, nargs="+", default=[2, 4, 6, 8])
+    ap.add_argument("--order-batches", type=int, nargs="+", default=[256])
+    ap.add_argument("--iterations", type=int, default=3)
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, CPU seconds")
+    head = (f"{'plant':>18s} {'batch':>7s} {'rows':>5s} {'f':>5s} {'ms/iter':>11s} {'floor ms':>11s} "
+            f"{'ratio':>7s}")
+    print(head)
+    for B in args.batches:
+        problem = inverter(B)
+        f = num_features(problem.nz)
+        t = per_iteration(problem, 30, args.iterations, "paper", 0.001)
+        print(line("inverter n 2", B, 30, f, t, floor(B, 30, f)))
+    for B in args.order_batches:
+        for n in args.orders:
+            for m in (1, 2):
+                problem = random_problem(B, n, m, m)
+                f = num_features(problem.nz)
+                t = per_iteration(problem, f + 10, args.iterations, "gaussian", 0.5)
+                print(line(f"n {n} m {m} p {m}", B, f + 10, f, t, floor(B, f + 10, f)))
+
+
+if __name__ == "__main__":
+    main()
