@@ -58,7 +58,7 @@ def random_problem(batch: int, n: int, m: int, p: int) -> tm.TrackingProblem:
 
 def per_iteration(problem: tm.TrackingProblem, rows: int, iterations: int, signal: str, scale: float) -> float:
     probing = tm.Probing(signal, scale, problem.batch, problem.plant.ninputs, seed=0)
-    learner = tm.MultistepQLearner(problem, tm.LearnerSettings(samples=rows, max_iterations=iterations), probing)
+    learner = tm.MultistepQLearner(problem, tm.LearnerSettings(samples=rows, max_iterations=1000), probing)
     start = time.process_time()
     for _ in range(iterations):
         learner.step()

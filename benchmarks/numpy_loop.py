@@ -1,7 +1,7 @@
 """The honest reference: the same learning as the batched learner, one episode at a time in plain
 NumPy (no torch), as a worker the benchmarks start in a fresh subprocess.
 
-    python benchmarks/numpy_loop.py --episodes 1024 [--gamma 0.5] [--iterations FILE]
+    python benchmarks/numpy_loop.py --episodes 1024 [--gamma 0.5] [--iterations FILE] [--stride S]
 
 Per episode, per iteration, exactly what ``MultistepQLearner`` does on configs/ro_sweep.yaml
 (window_start, restarts, segments of l rows, the paper's probing at 0.001 of the reference,
@@ -12,7 +12,8 @@ Each episode runs the number of iterations the batched run gave it (``--iteratio
 list; without it, the stopping rule max|dH| <= tol max|H| with tol 1e-10). The exact linear
 relations of the rows are not searched for (the inverter's rows have none). Prints one JSON line
 with the process's CPU and wall time (imports included) and every episode's K, so the benchmark
-can check it learned what the batched learner learned.
+can check it learned what the batched learner learned (``--stride S``: only episodes 0, S, 2S,
+... of the sweep, for a per-episode time on a shorter run).
 """
 
 from __future__ import annotations
@@ -188,11 +189,12 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, required=True)
     ap.add_argument("--gamma", type=float, default=0.5)
     ap.add_argument("--iterations", default=None, help="JSON file: a list of iterations per episode")
+    ap.add_argument("--stride", type=int, default=1, help="only every stride-th episode of the sweep")
     args = ap.parse_args()
     B = args.episodes
     Ro = np.linspace(40.0, 60.0, B) if B > 1 else np.array([50.0])
     its = json.load(open(args.iterations)) if args.iterations else [None] * B
-    Ks = [learn(Episode(float(Ro[b]), args.gamma), its[b]).tolist() for b in range(B)]
+    Ks = [learn(Episode(float(Ro[b]), args.gamma), its[b]).tolist() for b in range(0, B, args.stride)]
     print(json.dumps({"episodes": B, "cpu_s": time.process_time() - _CPU0,
                       "wall_s": time.perf_counter() - _WALL0, "K": Ks}))
 

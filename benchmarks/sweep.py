@@ -67,7 +67,8 @@ def main() -> None:
     print(json.dumps({
         "episodes": args.episodes, "cpu_s": time.process_time() - _CPU0,
         "wall_s": time.perf_counter() - _WALL0, "import_torch_s": t_torch, "import_package_s": t_pkg,
-        "run_s": run_s, "iteration": result["iteration"],
+        "run_s": run_s, "iteration": result["iteration"], "iterations": result["iterations"],
+        "K": result["K"],
         "statuses": dict(collections.Counter(result["status"])),
         "threads": torch.get_num_threads(),
     }))

@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import torch
+import yaml
 
-__all__ = ["json_floats", "fmt_number"]
+__all__ = ["json_floats", "json_text", "yaml_text", "fmt_number"]
 
 
 def json_floats(t: torch.Tensor) -> list | float | None:
@@ -16,7 +18,32 @@ def json_floats(t: torch.Tensor) -> list | float | None:
         if isinstance(v, list):
             return [clean(x) for x in v]
         return v if math.isfinite(v) else None
-    return clean(t.detach().cpu().double().tolist())
+    t = t.detach().cpu().double()
+    if bool(torch.isfinite(t).all()):           # the common case: nothing to replace
+        return t.tolist()
+    return clean(t.tolist())
+
+
+def json_text(obj) -> str:
+    """``obj`` as JSON text with C-encoder speed (``json.dumps`` with ``indent`` runs in pure
+    Python: seconds for a result of 4,096 episodes): one line per top-level key, and one per
+    element of a top-level list of mappings (the history, the per-episode details)."""
+    if not isinstance(obj, dict):
+        return json.dumps(obj, allow_nan=True) + "\n"
+
+    def value(v):
+        if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            return "[\n  " + ",\n  ".join(json.dumps(x, allow_nan=True) for x in v) + "\n ]"
+        return json.dumps(v, allow_nan=True)
+    body = ",\n".join(f" {json.dumps(str(k))}: {value(v)}" for k, v in obj.items())
+    return "{\n" + body + "\n}\n"
+
+
+def yaml_text(obj, sort_keys: bool = False) -> str:
+    """``yaml.safe_dump(obj, sort_keys=...)``, by libyaml's emitter where PyYAML has it (the same
+    text, measured on every shipped config, several times faster)."""
+    dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+    return yaml.dump(obj, Dumper=dumper, sort_keys=sort_keys)
 
 
 def fmt_number(v: float | None, spec: str = ".3g") -> str:

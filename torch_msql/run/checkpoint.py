@@ -30,9 +30,9 @@ import threading
 from pathlib import Path
 
 import torch
-import yaml
 
 from ..errors import ConfigError
+from ..formatting import yaml_text
 from .exits import EXIT_CODES, StopNow
 from .rundir import atomic_write_bytes
 
@@ -46,7 +46,7 @@ FORMAT = 2                      # 1: the history inside the checkpoint, as JSON 
 
 def config_fingerprint(config: dict) -> str:
     """sha256 of the resolved config (key order does not matter)."""
-    return hashlib.sha256(yaml.safe_dump(config, sort_keys=True).encode()).hexdigest()
+    return hashlib.sha256(yaml_text(config, sort_keys=True).encode()).hexdigest()
 
 
 def _clone(obj):

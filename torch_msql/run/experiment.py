@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import torch
-import yaml
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -38,7 +37,7 @@ from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, ru
 from .config import load_config
 from .limits import check_data_size
 from ..errors import ConfigError
-from ..formatting import json_floats as _floats
+from ..formatting import json_floats as _floats, yaml_text
 from ..system.evaluation import closed_loop_radius, evaluation_rms
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
 from ..learning.base import max_abs_error as _max_abs
@@ -69,7 +68,7 @@ class _Logger:
         self.has_kernel, self.schedule_tag = learner.has_kernel, learner.schedule_tag
         if enabled:
             self.writer = SummaryWriter(log_dir=str(run_dir))
-            self.writer.add_text("config", "```yaml\n" + yaml.safe_dump(config, sort_keys=False) + "\n```")
+            self.writer.add_text("config", "```yaml\n" + yaml_text(config) + "\n```")
 
     def iteration(self, j: int, record: dict):
         if self.writer is None:
@@ -189,7 +188,7 @@ def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learn
     existed = run_dir is not None and Path(run_dir).is_dir()
     run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
     try:
-        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        atomic_write_text(run_dir / "config.yaml", yaml_text(config))
         snap = snapshot(fingerprint, learner, problem, [], 0.0)   # resumable from the start
         save_checkpoint(run_dir, snap)
     except BaseException:
@@ -265,7 +264,7 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
         history, _ = restore(snap, learner, problem)
         result = _result(config, problem, truth, learner, history, "failed", snap["elapsed"], False)
         result["error"] = f"{type(exc).__name__}: {exc}"
-        atomic_write_json(run_dir / "result.json", result)
+        atomic_write_json(run_dir / "result.json", result, compact=True)
         raise
     finally:
         if bar is not None:
@@ -276,12 +275,12 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
         result = _result(config, problem, truth, learner, history, "interrupted", snap["elapsed"], False)
         result["interrupted_by"] = stop.requested
         result["wall_time_s"] = wall()
-        atomic_write_json(run_dir / "result.json", result)
+        atomic_write_json(run_dir / "result.json", result, compact=True)
         logger.close(result)
         raise RunInterrupted(stop.requested, run_dir, learner.iteration)
     result = _result(config, problem, truth, learner, history, "completed", learn_time, True)
     result["wall_time_s"] = wall()
-    atomic_write_json(run_dir / "result.json", result)
+    atomic_write_json(run_dir / "result.json", result, compact=True)
     logger.close(result)
     if echo:
         print(format_summary(result, run_dir))

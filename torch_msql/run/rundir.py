@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..formatting import json_text
 
 __all__ = ["new_run_dir", "claim_run_dir", "discard_run_dir", "atomic_write_text", "atomic_write_bytes",
            "atomic_write_json", "safe_name"]
@@ -127,5 +128,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     _atomic_write(path, data)
 
 
-def atomic_write_json(path: str | Path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=1, allow_nan=True) + "\n")
+def atomic_write_json(path: str | Path, obj, *, compact: bool = False) -> None:
+    """``compact``: one line per top-level entry (:func:`~torch_msql.formatting.json_text`, fast
+    for results of many episodes) instead of every value on a line of its own."""
+    atomic_write_text(path, json_text(obj) if compact else json.dumps(obj, indent=1, allow_nan=True) + "\n")
