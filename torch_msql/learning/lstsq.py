@@ -22,7 +22,7 @@ import torch
 
 from .identifiability import NullSpace, lost_directions, project_out
 
-__all__ = ["LstsqResult", "solve_bellman_lstsq", "rank_cutoff", "WEAK_RTOL", "MAX_WEAK"]
+__all__ = ["LstsqResult", "solve_bellman_lstsq", "weakest_of", "rank_cutoff", "WEAK_RTOL", "MAX_WEAK"]
 
 # Kept directions whose singular value is below WEAK_RTOL s_max are reported as weak (real but
 # poorly excited); the MAX_WEAK weakest of them per episode are returned.
@@ -60,7 +60,7 @@ def rank_cutoff(s: torch.Tensor, rows: int, cols: int, rtol: float | None = None
 
 def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float | None = None,
                         constraints: torch.Tensor | None = None,
-                        ninputs: int | None = None, weak: bool = False) -> LstsqResult:
+                        ninputs: int | None = None, weak: bool = False, stash: dict | None = None) -> LstsqResult:
     """Solve every episode's system in one ``torch.linalg.lstsq`` call (two on CPU when some
     episodes lose rank beyond their invariants).
 
@@ -72,6 +72,8 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
             columns allowed) that the solution is made orthogonal to.
         ninputs: m, to tell which lost directions reach K (needed for ``null``).
         weak: also return the weakest kept directions.
+        stash: a dict that receives what :func:`weakest_of` needs to find them later for some
+            episodes (the equilibrated system, its singular values and rank), when not ``weak``.
     """
     batch, rows, f = Phi.shape
     finite = torch.isfinite(Phi).all(-1).all(-1) & torch.isfinite(Y).all(-1)
@@ -142,7 +144,18 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         svd = (sv_all[slot[idx]], Vh_all[slot[idx]]) if len(idx) else None
         weak_dirs, weak_size = _weakest(A, rank, col_scale, idx, svd)
     sol = torch.where(finite.unsqueeze(-1), sol, torch.zeros_like(sol))
+    if stash is not None:
+        stash.update(A=A, s=s, rank=rank, col_scale=col_scale, finite=finite)
     return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size, sol)
+
+
+def weakest_of(stash: dict, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The weak directions ``(len(idx), f, MAX_WEAK)`` and sizes ``(len(idx), MAX_WEAK)`` of the
+    episodes ``idx`` of a solve that filled ``stash``: the numbers ``weak=True`` gives them."""
+    A, s, rank = stash["A"][idx], stash["s"][idx], stash["rank"][idx]
+    rows = torch.nonzero(_weak_rows(s, rank) & stash["finite"][idx]).flatten()
+    svd = torch.linalg.svd(A[rows], full_matrices=A.shape[1] < A.shape[-1])[1:] if len(rows) else None
+    return _weakest(A, rank, stash["col_scale"][idx], rows, svd)
 
 
 def _weak_rows(s: torch.Tensor, rank: torch.Tensor) -> torch.Tensor:

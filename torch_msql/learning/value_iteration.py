@@ -29,7 +29,7 @@ from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_fea
 from .identifiability import Invariants, exact_invariants, exosystem_invariants, gain_features, project_out, z_labels
 from . import active as active_mod
 from .active import ActiveSubset, scatter_result
-from .lstsq import MAX_WEAK, LstsqResult, solve_bellman_lstsq
+from .lstsq import MAX_WEAK, LstsqResult, solve_bellman_lstsq, weakest_of
 from ..system.fused import fusable
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
@@ -139,9 +139,9 @@ class MultistepQLearner(IterativeLearner):
         # them is not solved for either, so H does not drift along what the data cannot fix.
         self.invariants = invariants if invariants is not None else exact_invariants(data.z, self.exo_invariants, m)
         lazy = self.lazy_weak()
+        self._kept = {} if lazy else None
         res = solve_bellman_lstsq(Phi, Y, rank_rtol=self.settings.rank_rtol,
-                                  constraints=self.invariants.basis, ninputs=m, weak=not lazy)
-        self._rows = (Phi, Y, self.invariants.basis) if lazy else None
+                                  constraints=self.invariants.basis, ninputs=m, weak=not lazy, stash=self._kept)
         self.null = res.null
         return theta_to_kernel(res.theta, self.problem.nz), res
 
@@ -225,7 +225,7 @@ class MultistepQLearner(IterativeLearner):
         if self.lazy_weak():
             last = self.iteration + 1 >= self.settings.max_iterations
             res = self.weak_for(res, active & (self.converged | self.failed | last), idx)
-            self._rows = None
+            self._kept = None
         weak = self.weak_limit(res, H_new, K_new)
         self.monitor.record(self.iteration + 1, active, res, self.invariants, undetermined, dH, scale,
                             dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol,
@@ -245,19 +245,16 @@ class MultistepQLearner(IterativeLearner):
         return type(self).solve is MultistepQLearner.solve and type(self).step is MultistepQLearner.step
 
     def weak_for(self, res: LstsqResult, mask: torch.Tensor, idx: torch.Tensor | None) -> LstsqResult:
-        """``res`` with the weak directions of the episodes ``mask (batch,)``, from the rows of the
-        last solve (of the episodes ``idx`` when it ran on those alone), solved again for them
-        alone: the same numbers as among all (each episode's system is its own)."""
-        batch, (Phi, Y, cons) = mask.shape[0], self._rows
-        f = res.theta.shape[-1]
+        """``res`` with the weak directions of the episodes ``mask (batch,)`` from what the last
+        solve kept (of the episodes ``idx`` when it ran on those alone): the numbers finding
+        them in the solve gives (tests/learning/test_lazy_weak.py)."""
+        batch, f = mask.shape[0], res.theta.shape[-1]
         weak = torch.zeros(batch, f, MAX_WEAK, dtype=res.theta.dtype, device=res.theta.device)
         size = torch.full((batch, MAX_WEAK), float("nan"), dtype=res.theta.dtype, device=res.theta.device)
         full = torch.nonzero(mask).flatten()
         if len(full):
             pos = full if idx is None else torch.searchsorted(idx.to(full.device), full)
-            again = solve_bellman_lstsq(Phi[pos], Y[pos], rank_rtol=self.settings.rank_rtol, constraints=cons[pos],
-                                        ninputs=self.problem.plant.ninputs, weak=True)
-            weak[full], size[full] = again.weak, again.weak_size
+            weak[full], size[full] = weakest_of(self._kept, pos)
         return res._replace(weak=weak, weak_size=size)
 
     def active_only(self, active: torch.Tensor) -> torch.Tensor | None:
