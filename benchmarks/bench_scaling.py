@@ -3,7 +3,7 @@ check of the same size, measured side by side in one process; scaling in the bat
 plant order.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_scaling.py [--batches 1 16 256 4096] [--orders 2 4 6 8]
-        [--order-batch 256] [--iterations 3]
+        [--order-batches 256] [--iterations 3] [--fused [BATCH ...]]
 
 Batch: the paper's inverter (n 2, l 7, 28 features, 30 rows), Ro spread over 40..60 ohm,
 gamma 0.5. Order: random stable plants (spectral radius 0.9, seed 0) of order n with m = p = 1
@@ -13,6 +13,8 @@ gamma 0.5, rows = features + 10, Gaussian probing. Per setting: CPU seconds per 
 data collection, targets, invariants, least squares, rank, status bookkeeping), and of the floor
 ``torch.linalg.lstsq(A, b, driver="gels")`` plus ``torch.linalg.svdvals(A)`` on ``A (batch,
 rows, features)``, and their ratio. Larger batches (up to 16,384 and beyond) by ``--batches``.
+``--fused``: only the window_start data collection, fused simulator against the general step,
+at the batches given (the measurement behind learning.rollouts.FUSED_MAX_BATCH).
 """
 
 from __future__ import annotations
@@ -72,6 +74,21 @@ def floor(batch: int, rows: int, f: int) -> float:
     return cpu(lambda: (torch.linalg.lstsq(A, b, driver="gels"), torch.linalg.svdvals(A)))
 
 
+def collect_time(B: int, fused: bool, repeat: int = 3) -> float:
+    """CPU seconds of one window_start collection (30 rows, N_j 9, segments of 7) on the inverter."""
+    from torch_msql.learning import rollouts
+    problem = inverter(B)
+    K = 0.5 * problem.ground_truth().K
+    real = rollouts._fusable
+    rollouts._fusable = (lambda p: True) if fused else (lambda p: False)
+    try:
+        probing = tm.Probing("paper", 0.001, B, 1, seed=0)
+        state, k = rollouts.warm_up(problem, problem.initial_state(), 0, probing)
+        return cpu(lambda: rollouts.collect("window_start", problem, state, k, K, probing, 30, 9, segment=7), repeat)
+    finally:
+        rollouts._fusable = real
+
+
 def line(label: str, batch: int, rows: int, f: int, t: float, t_floor: float) -> str:
     return (f"{label:>18s} {batch:7d} {rows:5d} {f:5d} {1e3 * t:11.2f} {1e3 * t_floor:11.2f} "
             f"{t / t_floor:7.2f}")
@@ -83,8 +100,16 @@ def main() -> None:
     ap.add_argument("--orders", type=int, nargs="+", default=[2, 4, 6, 8])
     ap.add_argument("--order-batches", type=int, nargs="+", default=[256])
     ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--fused", type=int, nargs="*", default=None,
+                    help="batches at which to time data collection fused against step by step, and stop")
     args = ap.parse_args()
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, CPU seconds")
+    if args.fused is not None:
+        print(f"{'batch':>7s} {'fused ms':>9s} {'general ms':>11s} {'general / fused':>16s}")
+        for B in args.fused or [64, 256, 512, 1024, 4096]:
+            a, b = collect_time(B, True), collect_time(B, False)
+            print(f"{B:7d} {1e3 * a:9.2f} {1e3 * b:11.2f} {b / a:16.2f}")
+        return
     head = (f"{'plant':>18s} {'batch':>7s} {'rows':>5s} {'f':>5s} {'ms/iter':>11s} {'floor ms':>11s} "
             f"{'ratio':>7s}")
     print(head)

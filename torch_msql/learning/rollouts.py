@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import torch
 
+from ..system.fused import FusedLoop, flatten_state, fusable, unflatten_state
 from ..system.problem import LoopState, TrackingProblem, stack_states
 from ..system.reconstruction import Window
 from .probing import Probing
@@ -135,6 +136,48 @@ def _segmented_behaviour(problem, state, k, K, probing, rows: int, segment: int 
     return traj, state, k, count - 1
 
 
+# Up to this many episodes the fused simulator collects window_start data: on the CPU its
+# batched products of D x D maps (D = n + N(m + p + q) + q) beat the step's small structured
+# ones only while the per-matrix overhead is small against the Python work it saves (inverter,
+# collect alone: 1.6x faster at 64 episodes, 1.2x at 256, 0.8x at 512 and 1,024, 0.4x at
+# 4,096; benchmarks/bench_scaling.py --fused).
+FUSED_MAX_BATCH = 256
+
+
+def _fusable(problem: TrackingProblem) -> bool:
+    """The fused simulator applies (a linear plant, no step hooks, no noise on the data) and
+    pays (at most :data:`FUSED_MAX_BATCH` episodes)."""
+    noise = problem.noise
+    return fusable(problem) and (noise is None or not noise.enabled) and problem.batch <= FUSED_MAX_BATCH
+
+
+def _fused_window_start(problem, state, k, K, probing, rows: int, horizon: int, segment: int | None):
+    """:func:`collect`'s ``window_start`` by :class:`FusedLoop` (one product per step for the
+    behaviour and for all branch rollouts); restarts and warm-ups keep the general step.
+    Returns (z, cost, zp_end, final state, k, number of restarts)."""
+    loop = FusedLoop(problem, K)
+    count = 1 if segment is None else -(-rows // segment)
+    lengths = [rows // count + (i < rows % count) for i in range(count)]
+    zps, us, Us, after = [], [], [], []
+    for i, length in enumerate(lengths):
+        if i > 0:
+            state, k = restart(problem, state, k, probing, keep_w=True, steps=problem.window + 1)
+        s = flatten_state(state).unsqueeze(1)                               # (batch, 1, D)
+        for _ in range(length):
+            zps.append(loop.zp(s)[:, 0])
+            s, u, U = loop.step(s, probing(k).unsqueeze(1))
+            us.append(u[:, 0]), Us.append(U[:, 0]), after.append(s[:, 0])
+            k += 1
+        state = unflatten_state(problem, s[:, 0])
+    branch, cost = torch.stack(after, 1), torch.stack(Us, 1)               # (batch, rows, D)
+    gamma = problem.gamma.unsqueeze(-1)
+    for i in range(1, horizon):                    # all rows of all episodes at once
+        branch, _, U = loop.step(branch)
+        cost = cost + gamma ** i * U
+    z = torch.cat([torch.stack(zps, 1), torch.stack(us, 1)], -1)
+    return z, cost, loop.zp(branch), state, k, count - 1
+
+
 def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,
             probing: Probing, rows: int, horizon: int, lead: int | None = None,
             segment: int | None = None):
@@ -156,6 +199,10 @@ def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K
         z = torch.cat([zps[:, :rows], traj.u[:, :rows]], -1)
         zp_end = zps[:, horizon:horizon + rows]
         steps = rows + horizon - 1
+    elif schedule == "window_start" and _fusable(problem):
+        z, cost, zp_end, state, k, restarts = _fused_window_start(problem, state, k, K, probing, rows, horizon,
+                                                                  segment)
+        steps = rows + rows * (horizon - 1) + restarts * (problem.window + 1)
     elif schedule == "window_start":
         traj, state, k, restarts = _segmented_behaviour(problem, state, k, K, probing, rows, segment)
         branch, cost = traj.after, traj.U.clone()

@@ -25,7 +25,7 @@ from .problem import LoopState, TrackingProblem
 from .reconstruction import Window
 
 __all__ = ["fusable", "state_sizes", "flatten_state", "unflatten_state", "StepMap", "step_map",
-           "closed_loop", "subproblem"]
+           "closed_loop", "subproblem", "FusedLoop"]
 
 
 def fusable(problem: TrackingProblem) -> bool:
@@ -94,3 +94,35 @@ def subproblem(problem: TrackingProblem, idx: torch.Tensor) -> TrackingProblem:
     return TrackingProblem(LinearPlant(p.A[idx], p.B[idx], p.C[idx]), Exosystem(e.F[idx], e.w0[idx], e.Cr[idx]),
                            problem.Q[idx], problem.R[idx], problem.gamma[idx], problem.window,
                            problem.x0[idx])
+
+
+class FusedLoop:
+    """The closed loop ``u = -K zp + v`` (``K (batch, m, nzp)``) of a linear plant as one map:
+    each :meth:`step` is one batched product for the state and one for the input, instead of
+    the plant, window, exosystem and policy steps of :meth:`TrackingProblem.step`.
+
+    Noise-free (the learner's noisy steps keep the general path). Agrees with the step by step
+    loop to rounding (tests/system/test_fused.py)."""
+
+    def __init__(self, problem: TrackingProblem, K: torch.Tensor):
+        Gcl, parts = closed_loop(problem, K)
+        self.GclT, self.GuT = Gcl.transpose(-1, -2), parts.Gu.transpose(-1, -2)   # (batch, D, D), (batch, m, D)
+        self.ZT, self.CeT = parts.Z.transpose(-1, -2), parts.Ce.transpose(-1, -2)
+        self.KT = K.transpose(-1, -2)                                             # (batch, nzp, m)
+        self.Q, self.R = problem.Q, problem.R
+
+    def zp(self, s: torch.Tensor) -> torch.Tensor:
+        """``s (batch, S, D)`` -> ``zp (batch, S, nzp)``."""
+        return s @ self.ZT
+
+    def step(self, s: torch.Tensor, v: torch.Tensor | None = None):
+        """``s (batch, S, D)``, ``v (batch, S, m)`` added to the policy's action (None: zero).
+        Returns the next state, ``u (batch, S, m)`` and ``U (batch, S)``."""
+        u = -(self.zp(s) @ self.KT)
+        nxt = s @ self.GclT
+        if v is not None:
+            u = u + v
+            nxt = nxt + v @ self.GuT
+        e = s @ self.CeT
+        U = ((e @ self.Q) * e).sum(-1) + ((u @ self.R) * u).sum(-1)
+        return nxt, u, U
