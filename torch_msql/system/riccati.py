@@ -11,7 +11,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 import torch
 
 from ..errors import RiccatiError
@@ -120,6 +119,7 @@ def solve_discounted_are(Tm, B1, Pi, R, gamma, *, residual_tol: float = 1e-8):
 
 def _solve_scipy(Tm, B1, Pi, R, gamma, episodes: list[int], residual_tol: float):
     """:func:`solve_discounted_are` by scipy, episode by episode, for ``episodes`` (indices)."""
+    import scipy.linalg     # only for episodes SDA did not settle: its import is most of start-up
     P_list, res_list = [], []
     for b in episodes:
         g = float(gamma[b])
