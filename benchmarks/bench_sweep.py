@@ -73,7 +73,8 @@ def main() -> None:
         print(f"\n{args.episodes} episodes, {ours['iteration']} iterations at most, {ours['statuses']}")
         print(f"  this revision         cpu {ours['cpu_s']:8.2f} s  wall {ours['wall_s']:8.2f} s  "
               f"(import torch {ours['import_torch_s']:.2f} s, package {ours['import_package_s']:.2f} s, "
-              f"run {ours['run_s']:.2f} s)")
+              f"run {ours['run_s']:.2f} s: evaluation {100 * ours['evaluation_s'] / ours['run_s']:.1f}%, "
+              f"ground truth {100 * ours['ground_truth_s'] / ours['run_s']:.1f}%)")
         print(f"  NumPy loop            cpu {loop['cpu_s'] * scale:8.2f} s  wall {loop['wall_s'] * scale:8.2f} s  "
               f"({ran} episodes run{'' if ran == args.episodes else f', times {scale:g}'})")
         print(f"  speed-up {loop['cpu_s'] * scale / ours['cpu_s']:.1f}x (CPU), "
@@ -89,6 +90,10 @@ def main() -> None:
               f"run {ours['run_s']:.2f} s")
         print(f"  base {BASE_COMMIT}          cpu {base['cpu_s']:8.2f} s  wall {base['wall_s']:8.2f} s  "
               f"run {base['run_s']:.2f} s  {base['statuses']}")
+        for who, m in (("this revision", ours), (f"base {BASE_COMMIT}", base)):
+            print(f"    {who}: package import {m['import_package_s']:.2f} s above import torch; of the run: "
+                  f"evaluation {100 * m['evaluation_s'] / m['run_s']:.1f}%, "
+                  f"ground truth {100 * m['ground_truth_s'] / m['run_s']:.1f}%")
         print(f"  speed-up {base['cpu_s'] / ours['cpu_s']:.1f}x whole process, {base['run_s'] / ours['run_s']:.1f}x "
               "run_experiment alone (CPU)")
         if args.base_threads_default:

@@ -6,7 +6,8 @@ The paper's inverter with Ro spread over 40..60 ohm (configs/ro_sweep.yaml with 
 values of Ro and the given gamma), run end to end by ``run_experiment`` into a temporary folder
 without TensorBoard. Prints one JSON line: ``cpu_s`` and ``wall_s`` of the whole process (from
 its start, imports included), ``import_torch_s`` and ``import_package_s`` (CPU), ``run_s`` (CPU
-time of ``run_experiment``), the iterations and the statuses. It imports whichever
+time of ``run_experiment``) and within it ``evaluation_s`` and ``ground_truth_s``, the
+iterations and the statuses. It imports whichever
 ``torch_msql`` is first on ``PYTHONPATH``, so the same worker measures an earlier revision.
 """
 
@@ -44,6 +45,16 @@ def run_sweep_subprocess(episodes: int, *, gamma: float = 0.5, extra=(), env=Non
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _timed(fn, spent: dict, what: str):
+    def wrapper(*args, **kwargs):
+        start = time.process_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            spent[what] += time.process_time() - start
+    return wrapper
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, required=True)
@@ -52,9 +63,15 @@ def main() -> None:
     args = ap.parse_args()
     import torch
     t_torch = time.process_time() - _CPU0
+    from torch_msql.run import experiment
     from torch_msql.run.config import apply_overrides, load_config
-    from torch_msql.run.experiment import run_experiment
     t_pkg = time.process_time() - _CPU0 - t_torch
+    spent = collections.defaultdict(float)
+    # the evaluation (evaluation_rms here; the rollouts in earlier revisions) and the ground truth
+    for name, what in (("evaluation_rms", "evaluation"), ("rollout", "evaluation"),
+                       ("build_ground_truth", "ground_truth")):
+        if hasattr(experiment, name):
+            setattr(experiment, name, _timed(getattr(experiment, name), spent, what))
     config = load_config(CONFIG)
     config["plant"]["Ro"] = torch.linspace(40.0, 60.0, args.episodes).tolist() if args.episodes > 1 else [50.0]
     config["cost"]["gamma"] = args.gamma
@@ -62,12 +79,13 @@ def main() -> None:
     config = apply_overrides(config, args.overrides) if args.overrides else config
     with tempfile.TemporaryDirectory() as root:
         c0 = time.process_time()
-        result = run_experiment(config, Path(root) / "run", echo=False)
+        result = experiment.run_experiment(config, Path(root) / "run", echo=False)
         run_s = time.process_time() - c0
     print(json.dumps({
         "episodes": args.episodes, "cpu_s": time.process_time() - _CPU0,
         "wall_s": time.perf_counter() - _WALL0, "import_torch_s": t_torch, "import_package_s": t_pkg,
-        "run_s": run_s, "iteration": result["iteration"], "iterations": result["iterations"],
+        "run_s": run_s, "evaluation_s": spent["evaluation"], "ground_truth_s": spent["ground_truth"],
+        "iteration": result["iteration"], "iterations": result["iterations"],
         "K": result["K"],
         "statuses": dict(collections.Counter(result["status"])),
         "threads": torch.get_num_threads(),

@@ -119,13 +119,18 @@ def exact_invariants(z: torch.Tensor, exo: torch.Tensor, ninputs: int) -> Invari
     z = torch.where(torch.isfinite(z), z, torch.zeros_like(z))
     scale = z.abs().amax(1)                                                 # (batch, l)
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    # all of V is needed (its null columns); U only as far as rows < l forces full matrices
-    _, s, Vh = torch.linalg.svd(z / scale.unsqueeze(1), full_matrices=rows < l)
+    zs = z / scale.unsqueeze(1)
+    s = torch.linalg.svdvals(zs)
     size = torch.cat([s, torch.zeros(batch, max(0, l - s.shape[-1]), dtype=s.dtype, device=s.device)], -1)
     # rounding of the entries of z: relative eps each, times the number of terms in a row or
     # column of the SVD (the rank cut-off of numpy and LAPACK's drivers)
     null = size <= eps * max(rows, l) * s[..., :1]
-    V = Vh.transpose(-1, -2)                                                # (batch, l, l)
+    # right singular vectors only where there is a null direction: all of V (its null columns),
+    # U only as far as rows < l forces full matrices
+    V = torch.zeros(batch, l, l, dtype=z.dtype, device=z.device)            # (batch, l, l)
+    some = torch.nonzero(null.any(-1)).flatten()
+    if len(some):
+        V[some] = torch.linalg.svd(zs[some], full_matrices=rows < l)[2].transpose(-1, -2)
     linear = null & (V[:, l - ninputs:, :].abs().amax(1) <= GAIN_TOL)       # no u[k] in it
     n = V / scale.unsqueeze(-1)                                             # unscaled relations
     n = n / n.norm(dim=1, keepdim=True).clamp_min(tiny)
