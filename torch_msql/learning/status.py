@@ -34,6 +34,7 @@ import torch
 from ..formatting import fmt_number
 from .features import kernel_to_theta, theta_to_kernel
 from .identifiability import Invariants, describe_direction, project_out
+from .lstsq import MAX_WEAK
 from .probing import reference_size
 
 __all__ = ["Status", "STATUSES", "MESSAGES", "resolve", "worst", "message", "EpisodeMonitor",
@@ -152,8 +153,14 @@ class EpisodeMonitor:
         self.weak_limit = torch.zeros(batch, dtype=torch.float64)   # K error rounding may leave
         self.tol = nan.clone()                                       # of the stopping rule
         self.gain_res = nan.clone()                                  # K's resolution, relative
-        self.directions: list[list[str]] = [[] for _ in range(batch)]
-        self.weak: list[list[str]] = [[] for _ in range(batch)]
+        # The directions to spell out, kept as vectors and described only when read (the text
+        # costs a millisecond a direction; a sweep of high-order plants has hundreds a step):
+        # up to MAX_DIRECTIONS undetermined ones and the weak ones with their relative sizes.
+        self.dir_vecs = torch.zeros(batch, nfeatures, MAX_DIRECTIONS, dtype=torch.float64)
+        self.dir_count = torch.zeros(batch, dtype=torch.long)
+        self.weak_vecs = torch.zeros(batch, nfeatures, MAX_WEAK, dtype=torch.float64)
+        self.weak_sizes = torch.full((batch, MAX_WEAK), math.nan, dtype=torch.float64)
+        self._texts: dict[int, tuple[list[str], list[str]]] = {}   # from a checkpoint of old
         self.basis: torch.Tensor | None = None      # (batch, f, f) undetermined directions
 
     # -- per iteration --------------------------------------------------------------------------
@@ -204,21 +211,28 @@ class EpisodeMonitor:
         inv_basis = cpu(invariants.basis).double()
         weak = None if res.weak is None else cpu(res.weak).double()
         weak_size = None if res.weak_size is None else cpu(res.weak_size).double()
-        described = (lost > 0) | (cpu(invariants.count) > 0)
-        if weak_size is not None:
-            described |= torch.isfinite(weak_size).any(-1)
-        for b in torch.nonzero(act & ~described).flatten().tolist():
-            self.directions[b], self.weak[b] = [], []
-        for b in torch.nonzero(act & described).flatten().tolist():     # spelled out only where any
-            cols = []
-            if null is not None and int(lost[b]):
-                cols = [nb[b, :, c] for c in range(nb.shape[-1]) if nb[b, :, c].abs().sum() > 0]
-                cols.sort(key=lambda v: -float(v[on_gain].norm()))   # those that reach K first
-            cols += [inv_basis[b, :, c] for c in range(inv_basis.shape[-1]) if inv_basis[b, :, c].abs().sum() > 0]
-            self.directions[b] = [describe_direction(v, self.labels) for v in cols[:MAX_DIRECTIONS]]
-            self.weak[b] = [] if weak is None else [
-                f"{describe_direction(weak[b, :, c], self.labels)} (excitation {_g(float(weak_size[b, c]))} s_max)"
-                for c in range(weak.shape[-1]) if math.isfinite(float(weak_size[b, c]))]
+        # the lost directions that reach K first (stable: ties by index), then the invariants
+        cands, keys = [inv_basis], [torch.where(inv_basis.abs().sum(1) > 0, 1.0, math.inf).double()]
+        if null is not None:
+            gain_norm = nb[:, on_gain, :].norm(dim=1)
+            keys.insert(0, torch.where((nb.abs().sum(1) > 0) & (lost > 0).unsqueeze(-1), -gain_norm, math.inf))
+            cands.insert(0, nb)
+        cands, keys = torch.cat(cands, -1), torch.cat(keys, -1).double()
+        if cands.shape[-1] < MAX_DIRECTIONS:
+            pad = MAX_DIRECTIONS - cands.shape[-1]
+            cands = torch.cat([cands, torch.zeros(*cands.shape[:2], pad, dtype=cands.dtype)], -1)
+            keys = torch.cat([keys, torch.full((keys.shape[0], pad), math.inf, dtype=keys.dtype)], -1)
+        order = torch.sort(keys, dim=-1, stable=True).indices[:, :MAX_DIRECTIONS]
+        vecs = torch.gather(cands, 2, order.unsqueeze(1).expand(-1, cands.shape[1], -1))
+        count = torch.isfinite(keys).sum(-1).clamp_max(MAX_DIRECTIONS)
+        sizes = torch.full_like(self.weak_sizes, math.nan) if weak_size is None else weak_size
+        wvecs = torch.zeros_like(self.weak_vecs) if weak is None else weak
+        self.dir_vecs = torch.where(act.reshape(-1, 1, 1), vecs.double(), self.dir_vecs)
+        self.dir_count = torch.where(act, count, self.dir_count)
+        self.weak_vecs = torch.where(act.reshape(-1, 1, 1), wvecs, self.weak_vecs)
+        self.weak_sizes = torch.where(act.unsqueeze(-1), sizes, self.weak_sizes)
+        for b in torch.nonzero(act).flatten().tolist():
+            self._texts.pop(b, None)
         if resolution is not None:
             self.gain_res = torch.where(act, cpu(resolution).double(), self.gain_res)
         if tol is not None:
@@ -240,6 +254,22 @@ class EpisodeMonitor:
         self.fault = torch.where(act & (self.fault == NONE), fault, self.fault)
 
     # -- reading --------------------------------------------------------------------------------
+    @property
+    def directions(self) -> list[list[str]]:
+        """Per episode: its undetermined directions of the last active iteration, as relations."""
+        return [self._texts[b][0] if b in self._texts else
+                [describe_direction(self.dir_vecs[b, :, c], self.labels) for c in range(int(self.dir_count[b]))]
+                for b in range(self.dir_count.shape[0])]
+
+    @property
+    def weak(self) -> list[list[str]]:
+        """Per episode: its weakly excited directions of the last active iteration."""
+        return [self._texts[b][1] if b in self._texts else
+                [f"{describe_direction(self.weak_vecs[b, :, c], self.labels)} (excitation "
+                 f"{_g(float(self.weak_sizes[b, c]))} s_max)"
+                 for c in range(self.weak_sizes.shape[-1]) if math.isfinite(float(self.weak_sizes[b, c]))]
+                for b in range(self.dir_count.shape[0])]
+
     def resolution(self) -> torch.Tensor:
         """``(batch,)`` the relative accuracy to which the working precision resolves K (eps cond
         where the learner does not say)."""
@@ -263,13 +293,14 @@ class EpisodeMonitor:
         tolerance the stopping rule used; ``noise``: the data carry measurement noise or a
         process disturbance (only then is it named as a cause)."""
         out = []
+        directions, weak_texts = self.directions, self.weak
         for b, status in enumerate(self.status(converged, cond_limit)):
             j = int(self.iteration[b])
             rank, f = int(self.rank[b]), self.nfeatures
             cond, dH, Hmax, dK, Kmax, growth = (float(t[b]) for t in (
                 self.cond, self.dH, self.Hmax, self.dK, self.Kmax, self.growth))
             n_inv, n_lost = int(self.invariants[b]), int(self.undetermined[b])
-            dirs, weak = self.directions[b], self.weak[b]
+            dirs, weak = directions[b], weak_texts[b]
             n_und = n_inv + n_lost
             und = (f"; H is undetermined along {n_und} direction(s) that leave the policy unchanged on "
                    f"every window the data can show ({n_inv} exact invariant(s) of the data, minimum-norm "
@@ -351,12 +382,12 @@ class EpisodeMonitor:
     # -- persistence ----------------------------------------------------------------------------
     _TENSORS = ("scale", "fault", "iteration", "rank", "cond", "dH", "Hmax", "dK", "Kmax", "growth",
                 "invariants", "undetermined", "gain_determined", "reference_only", "weak_limit", "tol",
-                "gain_res")
+                "gain_res", "dir_vecs", "dir_count", "weak_vecs", "weak_sizes")
 
     def state_dict(self) -> dict:
         sd = {k: getattr(self, k).clone() for k in self._TENSORS}
-        sd["directions"] = [list(d) for d in self.directions]
-        sd["weak"] = [list(d) for d in self.weak]
+        if self._texts:
+            sd["texts"] = {b: [list(d), list(w)] for b, (d, w) in self._texts.items()}
         sd["basis"] = None if self.basis is None else self.basis.clone()
         return sd
 
@@ -364,8 +395,10 @@ class EpisodeMonitor:
         for k in self._TENSORS:
             if k in sd:
                 setattr(self, k, sd[k].clone())
-        self.directions = [list(d) for d in sd["directions"]]
-        self.weak = [list(d) for d in sd.get("weak", [[] for _ in self.directions])]
+        self._texts = {int(b): (list(d), list(w)) for b, (d, w) in sd.get("texts", {}).items()}
+        if "directions" in sd:        # a checkpoint from before the vectors: its texts as they were
+            weak = sd.get("weak", [[] for _ in sd["directions"]])
+            self._texts = {b: (list(d), list(w)) for b, (d, w) in enumerate(zip(sd["directions"], weak))}
         self.basis = None if sd.get("basis") is None else sd["basis"].clone()
 
 
