@@ -28,7 +28,10 @@ from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_fea
                        theta_to_kernel)
 from .identifiability import Invariants, exact_invariants, exosystem_invariants, gain_features, project_out, z_labels
 from .instruments import instrumental_system, instruments
-from .lstsq import LstsqResult, solve_bellman_lstsq
+from . import active as active_mod
+from .active import ActiveSubset, scatter_result
+from .lstsq import MAX_WEAK, LstsqResult, solve_bellman_lstsq, weakest_of
+from ..system.fused import fusable
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
@@ -150,8 +153,10 @@ class MultistepQLearner(IterativeLearner):
         # Exact invariants are removed (minimum norm) in the same QR solve; lost rank beyond
         # them is not solved for either, so H does not drift along what the data cannot fix.
         self.invariants = invariants if invariants is not None else exact_invariants(data.z, self.exo_invariants, m)
+        lazy = self.lazy_weak()
+        self._kept = {} if lazy else None
         res = solve_bellman_lstsq(Phi, Y, rank_rtol=self.settings.rank_rtol,
-                                  constraints=self.invariants.basis, ninputs=m, weak=True)
+                                  constraints=self.invariants.basis, ninputs=m, weak=not lazy, stash=self._kept)
         self.null = res.null
         return theta_to_kernel(res.theta, self.problem.nz), res
 
@@ -187,19 +192,36 @@ class MultistepQLearner(IterativeLearner):
         N_j = self.horizon()
         if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
             self.restart_behaviour()
-        data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
-                                           self.K, self.probing, self.settings.samples, N_j,
-                                           lead=self.settings.lead, segment=self.segment())
-        return self.learn(data, N_j)
+        idx = self.active_only(self.active)
+        if idx is None:
+            data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
+                                               self.K, self.probing, self.settings.samples, N_j,
+                                               lead=self.settings.lead, segment=self.segment())
+            return self.learn(data, N_j)
+        with ActiveSubset(self, idx):  # finished episodes leave the batch (learning/active.py)
+            data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
+                                               self.K, self.probing, self.settings.samples, N_j,
+                                               lead=self.settings.lead, segment=self.segment())
+            H_sub, res = self.solve(data)
+        batch = self.problem.batch
+        H_new = self.H.clone()
+        H_new[idx] = H_sub
+        res = scatter_result(res, idx, batch, self.monitor.rank, self.monitor.cond)
+        z = data.z.new_zeros(batch, *data.z.shape[1:])
+        z[idx] = data.z
+        return self.learn(data, N_j, solved=(H_new, res, z), idx=idx)
 
-    def learn(self, data: Transitions, N_j: int) -> IterationInfo:
+    def learn(self, data: Transitions, N_j: int, solved: tuple | None = None,
+              idx: torch.Tensor | None = None) -> IterationInfo:
         """Solve from ``data`` (rows of ``N_j`` steps) and update the still-active episodes: the
-        iteration's work after collection, also fed rows read from a log (torch_msql.run.fit)."""
+        iteration's work after collection, also fed rows read from a log (torch_msql.run.fit).
+        ``solved``: ``(H_new, res, z)`` already solved on the active episodes ``idx`` alone and
+        scattered back to the whole batch (:meth:`step`)."""
         active = self.active.clone()
         ran = (self.H.clone(), self.K.clone())         # the kernel and gain the data ran under
+        H_new, res, z = solved if solved is not None else (*self.solve(data), data.z)
         self.transitions += active.cpu().long() * data.steps
-        grown = self.monitor.grown(data.z, active)     # behaviour beyond the divergence bound
-        H_new, res = self.solve(data)
+        grown = self.monitor.grown(z, active)          # behaviour beyond the divergence bound
         K_new = greedy_gain(H_new, self.problem.plant.ninputs)
         finite_H = torch.isfinite(H_new).flatten(1).all(-1)
         finite_K = torch.isfinite(K_new).flatten(1).all(-1)
@@ -209,7 +231,7 @@ class MultistepQLearner(IterativeLearner):
         unresolved = (resolution > UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
         # A gain the data show to be unsafe is not adopted (.safety): held episodes back off
         # towards the last safe kernel instead of diverging; grown without one is a fault.
-        held, grown = self.judge(active, ran, grown, H_new, res, self.monitor.size(data.z))
+        held, grown = self.judge(active, ran, grown, H_new, res, self.monitor.size(z))
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
         dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
@@ -228,6 +250,10 @@ class MultistepQLearner(IterativeLearner):
         tol = torch.nan_to_num(tol, nan=self.tolerance())
         self.converged |= update & (dH <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
         self.failed |= active & ~finite
+        if self.lazy_weak():
+            last = self.iteration + 1 >= self.settings.max_iterations
+            res = self.weak_for(res, active & (self.converged | self.failed | last), idx)
+            self._kept = None
         weak = self.weak_limit(res, H_new, K_new)
         # the data of a gain shown unsafe are discarded: not recorded either
         self.monitor.record(self.iteration + 1, active & ~self._back, res, self.invariants, undetermined, dH, scale,
@@ -235,6 +261,8 @@ class MultistepQLearner(IterativeLearner):
                             resolution, unresolved)
         self.iterations += active.cpu().long()
         self.iteration += 1
+        if idx is not None:            # no new data for the finished episodes: no dH either
+            dH = torch.where(active, dH, torch.full_like(dH, float("nan")))
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
 
@@ -271,6 +299,38 @@ class MultistepQLearner(IterativeLearner):
         if bool(self._back.any()):
             self.H, self.K = self.safety.kernel_back_off(self._back, self.H, self.K, self._fraction,
                                                          self.problem.plant.ninputs)
+
+    def lazy_weak(self) -> bool:
+        """Plain value iteration finds the weak directions (an SVD with vectors) only for the
+        episodes whose last iteration this is: they only describe the result (status details,
+        the weak limit on K), and most rows of a high-order plant have one. Subclasses, which
+        solve or step their own way, find them every iteration."""
+        return type(self).solve is MultistepQLearner.solve and type(self).step is MultistepQLearner.step
+
+    def weak_for(self, res: LstsqResult, mask: torch.Tensor, idx: torch.Tensor | None) -> LstsqResult:
+        """``res`` with the weak directions of the episodes ``mask (batch,)`` from what the last
+        solve kept (of the episodes ``idx`` when it ran on those alone): the numbers finding
+        them in the solve gives (tests/learning/test_lazy_weak.py)."""
+        batch, f = mask.shape[0], res.theta.shape[-1]
+        weak = torch.zeros(batch, f, MAX_WEAK, dtype=res.theta.dtype, device=res.theta.device)
+        size = torch.full((batch, MAX_WEAK), float("nan"), dtype=res.theta.dtype, device=res.theta.device)
+        full = torch.nonzero(mask).flatten()
+        if len(full):
+            pos = full if idx is None else torch.searchsorted(idx.to(full.device), full)
+            weak[full], size[full] = weakest_of(self._kept, pos)
+        return res._replace(weak=weak, weak_size=size)
+
+    def active_only(self, active: torch.Tensor) -> torch.Tensor | None:
+        """The active episodes' indices where the finished ones can leave the batch without
+        changing a result (:mod:`.active`), else None: plain value iteration (a subclass solves
+        its own way), a linear plant without step hooks, a behaviour restarted every iteration."""
+        st = self.settings
+        if not active_mod.ENABLED or bool(active.all()) or not bool(active.any()) \
+                or type(self).solve is not MultistepQLearner.solve \
+                or type(self).targets is not MultistepQLearner.targets \
+                or st.schedule != "window_start" or not st.restart or not fusable(self.problem):
+            return None
+        return torch.nonzero(active).flatten()
 
     def gain_resolution(self, res: LstsqResult) -> torch.Tensor:
         """``(batch,)`` relative accuracy to which the working precision resolves K: the solve's

@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import torch
-import yaml
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -39,8 +38,8 @@ from .config import load_config
 from .episodes import select_episodes
 from .limits import check_data_size
 from ..errors import ConfigError
-from ..formatting import json_floats as _floats
-from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
+from ..formatting import json_floats as _floats, yaml_text
+from ..system.evaluation import closed_loop_radius, evaluation_rms
 from ..system.protocol import is_black_box, model_problem
 from ..system.policy_cost import cost_report
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
@@ -72,7 +71,7 @@ class _Logger:
         self.has_kernel, self.schedule_tag = learner.has_kernel, learner.schedule_tag
         if enabled:
             self.writer = SummaryWriter(log_dir=str(run_dir))
-            self.writer.add_text("config", "```yaml\n" + yaml.safe_dump(config, sort_keys=False) + "\n```")
+            self.writer.add_text("config", "```yaml\n" + yaml_text(config) + "\n```")
 
     def iteration(self, j: int, record: dict):
         if self.writer is None:
@@ -174,10 +173,10 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
     radius = _floats(closed_loop_radius(model, learner.K)) if model is not None else None
     radius_star = _floats(closed_loop_radius(model, truth.K)) if truth is not None else None
     if evaluate:
-        # on the plant itself (a plant without a model: from its reset(), as it is, nonlinear too)
-        rms = _floats(tracking_rms(rollout(problem, learner.K, ev["steps"]).e, ev["tail"]))
-        rms_star = _floats(tracking_rms(rollout(problem, truth.K, ev["steps"]).e, ev["tail"])) \
-            if truth is not None else None
+        # on the plant itself (a plant without a model: from its reset(), as it is, nonlinear too);
+        # a linear plant's in closed form (system/evaluation.evaluation_rms)
+        rms = _floats(evaluation_rms(problem, learner.K, ev["steps"], ev["tail"]))
+        rms_star = _floats(evaluation_rms(problem, truth.K, ev["steps"], ev["tail"])) if truth is not None else None
         evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms,
                       "tracking_rms_star": rms_star}
         # a learned gain that blows up the rollout or the loop is never ok, whichever learner
@@ -225,6 +224,14 @@ def truth_source(config: dict, truth) -> str | None:
     return "validation" if config.get("validation", {}).get("kind", "none") != "none" else "plant"
 
 
+def set_threads(threads: int) -> None:
+    """Intra-op threads for this process (0: leave torch's default). The small batched matrices
+    of a run are 2-7x slower with 2 threads than with 1 (OpenMP barriers, torch and OpenBLAS
+    oversubscribing the cores; benchmarks/bench_threads.py), hence the default of 1."""
+    if threads and threads != torch.get_num_threads():
+        torch.set_num_threads(threads)
+
+
 def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learner, problem):
     """The run folder, its history and time so far, and the checkpoint to fall back on.
 
@@ -239,7 +246,7 @@ def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learn
     existed = run_dir is not None and Path(run_dir).is_dir()
     run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
     try:
-        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        atomic_write_text(run_dir / "config.yaml", yaml_text(config))
         snap = snapshot(fingerprint, learner, problem, [], 0.0)   # resumable from the start
         save_checkpoint(run_dir, snap)
     except BaseException:
@@ -262,6 +269,7 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
     """
     try:                                      # nothing is written before the run folder opens
         torch.manual_seed(config["seed"])
+        set_threads(config.get("threads", 0))
         device = resolve_device(config["device"])
         problem = build_problem(config, device)
         if resume and is_black_box(problem.plant):
@@ -322,7 +330,7 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
         history, _ = restore(snap, learner, problem)
         result = _result(config, problem, truth, learner, history, "failed", snap["elapsed"], False)
         result["error"] = f"{type(exc).__name__}: {exc}"
-        atomic_write_json(run_dir / "result.json", result)
+        atomic_write_json(run_dir / "result.json", result, compact=True)
         raise
     finally:
         if bar is not None:
@@ -333,12 +341,12 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
         result = _result(config, problem, truth, learner, history, "interrupted", snap["elapsed"], False)
         result["interrupted_by"] = stop.requested
         result["wall_time_s"] = wall()
-        atomic_write_json(run_dir / "result.json", result)
+        atomic_write_json(run_dir / "result.json", result, compact=True)
         logger.close(result)
         raise RunInterrupted(stop.requested, run_dir, learner.iteration)
     result = _result(config, problem, truth, learner, history, "completed", learn_time, True)
     result["wall_time_s"] = wall()
-    atomic_write_json(run_dir / "result.json", result)
+    atomic_write_json(run_dir / "result.json", result, compact=True)
     logger.close(result)
     if echo:
         print(format_summary(result, run_dir))
