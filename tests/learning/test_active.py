@@ -20,8 +20,8 @@ def _sweep(noise: bool):
     plant = tm.LinearPlant.ups_inverter(Ro=torch.linspace(40.0, 60.0, 12).tolist())
     ref = tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4)
     problem = tm.TrackingProblem(plant, ref, 0.1, 0.001, torch.linspace(0.3, 0.9, 12), 2)
-    if noise:
-        problem.noise = Noise(torch.linspace(0.0, 1e-6, 12), 1e-7, 12, seed=5)
+    if noise:   # the noise-free half converges first, the noisy half learns on as a subset
+        problem.noise = Noise(torch.tensor([0.0] * 6 + [1e-6] * 6), torch.tensor([0.0] * 6 + [1e-7] * 6), 12, seed=5)
     return problem
 
 
