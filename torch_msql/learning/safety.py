@@ -52,10 +52,12 @@ __all__ = ["ADMISSIBLE_RTOL", "ADMISSIBLE_SIGMAS", "ADMISSIBLE_MAX_SLACK", "MAX_
 # times its largest (beyond the statistical margin): far below what float64 least squares leaves
 # on exact data (about 1e-12 relative) and far above it for the kernel of a destabilizing policy.
 ADMISSIBLE_RTOL = 1e-6
-# Standard errors of the smallest eigenvalue a noisy kernel may lie below zero (measured on the
-# paper's plant at gamma 0.9, measurement noise 1e-4..1e-2, 400..4000 rows: admissible gains
-# within 4 of them; tests/learning/test_safety.py).
-ADMISSIBLE_SIGMAS = 6.0
+# Standard errors of the smallest eigenvalue a noisy kernel may lie below zero, between the two
+# kinds of error measured on the paper's plant at gamma 0.9: admissible gains lay within 4 of
+# them (measurement noise 1e-4..1e-2, 400..4000 rows), while the decided evaluations of a gain
+# with sqrt(gamma) radius > 1 lay 4.9 and more below zero (noise 1e-3, 2000 rows, 3 seeds of 8
+# episodes; at 6 one of them passed). tests/learning/test_safety.py.
+ADMISSIBLE_SIGMAS = 4.5
 # The statistical margin is capped at this fraction of lambda_max: an evaluation whose smallest
 # eigenvalue is uncertain by more cannot show that the gain is admissible (safety needs positive
 # evidence), and no estimation noise in a usable evaluation reaches that far below zero.
