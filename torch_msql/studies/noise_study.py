@@ -7,8 +7,9 @@ pipeline, written as docs/noise.md with its figures.
 For every (plant, method, rows per iteration) one batched run holds all noise levels times all
 replicas as episodes (each episode draws its own noise), through :func:`run_experiment` exactly
 as the command line runs it; the evaluation stays noise-free. The excess cost of each learned K
-is the discounted cost from 64 excited windows (:func:`torch_msql.system.evaluation.cost_ratio`)
-over K*'s, less one. Methods: value iteration (``learner.estimator`` iv, and lstsq beside it),
+is exact from the model (:func:`torch_msql.system.policy_cost.excess_cost`: J(K)/J(K*) - 1 over
+consistent windows excited at the reference's amplitude, as every run's result.json reports it).
+Methods: value iteration (``learner.estimator`` iv, and lstsq beside it),
 hybrid and policy iteration (iv), identify-then-design and the critic (a small budget). Default
 plants: the paper's at gamma 0.9 and the open-loop unstable preset. A third part solves one
 Bellman least squares from H* and K* (a policy-evaluation step whose noise-free fixed point is
@@ -35,7 +36,7 @@ from ..run.config import apply_overrides, load_config
 from ..run.exits import command_parser, run_main
 from ..run.experiment import run_experiment
 from ..run.rundir import atomic_write_json, atomic_write_text
-from ..system.evaluation import cost_horizon, cost_ratio, excited_windows
+from ..system.policy_cost import excess_cost as exact_excess_cost
 from .describe import describe
 from .outputs import claim_outputs
 from .presets import load_preset
@@ -79,14 +80,12 @@ def plant_config(name: str, overrides: list[str] | None = None) -> dict:
 
 
 def excess_cost(config: dict, K: torch.Tensor) -> torch.Tensor:
-    """``J(K)/J(K*) - 1 (batch,)`` of ``K (batch, m, nzp)`` on the noise-free plant of ``config``
-    (inf where K is not finite or the cost blows up)."""
+    """``J(K)/J(K*) - 1 (batch,)`` of ``K (batch, m, nzp)`` on the noise-free plant of ``config``,
+    exact from the model (inf where K is not finite or sqrt(gamma) times its radius is >= 1)."""
     problem = build_problem(config)
     truth = problem.ground_truth()
-    finite = torch.isfinite(K).flatten(1).all(-1)
-    ratio = cost_ratio(problem, torch.where(finite.reshape(-1, 1, 1), K, truth.K), truth.K,
-                       excited_windows(problem, 64, seed=123), cost_horizon(problem.gamma)) - 1
-    return torch.where(finite & torch.isfinite(ratio), ratio, torch.full_like(ratio, math.inf))
+    m = problem.plant.ninputs
+    return exact_excess_cost(problem, K, truth.K, truth.H[:, -m:, -m:])
 
 
 def sweep(config: dict, label: str, method: str, levels, rows: int, replicas: int,
@@ -228,8 +227,9 @@ Produced by
 in {seconds:.0f} s ({threads} CPU threads, torch {torch}). Measurement noise: Gaussian, std given in
 units of the reference amplitude (1 V here), on every measured y of the learner's data only; the
 evaluation and the model-based K* are noise-free. The figure of merit is the excess discounted cost
-J(K)/J(K*) - 1 of the learned gain, from 64 excited initial windows (`cost_ratio` of
-`torch_msql.system.evaluation`); inf: the gain blows the cost up. Each cell: the median over {replicas}
+J(K)/J(K*) - 1 of the learned gain, exact from the model (`torch_msql.system.policy_cost`, the
+initial-state distribution of result.json's `policy_cost`); inf: the gain blows the cost up.
+Each cell: the median over {replicas}
 episodes with their own noise draws (the worst in brackets), all of one (plant, method, rows) in one
 batched run of the training pipeline (`run_experiment`), seed 0, at most {iterations} iterations
 (identify: 5, on all rows so far; the critic: 3 of 20 epochs). Statuses are those the runs
