@@ -40,6 +40,11 @@ def test_eigenvalue_error_matches_the_monte_carlo_spread():
     # exact data: no residual, no margin
     exact = (Phi * kernel_to_theta(H)).sum(-1)
     assert float(eigenvalue_error(Phi[:1], exact[:1], H.unsqueeze(0))[0]) < 1e-12
+    # rows that blew up decide nothing (NaN), and leave the other episodes' errors as they were
+    blown = Phi[:2].clone()
+    blown[1, 3, 0] = float("inf")
+    both = eigenvalue_error(blown, Y[:2], Hs[:2])
+    assert torch.isnan(both[1]) and torch.allclose(both[:1], eigenvalue_error(Phi[:1], Y[:1], Hs[:1]), rtol=1e-12)
 
 
 def _gamma09(method, noise, seed=0, samples=1000, iterations=12, episodes=3, **extra):

@@ -81,9 +81,12 @@ def eigenvalue_error(Phi: torch.Tensor, Y: torch.Tensor, H: torch.Tensor, rank: 
     residual variance ``s^2 = |Y - Phi theta|^2 / (rows - rank)`` and the eigenvector v of
     lambda_min, ``lambda_min = c' theta`` with ``c = zbar(v)`` (the quadratic features of v), so
     ``se = s |(Phi'Phi)^+^(1/2) c|`` on the determined directions (column-scaled SVD). 0 where
-    rows <= rank; NaN propagates from a non-finite H.
+    rows <= rank; NaN where H or the rows are not finite (data that blew up decide nothing).
     """
     batch, rows, f = Phi.shape
+    finite = torch.isfinite(Phi).flatten(1).all(-1) & torch.isfinite(Y).all(-1)        # (batch,)
+    Phi = torch.where(finite.reshape(-1, 1, 1), Phi, torch.zeros_like(Phi))
+    Y = torch.where(finite.reshape(-1, 1), Y, torch.zeros_like(Y))
     theta = kernel_to_theta(H)
     resid = Y - (Phi * theta.unsqueeze(1)).sum(-1)
     rank = torch.full((batch,), f, dtype=torch.long, device=Phi.device) if rank is None else rank.to(Phi.device)
@@ -95,7 +98,8 @@ def eigenvalue_error(Phi: torch.Tensor, Y: torch.Tensor, H: torch.Tensor, rank: 
     inv = torch.where(keep, 1.0 / S.clamp_min(torch.finfo(Phi.dtype).tiny), torch.zeros_like(S))
     _, V = torch.linalg.eigh(torch.nan_to_num(H))
     c = quadratic_features(V[..., 0].unsqueeze(1))[:, 0] / col              # in scaled coordinates
-    return (s2 * (inv * (Vh @ c.unsqueeze(-1)).squeeze(-1)).pow(2).sum(-1)).sqrt()
+    se = (s2 * (inv * (Vh @ c.unsqueeze(-1)).squeeze(-1)).pow(2).sum(-1)).sqrt()
+    return torch.where(finite, se, torch.full_like(se, float("nan")))
 
 
 def positive_definite(M: torch.Tensor, rtol: float = 0.0, scale: torch.Tensor | None = None) -> torch.Tensor:
