@@ -59,3 +59,27 @@ def test_infinite_cost_is_null_in_json_and_inf_in_the_summary(tmp_path):
     row = next(line for line in text.splitlines() if line.startswith("excess cost"))
     assert row.split()[-3:] == ["inf"] * 3
     assert "closed loop stable        0/1 episode(s)" in text and "excess cost infinite in 1" in text
+
+
+def test_history_cost_recomputes_only_changed_gains_and_agrees_with_a_fresh_computation(tmp_path):
+    """The history's cost fields (IterationCost: J(K*) once, only the episodes whose K moved)
+    equal cost_fields computed afresh on the whole batch every iteration, while episodes of the
+    sweep stop at different iterations."""
+    from torch_msql.run.experiment import cost_fields
+    config = apply_overrides(load_config("configs/ro_sweep.yaml"), {
+        "cost.gamma": [0.009 + 0.04 * i for i in range(21)], "learner.max_iterations": 30, "evaluation.steps": 200, "logging.progress": "never",
+        "logging.tensorboard": False})
+    problem = build_problem(config)
+    truth = problem.ground_truth()
+    seen = []
+
+    def check(learner, record):
+        fresh = cost_fields(problem, learner.K, truth, full=False)
+        assert record["closed_loop_stable"] == fresh["closed_loop_stable"]
+        for a, b in zip(record["excess_cost"], fresh["excess_cost"]):
+            assert math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-300), (a, b)
+        seen.append(learner.active.sum().item())
+
+    result = run_experiment(config, tmp_path / "run", echo=False, on_iteration=check)
+    assert len(seen) == result["iteration"] >= 2
+    assert len(set(result["iterations"])) > 1          # some episodes finished before others

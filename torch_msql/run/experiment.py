@@ -41,7 +41,8 @@ from ..errors import ConfigError
 from ..formatting import json_floats as _floats, yaml_text
 from ..system.evaluation import closed_loop_radius, evaluation_rms
 from ..system.protocol import is_black_box, model_problem
-from ..system.policy_cost import cost_report
+from ..system.fused import subproblem
+from ..system.policy_cost import cost_report, initial_moment, policy_cost
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.status import evaluation_limits, flag_unstable_evaluation
@@ -150,13 +151,50 @@ def cost_fields(problem, K, truth, full: bool = True) -> dict:
     return out
 
 
-def _record(info, learner, truth) -> dict:
-    """One iteration's line of the history (errors None without a truth)."""
+class IterationCost:
+    """The cost fields of each history record (:func:`cost_fields` with ``full=False``) for a run
+    on ``problem`` with ``truth``: recomputed only for the episodes whose K changed since the
+    previous record (a finished episode's K stands still), with the initial moment and J(K*)
+    computed once. Two Lyapunov solves per episode per record were a quarter of a 4,096-episode
+    sweep (benchmarks/sweep.py)."""
+
+    def __init__(self, problem, truth):
+        self.model = model_problem(problem) if truth is not None else None
+        self.truth, self.K, self.excess, self.stable = truth, None, None, None
+        if self.model is not None:
+            self.Sigma0 = initial_moment(self.model)
+            self.J_star = policy_cost(self.model, truth.K, self.Sigma0)
+
+    def __call__(self, K: torch.Tensor) -> dict:
+        """``{"excess_cost", "closed_loop_stable"}`` of ``K (batch, m, nzp)``, JSON-ready."""
+        if self.model is None:
+            return {"excess_cost": None, "closed_loop_stable": None}
+        K = K.detach()
+        if self.K is None:
+            idx = torch.arange(K.shape[0])
+            self.excess = torch.full((K.shape[0],), math.inf, dtype=K.dtype)
+            self.stable = torch.zeros(K.shape[0], dtype=torch.bool)
+        else:                      # NaN rows count as changed (recomputed: inf, unstable)
+            idx = torch.nonzero(~(K == self.K).flatten(1).all(-1)).flatten().cpu()
+        if len(idx):
+            model = self.model if len(idx) == K.shape[0] else subproblem(self.model, idx.to(K.device))
+            t, m = self.truth, self.model.plant.ninputs
+            dev = idx.to(K.device)
+            report = cost_report(model, K[dev], t.K[dev], t.H[dev, -m:, -m:], self.Sigma0[dev], self.J_star[dev])
+            self.excess[idx], self.stable[idx] = report.excess.cpu(), report.stable.cpu()
+        self.K = K.clone()
+        return {"excess_cost": _floats(self.excess), "closed_loop_stable": self.stable.tolist()}
+
+
+def _record(info, learner, truth, cost: IterationCost | None = None) -> dict:
+    """One iteration's line of the history (errors None without a truth); ``cost``: the run's
+    :class:`IterationCost` (None: computed afresh)."""
+    costs = cost(learner.K) if cost is not None else cost_fields(learner.problem, learner.K, truth, full=False)
     return {
         "iteration": info.iteration, "N_j": info.N_j, "dH": _floats(info.dH),
         "H_error": truth_error(learner.H, truth, "H"),
         "K_error": truth_error(learner.K, truth, "K"),
-        **cost_fields(learner.problem, learner.K, truth, full=False),
+        **costs,
         "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond),
         **(info.history() if hasattr(info, "history") else {}),    # hybrid: its phase decisions
     }
@@ -310,10 +348,11 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
     start = time.perf_counter()
     wall = lambda: time.perf_counter() - start  # noqa: E731
     bar = _progress(config, learner.settings.max_iterations)
+    cost = IterationCost(problem, truth)
     try:
         while not learner.done and stop.requested is None:
             info = learner.step()
-            record = _record(info, learner, truth)
+            record = _record(info, learner, truth, cost)
             history.append(record)
             snap = snapshot(fingerprint, learner, problem, history, elapsed + wall())
             save_checkpoint(run_dir, snap)
