@@ -67,7 +67,8 @@ def test_history_cost_recomputes_only_changed_gains_and_agrees_with_a_fresh_comp
     sweep stop at different iterations."""
     from torch_msql.run.experiment import cost_fields
     config = apply_overrides(load_config("configs/ro_sweep.yaml"), {
-        "cost.gamma": [0.009 + 0.04 * i for i in range(21)], "learner.max_iterations": 30, "evaluation.steps": 200, "logging.progress": "never",
+        "cost.gamma": [0.009 + 0.04 * i for i in range(21)], "learner.max_iterations": 30,
+        "evaluation.steps": 200, "logging.progress": "never",
         "logging.tensorboard": False})
     problem = build_problem(config)
     truth = problem.ground_truth()
