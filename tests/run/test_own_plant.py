@@ -246,3 +246,11 @@ def test_measurement_noise_reaches_the_learner_but_not_the_evaluation(tmp_path):
                  tmp_path / "b")
     assert np.abs(np.array(noisy["K"]) - np.array(clean["K"])).max() > 1e-8
     assert np.isfinite(noisy["evaluation"]["tracking_rms"]).all()
+
+
+def test_chunks_of_a_plant_without_a_model_are_refused_before_anything_is_written(tmp_path):
+    from torch_msql.run.sharded import ScaleOut, run_sharded
+    pytest.importorskip("pyarrow")
+    with pytest.raises(MsqlInputError, match="--devices/--chunk-size: the plant .* cannot be cut"):
+        run_sharded(BASE, tmp_path / "run", scale=ScaleOut(chunk_size=8), echo=False)
+    assert not (tmp_path / "run").exists()

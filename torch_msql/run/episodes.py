@@ -15,7 +15,7 @@ from ..system.exosystem import Exosystem
 from ..system.plant import LinearPlant
 from ..system.problem import TrackingProblem
 
-__all__ = ["select_episodes", "split_range"]
+__all__ = ["select_episodes", "split_range", "check_cuttable"]
 
 
 def split_range(start: int, stop: int, parts: int) -> list[tuple[int, int]]:
@@ -26,13 +26,19 @@ def split_range(start: int, stop: int, parts: int) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:]))
 
 
+def check_cuttable(problem: TrackingProblem) -> None:
+    """Refuse (ConfigError) a problem whose plant cannot be cut into ranges of episodes: only a
+    :class:`LinearPlant` can (a plant seen through reset/step keeps its episodes to itself)."""
+    if type(problem.plant) is not LinearPlant:
+        raise ConfigError(f"--devices/--chunk-size: the plant {type(problem.plant).__name__} cannot be "
+                          "cut into ranges of episodes; run it in one process without --chunk-size")
+
+
 def select_episodes(problem: TrackingProblem, start: int, stop: int) -> TrackingProblem:
     """Episodes ``start ... stop - 1`` of ``problem`` (global indices kept), with its noise."""
     if not 0 <= start < stop <= problem.batch:
         raise ValueError(f"episodes {start}..{stop - 1} are not in a batch of {problem.batch}")
-    if type(problem.plant) is not LinearPlant:
-        raise ConfigError(f"--devices/--chunk-size: the plant {type(problem.plant).__name__} cannot be "
-                          "cut into ranges of episodes; run it in one process without --chunk-size")
+    check_cuttable(problem)
     cut = lambda t: t[start:stop].clone()  # noqa: E731
     p, e = problem.plant, problem.exo
     part = TrackingProblem(LinearPlant(cut(p.A), cut(p.B), cut(p.C)), Exosystem(cut(e.F), cut(e.w0), cut(e.Cr)),

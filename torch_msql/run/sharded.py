@@ -45,7 +45,7 @@ import yaml
 from ..errors import ConfigError, MsqlInputError
 from .build import build_problem, initial_guess
 from .checkpoint import CHECKPOINT
-from .episodes import split_range
+from .episodes import check_cuttable, split_range
 from .exits import INTERRUPTS, Interrupted, signal_name
 from .experiment import RunInterrupted, _Logger, run_experiment
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
@@ -214,6 +214,7 @@ def run_sharded(config: dict, run_dir=None, *, root="runs", scale: ScaleOut, res
     if scale.chunk_size is not None:
         _pyarrow()                                   # missing: say so before any learning
     problem = build_problem(config)                  # the whole sweep, checked (cheap: no data)
+    check_cuttable(problem)                          # before the run folder opens
     initial_guess(config, problem)
     total = problem.batch
     del problem
