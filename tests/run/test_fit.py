@@ -375,3 +375,27 @@ def test_export_of_a_fit_run_takes_its_sizes_from_the_log(tmp_path, capsys, reco
     assert (c.window, c.noutputs, c.nexo, c.dt) == (N, 2, 2, None)
     np.testing.assert_array_equal(c.K.numpy(), np.array(result(tmp_path / "run")["K"][0]))
     assert rel_error(c.K.numpy(), recorded[1]) < K_RTOL
+
+
+def test_instrumental_variables_refused_on_a_log(tmp_path, capsys, recorded):
+    """iv needs the behaviour's gain to read the probing off the data; a log has no such gain."""
+    data = write_csv(tmp_path / "log.csv", recorded[0])
+    code, out = run_fit(capsys, write_config(tmp_path), data, tmp_path / "run", "--set", "learner.estimator=iv")
+    assert code == 2 and out.err.count("\n") == 1 and "learner.estimator: iv" in out.err
+    assert not (tmp_path / "run").exists()
+
+
+def test_value_iteration_on_a_log_never_holds_an_update(tmp_path, capsys, monkeypatch, recorded):
+    """The same rows come back every iteration, so a held update would be held for good: the
+    safety hold (and its refusal of a kernel whose H_uu is not positive definite) is off there."""
+    from torch_msql.learning.value_iteration import MultistepQLearner
+    data = write_csv(tmp_path / "log.csv", recorded[0])
+    seen, original = [], MultistepQLearner.judge
+
+    def judge(self, *args):
+        seen.append(self.restarts)
+        return original(self, *args)
+
+    monkeypatch.setattr(MultistepQLearner, "judge", judge)
+    code, _ = run_fit(capsys, write_config(tmp_path), data, tmp_path / "run")
+    assert code == 0 and seen and not any(seen)

@@ -290,8 +290,10 @@ class MultistepQLearner(IterativeLearner):
 
     @property
     def restarts(self) -> bool:
-        """Each iteration's behaviour starts afresh from x0 (window_start with restart)."""
-        return self.settings.schedule == "window_start" and self.settings.restart
+        """Each iteration's behaviour starts afresh from x0 (window_start with restart). Never on
+        rows from a log (no behaviour state, :mod:`torch_msql.run.fit`): the next iteration sees
+        the same rows, so an update held there would be held for good."""
+        return self.settings.schedule == "window_start" and self.settings.restart and self.state is not None
 
     def hold(self, held: torch.Tensor) -> None:
         """The held episodes: where the running gain grew, H halfway back to the safe kernel

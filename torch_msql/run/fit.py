@@ -106,6 +106,10 @@ def resolve_fit_config(raw: dict, overrides: list[str] | None = None) -> tuple[d
                           "sum the costs of the next N_j logged actions as if the evaluated policy had "
                           "taken them; a log holds the recorder's actions (off-policy data), so the targets "
                           "would be biased. Set learner.beta: 0 (one-step value iteration, the default here)")
+    if config["learner"]["estimator"] == "iv":
+        raise ConfigError("learner.estimator: iv reads the probing off the data with the behaviour's gain, "
+                          "which a log does not hold (the recorder's controller is unknown); use "
+                          "learner.estimator: lstsq")
     return config, given
 
 
