@@ -166,3 +166,16 @@ def test_improvement_gap_is_a_tight_lower_bound(paper3):
         assert bool((gap > 0).all()) and bool((gap <= excess * (1 + 1e-9)).all()), (gap, excess)
         if eps < 1e-2:
             assert torch.allclose(gap, excess, rtol=1e-2), (gap, excess)
+
+
+def test_loop_spectrum_is_the_radius_and_the_reference_generators(paper3):
+    """cost_report takes rho(A_K) on S as max(closed-loop radius, rho(F)) (w is driven by nothing
+    else): checked against the eigenvalues of A_K itself, for stabilizing and destabilizing gains
+    (radius up to about 2) and an unstable-looking F (a sinusoid: rho(F) = 1)."""
+    from torch_msql.system.evaluation import closed_loop_radius
+    truth = paper3.ground_truth()
+    for name, K in {**_gains(truth), "-10 y": torch.zeros_like(truth.K).index_fill_(-1, torch.tensor([2]), -10.0),
+                    "3 K*": 3.0 * truth.K}.items():
+        direct = torch.linalg.eigvals(loop_maps(paper3, K).A).abs().amax(-1)
+        split = torch.maximum(closed_loop_radius(paper3, K), torch.linalg.eigvals(paper3.exo.F).abs().amax(-1))
+        assert torch.allclose(direct, split, rtol=1e-9, atol=0), (name, direct, split)

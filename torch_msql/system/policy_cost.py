@@ -115,12 +115,15 @@ def initial_moment(problem: TrackingProblem, state_scale: float = 1.0, input_sca
     return L @ L.transpose(-1, -2)
 
 
-def stein(A: torch.Tensor, W: torch.Tensor, gamma: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def stein(A: torch.Tensor, W: torch.Tensor, gamma: torch.Tensor,
+          rho: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``P = sum_k gamma^k (A^k)' W A^k`` for ``A, W (batch, D, D)``, ``gamma (batch,)``, by
     doubling; also ``finite (batch,)``: ``sqrt(gamma) rho(A) < 1`` (elsewhere P is NaN: the
-    series diverges)."""
+    series diverges). ``rho (batch,)``: the spectral radius of A where already known."""
     G = gamma.to(A.dtype).sqrt().reshape(-1, 1, 1) * A
-    finite = torch.linalg.eigvals(G).abs().amax(-1) < 1.0
+    if rho is None:
+        rho = torch.linalg.eigvals(A).abs().amax(-1)
+    finite = gamma.to(A.dtype).sqrt() * rho.to(A.dtype) < 1.0
     G = torch.where(finite.reshape(-1, 1, 1), G, torch.zeros_like(G))   # keep the loop finite
     P = W.clone()
     eps = torch.finfo(A.dtype).eps
@@ -134,9 +137,9 @@ def stein(A: torch.Tensor, W: torch.Tensor, gamma: torch.Tensor) -> tuple[torch.
     return torch.where(finite.reshape(-1, 1, 1), P, torch.full_like(P, math.nan)), finite
 
 
-def _cost(maps: LoopMaps, Wd: torch.Tensor, Sigma0: torch.Tensor,
-          gamma: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    P, finite = stein(maps.A, Wd, gamma)
+def _cost(maps: LoopMaps, Wd: torch.Tensor, Sigma0: torch.Tensor, gamma: torch.Tensor,
+          rho: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    P, finite = stein(maps.A, Wd, gamma, rho)
     J = (P * Sigma0).sum((-2, -1))
     return torch.where(finite, J, torch.full_like(J, math.inf)), finite
 
@@ -186,9 +189,12 @@ def cost_report(problem: TrackingProblem, K: torch.Tensor, K_star: torch.Tensor,
             J_star, _ = _cost(star, W, Sigma0, problem.gamma)
         maps = loop_maps(problem, K)
         Cd = maps.Cu - star.Cu                                        # S -> u - u* = -(K - K*) zp
-        adv, finite = _cost(maps, Cd @ Huu_star @ Cd.transpose(-1, -2), Sigma0, problem.gamma)
-        excess = adv / J_star
+        # S's w block is driven by nothing else (w[k+1] = F w[k]), so the spectrum of the loop on S
+        # is that of the loop without the reference (the radius) and that of F: one eigvals less
         radius = closed_loop_radius(problem, K)
+        rho = torch.maximum(radius, torch.linalg.eigvals(problem.exo.F).abs().amax(-1).to(radius))
+        adv, finite = _cost(maps, Cd @ Huu_star @ Cd.transpose(-1, -2), Sigma0, problem.gamma, rho)
+        excess = adv / J_star
         inf = torch.full_like(excess, math.inf)
         finite = finite & good
         return CostReport(torch.where(finite, excess, inf), torch.where(finite, J_star + adv, inf), J_star,
