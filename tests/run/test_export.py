@@ -106,6 +106,9 @@ def test_bad_run_dirs_exit_2_with_one_line(tmp_path, capsys, runs):
     (stopped / "config.yaml").write_text((runs["mimo"] / "config.yaml").read_text())
     (stopped / "result.json").write_text(json.dumps({"run_state": "interrupted", "K": None}))
     assert "no learned K" in _one_line_error(capsys, ["--run-dir", str(stopped), "--out", out])
+    (stopped / "result.json").write_text(json.dumps({"run_state": "completed", "episodes": 16,
+                                                     "tables": {"arrays": "arrays.npz"}}))    # a chunked sweep
+    assert "keeps K in arrays.npz" in _one_line_error(capsys, ["--run-dir", str(stopped), "--out", out])
     (stopped / "result.json").write_text("{not json")
     assert "result.json cannot be read" in _one_line_error(capsys, ["--run-dir", str(stopped), "--out", out])
     assert "out of range" in _one_line_error(capsys, ["--run-dir", str(runs["paper"]), "--episode", "2",

@@ -99,6 +99,9 @@ def load_run_controller(run_dir: str | Path, episode: int = 0) -> RunController:
     result = _read(run_dir, "result.json", json.loads)
     if not isinstance(config, dict) or not isinstance(result, dict):
         raise ConfigError(f"{where}: config.yaml and result.json must each hold a mapping")
+    if result.get("K") is None and result.get("tables"):      # a chunked sweep: K in arrays.npz
+        raise ConfigError(f"{where}: a run in chunks keeps K in arrays.npz, not in result.json; export "
+                          "from the folder of the chunk that holds the episode (shards/rank_R/chunk_J)")
     if result.get("K") is None:
         raise ConfigError(f"{where}: result.json has no learned K (run_state {result.get('run_state')!r}); "
                           "export needs a run that learned a gain")

@@ -50,7 +50,7 @@ from .build import DTYPES, _build_plant, build_problem, initial_guess, learner_s
 from .config import apply_overrides, parse_override
 from .datafile import DataError, Recording, load_recording
 from .exits import command_parser, run_main
-from .experiment import _Logger
+from .experiment import _Logger, set_threads
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from .summary import format_summary
 
@@ -295,6 +295,7 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     :func:`resolve_fit_config`); returns the result written to ``run_dir``/result.json."""
     start = time.perf_counter()
     torch.manual_seed(config["seed"])
+    set_threads(config.get("threads", 0))
     like = dict(dtype=DTYPES[config["dtype"]], device=resolve_device(config["device"]))
     rec = load_recording(data)
     where = f"--data {str(data)!r}"
