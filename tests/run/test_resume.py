@@ -268,3 +268,30 @@ def test_interrupt_inside_an_iteration_keeps_the_last_completed(tmp_path, capsys
     assert train.main(["--resume", str(run_dir)]) == 0
     capsys.readouterr()
     assert _strip(_read(run_dir)) == _strip(uninterrupted)
+
+
+@pytest.mark.slow
+def test_resume_keeps_the_safety_hold_state(tmp_path, capsys):
+    """Measurement noise 1e-2 at gamma 0.9 makes value iteration hold updates (.safety): the held
+    counts, streaks and the last safe kernel travel in the checkpoint, so a run interrupted after
+    a hold and resumed ends exactly as the uninterrupted one (FORMAT 3, keyed draws)."""
+    from torch_msql.run.config import apply_overrides, load_config
+    config = apply_overrides(load_config(ROOT / "configs" / "paper_gamma09.yaml"), {
+        "learner.samples": 200, "learner.beta": 0.0, "learner.max_iterations": 6,
+        "learner.exploration.signal": "gaussian", "learner.exploration.scale": 0.05,
+        "noise.measurement": [1e-2, 1e-2], "evaluation.steps": 100, "logging.tensorboard": False,
+        "logging.progress": "never"})
+    full = train.run_experiment(config, tmp_path / "full", echo=False)
+    assert sum(d["held"] for d in full["status_detail"]) > 0, full["status_detail"]
+    held_before = {}
+
+    def hook(learner, record):
+        held_before[record["iteration"]] = int(learner.safety.count.sum())
+        _interrupt_at(3)(learner, record)
+
+    with pytest.raises(train.RunInterrupted):
+        train.run_experiment(config, tmp_path / "run", echo=False, on_iteration=hook)
+    assert held_before[3] > 0                        # the checkpoint holds a nonzero safety state
+    assert train.main(["--resume", str(tmp_path / "run")]) == 0
+    capsys.readouterr()
+    assert _strip(_read(tmp_path / "run")) == _strip(_read(tmp_path / "full"))
