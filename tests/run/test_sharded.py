@@ -263,3 +263,16 @@ def test_merge_keeps_global_order_and_fills_stopped_shards():
     assert merged["episodes"] == 3 and merged["iteration"] == 2 and merged["learn_time_s"] == 3.0
     assert merged["history"] == [{"iteration": 1, "N_j": 3, "dH": [0.5, 0.6, 0.7]},
                                  {"iteration": 2, "N_j": 4, "dH": [None, None, 0.8]}]
+
+
+def test_merged_tensorboard_record_keeps_infinite_costs_and_skips_stopped_pieces():
+    """In a merged history record, None in closed_loop_stable marks a stopped piece's episode (left
+    out), None in excess_cost beside a present episode is an infinite cost (kept as inf)."""
+    from torch_msql.run.sharded import _loggable
+    record = {"iteration": 3, "N_j": 1, "dH": [1e-3, None, None], "rank": [6, None, None],
+              "excess_cost": [1e-4, None, None], "closed_loop_stable": [True, False, None]}
+    out = _loggable(record)
+    assert out["closed_loop_stable"] == [True, False] and out["excess_cost"] == [1e-4, None]
+    assert out["dH"] == [1e-3] and out["rank"] == [6]
+    gone = _loggable({**record, "closed_loop_stable": [None] * 3, "excess_cost": [None] * 3})
+    assert gone["excess_cost"] is None and gone["closed_loop_stable"] == []

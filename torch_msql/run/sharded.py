@@ -365,10 +365,22 @@ def _log_merged(run_dir: Path, config: dict, result: dict) -> None:
     tags = SimpleNamespace(has_kernel=not bptt, schedule_tag="schedule/bptt_horizon" if bptt else "schedule/N_j")
     logger = _Logger(run_dir, config["logging"]["tensorboard"], config, tags)
     for record in result["history"]:
-        logger.iteration(record["iteration"], {k: ([v for v in vals if v is not None] or [math.nan])
-                                               if isinstance(vals, list) else vals
-                                               for k, vals in record.items()})
+        logger.iteration(record["iteration"], _loggable(record))
     logger.close(result)
+
+
+def _loggable(record: dict) -> dict:
+    """A merged history record for :class:`_Logger`: the None of the episodes of pieces that had
+    stopped left out; the excess cost keeps its None (infinite cost) where the episode is there,
+    aligned with ``closed_loop_stable``, whose None marks a stopped piece's episodes."""
+    out = {k: ([v for v in vals if v is not None] or [math.nan]) if isinstance(vals, list) else vals
+           for k, vals in record.items()}
+    stable = record.get("closed_loop_stable")
+    if isinstance(stable, list):
+        kept = [b for b, s in enumerate(stable) if s is not None]
+        out["closed_loop_stable"] = [stable[b] for b in kept]
+        out["excess_cost"] = [record["excess_cost"][b] for b in kept] if kept else None
+    return out
 
 
 # -- chunked: Parquet table and NPZ arrays ----------------------------------------------------
