@@ -276,3 +276,13 @@ def test_merged_tensorboard_record_keeps_infinite_costs_and_skips_stopped_pieces
     assert out["dH"] == [1e-3] and out["rank"] == [6]
     gone = _loggable({**record, "closed_loop_stable": [None] * 3, "excess_cost": [None] * 3})
     assert gone["excess_cost"] is None and gone["closed_loop_stable"] == []
+
+
+def test_parquet_columns_take_every_status_detail_field():
+    """A field that only some statuses have (here ``held`` on the second episode) is a column too,
+    None where an episode lacks it."""
+    from torch_msql.run.sharded import _scalar_columns
+    piece = {"status": ["ok", "held_gain"], "status_detail": [{"status": "ok", "rank": 6},
+                                                                {"status": "held_gain", "rank": 5, "held": 2}]}
+    columns = _scalar_columns(piece, 2)
+    assert columns["status_detail.held"] == [None, 2] and columns["status_detail.rank"] == [6, 5]

@@ -420,7 +420,7 @@ def _scalar_columns(result: dict, size: int, prefix: str = "") -> dict[str, list
             if all(v is None or isinstance(v, (bool, int, float, str)) for v in value):
                 columns[name] = value
             elif all(isinstance(v, dict) for v in value):       # status_detail: its scalar fields
-                for field in value[0]:
+                for field in dict.fromkeys(f for v in value for f in v):    # of every status there
                     column = [v.get(field) for v in value]
                     if all(c is None or isinstance(c, (bool, int, float, str)) for c in column):
                         columns[f"{name}.{field}"] = column
