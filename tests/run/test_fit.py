@@ -136,6 +136,10 @@ def test_config_plant_is_the_validation_truth(tmp_path, capsys, recorded):
     assert res["K_error"][0] < K_RTOL * np.abs(K_star).max()
     assert res["validation"] == {"plant": "config", "reference": "config"}
     assert {"error/K_max", "error/H_max", "eval/tracking_rms_max"} <= _scalar_tags(tmp_path / "run")
+    # the excess cost on the validation model, as train reports it: K within 1e-6 of K* costs at
+    # most about (1e-6)^2 relative (quadratic near K*), and the loop is stable
+    assert 0.0 <= res["excess_cost"][0] < 1e-8 and res["closed_loop_stable"] == [True]
+    assert "excess cost J(K)/J(K*)-1" in out.out
     assert res["evaluation"]["tracking_rms"][0] == pytest.approx(res["evaluation"]["tracking_rms_star"][0],
                                                                  rel=1e-6)
 

@@ -50,7 +50,7 @@ from .build import DTYPES, _build_plant, build_problem, initial_guess, learner_s
 from .config import apply_overrides, parse_override
 from .datafile import DataError, Recording, load_recording
 from .exits import command_parser, run_main
-from .experiment import _Logger, set_threads
+from .experiment import _Logger, cost_fields, set_threads
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from .summary import format_summary
 
@@ -269,6 +269,9 @@ def _result(config, data_info: dict, learner, vproblem, truth, source, history, 
         "status": [d["status"] for d in details], "status_detail": details,
         "iterations": learner.iterations.tolist(), "transitions": learner.transitions.tolist(),
         "riccati_residual": _floats(truth.residual) if truth is not None else None,
+        # the excess cost J(K)/J(K*) - 1 and the stability on the validation model, as train has them
+        **(cost_fields(vproblem, learner.K, truth) if truth is not None
+           else {"excess_cost": None, "closed_loop_stable": None}),
         "closed_loop_radius": radius, "history": history, "evaluation": evaluation,
         "learn_time_s": learn_time, "data": data_info,
         "truth": source if truth is not None else None,
