@@ -50,7 +50,7 @@ from .build import DTYPES, _build_plant, build_problem, initial_guess, learner_s
 from .config import apply_overrides, parse_override
 from .datafile import DataError, Recording, load_recording
 from .exits import command_parser, run_main
-from .experiment import _Logger
+from .experiment import _Logger, cost_fields, set_threads
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from .summary import format_summary
 
@@ -106,6 +106,10 @@ def resolve_fit_config(raw: dict, overrides: list[str] | None = None) -> tuple[d
                           "sum the costs of the next N_j logged actions as if the evaluated policy had "
                           "taken them; a log holds the recorder's actions (off-policy data), so the targets "
                           "would be biased. Set learner.beta: 0 (one-step value iteration, the default here)")
+    if config["learner"]["estimator"] == "iv":
+        raise ConfigError("learner.estimator: iv reads the probing off the data with the behaviour's gain, "
+                          "which a log does not hold (the recorder's controller is unknown); use "
+                          "learner.estimator: lstsq")
     return config, given
 
 
@@ -265,6 +269,9 @@ def _result(config, data_info: dict, learner, vproblem, truth, source, history, 
         "status": [d["status"] for d in details], "status_detail": details,
         "iterations": learner.iterations.tolist(), "transitions": learner.transitions.tolist(),
         "riccati_residual": _floats(truth.residual) if truth is not None else None,
+        # the excess cost J(K)/J(K*) - 1 and the stability on the validation model, as train has them
+        **(cost_fields(vproblem, learner.K, truth) if truth is not None
+           else {"excess_cost": None, "closed_loop_stable": None}),
         "closed_loop_radius": radius, "history": history, "evaluation": evaluation,
         "learn_time_s": learn_time, "data": data_info,
         "truth": source if truth is not None else None,
@@ -291,6 +298,7 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     :func:`resolve_fit_config`); returns the result written to ``run_dir``/result.json."""
     start = time.perf_counter()
     torch.manual_seed(config["seed"])
+    set_threads(config.get("threads", 0))
     like = dict(dtype=DTYPES[config["dtype"]], device=resolve_device(config["device"]))
     rec = load_recording(data)
     where = f"--data {str(data)!r}"

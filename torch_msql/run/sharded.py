@@ -45,7 +45,7 @@ import yaml
 from ..errors import ConfigError, MsqlInputError
 from .build import build_problem, initial_guess
 from .checkpoint import CHECKPOINT
-from .episodes import split_range
+from .episodes import check_cuttable, split_range
 from .exits import INTERRUPTS, Interrupted, signal_name
 from .experiment import RunInterrupted, _Logger, run_experiment
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
@@ -214,6 +214,7 @@ def run_sharded(config: dict, run_dir=None, *, root="runs", scale: ScaleOut, res
     if scale.chunk_size is not None:
         _pyarrow()                                   # missing: say so before any learning
     problem = build_problem(config)                  # the whole sweep, checked (cheap: no data)
+    check_cuttable(problem)                          # before the run folder opens
     initial_guess(config, problem)
     total = problem.batch
     del problem
@@ -364,10 +365,22 @@ def _log_merged(run_dir: Path, config: dict, result: dict) -> None:
     tags = SimpleNamespace(has_kernel=not bptt, schedule_tag="schedule/bptt_horizon" if bptt else "schedule/N_j")
     logger = _Logger(run_dir, config["logging"]["tensorboard"], config, tags)
     for record in result["history"]:
-        logger.iteration(record["iteration"], {k: ([v for v in vals if v is not None] or [math.nan])
-                                               if isinstance(vals, list) else vals
-                                               for k, vals in record.items()})
+        logger.iteration(record["iteration"], _loggable(record))
     logger.close(result)
+
+
+def _loggable(record: dict) -> dict:
+    """A merged history record for :class:`_Logger`: the None of the episodes of pieces that had
+    stopped left out; the excess cost keeps its None (infinite cost) where the episode is there,
+    aligned with ``closed_loop_stable``, whose None marks a stopped piece's episodes."""
+    out = {k: ([v for v in vals if v is not None] or [math.nan]) if isinstance(vals, list) else vals
+           for k, vals in record.items()}
+    stable = record.get("closed_loop_stable")
+    if isinstance(stable, list):
+        kept = [b for b, s in enumerate(stable) if s is not None]
+        out["closed_loop_stable"] = [stable[b] for b in kept]
+        out["excess_cost"] = [record["excess_cost"][b] for b in kept] if kept else None
+    return out
 
 
 # -- chunked: Parquet table and NPZ arrays ----------------------------------------------------
@@ -407,7 +420,7 @@ def _scalar_columns(result: dict, size: int, prefix: str = "") -> dict[str, list
             if all(v is None or isinstance(v, (bool, int, float, str)) for v in value):
                 columns[name] = value
             elif all(isinstance(v, dict) for v in value):       # status_detail: its scalar fields
-                for field in value[0]:
+                for field in dict.fromkeys(f for v in value for f in v):    # of every status there
                     column = [v.get(field) for v in value]
                     if all(c is None or isinstance(c, (bool, int, float, str)) for c in column):
                         columns[f"{name}.{field}"] = column
