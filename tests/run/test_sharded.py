@@ -286,3 +286,29 @@ def test_parquet_columns_take_every_status_detail_field():
                                                                 {"status": "held_gain", "rank": 5, "held": 2}]}
     columns = _scalar_columns(piece, 2)
     assert columns["status_detail.held"] == [None, 2] and columns["status_detail.rank"] == [6, 5]
+
+
+def test_chunked_table_keeps_columns_a_later_chunk_first_has(tmp_path):
+    """The Parquet schema is the union over the chunks: a status field only the second chunk's
+    episodes have, and a column of ints in one chunk and floats in the other, both survive."""
+    pq = pytest.importorskip("pyarrow.parquet")
+    from torch_msql.run.sharded import _stream_chunks
+
+    def piece(detail, iterations):
+        eye = [[[1.0, 0.0], [0.0, 1.0]]] * 2
+        return {"run_state": "completed", "status": [d["status"] for d in detail], "status_detail": detail,
+                "iterations": iterations, "learn_time_s": 0.1, "iteration": 3, "H_error": [1e-12, 2e-12],
+                "K_error": [1e-10, 3e-10], "H": eye, "K": eye, "H_star": eye, "K_star": eye}
+
+    first = piece([{"status": "ok", "iteration": 3}] * 2, [3, 3])
+    second = piece([{"status": "ok", "iteration": 2}, {"status": "held_gain", "iteration": 3, "held": 4}], [2.0, 3.5])
+    for name, result in (("c0", first), ("c1", second)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "result.json").write_text(json.dumps(result))
+    config = {"name": "t", "learner": {"method": "value_iteration", "exploration": {"schedule": "window_start"}}}
+    summary = _stream_chunks(config, tmp_path, [(0, 2, "c0"), (2, 4, "c1")], 4)
+    assert summary["run_state"] == "completed"
+    table = pq.read_table(tmp_path / "episodes.parquet").to_pydict()
+    assert table["status_detail.held"] == [None, None, None, 4]
+    assert table["iterations"] == [3.0, 3.0, 2.0, 3.5]
+    assert table["episode"] == [0, 1, 2, 3]

@@ -480,16 +480,14 @@ def _stream_chunks(config: dict, run_dir: Path, parts, total: int) -> dict:
             states.append(piece)
             if piece is None or piece.get("run_state") != "completed":
                 break
-            columns = {"episode": list(range(a, b)), **{k: v[a:b] for k, v in params.items()},
-                       **_scalar_columns(piece, b - a)}
+            columns = _piece_columns(piece, params, a, b)
             if writer is None:
-                fields = [pa.field(k, _arrow_type(pa, v)) for k, v in columns.items()]
-                schema = pa.schema(fields)
+                schema = _union_schema(pa, run_dir, parts, params)
                 writer = pq.ParquetWriter(table_tmp, schema)
                 for name in ARRAYS:
                     npz.open(name, _as_array(piece[name]).shape[1:])
-            table = pa.table({f.name: pa.array(columns.get(f.name, [None] * (b - a)), type=f.type)
-                              for f in schema})
+            table = pa.table({f.name: pa.array(_cells(columns.get(f.name, [None] * (b - a)), f.type == pa.string()),
+                                               type=f.type) for f in schema})
             writer.write_table(table)
             for name in ARRAYS:
                 npz.add(name, _as_array(piece[name]))
@@ -520,8 +518,35 @@ def _stream_chunks(config: dict, run_dir: Path, parts, total: int) -> dict:
     }
 
 
-def _arrow_type(pa, values: list):
-    kinds = {type(v) for v in values if v is not None}
+def _piece_columns(piece: dict, params: dict, a: int, b: int) -> dict[str, list]:
+    """The table's columns of the piece of episodes ``a ... b - 1``."""
+    return {"episode": list(range(a, b)), **{k: v[a:b] for k, v in params.items()},
+            **_scalar_columns(piece, b - a)}
+
+
+def _union_schema(pa, run_dir: Path, parts, params: dict):
+    """The table's schema over every piece that completed, read once before the table is written:
+    a column that only a later chunk has (a status field of a status the first chunk did not
+    reach) is kept, and a column with ints in one chunk and floats in another is float."""
+    kinds: dict[str, set] = {}
+    for a, b, folder in parts:
+        piece = _load(run_dir / folder)
+        if piece is None or piece.get("run_state") != "completed":
+            break                             # the table is not kept then (written on completion)
+        for name, values in _piece_columns(piece, params, a, b).items():
+            kinds.setdefault(name, set()).update(type(v) for v in values if v is not None)
+    return pa.schema([pa.field(name, _arrow_kind(pa, k)) for name, k in kinds.items()])
+
+
+def _cells(values: list, as_text: bool) -> list:
+    """A column's values, as text where the column is text (a mix of strings and numbers)."""
+    return [None if v is None else str(v) for v in values] if as_text else values
+
+
+def _arrow_kind(pa, kinds: set):
+    """The column type of values of these Python types (text where they mix beyond numbers)."""
+    if bool in kinds and kinds != {bool}:
+        return pa.string()
     if kinds == {bool}:
         return pa.bool_()
     if kinds == {int}:
