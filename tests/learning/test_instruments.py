@@ -88,6 +88,15 @@ def test_iv_refuses_bursts():
         build_learner(config, problem, build_probing(config, problem))
 
 
+@pytest.mark.parametrize("method", ["identify", "critic", "bptt"])
+def test_iv_is_refused_by_methods_that_do_not_use_it(method):
+    config = apply_overrides(load_config(CONFIGS / "unstable.yaml"),
+                             ["learner.estimator=iv", f"learner.method={method}"])
+    problem = build_problem(config)
+    with pytest.raises(ConfigError, match=f"learner.method {method} does not use it"):
+        build_learner(config, problem, build_probing(config, problem))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name, overrides", [
     ("paper_gamma09.yaml", PAPER09 + ["learner.samples=400", "learner.max_iterations=10"]),

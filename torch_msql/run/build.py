@@ -455,4 +455,12 @@ register("hybrid", "VI until the data show an admissible gain, then PI", kernel_
 def build_learner(config: dict, problem: TrackingProblem, probing: Probing | None = None) -> IterativeLearner:
     """The learner named by ``learner.method`` (see :data:`LEARNERS`). ``probing``: use this
     instead of the config's (for instance one that records)."""
-    return LEARNERS[config["learner"]["method"]].build(config, problem, probing)
+    method = config["learner"]["method"]
+    if config["learner"]["estimator"] == "iv" and method not in IV_METHODS:
+        raise ConfigError(f"learner.estimator: iv is the Bellman least squares of {', '.join(IV_METHODS)}; "
+                          f"learner.method {method} does not use it (set learner.estimator: lstsq)")
+    return LEARNERS[method].build(config, problem, probing)
+
+
+# The learners whose Bellman least squares learner.estimator chooses.
+IV_METHODS = ("value_iteration", "hybrid", "policy_iteration")
