@@ -5,8 +5,8 @@ In a sweep many episodes converge iterations before the last one does; without t
 them still simulates its rows and solves its least squares every iteration, only to be masked
 out. :class:`ActiveSubset` narrows a value-iteration learner to its active episodes for the
 collect-and-solve of one iteration and widens what it produced back to the whole batch. The
-random draws stay those of the whole batch (the probing and the noise draw for every episode
-and hand the active ones theirs), so the active episodes see exactly the numbers they would
+random draws are keyed per episode (:mod:`torch_msql.system.draws`), so the probing and the
+noise draw for the active episodes alone and still give them exactly the numbers they would
 have seen among all of them (tests/learning/test_active.py).
 
 Used only where it cannot change a result: the plant is a :class:`LinearPlant` with no step
@@ -24,6 +24,7 @@ from ..system.problem import LoopState
 from ..system.reconstruction import Window
 from .identifiability import Invariants, NullSpace
 from .lstsq import LstsqResult
+from .probing import Probing
 
 __all__ = ["ENABLED", "ActiveSubset", "scatter_result"]
 
@@ -32,7 +33,8 @@ ENABLED = True
 
 
 class _SubsetProbing:
-    """A :class:`~.probing.Probing` that draws for the whole batch and returns rows ``idx``."""
+    """A probing without :meth:`~.probing.Probing.select` (a caller's own): it draws for the whole
+    batch and returns rows ``idx``."""
 
     def __init__(self, inner, idx: torch.Tensor):
         self._inner, self._idx = inner, idx
@@ -40,31 +42,6 @@ class _SubsetProbing:
     def __call__(self, k: int) -> torch.Tensor:
         draw = self._inner(k)
         return draw[self._idx.to(draw.device)]
-
-    def __getattr__(self, name):
-        return getattr(self._inner, name)
-
-
-class _SubsetNoise:
-    """A :class:`~torch_msql.system.noise.Noise` that draws for the whole batch (``batch``) and
-    adds rows ``idx`` (the draw of a zero signal is the draw itself, exactly)."""
-
-    def __init__(self, inner, idx: torch.Tensor, batch: int):
-        self._inner, self._idx, self._batch = inner, idx, batch
-        self.measurement, self.process = inner.measurement[idx.cpu()], inner.process[idx.cpu()]
-
-    def _full(self, like: torch.Tensor) -> torch.Tensor:
-        return torch.zeros((self._batch, *like.shape[1:]), dtype=like.dtype, device=like.device)
-
-    def measure(self, y: torch.Tensor) -> torch.Tensor:
-        if not bool((self._inner.measurement > 0).any()):
-            return y
-        return y + self._inner.measure(self._full(y))[self._idx]
-
-    def disturb(self, x_next: torch.Tensor) -> torch.Tensor:
-        if not bool((self._inner.process > 0).any()):
-            return x_next
-        return x_next + self._inner.disturb(self._full(x_next))[self._idx]
 
     def __getattr__(self, name):
         return getattr(self._inner, name)
@@ -115,12 +92,11 @@ class ActiveSubset:
     def __enter__(self) -> "ActiveSubset":
         L, idx = self.learner, self.idx
         self.saved = {k: getattr(L, k) for k in ("problem", "H", "K", "probing", "exo_invariants", "state")}
-        batch = L.problem.batch
         sub = subproblem(L.problem, idx)
         if L.problem.noise is not None:
-            sub.noise = _SubsetNoise(L.problem.noise, idx, batch)
+            sub.noise = L.problem.noise.subset(idx)       # keyed draws: the active episodes' alone
         L.problem, L.H, L.K = sub, L.H[idx], L.K[idx]
-        L.probing = _SubsetProbing(L.probing, idx)
+        L.probing = L.probing.select(idx) if isinstance(L.probing, Probing) else _SubsetProbing(L.probing, idx)
         L.exo_invariants = L.exo_invariants[idx]
         L.state = _index_state(L.state, idx)
         return self

@@ -65,6 +65,13 @@ class Probing:
         value = 7 * torch.sin(t) + 5 * torch.cos(2 * t) + 9 * torch.sin(8 * t) + 2 * torch.cos(6 * t)
         return (self.scale * value).to(self.device)
 
+    def select(self, idx: torch.Tensor) -> "Probing":
+        """The probing of episodes ``idx (k,)`` of this batch: the same draws (keyed by their
+        global indices), made for those episodes alone."""
+        idx = idx.cpu()
+        return Probing(self.signal, self.scale[idx], len(idx), self.ninputs, seed=self.seed, dtype=self.dtype,
+                       device=self.device, episodes=self.episodes[idx])
+
     def state_dict(self) -> dict:
         """The draws are a function of (seed, episode, k): the learner's k is the whole state."""
         return {"seed": self.seed}

@@ -38,6 +38,15 @@ class Noise:
         part.steps = dict(self.steps)
         return part
 
+    def subset(self, idx: torch.Tensor) -> "Noise":
+        """Episodes ``idx (k,)`` of this batch, drawing for themselves alone (the same draws) on
+        this noise's own step counters, shared: the whole batch's count goes on while it is used."""
+        idx = idx.cpu()
+        part = Noise(self.measurement[idx], self.process[idx], len(idx), seed=self.seed, dtype=self.dtype,
+                     device=self.device, episodes=self.episodes[idx])
+        part.steps = self.steps
+        return part
+
     @property
     def enabled(self) -> bool:
         return bool((self.measurement > 0).any() or (self.process > 0).any())
