@@ -37,7 +37,7 @@ import yaml
 
 from ..baselines.identify import IdentifyLearner
 from ..errors import ConfigError
-from ..formatting import json_floats as _floats
+from ..formatting import json_floats as _floats, yaml_text
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.features import num_features
 from ..learning.policy_iteration import PolicyIterationLearner
@@ -339,7 +339,7 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
 
     # every check passed: from here on a fresh folder is written
     run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
-    atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+    atomic_write_text(run_dir / "config.yaml", yaml_text(config))
     logger = _FitLogger(run_dir, config["logging"]["tensorboard"], config, learner, truth is not None)
     history = []
     learning = time.perf_counter()

@@ -34,7 +34,6 @@ import time
 from pathlib import Path
 
 import torch
-import yaml
 from torch.utils.tensorboard import SummaryWriter
 
 from .build import BLACK_BOX_KINDS, build_learner, build_probing, build_problem
@@ -47,7 +46,7 @@ from ..learning.base import max_abs_error as _max_abs
 from ..learning.features import quadratic_form
 from ..system.load_step import LoadStep
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
-from ..formatting import json_floats as _floats   # shape-preserving: K stays (batch, m, nzp)
+from ..formatting import json_floats as _floats, yaml_text   # shape-preserving: K stays (batch, m, nzp)
 from ..system.trace import Trace
 
 __all__ = ["run_online", "main", "after_config", "LoadStep"]
@@ -128,7 +127,7 @@ def run_online(config: dict, run_dir: str | Path | None = None, *, root: str | P
     existed = run_dir is not None and Path(run_dir).is_dir()
     run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
     try:
-        atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        atomic_write_text(run_dir / "config.yaml", yaml_text(config))
         return _run(config, run_dir, before, after, truth_before, truth_after, echo)
     except INTERRUPTS as exc:          # one trajectory, not resumable: leave no half run behind
         discard_run_dir(run_dir, keep_folder=existed)

@@ -40,9 +40,9 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
-import yaml
 
 from ..errors import ConfigError, MsqlInputError
+from ..formatting import yaml_text
 from .build import build_problem, initial_guess
 from .checkpoint import CHECKPOINT
 from .episodes import check_cuttable, split_range
@@ -200,7 +200,7 @@ def _failure(exc: BaseException) -> dict:
 def _open(config: dict, run_dir, root, scale: ScaleOut, total: int) -> Path:
     """The new run folder with config.yaml and the layout (on global rank 0)."""
     path = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
-    atomic_write_text(path / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+    atomic_write_text(path / "config.yaml", yaml_text(config))
     atomic_write_json(path / LAYOUT, {"episodes": total, "align": ALIGN, **asdict(scale)})
     return path
 
