@@ -101,9 +101,8 @@ def sweep(config: dict, label: str, method: str, levels, rows: int, replicas: in
         start = time.perf_counter()
         result = run_experiment(config, Path(tmp) / "run", echo=False)
         seconds = time.perf_counter() - start
-    K = torch.tensor([[[math.nan if v is None else v for v in row] for row in k] for k in result["K"]],
-                     dtype=torch.float64)
-    excess = excess_cost(config, K).tolist()
+    # the run's own exact excess cost (system/policy_cost, as excess_cost below); null: infinite
+    excess = [math.inf if v is None else v for v in result["excess_cost"]]
     out = []
     for i, level in enumerate(levels):
         part = slice(i * replicas, (i + 1) * replicas)
