@@ -76,30 +76,43 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
             episodes (the equilibrated system, its singular values and rank), when not ``weak``.
     """
     batch, rows, f = Phi.shape
-    finite = torch.isfinite(Phi).all(-1).all(-1) & torch.isfinite(Y).all(-1)
-    keep = finite.reshape(-1, 1, 1)
-    Phi = torch.where(keep, Phi, torch.zeros_like(Phi))
-    Y = torch.where(keep[..., 0], Y, torch.zeros_like(Y))
     tiny = torch.finfo(Phi.dtype).tiny
-    col_max = Phi.abs().amax(dim=1)                                        # (batch, f)
+    col_max = _abs_max(Phi)                                                # (batch, f)
+    y_max = _abs_max(Y.unsqueeze(-1))[..., 0]                              # (batch,)
+    # max|.| carries NaN and Inf, so the episodes with non-finite data are read off it
+    finite = torch.isfinite(col_max).all(-1) & torch.isfinite(y_max)
+    all_finite = bool(finite.all())
+    if not all_finite:
+        keep = finite.reshape(-1, 1, 1)
+        Phi = torch.where(keep, Phi, torch.zeros_like(Phi))
+        Y = torch.where(keep[..., 0], Y, torch.zeros_like(Y))
+        col_max = torch.where(keep[..., 0], col_max, torch.zeros_like(col_max))
+        y_max = torch.where(finite, y_max, torch.zeros_like(y_max))
     col_scale = torch.where(col_max > 0, col_max, torch.ones_like(col_max))
-    y_scale = Y.abs().amax(dim=1, keepdim=True).clamp_min(tiny)           # (batch, 1)
-    A, b = Phi / col_scale.unsqueeze(1), Y / y_scale
-    if constraints is not None and constraints.shape[-1]:
+    y_scale = y_max.unsqueeze(-1).clamp_min(tiny)                          # (batch, 1)
+    ncon = constraints.shape[-1] if constraints is not None else 0
+    # the equilibrated system [Phi D^-1; E' D^-1 normalized] written into one buffer
+    A = torch.empty(batch, rows + ncon, f, dtype=Phi.dtype, device=Phi.device)
+    torch.div(Phi, col_scale.unsqueeze(1), out=A[:, :rows])
+    b = torch.zeros(batch, rows + ncon, dtype=Y.dtype, device=Y.device)
+    torch.div(Y, y_scale, out=b[:, :rows])
+    if ncon:
         Cs = constraints.to(A.dtype) / col_scale.unsqueeze(-1)             # E' D^-1 theta_s = 0
         Cs = Cs / Cs.norm(dim=1, keepdim=True).clamp_min(tiny)
-        A = torch.cat([A, Cs.transpose(-1, -2)], 1)
-        b = torch.cat([b, torch.zeros(batch, Cs.shape[-1], dtype=b.dtype, device=b.device)], 1)
+        A[:, rows:] = Cs.transpose(-1, -2)
     s = torch.linalg.svdvals(A)
     cut = rank_cutoff(s, A.shape[1], f, rank_rtol)
     rank = (s > cut).sum(-1)
     full = rank == f
-    sol = torch.zeros_like(A[..., 0, :])
     # Full rank: QR (gels). Not gelsy: torch leaves its pivot array uninitialized, so its results
     # differ from call to call (pytorch#187411). CUDA offers only gels.
-    if bool(full.any()):
-        idx = torch.nonzero(full).flatten()
-        sol[idx] = torch.linalg.lstsq(A[idx], b[idx].unsqueeze(-1), driver="gels").solution[..., 0]
+    if bool(full.all()):
+        sol = torch.linalg.lstsq(A, b.unsqueeze(-1), driver="gels").solution[..., 0]
+    else:
+        sol = torch.zeros_like(A[..., 0, :])
+        if bool(full.any()):
+            idx = torch.nonzero(full).flatten()
+            sol[idx] = torch.linalg.lstsq(A[idx], b[idx].unsqueeze(-1), driver="gels").solution[..., 0]
     null = None
     # One SVD with vectors, only for the episodes that need one: those that lose rank (their
     # minimum-norm solution and lost directions) and, if asked, those with a weak direction.
@@ -137,16 +150,24 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     if rows < f and constraints is None:       # fewer rows than unknowns: rank deficient by design
         cond = torch.full_like(cond, float("inf"))
     ncons = (constraints.abs().sum(1) > 0).sum(-1) if constraints is not None else torch.zeros_like(rank)
-    theta = torch.where(finite.unsqueeze(-1), theta, torch.zeros_like(theta))
+    if not all_finite:
+        theta = torch.where(finite.unsqueeze(-1), theta, torch.zeros_like(theta))
     weak_dirs = weak_size = None
     if weak:
         idx = torch.nonzero(weak_rows).flatten()
         svd = (sv_all[slot[idx]], Vh_all[slot[idx]]) if len(idx) else None
         weak_dirs, weak_size = _weakest(A, rank, col_scale, idx, svd)
-    sol = torch.where(finite.unsqueeze(-1), sol, torch.zeros_like(sol))
+    if not all_finite:
+        sol = torch.where(finite.unsqueeze(-1), sol, torch.zeros_like(sol))
     if stash is not None:
         stash.update(A=A, s=s, rank=rank, col_scale=col_scale, finite=finite)
     return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size, sol)
+
+
+def _abs_max(X: torch.Tensor) -> torch.Tensor:
+    """``max|X|`` over dim 1 of ``X (batch, rows, f)`` -> ``(batch, f)``, as max(max X, -min X):
+    the same numbers without the temporary ``|X|`` (NaN and Inf carry through)."""
+    return torch.maximum(X.amax(dim=1), -X.amin(dim=1))
 
 
 def weakest_of(stash: dict, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

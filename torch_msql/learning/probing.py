@@ -65,6 +65,21 @@ class Probing:
         value = 7 * torch.sin(t) + 5 * torch.cos(2 * t) + 9 * torch.sin(8 * t) + 2 * torch.cos(6 * t)
         return (self.scale * value).to(self.device)
 
+    def grid(self, steps: torch.Tensor) -> torch.Tensor:
+        """Probing at the steps ``steps`` (int64, any shape S) at once: ``(batch, *S, m)``, the
+        numbers :meth:`__call__` gives at each of them."""
+        steps = torch.as_tensor(steps, dtype=torch.int64).cpu()
+        shape = (self.batch, *steps.shape, self.ninputs)
+        if self.signal == "none" or not bool(self.scale.any()):
+            return torch.zeros(shape, dtype=self.dtype, device=self.device)
+        scale = self.scale.reshape(-1, *([1] * (steps.dim() + 1)))
+        if self.signal == "gaussian":
+            draw = keyed_normal(self.seed, STREAMS["probing"], self.episodes, steps, (self.ninputs,), self.dtype)
+            return (scale * draw).to(self.device)
+        t = steps.to(self.dtype).unsqueeze(-1) * (1.0 + 0.37 * torch.arange(self.ninputs, dtype=self.dtype))
+        value = 7 * torch.sin(t) + 5 * torch.cos(2 * t) + 9 * torch.sin(8 * t) + 2 * torch.cos(6 * t)
+        return (scale * value).to(self.device)
+
     def select(self, idx: torch.Tensor) -> "Probing":
         """The probing of episodes ``idx (k,)`` of this batch: the same draws (keyed by their
         global indices), made for those episodes alone."""

@@ -173,10 +173,11 @@ def _branch_rows(problem, state, k, K, probing, rows: int, horizon: int, segment
 
 
 # Up to this many episodes the fused simulator collects window_start data: on the CPU its
-# batched products of D x D maps (D = n + N(m + p + q) + q) beat the step's small structured
-# ones only while the per-matrix overhead is small against the Python work it saves (inverter,
-# collect alone: 1.6x faster at 64 episodes, 1.2x at 256, 0.8x at 512 and 1,024, 0.4x at
-# 4,096; benchmarks/bench_scaling.py --fused).
+# batched products of padded D x D maps (D = n + N(m + p + q) + q) beat the step's small
+# structured ones only while the per-matrix overhead is small against the Python work it saves
+# (inverter, collect alone, the behaviour's pieces side by side: 3.8x faster at 64 episodes,
+# 1.9x at 256, even at 512, 0.9x at 1,024; benchmarks/bench_scaling.py --fused). The two paths
+# agree to rounding, not bit for bit, so shards on either side of the bound differ at that level.
 FUSED_MAX_BATCH = 256
 
 
@@ -189,29 +190,56 @@ def _fusable(problem: TrackingProblem) -> bool:
 
 def _fused_window_start(problem, state, k, K, probing, rows: int, horizon: int, segment: int | None):
     """:func:`collect`'s ``window_start`` by :class:`FusedLoop` (one product per step for the
-    behaviour and for all branch rollouts); restarts and warm-ups keep the general step.
+    behaviour and for all branch rollouts). The pieces of the behaviour run side by side: they
+    share nothing but w, which runs on through every step regardless and so is known at each
+    piece's start. Pieces 1, 2, ... restart from x0 with their N + 1 probed warm-up steps (the
+    general step) while piece 0 goes on from ``state``; then every piece takes its behaviour
+    steps at once, each with the probing of its own step indices, so a step of Python serves all
+    pieces (the same rows as one piece after another, to rounding).
     Returns (z, cost, zp_end, final state, k, number of restarts)."""
     loop = FusedLoop(problem, K)
     lengths = _segment_lengths(rows, segment)
-    count = len(lengths)
-    zps, us, Us, after = [], [], [], []
+    count, longest = len(lengths), lengths[0]          # lengths are near-equal, longest first
+    lead = problem.window + 1 if count > 1 else 0
+    first, end = [], k                                 # k of each piece's first behaviour step
     for i, length in enumerate(lengths):
-        if i > 0:
-            state, k = restart(problem, state, k, probing, keep_w=True, steps=problem.window + 1)
-        s = flatten_state(state).unsqueeze(1)                               # (batch, 1, D)
-        for _ in range(length):
-            zps.append(loop.zp(s)[:, 0])
-            s, u, U = loop.step(s, probing(k).unsqueeze(1))
-            us.append(u[:, 0]), Us.append(U[:, 0]), after.append(s[:, 0])
-            k += 1
-        state = unflatten_state(problem, s[:, 0])
-    branch, cost = torch.stack(after, 1), torch.stack(Us, 1)               # (batch, rows, D)
+        end += lead if i > 0 else 0
+        first.append(end)
+        end += length
+    steps = torch.tensor(first).unsqueeze(-1) - lead + torch.arange(lead + longest)   # (count, lead + longest)
+    v = probing.grid(steps)                                                # (batch, count, T, m)
+    s = loop.pad(flatten_state(state).unsqueeze(1))                        # (batch, 1, P)
+    if count > 1:
+        # w at each restart: stepped on from the behaviour's w, as the pieces would have left it
+        offsets = [f - lead - k for f in first[1:]]
+        w, starts = state.w, []
+        for d in range(offsets[-1] + 1):
+            if d in offsets:
+                starts.append(w)
+            w = problem.exo(w)
+        fresh = problem.initial_state()
+        rest = LoopState(fresh.x.unsqueeze(1).expand(-1, count - 1, -1), torch.stack(starts, 1),
+                         problem.recon.empty(problem.batch, count - 1, dtype=fresh.x.dtype, device=fresh.x.device))
+        for t in range(lead):
+            rest, _, _ = problem.step(rest, v[:, 1:, t], noisy=True)
+        s = torch.cat([s, loop.pad(flatten_state(rest))], 1)               # (batch, count, P)
+    zps, us, Us, after = [], [], [], []
+    for b in range(longest):
+        s, u, U, zp = loop.step(s, v[:, :, lead + b])
+        zps.append(zp), us.append(u), Us.append(U), after.append(s)
+    # piece-major rows; a piece one row shorter than the longest drops its last step
+    keep = torch.tensor([i * longest + b for i, length in enumerate(lengths) for b in range(length)],
+                        device=s.device)
+    rows_of = lambda parts: torch.stack(parts, 2).flatten(1, 2).index_select(1, keep)  # noqa: E731
+    branch, cost = rows_of(after), rows_of(Us)                             # (batch, rows, P)
+    state = unflatten_state(problem, loop.unpad(after[lengths[-1] - 1][:, -1]))
     gamma = problem.gamma.unsqueeze(-1)
     for i in range(1, horizon):                    # all rows of all episodes at once
-        branch, _, U = loop.step(branch)
+        branch, _, U, _ = loop.step(branch)
         cost = cost + gamma ** i * U
-    z = torch.cat([torch.stack(zps, 1), torch.stack(us, 1)], -1)
-    return z, cost, loop.zp(branch), state, k, count - 1
+    z = torch.cat([rows_of(zps), rows_of(us)], -1)
+    zp_end = loop.step(branch)[3]
+    return z, cost, zp_end, state, end, count - 1
 
 
 def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,

@@ -123,6 +123,18 @@ def _kept(j: int) -> str:
     return "the initial ones" if j <= 1 else f"those of iteration {j - 1}"
 
 
+def _merge_basis(active: torch.Tensor, new: torch.Tensor, old: torch.Tensor | None) -> torch.Tensor:
+    """The undetermined directions ``(batch, f, e)``: ``new`` for the ``active (batch,)``
+    episodes, ``old`` for the rest, padded to a common width; columns zero in every episode
+    are left out (they span nothing)."""
+    if old is None:
+        old = torch.zeros(new.shape[0], new.shape[1], 0, dtype=new.dtype)
+    width = max(new.shape[-1], old.shape[-1])
+    pad = lambda t: torch.nn.functional.pad(t, (0, width - t.shape[-1]))  # noqa: E731
+    merged = torch.where(active.reshape(-1, 1, 1), pad(new), pad(old))
+    return merged[..., (merged != 0).any(1).any(0)]
+
+
 class EpisodeMonitor:
     """What each episode's last active iteration showed, and why it stopped.
 
@@ -166,7 +178,7 @@ class EpisodeMonitor:
         self.weak_vecs = torch.zeros(batch, nfeatures, MAX_WEAK, dtype=torch.float64)
         self.weak_sizes = torch.full((batch, MAX_WEAK), math.nan, dtype=torch.float64)
         self._texts: dict[int, tuple[list[str], list[str]]] = {}   # from a checkpoint of old
-        self.basis: torch.Tensor | None = None      # (batch, f, f) undetermined directions
+        self.basis: torch.Tensor | None = None      # (batch, f, e) undetermined directions
 
     # -- per iteration --------------------------------------------------------------------------
     def size(self, z: torch.Tensor) -> torch.Tensor:
@@ -189,7 +201,7 @@ class EpisodeMonitor:
         """Store the numbers of this iteration for the episodes that were active in it.
 
         ``res``: the :class:`~.lstsq.LstsqResult`; ``invariants``: the
-        :class:`~.identifiability.Invariants`; ``undetermined (batch, f, f)``: invariants and lost
+        :class:`~.identifiability.Invariants`; ``undetermined (batch, f, e)``: invariants and lost
         rank together; ``dH``, ``dK``: changes on the determined part; ``weak_limit (batch,)``:
         relative K error that rounding along the weak directions may leave; ``tol (batch,)``: the
         tolerance the stopping rule used; ``resolution (batch,)``: relative accuracy to which the
@@ -213,10 +225,7 @@ class EpisodeMonitor:
             nb = cpu(null.basis).double()
             beyond_ref = nb[:, on_gain & ~on_ref, :].norm(dim=1).amax(-1) > 1e-6
             self.reference_only = torch.where(act, ~beyond_ref & (lost > 0), self.reference_only)
-        basis = cpu(undetermined).double()
-        if self.basis is None:
-            self.basis = torch.zeros(act.shape[0], self.nfeatures, basis.shape[-1], dtype=torch.float64)
-        self.basis = torch.where(act.reshape(-1, 1, 1), basis, self.basis)
+        self.basis = _merge_basis(act, cpu(undetermined).double(), self.basis)
         inv_basis = cpu(invariants.basis).double()
         weak = None if res.weak is None else cpu(res.weak).double()
         weak_size = None if res.weak_size is None else cpu(res.weak_size).double()

@@ -161,14 +161,15 @@ class MultistepQLearner(IterativeLearner):
         return theta_to_kernel(res.theta, self.problem.nz), res
 
     def undetermined(self, res: LstsqResult) -> torch.Tensor:
-        """``(batch, f, f)``: the exact invariants and the lost rank of the last solve."""
+        """``(batch, f, e)``, e <= f: the exact invariants and the lost rank of the last solve
+        (columns that are zero in every episode left out: they span nothing)."""
         f = num_features(self.problem.nz)
         inv = self.invariants.basis if self.invariants is not None else \
             torch.zeros(self.problem.batch, f, 0, dtype=self.H.dtype, device=self.H.device)
         if res.null is None:
-            return torch.cat([inv, torch.zeros(inv.shape[0], f, f - inv.shape[-1], dtype=inv.dtype,
-                                               device=inv.device)], -1)
-        return torch.cat([inv, res.null.basis[..., inv.shape[-1]:]], -1)
+            return inv
+        lost = res.null.basis[..., inv.shape[-1]:]
+        return torch.cat([inv, lost[..., (lost != 0).any(1).any(0)]], -1)
 
     def weak_limit(self, res: LstsqResult, H: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         """``(batch,)`` relative K error that rounding along the weak directions may leave: a
@@ -359,7 +360,7 @@ class MultistepQLearner(IterativeLearner):
 
     @staticmethod
     def determined(dH: torch.Tensor, undetermined: torch.Tensor) -> torch.Tensor:
-        """``dH (batch, l, l)`` without its component along ``undetermined (batch, f, f)``."""
+        """``dH (batch, l, l)`` without its component along ``undetermined (batch, f, e)``."""
         if not bool((undetermined != 0).any()):
             return dH
         theta = project_out(kernel_to_theta(dH), undetermined)

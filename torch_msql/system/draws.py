@@ -44,30 +44,34 @@ def _mix(z: torch.Tensor) -> torch.Tensor:
     return z ^ _shr(z, 31)
 
 
-def keyed_bits(seed: int, stream: int, episodes: torch.Tensor, step: int, count: int) -> torch.Tensor:
-    """``(batch, count)`` int64 words for ``episodes (batch,)`` (global indices) at ``step``:
-    word j of episode i is a hash of (seed, stream, i, step, j) alone."""
+def keyed_bits(seed: int, stream: int, episodes: torch.Tensor, step, count: int) -> torch.Tensor:
+    """``(batch, *S, count)`` int64 words for ``episodes (batch,)`` (global indices) at ``step``
+    (an int, S = (); or an int64 tensor of steps of shape S): word j of episode i at step k is a
+    hash of (seed, stream, i, k, j) alone, whichever steps are drawn together."""
+    steps = torch.as_tensor(step, dtype=torch.int64)
     head = _mix(_mix(torch.tensor([_signed(seed & _MASK64)], dtype=torch.int64)) + stream)
-    key = _mix(_mix(head + episodes.to(torch.int64).cpu()) + step)                 # (batch,)
+    base = _mix(head + episodes.to(torch.int64).cpu()).reshape(-1, *([1] * steps.dim()))
+    key = _mix(base + steps)                                                        # (batch, *S)
     return _mix(key.unsqueeze(-1) + torch.arange(count, dtype=torch.int64))
 
 
-def keyed_uniform(seed: int, stream: int, episodes: torch.Tensor, step: int, count: int,
+def keyed_uniform(seed: int, stream: int, episodes: torch.Tensor, step, count: int,
                   dtype=torch.float64) -> torch.Tensor:
-    """``(batch, count)`` uniforms in (0, 1]: the top 53 bits of :func:`keyed_bits`, plus one."""
+    """``(batch, *S, count)`` uniforms in (0, 1]: the top 53 bits of :func:`keyed_bits`, plus one."""
     top = _shr(keyed_bits(seed, stream, episodes, step, count), 11) + 1
     return top.to(torch.float64).mul_(2.0 ** -53).to(dtype)
 
 
-def keyed_normal(seed: int, stream: int, episodes: torch.Tensor, step: int, shape: tuple[int, ...],
+def keyed_normal(seed: int, stream: int, episodes: torch.Tensor, step, shape: tuple[int, ...],
                  dtype=torch.float64) -> torch.Tensor:
-    """``(batch, *shape)`` standard normals (Box-Muller: each pair of :func:`keyed_uniform` gives
-    two), on the CPU: the same numbers on every device and in every batch that holds these
-    episodes."""
+    """``(batch, *S, *shape)`` standard normals (Box-Muller: each pair of :func:`keyed_uniform`
+    gives two) at ``step`` (an int, or steps of shape S as in :func:`keyed_bits`), on the CPU:
+    the same numbers on every device, in every batch that holds these episodes and whether the
+    steps are drawn one by one or together (tests/system/test_draws.py)."""
     count = math.prod(shape)
     pairs = -(-count // 2)
     u = keyed_uniform(seed, stream, episodes, step, 2 * pairs)
-    radius = u[:, :pairs].log_().mul_(-2.0).sqrt_()
-    angle = u[:, pairs:].mul_(2.0 * math.pi)
-    z = torch.cat([radius * torch.cos(angle), radius * torch.sin(angle)], -1)[:, :count]
-    return z.reshape(-1, *shape).to(dtype)
+    radius = u[..., :pairs].log_().mul_(-2.0).sqrt_()
+    angle = u[..., pairs:].mul_(2.0 * math.pi)
+    z = torch.cat([radius * torch.cos(angle), radius * torch.sin(angle)], -1)[..., :count]
+    return z.reshape(*u.shape[:-1], *shape).to(dtype)

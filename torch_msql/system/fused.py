@@ -96,33 +96,64 @@ def subproblem(problem: TrackingProblem, idx: torch.Tensor) -> TrackingProblem:
                            problem.x0[idx])
 
 
+def _padded(width: int) -> int:
+    """``width`` rounded up to a multiple of 8 doubles (64 bytes)."""
+    return -(-width // 8) * 8
+
+
 class FusedLoop:
     """The closed loop ``u = -K zp + v`` (``K (batch, m, nzp)``) of a linear plant as one map:
-    each :meth:`step` is one batched product for the state and one for the input, instead of
-    the plant, window, exosystem and policy steps of :meth:`TrackingProblem.step`.
+    each :meth:`step` is one batched product, instead of the plant, window, exosystem and policy
+    steps of :meth:`TrackingProblem.step`.
+
+    It works on padded states ``s (batch, S, P)``: ``[x; ubar; ybar; wbar; w]`` (D), a slot for
+    the probing v (m), zeros up to a multiple of 8 (:meth:`pad`, :meth:`unpad`). One product
+    ``s M'`` gives the next padded state, zp and e before the step, and u, so no other product
+    accumulates anything; and with every episode's blocks a multiple of 64 bytes each episode's
+    numbers are the same at any position in any batch (BLAS kernels round differently on
+    differently aligned blocks: measured on odd positions without the padding).
 
     Noise-free (the learner's noisy steps keep the general path). Agrees with the step by step
     loop to rounding (tests/system/test_fused.py)."""
 
     def __init__(self, problem: TrackingProblem, K: torch.Tensor):
         Gcl, parts = closed_loop(problem, K)
-        self.GclT, self.GuT = Gcl.transpose(-1, -2), parts.Gu.transpose(-1, -2)   # (batch, D, D), (batch, m, D)
-        self.ZT, self.CeT = parts.Z.transpose(-1, -2), parts.Ce.transpose(-1, -2)
-        self.KT = K.transpose(-1, -2)                                             # (batch, nzp, m)
+        batch, D = Gcl.shape[0], Gcl.shape[-1]
+        m, nzp, p = parts.Gu.shape[-1], parts.Z.shape[-2], parts.Ce.shape[-2]
+        self.D, self.m, self.P = D, m, _padded(D + m)
+        # rows: the state's D, then v; columns: next padded state (P), zp (nzp), e (p), u (m)
+        cols = _padded(self.P + nzp + p + m)
+        MT = torch.zeros(batch, self.P, cols, dtype=Gcl.dtype, device=Gcl.device)
+        MT[:, :D, :D] = Gcl.transpose(-1, -2)
+        MT[:, D:D + m, :D] = parts.Gu.transpose(-1, -2)
+        MT[:, :D, self.P:self.P + nzp] = parts.Z.transpose(-1, -2)
+        MT[:, :D, self.P + nzp:self.P + nzp + p] = parts.Ce.transpose(-1, -2)
+        MT[:, :D, self.P + nzp + p:self.P + nzp + p + m] = -(parts.Z.transpose(-1, -2) @ K.transpose(-1, -2))
+        MT[:, D:D + m, self.P + nzp + p:self.P + nzp + p + m] = torch.eye(m, dtype=Gcl.dtype, device=Gcl.device)
+        self.MT, self.sizes = MT, (self.P, nzp, p, m, cols - self.P - nzp - p - m)
         self.Q, self.R = problem.Q, problem.R
 
-    def zp(self, s: torch.Tensor) -> torch.Tensor:
-        """``s (batch, S, D)`` -> ``zp (batch, S, nzp)``."""
-        return s @ self.ZT
+    def pad(self, s: torch.Tensor) -> torch.Tensor:
+        """``s (batch, *S, D)`` -> the padded ``(batch, *S, P)`` (slot and padding zero)."""
+        return torch.nn.functional.pad(s, (0, self.P - self.D))
+
+    def unpad(self, s: torch.Tensor) -> torch.Tensor:
+        """The padded ``s (batch, *S, P)`` -> ``(batch, *S, D)``."""
+        return s[..., :self.D]
 
     def step(self, s: torch.Tensor, v: torch.Tensor | None = None):
-        """``s (batch, S, D)``, ``v (batch, S, m)`` added to the policy's action (None: zero).
-        Returns the next state, ``u (batch, S, m)`` and ``U (batch, S)``."""
-        u = -(self.zp(s) @ self.KT)
-        nxt = s @ self.GclT
+        """Padded ``s (batch, S, P)`` (its slot zero), ``v (batch, S, m)`` added to the policy's
+        action (None: zero). Returns the next padded state, ``u (batch, S, m)``, ``U (batch, S)``
+        and ``zp (batch, S, nzp)`` before the step."""
         if v is not None:
-            u = u + v
-            nxt = nxt + v @ self.GuT
-        e = s @ self.CeT
-        U = ((e @ self.Q) * e).sum(-1) + ((u @ self.R) * u).sum(-1)
-        return nxt, u, U
+            s = s.clone()
+            s[..., self.D:self.D + self.m] = v
+        nxt, zp, e, u, _ = torch.split(s @ self.MT, self.sizes, -1)
+        # the stage cost elementwise: a small product here would round by its own alignment
+        U = _quadratic(e, self.Q) + _quadratic(u, self.R)
+        return nxt, u, U, zp
+
+
+def _quadratic(e: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+    """``e' W e`` for ``e (batch, S, p)``, ``W (batch, p, p)`` -> ``(batch, S)``."""
+    return (e.unsqueeze(-1) * W.unsqueeze(1) * e.unsqueeze(-2)).sum((-1, -2))
