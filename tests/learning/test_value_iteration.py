@@ -20,6 +20,29 @@ def test_features_round_trip():
     torch.testing.assert_close((quadratic_features(z) * kernel_to_theta(H).unsqueeze(1)).sum(-1), direct)
 
 
+def test_features_are_the_upper_triangle_of_the_outer_product():
+    z = torch.randn(3, 4, 6, generator=torch.Generator().manual_seed(2), dtype=DT)
+    i, k = torch.triu_indices(6, 6)
+    outer = z.unsqueeze(-1) * z.unsqueeze(-2)
+    assert torch.equal(quadratic_features(z), outer[..., i, k])
+    w = z.clone().requires_grad_(True)          # the path that records a graph
+    quadratic_features(w).sum().backward()
+    # d/dz_j of sum_{i<=k} z_i z_k = sum_i z_i + z_j
+    torch.testing.assert_close(w.grad, z.sum(-1, keepdim=True) + z, rtol=1e-14, atol=1e-14)
+
+
+def test_episodes_with_non_finite_data_leave_the_others_untouched():
+    g = torch.Generator().manual_seed(3)
+    Phi = torch.randn(4, 12, 6, generator=g, dtype=DT)
+    Y = torch.randn(4, 12, generator=g, dtype=DT)
+    alone = solve_bellman_lstsq(Phi[[0, 3]], Y[[0, 3]])
+    Phi[1, 2, 3], Y[2, 5] = float("nan"), float("inf")
+    res = solve_bellman_lstsq(Phi, Y)
+    assert res.finite.tolist() == [True, False, False, True]
+    assert torch.equal(res.theta[[1, 2]], torch.zeros(2, 6, dtype=DT))
+    torch.testing.assert_close(res.theta[[0, 3]], alone.theta, rtol=1e-12, atol=0.0)
+
+
 def test_step_size_rule():
     assert [step_size(4.0, j) for j in range(5)] == [1, 5, 6, 7, 9]
     assert [step_size(0.0, j) for j in range(5)] == [1] * 5

@@ -176,21 +176,23 @@ def _branch_rows(problem, state, k, K, probing, rows: int, horizon: int, segment
 # batched products of padded D x D maps (D = n + N(m + p + q) + q) beat the step's small
 # structured ones only while the per-matrix overhead is small against the Python work it saves
 # (inverter, collect alone, the behaviour's pieces side by side: 3.8x faster at 64 episodes,
-# 1.9x at 256, even at 512, 0.9x at 1,024; benchmarks/bench_scaling.py --fused). The two paths
-# agree to rounding, not bit for bit, so shards on either side of the bound differ at that level.
+# 1.9x at 256, even at 512, 0.9x at 1,024; benchmarks/bench_scaling.py --fused). The pieces side
+# by side through the general step did not pay at 4,096 (102 ms against 82 ms one after another,
+# measured once). The two paths agree to rounding, not bit for bit, so shards on either side of
+# the bound differ at that level.
 FUSED_MAX_BATCH = 256
 
 
 def _fusable(problem: TrackingProblem) -> bool:
-    """The fused simulator applies (a linear plant, no step hooks, no noise on the data) and
-    pays (at most :data:`FUSED_MAX_BATCH` episodes)."""
+    """The fused simulator applies (a linear plant, no step hooks, no noise on the data: its
+    draws follow the steps one by one) and pays (at most :data:`FUSED_MAX_BATCH` episodes)."""
     noise = problem.noise
     return fusable(problem) and (noise is None or not noise.enabled) and problem.batch <= FUSED_MAX_BATCH
 
 
 def _fused_window_start(problem, state, k, K, probing, rows: int, horizon: int, segment: int | None):
     """:func:`collect`'s ``window_start`` by :class:`FusedLoop` (one product per step for the
-    behaviour and for all branch rollouts). The pieces of the behaviour run side by side: they
+    behaviour and for all branch rollouts), the behaviour's pieces side by side: they
     share nothing but w, which runs on through every step regardless and so is known at each
     piece's start. Pieces 1, 2, ... restart from x0 with their N + 1 probed warm-up steps (the
     general step) while piece 0 goes on from ``state``; then every piece takes its behaviour
