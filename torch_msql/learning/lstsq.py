@@ -104,15 +104,6 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     cut = rank_cutoff(s, A.shape[1], f, rank_rtol)
     rank = (s > cut).sum(-1)
     full = rank == f
-    # Full rank: QR (gels). Not gelsy: torch leaves its pivot array uninitialized, so its results
-    # differ from call to call (pytorch#187411). CUDA offers only gels.
-    if bool(full.all()):
-        sol = torch.linalg.lstsq(A, b.unsqueeze(-1), driver="gels").solution[..., 0]
-    else:
-        sol = torch.zeros_like(A[..., 0, :])
-        if bool(full.any()):
-            idx = torch.nonzero(full).flatten()
-            sol[idx] = torch.linalg.lstsq(A[idx], b[idx].unsqueeze(-1), driver="gels").solution[..., 0]
     null = None
     # One SVD with vectors, only for the episodes that need one: those that lose rank (their
     # minimum-norm solution and lost directions) and, if asked, those with a weak direction.
@@ -124,6 +115,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         U_all, sv_all, Vh_all = torch.linalg.svd(A[svd_idx], full_matrices=A.shape[1] < f)
         slot = torch.full((batch,), -1, dtype=torch.long, device=A.device)
         slot[svd_idx] = torch.arange(len(svd_idx), device=A.device)
+    sol = _full_rank_solve(A, b, full)
     if bool(deficient.any()):
         idx = torch.nonzero(deficient).flatten()
         U, sv, Vh = (t[slot[idx]] for t in (U_all, sv_all, Vh_all))
@@ -162,6 +154,31 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     if stash is not None:
         stash.update(A=A, s=s, rank=rank, col_scale=col_scale, finite=finite)
     return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size, sol)
+
+
+def _full_rank_solve(A: torch.Tensor, b: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
+    """``(batch, f)``: the QR (gels) solution of ``A (batch, r, f) x = b (batch, r)`` for the
+    episodes ``full (batch,)``, zero elsewhere. Not gelsy: torch leaves its pivot array
+    uninitialized, so its results differ from call to call (pytorch#187411); CUDA offers only gels.
+    With at most a few episodes not full rank, those are swapped for [I; 0] (restored after)
+    rather than the others copied out: every episode keeps its place (and its memory alignment)
+    and a batch of a gigabyte is not copied."""
+    gels = lambda M, y: torch.linalg.lstsq(M, y.unsqueeze(-1), driver="gels").solution[..., 0]  # noqa: E731
+    if bool(full.all()):
+        return gels(A, b)
+    rest = torch.nonzero(~full).flatten()
+    if 2 * len(rest) > full.shape[0]:
+        sol = torch.zeros_like(A[..., 0, :])
+        idx = torch.nonzero(full).flatten()
+        if len(idx):
+            sol[idx] = gels(A[idx], b[idx])
+        return sol
+    saved = A[rest]
+    A[rest] = torch.eye(A.shape[1], A.shape[2], dtype=A.dtype, device=A.device)
+    sol = gels(A, torch.where(full.unsqueeze(-1), b, torch.zeros_like(b)))
+    A[rest] = saved
+    sol[rest] = 0.0
+    return sol
 
 
 def _abs_max(X: torch.Tensor) -> torch.Tensor:
