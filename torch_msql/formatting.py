@@ -9,7 +9,7 @@ import math
 import torch
 import yaml
 
-__all__ = ["json_floats", "json_text", "yaml_text", "fmt_number"]
+__all__ = ["json_floats", "json_text", "JsonRecord", "record_json", "yaml_text", "fmt_number"]
 
 
 def json_floats(t: torch.Tensor) -> list | float | None:
@@ -24,6 +24,26 @@ def json_floats(t: torch.Tensor) -> list | float | None:
     return clean(t.tolist())
 
 
+class JsonRecord(dict):
+    """A mapping written as JSON more than once and never changed once made (a history record:
+    its line of history.jsonl, then its line in result.json): encoded once, on first use."""
+
+    __slots__ = ("_text",)
+
+    def json(self) -> str:
+        """``json.dumps(self)``, made once."""
+        try:
+            return self._text
+        except AttributeError:
+            self._text = json.dumps(self, allow_nan=True)
+            return self._text
+
+
+def record_json(obj) -> str:
+    """``json.dumps(obj)`` (default separators, NaN allowed), the kept text of a :class:`JsonRecord`."""
+    return obj.json() if isinstance(obj, JsonRecord) else json.dumps(obj, allow_nan=True)
+
+
 def json_text(obj) -> str:
     """``obj`` as JSON text with C-encoder speed (``json.dumps`` with ``indent`` runs in pure
     Python: seconds for a result of 4,096 episodes): one line per top-level key, and one per
@@ -33,7 +53,7 @@ def json_text(obj) -> str:
 
     def value(v):
         if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
-            return "[\n  " + ",\n  ".join(json.dumps(x, allow_nan=True) for x in v) + "\n ]"
+            return "[\n  " + ",\n  ".join(record_json(x) for x in v) + "\n ]"
         return json.dumps(v, allow_nan=True)
     body = ",\n".join(f" {json.dumps(str(k))}: {value(v)}" for k, v in obj.items())
     return "{\n" + body + "\n}\n"

@@ -14,6 +14,11 @@ into place. The checkpoint holds the number of records it covers; on resume the 
 to that count, so a record appended by an iteration whose checkpoint never landed is dropped
 (and cut off the file by the next save).
 
+A large tensor whose elements all hold the same bits (the monitor's undetermined directions of a
+sweep where none are lost: 31 of a 4,096-episode checkpoint's 36 MB, zeros) is saved as one
+element expanded to its shape (stride 0) and made contiguous again on load: the same values,
+shape and dtype, a few bytes on disk (:func:`_compact`).
+
 :class:`GracefulStop` turns the first SIGINT (Ctrl-C) or SIGTERM into a request to stop after
 the iteration in progress; a second one interrupts at once (:class:`~.exits.StopNow`).
 """
@@ -32,7 +37,7 @@ from pathlib import Path
 import torch
 
 from ..errors import ConfigError
-from ..formatting import yaml_text
+from ..formatting import record_json, yaml_text
 from .exits import EXIT_CODES, StopNow
 from .rundir import atomic_write_bytes
 
@@ -60,6 +65,43 @@ def _clone(obj):
         return {k: _clone(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return type(obj)(_clone(v) for v in obj)
+    return obj
+
+
+# tensors of at least this many bytes are checked for a single repeated value (smaller ones cost
+# more to check than to write)
+_COMPACT_BYTES = 1 << 16
+_BITS = {1: torch.uint8, 2: torch.int16, 4: torch.int32, 8: torch.int64}
+
+
+def _compact(obj):
+    """``obj`` with each large contiguous tensor whose elements are bitwise equal replaced by its
+    first element expanded to its shape: torch.save then writes one element (NaN and -0.0 kept
+    as they are, since the bits are compared)."""
+    if isinstance(obj, torch.Tensor):
+        bits = _BITS.get(obj.element_size())
+        if obj.numel() * obj.element_size() < _COMPACT_BYTES or bits is None or not obj.is_contiguous():
+            return obj
+        flat = obj.reshape(-1).view(bits)
+        if not bool((flat == flat[0]).all()):
+            return obj
+        return obj.reshape(-1)[:1].clone().reshape([1] * obj.dim()).expand(obj.shape)
+    if isinstance(obj, dict):
+        return {k: _compact(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_compact(v) for v in obj)
+    return obj
+
+
+def _expand(obj):
+    """Undo :func:`_compact`: tensors with a zero stride (nothing else is saved with one) made
+    contiguous, so the learner gets tensors it can write into."""
+    if isinstance(obj, torch.Tensor):
+        return obj.contiguous() if 0 in obj.stride() and obj.numel() > 1 else obj
+    if isinstance(obj, dict):
+        return {k: _expand(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_expand(v) for v in obj)
     return obj
 
 
@@ -114,14 +156,14 @@ def _append_history(run_dir: Path, history: list) -> None:
         data = path.read_bytes()
         lines = data.split(b"\n")
         count = 0
-        while count < min(len(lines) - 1, len(history)) and lines[count] == json.dumps(history[count]).encode():
+        while count < min(len(lines) - 1, len(history)) and lines[count] == record_json(history[count]).encode():
             count += 1
         if count != len(lines) - 1 or not data.endswith(b"\n"):
             atomic_write_bytes(path, b"".join(line + b"\n" for line in lines[:count]))
     new = history[count:]
     if new:
         with open(path, "ab") as fh:
-            fh.write("".join(json.dumps(record) + "\n" for record in new).encode())
+            fh.write("".join(record_json(record) + "\n" for record in new).encode())
             fh.flush()
             os.fsync(fh.fileno())
     _WRITTEN[key] = (len(history), _stamp(path))
@@ -133,7 +175,7 @@ def save_checkpoint(run_dir: str | Path, snap: dict) -> None:
     run_dir = Path(run_dir)
     _append_history(run_dir, snap["history"])
     buffer = io.BytesIO()
-    torch.save({k: v for k, v in snap.items() if k != "history"}, buffer)
+    torch.save(_compact({k: v for k, v in snap.items() if k != "history"}), buffer)
     atomic_write_bytes(run_dir / CHECKPOINT, buffer.getvalue())
 
 
@@ -157,7 +199,7 @@ def load_checkpoint(run_dir: str | Path, config: dict) -> dict:
         raise ConfigError(f"--resume: {str(Path(run_dir))!r} holds no {CHECKPOINT}, so there is nothing "
                           "to go on from")
     try:
-        snap = torch.load(path, map_location="cpu", weights_only=True)
+        snap = _expand(torch.load(path, map_location="cpu", weights_only=True))
     except Exception as exc:  # a truncated or foreign file; weights_only refuses pickled code
         raise ConfigError(f"--resume: {str(path)!r} cannot be read as a checkpoint "
                           f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None

@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import torch
-from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from .build import build_ground_truth, build_learner, build_problem, resolve_device
@@ -38,11 +37,11 @@ from .config import load_config
 from .episodes import select_episodes
 from .limits import check_data_size
 from ..errors import ConfigError
-from ..formatting import json_floats as _floats, yaml_text
+from ..formatting import JsonRecord, json_floats as _floats, yaml_text
 from ..system.evaluation import closed_loop_radius, evaluation_rms
 from ..system.protocol import is_black_box, model_problem
 from ..system.fused import subproblem
-from ..system.policy_cost import cost_report, initial_moment, policy_cost
+from ..system.policy_cost import CostReport, LoopMaps, cost_report, initial_moment, loop_maps, policy_cost
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.status import evaluation_limits, flag_unstable_evaluation
@@ -71,6 +70,8 @@ class _Logger:
         self.writer = None
         self.has_kernel, self.schedule_tag = learner.has_kernel, learner.schedule_tag
         if enabled:
+            # imported here: TensorBoard's protobufs are 0.13 s of start-up (python -X importtime)
+            from torch.utils.tensorboard import SummaryWriter
             self.writer = SummaryWriter(log_dir=str(run_dir))
             self.writer.add_text("config", "```yaml\n" + yaml_text(config) + "\n```")
 
@@ -143,7 +144,11 @@ def cost_fields(problem, K, truth, full: bool = True) -> dict:
     if truth is None or model is None:
         return {"excess_cost": None, "closed_loop_stable": None}
     m = model.plant.ninputs
-    report = cost_report(model, K, truth.K, truth.H[:, -m:, -m:])
+    return _cost_json(cost_report(model, K, truth.K, truth.H[:, -m:, -m:]), full)
+
+
+def _cost_json(report, full: bool) -> dict:
+    """:func:`cost_fields` of a :class:`~..system.policy_cost.CostReport`."""
     out = {"excess_cost": _floats(report.excess), "closed_loop_stable": report.stable.cpu().tolist()}
     if full:
         out["policy_cost"] = {"cost": _floats(report.cost), "cost_star": _floats(report.cost_star),
@@ -152,63 +157,87 @@ def cost_fields(problem, K, truth, full: bool = True) -> dict:
 
 
 class IterationCost:
-    """The cost fields of each history record (:func:`cost_fields` with ``full=False``) for a run
-    on ``problem`` with ``truth``: recomputed only for the episodes whose K changed since the
-    previous record (a finished episode's K stands still), with the initial moment and J(K*)
-    computed once. Two Lyapunov solves per episode per record were a quarter of a 4,096-episode
-    sweep (benchmarks/sweep.py)."""
+    """The cost fields of each history record (:func:`cost_fields`) for a run on ``problem`` with
+    ``truth``: recomputed only for the episodes whose K changed since the previous call (a
+    finished episode's K stands still), with the initial moment, the loop of K* and J(K*)
+    computed once. The whole per-episode report is kept, so result.json's cost fields and
+    closed-loop radius of the final K (the last record's K) are not computed a second time. Two
+    Lyapunov solves per episode per record were a quarter of a 4,096-episode sweep
+    (benchmarks/sweep.py)."""
 
     def __init__(self, problem, truth):
         self.model = model_problem(problem) if truth is not None else None
-        self.truth, self.K, self.excess, self.stable = truth, None, None, None
+        self.truth, self.K, self.report = truth, None, None
         if self.model is not None:
             self.Sigma0 = initial_moment(self.model)
+            self.star = loop_maps(self.model, truth.K)
             self.J_star = policy_cost(self.model, truth.K, self.Sigma0)
 
-    def __call__(self, K: torch.Tensor) -> dict:
-        """``{"excess_cost", "closed_loop_stable"}`` of ``K (batch, m, nzp)``, JSON-ready."""
-        if self.model is None:
-            return {"excess_cost": None, "closed_loop_stable": None}
+    def _update(self, K: torch.Tensor) -> None:
+        """Bring :attr:`report` (a :class:`CostReport` on the CPU) up to ``K (batch, m, nzp)``."""
         K = K.detach()
         if self.K is None:
             idx = torch.arange(K.shape[0])
-            self.excess = torch.full((K.shape[0],), math.inf, dtype=K.dtype)
-            self.stable = torch.zeros(K.shape[0], dtype=torch.bool)
+            inf = torch.full((K.shape[0],), math.inf, dtype=K.dtype)
+            false = torch.zeros(K.shape[0], dtype=torch.bool)
+            self.report = CostReport(inf, inf.clone(), self.J_star.cpu().clone(), inf.clone(), false, false.clone())
         else:                      # NaN rows count as changed (recomputed: inf, unstable)
             idx = torch.nonzero(~(K == self.K).flatten(1).all(-1)).flatten().cpu()
         if len(idx):
-            model = self.model if len(idx) == K.shape[0] else subproblem(self.model, idx.to(K.device))
-            t, m = self.truth, self.model.plant.ninputs
+            whole = len(idx) == K.shape[0]
             dev = idx.to(K.device)
-            report = cost_report(model, K[dev], t.K[dev], t.H[dev, -m:, -m:], self.Sigma0[dev], self.J_star[dev])
-            self.excess[idx], self.stable[idx] = report.excess.cpu(), report.stable.cpu()
+            model = self.model if whole else subproblem(self.model, dev)
+            star = self.star if whole else LoopMaps(*(t[dev] for t in self.star))
+            t, m = self.truth, self.model.plant.ninputs
+            new = cost_report(model, K[dev], t.K[dev], t.H[dev, -m:, -m:], self.Sigma0[dev], self.J_star[dev],
+                              star=star)
+            for old, part in zip(self.report, new):
+                old[idx] = part.cpu()
         self.K = K.clone()
-        return {"excess_cost": _floats(self.excess), "closed_loop_stable": self.stable.tolist()}
+
+    def __call__(self, K: torch.Tensor, full: bool = False) -> dict:
+        """:func:`cost_fields` of ``K (batch, m, nzp)``, JSON-ready."""
+        if self.model is None:
+            return {"excess_cost": None, "closed_loop_stable": None}
+        self._update(K)
+        return _cost_json(self.report, full)
+
+    def radius(self, K: torch.Tensor) -> torch.Tensor | None:
+        """:func:`closed_loop_radius` of ``K`` ``(batch,)`` as the report computed it; None where
+        it has none for it (no truth, a K that is not finite: the report says inf there)."""
+        if self.model is None or not bool(torch.isfinite(K).all()):
+            return None
+        self._update(K)
+        return self.report.radius
 
 
 def _record(info, learner, truth, cost: IterationCost | None = None) -> dict:
     """One iteration's line of the history (errors None without a truth); ``cost``: the run's
     :class:`IterationCost` (None: computed afresh)."""
     costs = cost(learner.K) if cost is not None else cost_fields(learner.problem, learner.K, truth, full=False)
-    return {
+    return JsonRecord({
         "iteration": info.iteration, "N_j": info.N_j, "dH": _floats(info.dH),
         "H_error": truth_error(learner.H, truth, "H"),
         "K_error": truth_error(learner.K, truth, "K"),
         **costs,
         "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond),
         **(info.history() if hasattr(info, "history") else {}),    # hybrid: its phase decisions
-    }
+    })
 
 
 def _result(config, problem, truth, learner, history, run_state: str, learn_time: float,
-            evaluate: bool) -> dict:
-    """The content of result.json; ``evaluate``: run the noise-free evaluation rollouts."""
+            evaluate: bool, cost: IterationCost | None = None) -> dict:
+    """The content of result.json; ``evaluate``: run the noise-free evaluation rollouts;
+    ``cost``: the run's :class:`IterationCost` (None: the cost fields computed afresh)."""
     ev = config["evaluation"]
     details = learner.status_details()
     evaluation = None
     # the closed-loop radius needs a model: the plant's own, or validation's (else None)
     model = model_problem(problem)
-    radius = _floats(closed_loop_radius(model, learner.K)) if model is not None else None
+    learned = cost.radius(learner.K) if cost is not None else None
+    if model is not None and learned is None:
+        learned = closed_loop_radius(model, learner.K)
+    radius = _floats(learned) if model is not None else None
     radius_star = _floats(closed_loop_radius(model, truth.K)) if truth is not None else None
     if evaluate:
         # on the plant itself (a plant without a model: from its reset(), as it is, nonlinear too);
@@ -236,7 +265,7 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         "H_error": truth_error(learner.H, truth, "H"),
         "H_error_determined": _floats(H_det) if H_det is not None else None,
         "K_error": truth_error(learner.K, truth, "K"),
-        **cost_fields(problem, learner.K, truth),
+        **(cost(learner.K, full=True) if cost is not None else cost_fields(problem, learner.K, truth)),
         "converged": learner.converged.cpu().tolist(),
         "status": [d["status"] for d in details],
         "status_detail": details,
@@ -367,7 +396,7 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
         save_checkpoint(run_dir, snap)
     except Exception as exc:                  # an internal error: keep what was completed
         history, _ = restore(snap, learner, problem)
-        result = _result(config, problem, truth, learner, history, "failed", snap["elapsed"], False)
+        result = _result(config, problem, truth, learner, history, "failed", snap["elapsed"], False, cost)
         result["error"] = f"{type(exc).__name__}: {exc}"
         atomic_write_json(run_dir / "result.json", result, compact=True)
         raise
@@ -377,13 +406,13 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
     learn_time = elapsed + wall()
 
     if stop.requested is not None:
-        result = _result(config, problem, truth, learner, history, "interrupted", snap["elapsed"], False)
+        result = _result(config, problem, truth, learner, history, "interrupted", snap["elapsed"], False, cost)
         result["interrupted_by"] = stop.requested
         result["wall_time_s"] = wall()
         atomic_write_json(run_dir / "result.json", result, compact=True)
         logger.close(result)
         raise RunInterrupted(stop.requested, run_dir, learner.iteration)
-    result = _result(config, problem, truth, learner, history, "completed", learn_time, True)
+    result = _result(config, problem, truth, learner, history, "completed", learn_time, True, cost)
     result["wall_time_s"] = wall()
     atomic_write_json(run_dir / "result.json", result, compact=True)
     logger.close(result)

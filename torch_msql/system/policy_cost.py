@@ -175,15 +175,17 @@ def excess_cost(problem: TrackingProblem, K: torch.Tensor, K_star: torch.Tensor,
 
 
 def cost_report(problem: TrackingProblem, K: torch.Tensor, K_star: torch.Tensor, Huu_star: torch.Tensor,
-                Sigma0: torch.Tensor | None = None, J_star: torch.Tensor | None = None) -> CostReport:
+                Sigma0: torch.Tensor | None = None, J_star: torch.Tensor | None = None,
+                star: LoopMaps | None = None) -> CostReport:
     """The excess cost, both costs and the stability of ``K`` in one pass (see :class:`CostReport`).
     A non-finite K counts as unstable with infinite cost. ``J_star (batch,)``: J(K*) from
-    :func:`policy_cost` with the same ``Sigma0``, when already known (one Lyapunov solve less)."""
+    :func:`policy_cost` with the same ``Sigma0``, when already known (one Lyapunov solve less);
+    ``star``: :func:`loop_maps` of ``K_star``, when already known."""
     with torch.no_grad():
         Sigma0 = initial_moment(problem) if Sigma0 is None else Sigma0
         good = torch.isfinite(K).flatten(1).all(-1)
         K = torch.where(good.reshape(-1, 1, 1), K, K_star)          # a stand-in, overwritten below
-        star = loop_maps(problem, K_star)
+        star = loop_maps(problem, K_star) if star is None else star
         if J_star is None:
             W = star.Ce @ problem.Q @ star.Ce.transpose(-1, -2) + star.Cu @ problem.R @ star.Cu.transpose(-1, -2)
             J_star, _ = _cost(star, W, Sigma0, problem.gamma)

@@ -1,0 +1,126 @@
+"""Check that two revisions write the same numbers: result.json, history.jsonl, checkpoint.pt and
+the TensorBoard scalars of the same configs, each run in a fresh process of each revision.
+
+    python benchmarks/same_outputs.py --base /path/to/other/checkout [--cases ro_sweep noise ...]
+
+Every field of result.json but the timings must be equal, history.jsonl equal byte for byte,
+every tensor of checkpoint.pt equal (bits, NaN included) but the learning time, and every scalar
+TensorBoard logged equal. Prints one line per case and exits 1 on any difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+TIMING_FIELDS = ("learn_time_s", "wall_time_s")
+
+# name -> (config, overrides, episodes of Ro over 40..60 or None: as the config has them)
+CASES = {
+    "ro_sweep": ("configs/ro_sweep.yaml", [], None),
+    "noise": ("configs/ro_sweep.yaml", ["noise.measurement=1e-6"], None),
+    "sweep256": ("configs/ro_sweep.yaml", ["cost.gamma=0.5"], 256),
+    "hybrid": ("configs/hybrid_unstable.yaml", [], None),
+    "mimo": ("configs/mimo.yaml", [], None),
+}
+
+WORKER = """
+import sys, torch
+from pathlib import Path
+from torch_msql.run.config import apply_overrides, load_config
+from torch_msql.run.experiment import run_experiment
+config = load_config(Path(sys.argv[1]))
+episodes = int(sys.argv[3])
+if episodes:
+    config["plant"]["Ro"] = torch.linspace(40.0, 60.0, episodes).tolist()
+config["logging"]["tensorboard"] = True
+config = apply_overrides(config, sys.argv[4:]) if sys.argv[4:] else config
+run_experiment(config, Path(sys.argv[2]), echo=False)
+"""
+
+
+def run(revision: Path, case: tuple, out: Path) -> None:
+    config, overrides, episodes = case
+    env = {**os.environ, "PYTHONPATH": str(revision), "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-c", WORKER, str(ROOT / config), str(out), str(episodes or 0), *overrides],
+                   env=env, check=True, cwd=revision)
+
+
+def same_json(a, b) -> bool:
+    """Equal, NaN equal to NaN."""
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_json(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(same_json(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and a == b
+
+
+def same_tensors(a, b) -> bool:
+    import torch
+    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        if a.shape != b.shape or a.dtype != b.dtype:
+            return False
+        if a.is_floating_point():
+            return bool(((a == b) | (torch.isnan(a) & torch.isnan(b))).all())
+        return torch.equal(a, b)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_tensors(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same_tensors(x, y) for x, y in zip(a, b))
+    return same_json(a, b)
+
+
+def scalars(run_dir: Path) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def compare(a: Path, b: Path) -> list[str]:
+    import torch
+    bad = []
+    ra, rb = (json.loads((d / "result.json").read_text()) for d in (a, b))
+    for key in sorted(set(ra) | set(rb)):
+        if key not in TIMING_FIELDS and not same_json(ra.get(key), rb.get(key)):
+            bad.append(f"result.json {key}")
+    if (a / "history.jsonl").read_bytes() != (b / "history.jsonl").read_bytes():
+        bad.append("history.jsonl")
+    ca, cb = (torch.load(d / "checkpoint.pt", weights_only=True) for d in (a, b))
+    ca = {k: v for k, v in ca.items() if k != "elapsed"}
+    cb = {k: v for k, v in cb.items() if k != "elapsed"}
+    if not same_tensors(ca, cb):
+        bad.append("checkpoint.pt")
+    if not same_json(scalars(a), scalars(b)):
+        bad.append("tensorboard scalars")
+    return bad
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--base", type=Path, required=True, help="checkout of the revision to compare with")
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    args = ap.parse_args()
+    failed = False
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.cases:
+            a, b = Path(tmp) / f"{name}-base", Path(tmp) / f"{name}-this"
+            run(args.base.resolve(), CASES[name], a)
+            run(ROOT, CASES[name], b)
+            bad = compare(a, b)
+            failed |= bool(bad)
+            print(f"{name}: {'same' if not bad else 'DIFFERENT: ' + ', '.join(bad)}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
