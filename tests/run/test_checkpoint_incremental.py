@@ -104,3 +104,30 @@ def test_a_history_shorter_than_the_checkpoint_is_refused(tmp_path, capsys):
     (run_dir / checkpoint.HISTORY).write_text("")
     assert train.main(["--resume", str(run_dir)]) == 2
     assert "holds 0 records but the checkpoint counts 2" in capsys.readouterr().err
+
+
+def test_constant_tensors_are_saved_as_one_element_and_load_back_the_same(tmp_path):
+    """A large tensor whose elements hold the same bits (zeros, NaN, -0.0) takes a few bytes in
+    checkpoint.pt and loads back equal bit for bit, contiguous and writable; one that differs in
+    a single element is saved whole."""
+    zeros = torch.zeros(256, 28, 28, dtype=torch.float64)
+    nan = torch.full((10000,), float("nan"), dtype=torch.float64)
+    neg = torch.full((100, 100), -0.0, dtype=torch.float64)
+    flags = torch.ones(70000, dtype=torch.bool)
+    almost = torch.zeros(256, 28, 28, dtype=torch.float64)
+    almost[17, 3, 5] = -0.0                       # equal to 0.0 as a number, not in its bits
+    state = {"a": zeros, "b": [nan, (neg, flags)], "c": almost, "small": torch.arange(5.0)}
+    snap = {"format": checkpoint.FORMAT, "config_sha256": "x", "iteration": 1, "learner": state,
+            "noise": None, "history": [], "history_len": 0, "elapsed": 0.0}
+    checkpoint.save_checkpoint(tmp_path, snap)
+    size = (tmp_path / checkpoint.CHECKPOINT).stat().st_size
+    assert size < almost.numel() * 8 + 20000       # only `almost` is written whole
+    loaded = checkpoint._expand(torch.load(tmp_path / checkpoint.CHECKPOINT, weights_only=True))["learner"]
+    pairs = [(loaded["a"], zeros), (loaded["b"][0], nan), (loaded["b"][1][0], neg),
+             (loaded["b"][1][1], flags), (loaded["c"], almost), (loaded["small"], state["small"])]
+    for got, want in pairs:
+        assert got.shape == want.shape and got.dtype == want.dtype and got.is_contiguous()
+        bits = {8: torch.int64, 4: torch.int32, 1: torch.uint8}[want.element_size()]
+        assert torch.equal(got.view(bits), want.view(bits))
+    loaded["a"][0, 0, 0] = 1.0                     # its own memory, not a view of one element
+    assert loaded["a"].sum() == 1.0

@@ -84,3 +84,31 @@ def test_history_cost_recomputes_only_changed_gains_and_agrees_with_a_fresh_comp
     result = run_experiment(config, tmp_path / "run", echo=False, on_iteration=check)
     assert len(seen) == result["iteration"] >= 2
     assert len(set(result["iterations"])) > 1          # some episodes finished before others
+
+
+def test_result_cost_fields_and_radius_reuse_the_last_record_and_agree_with_a_fresh_computation(tmp_path):
+    """result.json's cost fields and closed-loop radius come from the history's last report
+    (IterationCost, episodes recomputed only when their K moved): they equal cost_fields and
+    closed_loop_radius computed afresh on the whole batch at the final K."""
+    from torch_msql.run.experiment import cost_fields
+    config = apply_overrides(load_config("configs/ro_sweep.yaml"), {
+        "cost.gamma": [0.009 + 0.04 * i for i in range(21)], "learner.max_iterations": 30,
+        "evaluation.steps": 200, "logging.progress": "never", "logging.tensorboard": False})
+    result = run_experiment(config, tmp_path / "run", echo=False)
+    assert len(set(result["iterations"])) > 1          # some episodes finished before others
+    problem = build_problem(config)
+    truth = problem.ground_truth()
+    K = torch.tensor(result["K"], dtype=torch.float64)
+    fresh = cost_fields(problem, K, truth, full=True)
+    assert result["closed_loop_stable"] == fresh["closed_loop_stable"]
+    assert result["policy_cost"]["finite"] == fresh["policy_cost"]["finite"]
+    assert result["policy_cost"]["initial_state"] == fresh["policy_cost"]["initial_state"]
+    pairs = [(result["excess_cost"], fresh["excess_cost"]),
+             (result["policy_cost"]["cost"], fresh["policy_cost"]["cost"]),
+             (result["policy_cost"]["cost_star"], fresh["policy_cost"]["cost_star"]),
+             (result["closed_loop_radius"]["learned"], closed_loop_radius(problem, K).tolist())]
+    for got, want in pairs:
+        assert len(got) == len(want) == 21
+        for a, b in zip(got, want):
+            assert math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-300), (a, b)
+    assert result["history"][-1]["excess_cost"] == result["excess_cost"]

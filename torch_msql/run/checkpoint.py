@@ -83,7 +83,8 @@ def _compact(obj):
         if obj.numel() * obj.element_size() < _COMPACT_BYTES or bits is None or not obj.is_contiguous():
             return obj
         flat = obj.reshape(-1).view(bits)
-        if not bool((flat == flat[0]).all()):
+        sample = flat[::max(1, flat.numel() // 64)]          # most tensors fail here, cheaply
+        if not bool((sample == flat[0]).all()) or not bool((flat == flat[0]).all()):
             return obj
         return obj.reshape(-1)[:1].clone().reshape([1] * obj.dim()).expand(obj.shape)
     if isinstance(obj, dict):
