@@ -149,10 +149,14 @@ def _spectral_radius(M: torch.Tensor) -> torch.Tensor:
 def _check_stabilizable(A: torch.Tensor, B: torch.Tensor, gamma: torch.Tensor) -> None:
     """PBH test of (sqrt(gamma) A, B): every mode with sqrt(gamma)|lambda| >= 1 must be reachable
     from u, else no gain has a finite discounted cost (and the ARE has no stabilizing solution)."""
-    for b in range(A.shape[0]):
-        a, bb, g = A[b].detach().cpu().numpy(), B[b].detach().cpu().numpy(), float(gamma[b])
+    A_np, B_np = A.detach().cpu().numpy(), B.detach().cpu().numpy()
+    g_np = gamma.detach().cpu().numpy().astype(float).reshape(-1)
+    eigs = np.linalg.eigvals(A_np)                  # all episodes in one call, as each one alone
+    slow = np.nonzero((np.sqrt(g_np)[:, None] * np.abs(eigs) >= 1 - 1e-12).any(-1))[0]
+    for b in slow.tolist():                         # only episodes with a mode to test
+        a, bb, g = A_np[b], B_np[b], float(g_np[b])
         n = a.shape[0]
-        for lam in np.linalg.eigvals(a):
+        for lam in eigs[b]:
             if np.sqrt(g) * abs(lam) < 1 - 1e-12:
                 continue
             M = np.concatenate([a - lam * np.eye(n), bb.astype(complex)], axis=1)
