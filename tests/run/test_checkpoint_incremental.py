@@ -116,13 +116,31 @@ def test_constant_tensors_are_saved_as_one_element_and_load_back_the_same(tmp_pa
     flags = torch.ones(70000, dtype=torch.bool)
     almost = torch.zeros(256, 28, 28, dtype=torch.float64)
     almost[17, 3, 5] = -0.0                       # equal to 0.0 as a number, not in its bits
-    state = {"a": zeros, "b": [nan, (neg, flags)], "c": almost, "small": torch.arange(5.0)}
-    snap = {"format": checkpoint.FORMAT, "config_sha256": "x", "iteration": 1, "learner": state,
-            "noise": None, "history": [], "history_len": 0, "elapsed": 0.0}
+    state = {"a": zeros, "b": [nan, (neg, flags)], "c": almost, "small": torch.arange(5.0),
+             "H": torch.eye(3).expand(2, 3, 3), "K": torch.ones(2, 1, 2)}
+
+    class Learner:
+        iteration = 1
+
+        def state_dict(self):
+            return state
+
+        def load_state_dict(self, sd):
+            self.loaded = sd
+
+    class Problem:
+        noise = None
+
+    config = {"name": "constant"}
+    snap = checkpoint.snapshot(checkpoint.config_fingerprint(config), Learner(), Problem(), [], 0.0)
+    assert snap["learner"]["a"].data_ptr() != zeros.data_ptr()          # a copy, not the learner's
     checkpoint.save_checkpoint(tmp_path, snap)
     size = (tmp_path / checkpoint.CHECKPOINT).stat().st_size
     assert size < almost.numel() * 8 + 20000       # only `almost` is written whole
-    loaded = checkpoint._expand(torch.load(tmp_path / checkpoint.CHECKPOINT, weights_only=True))["learner"]
+    learner = Learner()
+    checkpoint.restore(checkpoint.load_checkpoint(tmp_path, config), learner, Problem())
+    loaded = learner.loaded
+    assert loaded["H"].is_contiguous() and torch.equal(loaded["H"], state["H"])   # an expanded one: copied whole
     pairs = [(loaded["a"], zeros), (loaded["b"][0], nan), (loaded["b"][1][0], neg),
              (loaded["b"][1][1], flags), (loaded["c"], almost), (loaded["small"], state["small"])]
     for got, want in pairs:

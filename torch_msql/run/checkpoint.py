@@ -17,7 +17,8 @@ to that count, so a record appended by an iteration whose checkpoint never lande
 A large tensor whose elements all hold the same bits (the monitor's undetermined directions of a
 sweep where none are lost: 31 of a 4,096-episode checkpoint's 36 MB, zeros) is saved as one
 element expanded to its shape (stride 0) and made contiguous again on load: the same values,
-shape and dtype, a few bytes on disk (:func:`_compact`).
+shape and dtype, a few bytes on disk. Snapshots hold them so (:func:`snapshot` compacts while it
+copies, :func:`load_checkpoint` keeps them as saved) and :func:`restore` expands them again.
 
 :class:`GracefulStop` turns the first SIGINT (Ctrl-C) or SIGTERM into a request to stop after
 the iteration in progress; a second one interrupts at once (:class:`~.exits.StopNow`).
@@ -58,9 +59,12 @@ def config_fingerprint(config: dict) -> str:
 
 
 def _clone(obj):
-    """Deep copy of nested containers of tensors (a state_dict shares the learner's tensors)."""
+    """Deep copy of nested containers of tensors (a state_dict shares the learner's tensors), the
+    constant ones compacted (:func:`_compact`: one element copied, not all of them)."""
     if isinstance(obj, torch.Tensor):
-        return obj.detach().clone()
+        obj = obj.detach()
+        small = _compact(obj)
+        return small if small is not obj else obj.clone()
     if isinstance(obj, dict):
         return {k: _clone(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -75,9 +79,9 @@ _BITS = {1: torch.uint8, 2: torch.int16, 4: torch.int32, 8: torch.int64}
 
 
 def _compact(obj):
-    """``obj`` with each large contiguous tensor whose elements are bitwise equal replaced by its
-    first element expanded to its shape: torch.save then writes one element (NaN and -0.0 kept
-    as they are, since the bits are compared)."""
+    """``obj`` with each large contiguous tensor whose elements are bitwise equal replaced by a
+    copy of its first element expanded to its shape: torch.save then writes one element (NaN and
+    -0.0 kept as they are, since the bits are compared). Tensors already compacted pass as they are."""
     if isinstance(obj, torch.Tensor):
         bits = _BITS.get(obj.element_size())
         if obj.numel() * obj.element_size() < _COMPACT_BYTES or bits is None or not obj.is_contiguous():
@@ -95,8 +99,9 @@ def _compact(obj):
 
 
 def _expand(obj):
-    """Undo :func:`_compact`: tensors with a zero stride (nothing else is saved with one) made
-    contiguous, so the learner gets tensors it can write into."""
+    """Undo :func:`_compact`: tensors with a zero stride made contiguous, so the learner gets
+    tensors it can write into (a snapshot holds no other: :func:`_clone` copies an expanded
+    tensor of a state_dict contiguous)."""
     if isinstance(obj, torch.Tensor):
         return obj.contiguous() if 0 in obj.stride() and obj.numel() > 1 else obj
     if isinstance(obj, dict):
@@ -176,7 +181,7 @@ def save_checkpoint(run_dir: str | Path, snap: dict) -> None:
     run_dir = Path(run_dir)
     _append_history(run_dir, snap["history"])
     buffer = io.BytesIO()
-    torch.save(_compact({k: v for k, v in snap.items() if k != "history"}), buffer)
+    torch.save({k: v for k, v in snap.items() if k != "history"}, buffer)
     atomic_write_bytes(run_dir / CHECKPOINT, buffer.getvalue())
 
 
@@ -200,7 +205,7 @@ def load_checkpoint(run_dir: str | Path, config: dict) -> dict:
         raise ConfigError(f"--resume: {str(Path(run_dir))!r} holds no {CHECKPOINT}, so there is nothing "
                           "to go on from")
     try:
-        snap = _expand(torch.load(path, map_location="cpu", weights_only=True))
+        snap = torch.load(path, map_location="cpu", weights_only=True)      # compact, as saved
     except Exception as exc:  # a truncated or foreign file; weights_only refuses pickled code
         raise ConfigError(f"--resume: {str(path)!r} cannot be read as a checkpoint "
                           f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
@@ -228,7 +233,7 @@ def _to_like(value, ref):
 def restore(snap: dict, learner, problem) -> tuple[list, float]:
     """Put a checkpoint back into a freshly built learner; returns (history, elapsed)."""
     current = learner.state_dict()
-    sd = _to_like(snap["learner"], current)
+    sd = _to_like(_expand(snap["learner"]), current)
     for key in ("H", "K"):
         if tuple(sd[key].shape) != tuple(current[key].shape):
             raise ConfigError(f"--resume: the checkpoint holds {key} of shape {tuple(sd[key].shape)} "
@@ -236,7 +241,7 @@ def restore(snap: dict, learner, problem) -> tuple[list, float]:
     learner.load_state_dict(sd)
     noise = getattr(problem, "noise", None)
     if noise is not None and snap["noise"] is not None:
-        noise.load_state_dict(snap["noise"])
+        noise.load_state_dict(_expand(snap["noise"]))
     return list(snap["history"]), float(snap["elapsed"])
 
 
