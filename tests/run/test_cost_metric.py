@@ -106,7 +106,8 @@ def test_result_cost_fields_and_radius_reuse_the_last_record_and_agree_with_a_fr
     pairs = [(result["excess_cost"], fresh["excess_cost"]),
              (result["policy_cost"]["cost"], fresh["policy_cost"]["cost"]),
              (result["policy_cost"]["cost_star"], fresh["policy_cost"]["cost_star"]),
-             (result["closed_loop_radius"]["learned"], closed_loop_radius(problem, K).tolist())]
+             (result["closed_loop_radius"]["learned"], closed_loop_radius(problem, K).tolist()),
+             (result["closed_loop_radius"]["optimal"], closed_loop_radius(problem, truth.K).tolist())]
     for got, want in pairs:
         assert len(got) == len(want) == 21
         for a, b in zip(got, want):

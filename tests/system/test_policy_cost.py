@@ -179,3 +179,21 @@ def test_loop_spectrum_is_the_radius_and_the_reference_generators(paper3):
         direct = torch.linalg.eigvals(loop_maps(paper3, K).A).abs().amax(-1)
         split = torch.maximum(closed_loop_radius(paper3, K), torch.linalg.eigvals(paper3.exo.F).abs().amax(-1))
         assert torch.allclose(direct, split, rtol=1e-9, atol=0), (name, direct, split)
+
+
+def test_policy_cost_given_the_closed_loop_radius_equals_the_one_that_finds_rho_itself(paper3):
+    """policy_cost(..., radius=closed_loop_radius) (the run's J(K*)) against policy_cost finding
+    rho(A_K) by eigvals of A_K: the same doubling, so equal; inf where sqrt(gamma) rho >= 1
+    (K = 0 on an open-loop unstable plant at gamma 0.9), finite at gamma 0.5."""
+    from torch_msql.system.evaluation import closed_loop_radius
+    truth = paper3.ground_truth()
+    Sigma0 = initial_moment(paper3)
+    for name, K in _gains(truth).items():
+        given = policy_cost(paper3, K, Sigma0, radius=closed_loop_radius(paper3, K))
+        assert torch.equal(given, policy_cost(paper3, K, Sigma0)), name
+    plant = random_plants(1, 3, 1, 1, 1.2, seed=4)
+    problem = tm.TrackingProblem(plant, sinusoid_reference(1), 1.0, 0.1, [0.9, 0.5], 3, batch=2)
+    K0 = torch.zeros_like(problem.ground_truth().K)
+    given = policy_cost(problem, K0, radius=closed_loop_radius(problem, K0))
+    assert given[0] == math.inf and math.isfinite(float(given[1]))
+    assert torch.equal(given, policy_cost(problem, K0))

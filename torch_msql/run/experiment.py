@@ -159,11 +159,11 @@ def _cost_json(report, full: bool) -> dict:
 class IterationCost:
     """The cost fields of each history record (:func:`cost_fields`) for a run on ``problem`` with
     ``truth``: recomputed only for the episodes whose K changed since the previous call (a
-    finished episode's K stands still), with the initial moment, the loop of K* and J(K*)
-    computed once. The whole per-episode report is kept, so result.json's cost fields and
-    closed-loop radius of the final K (the last record's K) are not computed a second time. Two
-    Lyapunov solves per episode per record were a quarter of a 4,096-episode sweep
-    (benchmarks/sweep.py)."""
+    finished episode's K stands still), with the initial moment, the loop of K*, its closed-loop
+    radius and J(K*) computed once. The whole per-episode report is kept, so result.json's cost
+    fields and closed-loop radii of the final K (the last record's K) and of K* are not computed
+    a second time. Two Lyapunov solves per episode per record were a quarter of a 4,096-episode
+    sweep (benchmarks/sweep.py)."""
 
     def __init__(self, problem, truth):
         self.model = model_problem(problem) if truth is not None else None
@@ -171,7 +171,8 @@ class IterationCost:
         if self.model is not None:
             self.Sigma0 = initial_moment(self.model)
             self.star = loop_maps(self.model, truth.K)
-            self.J_star = policy_cost(self.model, truth.K, self.Sigma0)
+            self.radius_star = closed_loop_radius(self.model, truth.K)       # result.json's too
+            self.J_star = policy_cost(self.model, truth.K, self.Sigma0, radius=self.radius_star)
 
     def _update(self, K: torch.Tensor) -> None:
         """Bring :attr:`report` (a :class:`CostReport` on the CPU) up to ``K (batch, m, nzp)``."""
@@ -238,7 +239,9 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
     if model is not None and learned is None:
         learned = closed_loop_radius(model, learner.K)
     radius = _floats(learned) if model is not None else None
-    radius_star = _floats(closed_loop_radius(model, truth.K)) if truth is not None else None
+    if truth is not None:
+        star = cost.radius_star if cost is not None and cost.model is not None else closed_loop_radius(model, truth.K)
+    radius_star = _floats(star) if truth is not None else None
     if evaluate:
         # on the plant itself (a plant without a model: from its reset(), as it is, nonlinear too);
         # a linear plant's in closed form (system/evaluation.evaluation_rms)

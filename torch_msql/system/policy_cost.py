@@ -144,13 +144,23 @@ def _cost(maps: LoopMaps, Wd: torch.Tensor, Sigma0: torch.Tensor, gamma: torch.T
     return torch.where(finite, J, torch.full_like(J, math.inf)), finite
 
 
-def policy_cost(problem: TrackingProblem, K: torch.Tensor, Sigma0: torch.Tensor | None = None) -> torch.Tensor:
+def _loop_rho(problem: TrackingProblem, radius: torch.Tensor) -> torch.Tensor:
+    """The spectral radius of the loop on S ``(batch,)`` from :func:`.evaluation.closed_loop_radius`:
+    S's w block is driven by nothing else (w[k+1] = F w[k]), so the spectrum of the loop on S is
+    that of the loop without the reference and that of F (one eigvals of size D less)."""
+    return torch.maximum(radius, torch.linalg.eigvals(problem.exo.F).abs().amax(-1).to(radius))
+
+
+def policy_cost(problem: TrackingProblem, K: torch.Tensor, Sigma0: torch.Tensor | None = None,
+                radius: torch.Tensor | None = None) -> torch.Tensor:
     """``J(K) = E[sum_k gamma^k U[k]] (batch,)`` from :func:`initial_moment` (or ``Sigma0``);
-    ``inf`` where ``sqrt(gamma) rho >= 1``."""
+    ``inf`` where ``sqrt(gamma) rho >= 1``. ``radius (batch,)``: :func:`.evaluation.closed_loop_radius`
+    of K, where already known (rho then follows without an eigvals of the loop on S)."""
     Sigma0 = initial_moment(problem) if Sigma0 is None else Sigma0
     maps = loop_maps(problem, K)
     W = maps.Ce @ problem.Q @ maps.Ce.transpose(-1, -2) + maps.Cu @ problem.R @ maps.Cu.transpose(-1, -2)
-    return _cost(maps, W, Sigma0, problem.gamma)[0]
+    rho = None if radius is None else _loop_rho(problem, radius)
+    return _cost(maps, W, Sigma0, problem.gamma, rho)[0]
 
 
 class CostReport(NamedTuple):
@@ -191,10 +201,8 @@ def cost_report(problem: TrackingProblem, K: torch.Tensor, K_star: torch.Tensor,
             J_star, _ = _cost(star, W, Sigma0, problem.gamma)
         maps = loop_maps(problem, K)
         Cd = maps.Cu - star.Cu                                        # S -> u - u* = -(K - K*) zp
-        # S's w block is driven by nothing else (w[k+1] = F w[k]), so the spectrum of the loop on S
-        # is that of the loop without the reference (the radius) and that of F: one eigvals less
         radius = closed_loop_radius(problem, K)
-        rho = torch.maximum(radius, torch.linalg.eigvals(problem.exo.F).abs().amax(-1).to(radius))
+        rho = _loop_rho(problem, radius)
         adv, finite = _cost(maps, Cd @ Huu_star @ Cd.transpose(-1, -2), Sigma0, problem.gamma, rho)
         excess = adv / J_star
         inf = torch.full_like(excess, math.inf)
