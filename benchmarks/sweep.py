@@ -7,7 +7,7 @@ values of Ro and the given gamma), run end to end by ``run_experiment`` into a t
 without TensorBoard. Prints one JSON line: ``cpu_s`` and ``wall_s`` of the whole process (from
 its start, imports included), ``import_torch_s`` and ``import_package_s`` (CPU), ``run_s`` (CPU
 time of ``run_experiment``) and within it ``evaluation_s`` and ``ground_truth_s``, the
-iterations and the statuses. It imports whichever
+iterations, the statuses and the size of the last ``checkpoint.pt``. It imports whichever
 ``torch_msql`` is first on ``PYTHONPATH``, so the same worker measures an earlier revision.
 """
 
@@ -81,10 +81,12 @@ def main() -> None:
         c0 = time.process_time()
         result = experiment.run_experiment(config, Path(root) / "run", echo=False)
         run_s = time.process_time() - c0
+        checkpoint_bytes = (Path(root) / "run" / "checkpoint.pt").stat().st_size
     print(json.dumps({
         "episodes": args.episodes, "cpu_s": time.process_time() - _CPU0,
         "wall_s": time.perf_counter() - _WALL0, "import_torch_s": t_torch, "import_package_s": t_pkg,
         "run_s": run_s, "evaluation_s": spent["evaluation"], "ground_truth_s": spent["ground_truth"],
+        "checkpoint_bytes": checkpoint_bytes,
         "iteration": result["iteration"], "iterations": result["iterations"],
         "K": result["K"],
         "statuses": dict(collections.Counter(result["status"])),
