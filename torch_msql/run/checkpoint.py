@@ -12,7 +12,10 @@ every iteration cost iterations^2 x episodes): each new record is appended as on
 ``<run>/history.jsonl`` (flushed and synced) before the checkpoint that counts it is renamed
 into place. The checkpoint holds the number of records it covers; on resume the file is read up
 to that count, so a record appended by an iteration whose checkpoint never landed is dropped
-(and cut off the file by the next save).
+(and cut off the file by the next save). Two fsyncs an iteration, both kept: the appended lines
+before the checkpoint's rename (a checkpoint on disk never counts lines that are not), and the
+checkpoint's temporary file before its rename (a crash leaves the old checkpoint or the new
+one, never a torn one). Each syncs only what that iteration wrote (a line, a few MB).
 
 A large tensor whose elements all hold the same bits (the monitor's undetermined directions of a
 sweep where none are lost: 31 of a 4,096-episode checkpoint's 36 MB, zeros) is saved as one
