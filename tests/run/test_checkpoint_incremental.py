@@ -149,3 +149,24 @@ def test_constant_tensors_are_saved_as_one_element_and_load_back_the_same(tmp_pa
         assert torch.equal(got.view(bits), want.view(bits))
     loaded["a"][0, 0, 0] = 1.0                     # its own memory, not a view of one element
     assert loaded["a"].sum() == 1.0
+
+
+def test_resume_from_compacted_checkpoints_equals_the_uninterrupted_run(tmp_path):
+    """16 episodes: the monitor's directions (zeros, 100 KB) are compacted on disk; a run stopped
+    after iteration 2 and resumed ends with the uninterrupted run's result.json and history."""
+    raw = {**RAW, "plant": {"kind": "ups_inverter", "Ro": [40.0 + i for i in range(16)]},
+           "noise": {"measurement": 1e-6, "process": 1e-7}}
+    full_dir, run_dir = tmp_path / "full", tmp_path / "run"
+    train.run_experiment(resolve_config(raw), full_dir, echo=False)
+
+    def stop(learner, record):
+        if record["iteration"] == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(train.RunInterrupted):
+        train.run_experiment(resolve_config(raw), run_dir, echo=False, on_iteration=stop)
+    saved = torch.load(run_dir / checkpoint.CHECKPOINT, weights_only=True)
+    assert 0 in saved["learner"]["monitor"]["basis"].stride()          # stored as one element
+    train.run_experiment(resolve_config(raw), run_dir, echo=False, resume=True)
+    assert _strip(_read(run_dir)) == _strip(_read(full_dir))
+    assert (run_dir / checkpoint.HISTORY).read_bytes() == (full_dir / checkpoint.HISTORY).read_bytes()
