@@ -29,6 +29,13 @@ CASES = {
     "sweep256": ("configs/ro_sweep.yaml", ["cost.gamma=0.5"], 256),
     "hybrid": ("configs/hybrid_unstable.yaml", [], None),
     "mimo": ("configs/mimo.yaml", [], None),
+    "unstable": ("configs/unstable.yaml", [], None),
+    "identify": ("configs/paper_identify.yaml", [], None),
+    "policy_iteration": ("configs/paper_policy_iteration.yaml", [], None),
+    "bursts": ("configs/bursts.yaml", [], None),
+    "bptt": ("configs/bptt.yaml", [], None),
+    "very_noisy": ("configs/ro_sweep.yaml", ["noise.measurement=0.05", "learner.max_iterations=8"], None),
+    "unstable_gains": ("configs/ro_sweep.yaml", ["noise.measurement=10.0", "learner.max_iterations=6"], None),
 }
 
 WORKER = """
