@@ -239,9 +239,10 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
     if model is not None and learned is None:
         learned = closed_loop_radius(model, learner.K)
     radius = _floats(learned) if model is not None else None
+    star = None
     if truth is not None:
         star = cost.radius_star if cost is not None and cost.model is not None else closed_loop_radius(model, truth.K)
-    radius_star = _floats(star) if truth is not None else None
+    radius_star = _floats(star) if star is not None else None
     if evaluate:
         # on the plant itself (a plant without a model: from its reset(), as it is, nonlinear too);
         # a linear plant's in closed form (system/evaluation.evaluation_rms)
