@@ -104,3 +104,69 @@ def test_a_history_shorter_than_the_checkpoint_is_refused(tmp_path, capsys):
     (run_dir / checkpoint.HISTORY).write_text("")
     assert train.main(["--resume", str(run_dir)]) == 2
     assert "holds 0 records but the checkpoint counts 2" in capsys.readouterr().err
+
+
+def test_constant_tensors_are_saved_as_one_element_and_load_back_the_same(tmp_path):
+    """A large tensor whose elements hold the same bits (zeros, NaN, -0.0) takes a few bytes in
+    checkpoint.pt and loads back equal bit for bit, contiguous and writable; one that differs in
+    a single element is saved whole."""
+    zeros = torch.zeros(256, 28, 28, dtype=torch.float64)
+    nan = torch.full((10000,), float("nan"), dtype=torch.float64)
+    neg = torch.full((100, 100), -0.0, dtype=torch.float64)
+    flags = torch.ones(70000, dtype=torch.bool)
+    almost = torch.zeros(256, 28, 28, dtype=torch.float64)
+    almost[17, 3, 5] = -0.0                       # equal to 0.0 as a number, not in its bits
+    state = {"a": zeros, "b": [nan, (neg, flags)], "c": almost, "small": torch.arange(5.0),
+             "H": torch.eye(3).expand(2, 3, 3), "K": torch.ones(2, 1, 2)}
+
+    class Learner:
+        iteration = 1
+
+        def state_dict(self):
+            return state
+
+        def load_state_dict(self, sd):
+            self.loaded = sd
+
+    class Problem:
+        noise = None
+
+    config = {"name": "constant"}
+    snap = checkpoint.snapshot(checkpoint.config_fingerprint(config), Learner(), Problem(), [], 0.0)
+    assert snap["learner"]["a"].data_ptr() != zeros.data_ptr()          # a copy, not the learner's
+    checkpoint.save_checkpoint(tmp_path, snap)
+    size = (tmp_path / checkpoint.CHECKPOINT).stat().st_size
+    assert size < almost.numel() * 8 + 20000       # only `almost` is written whole
+    learner = Learner()
+    checkpoint.restore(checkpoint.load_checkpoint(tmp_path, config), learner, Problem())
+    loaded = learner.loaded
+    assert loaded["H"].is_contiguous() and torch.equal(loaded["H"], state["H"])   # an expanded one: copied whole
+    pairs = [(loaded["a"], zeros), (loaded["b"][0], nan), (loaded["b"][1][0], neg),
+             (loaded["b"][1][1], flags), (loaded["c"], almost), (loaded["small"], state["small"])]
+    for got, want in pairs:
+        assert got.shape == want.shape and got.dtype == want.dtype and got.is_contiguous()
+        bits = {8: torch.int64, 4: torch.int32, 1: torch.uint8}[want.element_size()]
+        assert torch.equal(got.view(bits), want.view(bits))
+    loaded["a"][0, 0, 0] = 1.0                     # its own memory, not a view of one element
+    assert loaded["a"].sum() == 1.0
+
+
+def test_resume_from_compacted_checkpoints_equals_the_uninterrupted_run(tmp_path):
+    """16 episodes: the monitor's directions (zeros, 100 KB) are compacted on disk; a run stopped
+    after iteration 2 and resumed ends with the uninterrupted run's result.json and history."""
+    raw = {**RAW, "plant": {"kind": "ups_inverter", "Ro": [40.0 + i for i in range(16)]},
+           "noise": {"measurement": 1e-6, "process": 1e-7}}
+    full_dir, run_dir = tmp_path / "full", tmp_path / "run"
+    train.run_experiment(resolve_config(raw), full_dir, echo=False)
+
+    def stop(learner, record):
+        if record["iteration"] == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(train.RunInterrupted):
+        train.run_experiment(resolve_config(raw), run_dir, echo=False, on_iteration=stop)
+    saved = torch.load(run_dir / checkpoint.CHECKPOINT, weights_only=True)
+    assert 0 in saved["learner"]["monitor"]["basis"].stride()          # stored as one element
+    train.run_experiment(resolve_config(raw), run_dir, echo=False, resume=True)
+    assert _strip(_read(run_dir)) == _strip(_read(full_dir))
+    assert (run_dir / checkpoint.HISTORY).read_bytes() == (full_dir / checkpoint.HISTORY).read_bytes()
