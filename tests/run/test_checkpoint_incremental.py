@@ -152,8 +152,9 @@ def test_constant_tensors_are_saved_as_one_element_and_load_back_the_same(tmp_pa
 
 
 def test_resume_from_compacted_checkpoints_equals_the_uninterrupted_run(tmp_path):
-    """16 episodes: the monitor's directions (zeros, 100 KB) are compacted on disk; a run stopped
-    after iteration 2 and resumed ends with the uninterrupted run's result.json and history."""
+    """16 episodes of the inverter with noise: a run stopped after iteration 2 and resumed ends
+    with the uninterrupted run's result.json and history. The monitor's undetermined directions
+    are kept without zero columns: none here (they were 16 x 28 x 28 zeros)."""
     raw = {**RAW, "plant": {"kind": "ups_inverter", "Ro": [40.0 + i for i in range(16)]},
            "noise": {"measurement": 1e-6, "process": 1e-7}}
     full_dir, run_dir = tmp_path / "full", tmp_path / "run"
@@ -166,7 +167,7 @@ def test_resume_from_compacted_checkpoints_equals_the_uninterrupted_run(tmp_path
     with pytest.raises(train.RunInterrupted):
         train.run_experiment(resolve_config(raw), run_dir, echo=False, on_iteration=stop)
     saved = torch.load(run_dir / checkpoint.CHECKPOINT, weights_only=True)
-    assert 0 in saved["learner"]["monitor"]["basis"].stride()          # stored as one element
+    assert saved["learner"]["monitor"]["basis"].shape == (16, 28, 0)
     train.run_experiment(resolve_config(raw), run_dir, echo=False, resume=True)
     assert _strip(_read(run_dir)) == _strip(_read(full_dir))
     assert (run_dir / checkpoint.HISTORY).read_bytes() == (full_dir / checkpoint.HISTORY).read_bytes()
