@@ -43,6 +43,42 @@ def test_episodes_with_non_finite_data_leave_the_others_untouched():
     torch.testing.assert_close(res.theta[[0, 3]], alone.theta, rtol=1e-12, atol=0.0)
 
 
+def test_an_episode_solves_alike_at_any_position_in_any_batch():
+    """201 rows x 190 features (blocks of 305,520 bytes, not a multiple of 64): LAPACK's QR alone
+    rounds differently at odd positions; the padded system gives every episode the numbers it
+    gets alone, with and without an episode short of full rank beside it."""
+    g = torch.Generator().manual_seed(0)
+    Phi = torch.randn(6, 201, 190, generator=g, dtype=DT)
+    Y = torch.randn(6, 201, generator=g, dtype=DT)
+    for deficient in (False, True):
+        P = Phi.clone()
+        if deficient:
+            P[2, :, -1] = P[2, :, 0]
+        whole = solve_bellman_lstsq(P, Y, ninputs=1)
+        assert int(whole.rank[2]) == 190 - deficient
+        for b in range(6):
+            alone = solve_bellman_lstsq(P[b:b + 1], Y[b:b + 1], ninputs=1)
+            assert torch.equal(alone.theta[0], whole.theta[b]) and torch.equal(alone.cond[0], whole.cond[b])
+
+
+def test_least_squares_records_a_graph_when_asked():
+    g = torch.Generator().manual_seed(4)
+    Phi = torch.randn(3, 12, 6, generator=g, dtype=DT)
+    Y = torch.randn(3, 12, generator=g, dtype=DT)
+    Phi[1, :, -1] = Phi[1, :, 0]                        # one episode short of full rank
+    plain = solve_bellman_lstsq(Phi, Y)
+    P = Phi.clone().requires_grad_(True)
+    graphed = solve_bellman_lstsq(P, Y)
+    assert torch.equal(graphed.theta.detach(), plain.theta)
+    (g_phi,) = torch.autograd.grad(graphed.theta[0].sum(), P)
+    # theta_0 = (A'A)^-1 A'y of episode 0 alone: its gradient, by a central difference
+    d = torch.zeros_like(Phi)
+    d[0, 3, 2] = 1e-6
+    fd = (solve_bellman_lstsq(Phi + d, Y).theta[0].sum() - solve_bellman_lstsq(Phi - d, Y).theta[0].sum()) / 2e-6
+    assert abs(float(g_phi[0, 3, 2]) - float(fd)) <= 1e-6 * max(1.0, abs(float(fd)))
+    assert torch.equal(g_phi[2], torch.zeros_like(g_phi[2]))
+
+
 def test_step_size_rule():
     assert [step_size(4.0, j) for j in range(5)] == [1, 5, 6, 7, 9]
     assert [step_size(0.0, j) for j in range(5)] == [1] * 5

@@ -49,13 +49,21 @@ def test_fused_window_start_equals_the_general_path(which, segment, monkeypatch)
 
 
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "general"])
-def test_an_episode_gets_the_same_rows_at_any_position_in_any_batch(fused, monkeypatch):
+@pytest.mark.parametrize("plant", ["inverter", "mimo"])
+def test_an_episode_gets_the_same_rows_at_any_position_in_any_batch(fused, plant, monkeypatch):
     """Per-episode data are bit for bit independent of the batch around them (active-only
-    subsets and shards rely on it); the fused products are padded to 64-byte blocks for it."""
+    subsets and shards rely on it); the fused products are padded to 64-byte blocks for it (the
+    inverter's D + m = 13 doubles per row: its episodes' blocks would sit at every alignment)."""
     monkeypatch.setattr(rollouts, "_fusable", lambda p: fused)
-    problem = tm.TrackingProblem(random_plants(12, 4, 2, 2, 0.95, seed=3), sinusoid_reference(2), 1.0, 0.1, 0.9, 2)
+    if plant == "inverter":
+        inverter = tm.LinearPlant.ups_inverter(Ro=torch.linspace(40.0, 60.0, 12).tolist())
+        problem = tm.TrackingProblem(inverter, tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4), 0.1, 0.001, 0.5, 2)
+    else:
+        problem = tm.TrackingProblem(random_plants(12, 4, 2, 2, 0.95, seed=3), sinusoid_reference(2), 1.0, 0.1,
+                                     0.9, 2)
     K = 0.5 * problem.ground_truth().K
-    probing = tm.Probing("gaussian", 0.1, 12, 2, seed=0)
+    m = problem.plant.ninputs
+    probing = tm.Probing("gaussian", 0.1, 12, m, seed=0)
     state, k = warm_up(problem, problem.initial_state(), 0, probing)
     whole = collect("window_start", problem, state, k, K, probing, 23, 4, segment=5)[0]
     for idx in (torch.arange(5, 12), torch.tensor([1, 4, 9])):       # odd positions and strides

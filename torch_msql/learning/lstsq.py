@@ -61,8 +61,8 @@ def rank_cutoff(s: torch.Tensor, rows: int, cols: int, rtol: float | None = None
 def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float | None = None,
                         constraints: torch.Tensor | None = None,
                         ninputs: int | None = None, weak: bool = False, stash: dict | None = None) -> LstsqResult:
-    """Solve every episode's system in one ``torch.linalg.lstsq`` call (two on CPU when some
-    episodes lose rank beyond their invariants).
+    """Solve every episode's system in one ``torch.linalg.lstsq`` call (gels, QR) on the episodes
+    of full rank, and one SVD with vectors on those that lose rank beyond their invariants.
 
     Args:
         Phi: ``(batch, rows, f)`` features; row r of episode b uses only episode b's data.
@@ -91,17 +91,30 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     col_scale = torch.where(col_max > 0, col_max, torch.ones_like(col_max))
     y_scale = y_max.unsqueeze(-1).clamp_min(tiny)                          # (batch, 1)
     ncon = constraints.shape[-1] if constraints is not None else 0
-    # the equilibrated system [Phi D^-1; E' D^-1 normalized] written into one buffer
-    A = torch.empty(batch, rows + ncon, f, dtype=Phi.dtype, device=Phi.device)
-    torch.div(Phi, col_scale.unsqueeze(1), out=A[:, :rows])
-    b = torch.zeros(batch, rows + ncon, dtype=Y.dtype, device=Y.device)
-    torch.div(Y, y_scale, out=b[:, :rows])
+    used = rows + ncon
+    # The equilibrated system [Phi D^-1; E' D^-1 normalized] in one buffer, with zero rows (which
+    # change neither the solution nor the singular values) up to episode blocks of a multiple of
+    # 64 bytes: LAPACK's QR rounds differently on differently aligned blocks (measured: 1e-15 at
+    # odd positions for 201 x 190), and an episode must solve alike at any position of any batch
+    # (active-only subsets, shards).
+    pad = next(p for p in range(8) if (used + p) * f % 8 == 0) if used >= f else 0
+    grad = Phi.requires_grad or Y.requires_grad
+    Cs = Phi.new_zeros(batch, 0, f)
     if ncon:
-        Cs = constraints.to(A.dtype) / col_scale.unsqueeze(-1)             # E' D^-1 theta_s = 0
-        Cs = Cs / Cs.norm(dim=1, keepdim=True).clamp_min(tiny)
-        A[:, rows:] = Cs.transpose(-1, -2)
+        Cs = constraints.to(Phi.dtype) / col_scale.unsqueeze(-1)           # E' D^-1 theta_s = 0
+        Cs = (Cs / Cs.norm(dim=1, keepdim=True).clamp_min(tiny)).transpose(-1, -2)   # (batch, ncon, f)
+    if grad:                      # out= and in-place writes record no graph: the same system by cat
+        A = torch.cat([Phi / col_scale.unsqueeze(1), Cs, Phi.new_zeros(batch, pad, f)], 1)
+        b = torch.cat([Y / y_scale, Y.new_zeros(batch, ncon + pad)], 1)
+    else:
+        A = torch.empty(batch, used + pad, f, dtype=Phi.dtype, device=Phi.device)
+        torch.div(Phi, col_scale.unsqueeze(1), out=A[:, :rows])
+        A[:, rows:used] = Cs
+        A[:, used:] = 0.0
+        b = torch.zeros(batch, used + pad, dtype=Y.dtype, device=Y.device)
+        torch.div(Y, y_scale, out=b[:, :rows])
     s = torch.linalg.svdvals(A)
-    cut = rank_cutoff(s, A.shape[1], f, rank_rtol)
+    cut = rank_cutoff(s, used, f, rank_rtol)
     rank = (s > cut).sum(-1)
     full = rank == f
     null = None
@@ -115,7 +128,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         U_all, sv_all, Vh_all = torch.linalg.svd(A[svd_idx], full_matrices=A.shape[1] < f)
         slot = torch.full((batch,), -1, dtype=torch.long, device=A.device)
         slot[svd_idx] = torch.arange(len(svd_idx), device=A.device)
-    sol = _full_rank_solve(A, b, full)
+    sol = _full_rank_solve(A, b, full, in_place=not grad)
     if bool(deficient.any()):
         idx = torch.nonzero(deficient).flatten()
         U, sv, Vh = (t[slot[idx]] for t in (U_all, sv_all, Vh_all))
@@ -156,18 +169,18 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size, sol)
 
 
-def _full_rank_solve(A: torch.Tensor, b: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
+def _full_rank_solve(A: torch.Tensor, b: torch.Tensor, full: torch.Tensor, in_place: bool = True) -> torch.Tensor:
     """``(batch, f)``: the QR (gels) solution of ``A (batch, r, f) x = b (batch, r)`` for the
     episodes ``full (batch,)``, zero elsewhere. Not gelsy: torch leaves its pivot array
     uninitialized, so its results differ from call to call (pytorch#187411); CUDA offers only gels.
-    With at most a few episodes not full rank, those are swapped for [I; 0] (restored after)
-    rather than the others copied out: every episode keeps its place (and its memory alignment)
-    and a batch of a gigabyte is not copied."""
+    With at most half the episodes short of full rank (and ``in_place``), those are swapped for
+    [I; 0] (restored after) rather than the others copied out: a batch of a gigabyte (order 8,
+    4,096 episodes) is not copied."""
     gels = lambda M, y: torch.linalg.lstsq(M, y.unsqueeze(-1), driver="gels").solution[..., 0]  # noqa: E731
     if bool(full.all()):
         return gels(A, b)
     rest = torch.nonzero(~full).flatten()
-    if 2 * len(rest) > full.shape[0]:
+    if 2 * len(rest) > full.shape[0] or not in_place:
         sol = torch.zeros_like(A[..., 0, :])
         idx = torch.nonzero(full).flatten()
         if len(idx):

@@ -55,15 +55,7 @@ class Probing:
 
     def __call__(self, k: int) -> torch.Tensor:
         """Probing at step ``k``: ``(batch, m)``."""
-        shape = (self.batch, self.ninputs)
-        if self.signal == "none" or not bool(self.scale.any()):
-            return torch.zeros(shape, dtype=self.dtype, device=self.device)
-        if self.signal == "gaussian":
-            draw = keyed_normal(self.seed, STREAMS["probing"], self.episodes, k, (self.ninputs,), self.dtype)
-            return (self.scale * draw).to(self.device)
-        t = k * (1.0 + 0.37 * torch.arange(self.ninputs, dtype=self.dtype))
-        value = 7 * torch.sin(t) + 5 * torch.cos(2 * t) + 9 * torch.sin(8 * t) + 2 * torch.cos(6 * t)
-        return (self.scale * value).to(self.device)
+        return self.grid(torch.tensor(k))
 
     def grid(self, steps: torch.Tensor) -> torch.Tensor:
         """Probing at the steps ``steps`` (int64, any shape S) at once: ``(batch, *S, m)``, the

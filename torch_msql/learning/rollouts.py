@@ -209,7 +209,8 @@ def _fused_window_start(problem, state, k, K, probing, rows: int, horizon: int, 
         first.append(end)
         end += length
     steps = torch.tensor(first).unsqueeze(-1) - lead + torch.arange(lead + longest)   # (count, lead + longest)
-    v = probing.grid(steps)                                                # (batch, count, T, m)
+    steps[0, :lead] = k                            # piece 0 has no warm-up: those draws go unused
+    v = _probing_at(probing, steps)                                        # (batch, count, T, m)
     s = loop.pad(flatten_state(state).unsqueeze(1))                        # (batch, 1, P)
     if count > 1:
         # w at each restart: stepped on from the behaviour's w, as the pieces would have left it
@@ -242,6 +243,16 @@ def _fused_window_start(problem, state, k, K, probing, rows: int, horizon: int, 
     z = torch.cat([rows_of(zps), rows_of(us)], -1)
     zp_end = loop.step(branch)[3]
     return z, cost, zp_end, state, end, count - 1
+
+
+def _probing_at(probing, steps: torch.Tensor) -> torch.Tensor:
+    """The probing at the step indices ``steps (*S)``: ``(batch, *S, m)``, by one draw where it is a
+    :class:`Probing`, else step by step (a caller's own callable, or one that wraps a Probing to
+    pick or record its draws: learning/active.py, system/trace.py)."""
+    if type(probing) is Probing:
+        return probing.grid(steps)
+    draws = [probing(k) for k in steps.flatten().tolist()]
+    return torch.stack(draws, 1).reshape(draws[0].shape[0], *steps.shape, draws[0].shape[-1])
 
 
 def collect(schedule: str, problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,

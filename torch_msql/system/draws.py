@@ -67,7 +67,7 @@ def keyed_normal(seed: int, stream: int, episodes: torch.Tensor, step, shape: tu
     """``(batch, *S, *shape)`` standard normals (Box-Muller: each pair of :func:`keyed_uniform`
     gives two) at ``step`` (an int, or steps of shape S as in :func:`keyed_bits`), on the CPU:
     the same numbers on every device, in every batch that holds these episodes and whether the
-    steps are drawn one by one or together (tests/system/test_draws.py)."""
+    steps are drawn one by one or together (tests/learning/test_probing.py)."""
     count = math.prod(shape)
     pairs = -(-count // 2)
     u = keyed_uniform(seed, stream, episodes, step, 2 * pairs)
