@@ -108,6 +108,10 @@ def test_result_cost_fields_and_radius_reuse_the_last_record_and_agree_with_a_fr
              (result["policy_cost"]["cost_star"], fresh["policy_cost"]["cost_star"]),
              (result["closed_loop_radius"]["learned"], closed_loop_radius(problem, K).tolist()),
              (result["closed_loop_radius"]["optimal"], closed_loop_radius(problem, truth.K).tolist())]
+    # the reused numbers come from batches of the episodes then active, the fresh ones from the
+    # whole batch: the same doubling and eigvals, which may round differently in other blocks
+    # (on this config they are equal to the last bit); 1e-9 leaves room for
+    # that rounding and is far below what a change of K moves
     for got, want in pairs:
         assert len(got) == len(want) == 21
         for a, b in zip(got, want):
