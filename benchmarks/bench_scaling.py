@@ -68,10 +68,15 @@ def per_iteration(problem: tm.TrackingProblem, rows: int, iterations: int, signa
 
 
 def floor(batch: int, rows: int, f: int) -> float:
+    """The least CPU seconds of the bare batched gels + svdvals on random systems of this size
+    (of 5 calls where one takes under 0.2 s, else of 1: a floor is the best time it can take;
+    random data cost what the learner's own do, measured on order 8 and the inverter)."""
     g = torch.Generator().manual_seed(1)
     A = torch.randn(batch, rows, f, generator=g, dtype=torch.float64)
     b = torch.randn(batch, rows, 1, generator=g, dtype=torch.float64)
-    return cpu(lambda: (torch.linalg.lstsq(A, b, driver="gels"), torch.linalg.svdvals(A)))
+    work = lambda: (torch.linalg.lstsq(A, b, driver="gels"), torch.linalg.svdvals(A))  # noqa: E731
+    once = cpu(work)
+    return min(once, cpu(work, 4)) if once < 0.2 else once
 
 
 def collect_time(B: int, fused: bool, repeat: int = 3) -> float:
