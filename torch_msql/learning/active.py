@@ -43,10 +43,6 @@ class _SubsetProbing:
         draw = self._inner(k)
         return draw[self._idx.to(draw.device)]
 
-    def grid(self, steps: torch.Tensor) -> torch.Tensor:
-        draw = self._inner.grid(steps)
-        return draw[self._idx.to(draw.device)]
-
     def __getattr__(self, name):
         return getattr(self._inner, name)
 

@@ -28,7 +28,7 @@ import torch
 from .features import kernel_to_theta
 
 __all__ = ["NullSpace", "Invariants", "exosystem_invariants", "exact_invariants", "lost_directions",
-           "project_out", "z_labels", "describe_direction", "gain_features", "GAIN_TOL"]
+           "nonzero_columns", "project_out", "z_labels", "describe_direction", "gain_features", "GAIN_TOL"]
 
 # A null direction whose part on the u[k] features (unit vector in the equilibrated coordinates
 # that the solver sees) is above this reaches K. Structural directions measured here sit at
@@ -165,18 +165,22 @@ def lost_directions(Vh: torch.Tensor, col_scale: torch.Tensor, rank: torch.Tenso
     return NullSpace(basis * lost.unsqueeze(1), lost.sum(-1), ~reach.any(-1))
 
 
+def nonzero_columns(basis: torch.Tensor) -> torch.Tensor:
+    """``basis (batch, f, e)`` without the columns that are zero in every episode (they span
+    nothing)."""
+    return basis[..., (basis != 0).any(1).any(0)]
+
+
 def project_out(theta: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
     """``theta (batch, f)`` without its component in the span of ``basis (batch, f, e)``.
 
     Only the episodes with a nonzero column and only the columns nonzero in one of them enter
     the pseudo-inverse (a zero column adds nothing to the span; bases are mostly zero padding,
     up to f x f where lost rank is allowed for)."""
-    nonzero = basis != 0
-    rows = torch.nonzero(nonzero.any(-1).any(-1)).flatten()
+    rows = torch.nonzero((basis != 0).any(-1).any(-1)).flatten()
     if not len(rows):
         return theta
-    cols = torch.nonzero(nonzero[rows].any(0).any(0)).flatten()
-    part = basis[rows][..., cols]
+    part = nonzero_columns(basis[rows])
     coef = torch.linalg.pinv(part) @ theta[rows].unsqueeze(-1)
     out = theta.clone()
     out[rows] = theta[rows] - (part @ coef)[..., 0]

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import torch
 
 from ..system.exosystem import Exosystem
-from ..system.problem import weight_matrix
+from ..system.problem import WindowSizes, weight_matrix
 from ..system.reconstruction import WindowedReconstruction
 from .features import num_features, quadratic_features
 from .identifiability import GAIN_TOL, describe_direction, exact_invariants, exosystem_invariants, z_labels
@@ -45,7 +45,7 @@ class RecordedSizes(NamedTuple):
 
 
 @dataclass
-class RecordedProblem:
+class RecordedProblem(WindowSizes):
     """The part of :class:`~torch_msql.system.problem.TrackingProblem` that learning from rows
     uses: ``plant`` (sizes only), ``exo`` (F, w0, Cr from the log), ``Q (batch, p, p)``,
     ``R (batch, m, m)``, ``gamma (batch,)``, the window N; ``x0 (batch, 0)`` only carries the
@@ -64,18 +64,6 @@ class RecordedProblem:
     @property
     def batch(self) -> int:
         return self.gamma.shape[0]
-
-    @property
-    def window(self) -> int:
-        return self.recon.window
-
-    @property
-    def nzp(self) -> int:
-        return self.recon.nzp
-
-    @property
-    def nz(self) -> int:
-        return self.recon.nzp + self.plant.ninputs
 
 
 def fit_exosystem(w: torch.Tensor, r: torch.Tensor) -> tuple[Exosystem, torch.Tensor, torch.Tensor]:

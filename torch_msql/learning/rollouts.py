@@ -241,8 +241,7 @@ def _fused_window_start(problem, state, k, K, probing, rows: int, horizon: int, 
         branch, _, U, _ = loop.step(branch)
         cost = cost + gamma ** i * U
     z = torch.cat([rows_of(zps), rows_of(us)], -1)
-    zp_end = loop.step(branch)[3]
-    return z, cost, zp_end, state, end, count - 1
+    return z, cost, loop.zp(branch), state, end, count - 1
 
 
 def _probing_at(probing, steps: torch.Tensor) -> torch.Tensor:

@@ -36,7 +36,7 @@ import torch
 
 from ..formatting import fmt_number
 from .features import kernel_to_theta, theta_to_kernel
-from .identifiability import Invariants, describe_direction, project_out
+from .identifiability import Invariants, describe_direction, nonzero_columns, project_out
 from .lstsq import MAX_WEAK
 from .probing import reference_size
 
@@ -126,13 +126,13 @@ def _kept(j: int) -> str:
 def _merge_basis(active: torch.Tensor, new: torch.Tensor, old: torch.Tensor | None) -> torch.Tensor:
     """The undetermined directions ``(batch, f, e)``: ``new`` for the ``active (batch,)``
     episodes, ``old`` for the rest, padded to a common width; columns zero in every episode
-    are left out (they span nothing)."""
+    are left out."""
     if old is None:
         old = torch.zeros(new.shape[0], new.shape[1], 0, dtype=new.dtype)
     width = max(new.shape[-1], old.shape[-1])
     pad = lambda t: torch.nn.functional.pad(t, (0, width - t.shape[-1]))  # noqa: E731
     merged = torch.where(active.reshape(-1, 1, 1), pad(new), pad(old))
-    return merged[..., (merged != 0).any(1).any(0)]
+    return nonzero_columns(merged)
 
 
 class EpisodeMonitor:

@@ -26,7 +26,8 @@ import torch
 
 from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
                        theta_to_kernel)
-from .identifiability import Invariants, exact_invariants, exosystem_invariants, gain_features, project_out, z_labels
+from .identifiability import (Invariants, exact_invariants, exosystem_invariants, gain_features, nonzero_columns,
+                             project_out, z_labels)
 from .instruments import instrumental_system, instruments
 from . import active as active_mod
 from .active import ActiveSubset, scatter_result
@@ -168,8 +169,7 @@ class MultistepQLearner(IterativeLearner):
             torch.zeros(self.problem.batch, f, 0, dtype=self.H.dtype, device=self.H.device)
         if res.null is None:
             return inv
-        lost = res.null.basis[..., inv.shape[-1]:]
-        return torch.cat([inv, lost[..., (lost != 0).any(1).any(0)]], -1)
+        return torch.cat([inv, nonzero_columns(res.null.basis[..., inv.shape[-1]:])], -1)
 
     def weak_limit(self, res: LstsqResult, H: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         """``(batch,)`` relative K error that rounding along the weak directions may leave: a

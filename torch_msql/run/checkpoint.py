@@ -17,10 +17,10 @@ before the checkpoint's rename (a checkpoint on disk never counts lines that are
 checkpoint's temporary file before its rename (a crash leaves the old checkpoint or the new
 one, never a torn one). Each syncs only what that iteration wrote (a line, a few MB).
 
-A large tensor whose elements all hold the same bits (the monitor's undetermined directions of a
-sweep where none are lost: 31 of a 4,096-episode checkpoint's 36 MB, zeros) is saved as one
-element expanded to its shape (stride 0) and made contiguous again on load: the same values,
-shape and dtype, a few bytes on disk. Snapshots hold them so (:func:`snapshot` compacts while it
+A large tensor whose elements all hold the same bits (the monitor's direction vectors of a sweep
+where none are undetermined or weak: zeros) is saved as one element expanded to its shape
+(stride 0) and made contiguous again on load: the same values, shape and dtype, a few bytes on
+disk. Snapshots hold them so (:func:`snapshot` compacts while it
 copies, :func:`load_checkpoint` keeps them as saved) and :func:`restore` expands them again.
 
 :class:`GracefulStop` turns the first SIGINT (Ctrl-C) or SIGTERM into a request to stop after
@@ -61,18 +61,25 @@ def config_fingerprint(config: dict) -> str:
     return hashlib.sha256(yaml_text(config, sort_keys=True).encode()).hexdigest()
 
 
+def _map_tensors(fn, obj):
+    """``obj`` with ``fn`` applied to every tensor in its nested dicts, lists and tuples."""
+    if isinstance(obj, torch.Tensor):
+        return fn(obj)
+    if isinstance(obj, dict):
+        return {k: _map_tensors(fn, v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_map_tensors(fn, v) for v in obj)
+    return obj
+
+
 def _clone(obj):
     """Deep copy of nested containers of tensors (a state_dict shares the learner's tensors), the
     constant ones compacted (:func:`_compact`: one element copied, not all of them)."""
-    if isinstance(obj, torch.Tensor):
-        obj = obj.detach()
-        small = _compact(obj)
-        return small if small is not obj else obj.clone()
-    if isinstance(obj, dict):
-        return {k: _clone(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_clone(v) for v in obj)
-    return obj
+    def copy(t):
+        t = t.detach()
+        small = _compact(t)
+        return small if small is not t else t.clone()
+    return _map_tensors(copy, obj)
 
 
 # tensors of at least this many bytes are checked for a single repeated value (smaller ones cost
@@ -81,37 +88,25 @@ _COMPACT_BYTES = 1 << 16
 _BITS = {1: torch.uint8, 2: torch.int16, 4: torch.int32, 8: torch.int64}
 
 
-def _compact(obj):
-    """``obj`` with each large contiguous tensor whose elements are bitwise equal replaced by a
+def _compact(t: torch.Tensor) -> torch.Tensor:
+    """``t`` if it is small, not contiguous or not constant; else, its elements bitwise equal, a
     copy of its first element expanded to its shape: torch.save then writes one element (NaN and
-    -0.0 kept as they are, since the bits are compared). Tensors already compacted pass as they are."""
-    if isinstance(obj, torch.Tensor):
-        bits = _BITS.get(obj.element_size())
-        if obj.numel() * obj.element_size() < _COMPACT_BYTES or bits is None or not obj.is_contiguous():
-            return obj
-        flat = obj.reshape(-1).view(bits)
-        sample = flat[::max(1, flat.numel() // 64)]          # most tensors fail here, cheaply
-        if not bool((sample == flat[0]).all()) or not bool((flat == flat[0]).all()):
-            return obj
-        return obj.reshape(-1)[:1].clone().reshape([1] * obj.dim()).expand(obj.shape)
-    if isinstance(obj, dict):
-        return {k: _compact(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_compact(v) for v in obj)
-    return obj
+    -0.0 kept as they are, since the bits are compared)."""
+    bits = _BITS.get(t.element_size())
+    if t.numel() * t.element_size() < _COMPACT_BYTES or bits is None or not t.is_contiguous():
+        return t
+    flat = t.reshape(-1).view(bits)
+    sample = flat[::max(1, flat.numel() // 64)]              # most tensors fail here, cheaply
+    if not bool((sample == flat[0]).all()) or not bool((flat == flat[0]).all()):
+        return t
+    return t.reshape(-1)[:1].clone().reshape([1] * t.dim()).expand(t.shape)
 
 
 def _expand(obj):
-    """Undo :func:`_compact`: tensors with a zero stride made contiguous, so the learner gets
-    tensors it can write into (a snapshot holds no other: :func:`_clone` copies an expanded
-    tensor of a state_dict contiguous)."""
-    if isinstance(obj, torch.Tensor):
-        return obj.contiguous() if 0 in obj.stride() and obj.numel() > 1 else obj
-    if isinstance(obj, dict):
-        return {k: _expand(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_expand(v) for v in obj)
-    return obj
+    """Undo :func:`_compact` in nested containers: tensors with a zero stride made contiguous, so
+    the learner gets tensors it can write into (a snapshot holds no other: :func:`_clone` copies
+    an expanded tensor of a state_dict contiguous)."""
+    return _map_tensors(lambda t: t.contiguous() if 0 in t.stride() and t.numel() > 1 else t, obj)
 
 
 def snapshot(fingerprint: str, learner, problem, history: list, elapsed: float) -> dict:

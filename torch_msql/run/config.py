@@ -141,13 +141,19 @@ def as_number_or_matrix(value, where):
     return as_matrix_or_batch(value, where)
 
 
-def as_number_or_list(value, where):
-    """A number or a list of numbers (one episode per value)."""
+def _one_or_list(check, value, where):
+    """``check(value, where)``, or a non-empty list of such values, each checked (one episode per
+    value)."""
     if isinstance(value, list):
         if not value:
             raise ConfigError(f"{where}: the list is empty")
-        return [_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    return _number(value, where)
+        return [check(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return check(value, where)
+
+
+def as_number_or_list(value, where):
+    """A number or a list of numbers (one episode per value)."""
+    return _one_or_list(_number, value, where)
 
 
 def as_mapping(value, where):
@@ -178,11 +184,7 @@ def as_kwargs(value, where):
 
 def as_kwargs_or_list(value, where):
     """Keyword arguments, or a non-empty list of them (one per env)."""
-    if isinstance(value, list):
-        if not value:
-            raise ConfigError(f"{where}: the list is empty")
-        return [as_kwargs(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    return as_kwargs(value, where)
+    return _one_or_list(as_kwargs, value, where)
 
 
 def optional(checker):

@@ -141,6 +141,10 @@ class FusedLoop:
         """The padded ``s (batch, *S, P)`` -> ``(batch, *S, D)``."""
         return s[..., :self.D]
 
+    def zp(self, s: torch.Tensor) -> torch.Tensor:
+        """``zp (batch, S, nzp)`` of the padded ``s (batch, S, P)``: the product of :meth:`step`."""
+        return torch.split(s @ self.MT, self.sizes, -1)[1]
+
     def step(self, s: torch.Tensor, v: torch.Tensor | None = None):
         """Padded ``s (batch, S, P)`` (its slot zero), ``v (batch, S, m)`` added to the policy's
         action (None: zero). Returns the next padded state, ``u (batch, S, m)``, ``U (batch, S)``

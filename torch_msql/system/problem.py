@@ -19,7 +19,7 @@ from .protocol import is_black_box
 from .reconstruction import Window, WindowedReconstruction
 from .riccati import GroundTruth, ground_truth
 
-__all__ = ["LoopState", "TrackingProblem", "StepHook", "stack_states", "weight_matrix"]
+__all__ = ["LoopState", "TrackingProblem", "WindowSizes", "StepHook", "stack_states", "weight_matrix"]
 
 
 class LoopState(NamedTuple):
@@ -52,7 +52,25 @@ def weight_matrix(W: torch.Tensor, size: int) -> torch.Tensor:
 StepHook = Callable[..., tuple]
 
 
-class TrackingProblem(nn.Module):
+class WindowSizes:
+    """The sizes a problem reads off its windowed reconstruction ``recon`` and ``plant``: shared by
+    :class:`TrackingProblem` and the problem of recorded data (:mod:`torch_msql.learning.recorded`)."""
+
+    @property
+    def window(self) -> int:
+        return self.recon.window
+
+    @property
+    def nzp(self) -> int:
+        return self.recon.nzp
+
+    @property
+    def nz(self) -> int:
+        """l = mN + pN + q + m, the length of z = [zp; u]."""
+        return self.recon.nzp + self.plant.ninputs
+
+
+class TrackingProblem(WindowSizes, nn.Module):
     """Plant + exosystem + windowed reconstruction + cost.
 
     Args:
@@ -108,19 +126,6 @@ class TrackingProblem(nn.Module):
     @property
     def batch(self) -> int:
         return self.plant.batch
-
-    @property
-    def window(self) -> int:
-        return self.recon.window
-
-    @property
-    def nzp(self) -> int:
-        return self.recon.nzp
-
-    @property
-    def nz(self) -> int:
-        """l = mN + pN + q + m, the length of z = [zp; u]."""
-        return self.recon.nzp + self.plant.ninputs
 
     # -- simulation ----------------------------------------------------------------------------
     def initial_state(self) -> LoopState:
