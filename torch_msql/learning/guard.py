@@ -27,6 +27,7 @@ from ..formatting import json_floats
 from .base import IterationInfo, max_abs
 from ..system.problem import TrackingProblem
 from .status import Status, message
+from .probing import reference_size
 
 __all__ = ["GuardSettings", "output_bound", "GuardedLearner", "guarded"]
 
@@ -49,8 +50,8 @@ def output_bound(problem: TrackingProblem, max_output: float | None, factor: flo
     like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
     if max_output is not None:
         return torch.full((problem.batch,), float(max_output), **like)
-    exo = problem.exo
-    size = torch.linalg.matrix_norm(exo.Cr, ord=2) * exo.w0.norm(dim=-1)
+    exo = problem.servo.exo if problem.servo is not None else problem.exo   # under servo y is e, of r's size
+    size = reference_size(exo)
     if bool((size <= 0).any()):
         raise ConfigError("learner.guard.max_output: the reference is zero, so factor times its size "
                           "is no bound; set learner.guard.max_output (output units)")

@@ -88,6 +88,8 @@ def exosystem_invariants(F: torch.Tensor, w0: torch.Tensor, l: int, offset: int)
     """
     batch, q = w0.shape
     d = q * (q + 1) // 2
+    if q == 0:                                  # no reference state (the servo formulation)
+        return torch.zeros(batch, l * (l + 1) // 2, 0, dtype=w0.dtype, device=w0.device)
     iq, kq = torch.triu_indices(q, q, device=w0.device)
     w, cols = w0, []
     for _ in range(d + 1):

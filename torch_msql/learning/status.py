@@ -144,11 +144,15 @@ class EpisodeMonitor:
             warm-up); the divergence bound is ``divergence_limit`` times it.
         labels: names of the entries of z (for describing undetermined directions).
         dtype: the working floating point type (its eps sets what counts as resolved).
+        columns: the entries of z whose growth is measured (default all; the servo formulation:
+            its errors, see :func:`torch_msql.system.servo.servo_problem`).
     """
 
     def __init__(self, batch: int, nfeatures: int, signal_scale: torch.Tensor,
-                 divergence_limit: float, labels: list[str], dtype=torch.float64):
+                 divergence_limit: float, labels: list[str], dtype=torch.float64,
+                 columns: torch.Tensor | None = None):
         self.nfeatures, self.labels, self.divergence_limit = nfeatures, labels, float(divergence_limit)
+        self.columns = columns              # the entries of z whose size is measured (None: all)
         self.dtype_name = str(dtype).replace("torch.", "")
         self.eps = torch.finfo(dtype).eps
         tiny = torch.finfo(torch.float64).tiny
@@ -184,6 +188,7 @@ class EpisodeMonitor:
     def size(self, z: torch.Tensor) -> torch.Tensor:
         """``(batch,)`` max|z| of ``z (batch, rows, l)`` over the initial size (NaN counts as 0,
         Inf stays)."""
+        z = z if self.columns is None else z[..., self.columns.to(z.device)]
         size = z.detach().abs().flatten(1).cpu().double()
         return torch.where(torch.isnan(size), torch.zeros_like(size), size).amax(-1) / self.scale
 

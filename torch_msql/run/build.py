@@ -31,6 +31,7 @@ from ..system.problem import TrackingProblem, weight_matrix
 from ..system.protocol import BlackBoxPlant, build_python_plant, is_black_box, model_problem
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
+from ..system.servo import check_servo, error_system, minimal_polynomial, servo_problem
 
 __all__ = ["resolve_device", "build_problem", "build_learner", "build_ground_truth", "DTYPES", "LEARNERS",
            "register", "kernel_learner", "kernel_builder", "settings_from", "learner_settings", "guard_settings",
@@ -242,38 +243,89 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     if is_black_box(plant) and batch != plant.batch:
         raise ConfigError(f"plant: gives {plant.batch} episode(s) but other keys give {batch}; a "
                           f"{config['plant']['kind']} plant sets the episodes (plant.num_envs, or its batch)")
+    servo = cost["formulation"] == "servo"
+    if servo:
+        _check_servo_config(config, plant)
     window = config["learner"]["window"]
+    if window is None:                  # null: the model's observability index, written back
+        window = config["learner"]["window"] = _default_window(plant, exo, servo)
     # the episodes may come from cost.gamma, plant.x0 or noise lists: the problem broadcasts all
-    problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0, batch=batch)
+    if servo:
+        problem = servo_problem(plant, exo, Q, R, gamma, window, x0, batch=batch)
+    else:
+        problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0, batch=batch)
     problem.validation = _validation_problem(config, plant, exo, Q, R, gamma, batch, like)
     model = model_problem(problem)
     if model is not None:
-        _check_model(model, window)
+        _check_model(model, window, servo)
     problem.noise = build_noise(config, batch, like)
     nf = num_features(problem.nz)
+    if config["learner"]["samples"] is None:      # null: the unknowns plus 10, written back
+        config["learner"]["samples"] = default_samples(problem.nz)
     if config["learner"]["samples"] < nf:
         raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
                           f"the {nf} unknowns of H (l = {problem.nz}); set learner.samples >= {nf}")
     return problem
 
 
-def _check_model(problem: TrackingProblem, window: int) -> None:
+def default_samples(nz: int) -> int:
+    """``learner.samples: null``: the l(l+1)/2 unknowns of H plus 10, at least 30 (the paper's)."""
+    return max(30, num_features(nz) + 10)
+
+
+def _default_window(plant, exo: Exosystem, servo: bool) -> int:
+    """``learner.window: null``: the observability index of the model (under servo: of its error
+    system), at least 2; 2 for a plant without a model."""
+    if is_black_box(plant):
+        if servo:
+            raise ConfigError("learner.window: a plant without a model needs the window set explicitly; "
+                              "under servo at least the observability index of the error system (n + p d "
+                              "states, d the degree of the reference's minimal polynomial)")
+        return 2
+    A, B, C = plant.A, plant.B, plant.C
+    if servo:
+        batch = max(plant.batch, exo.batch)
+        A, B, C = (M.expand(batch, -1, -1) for M in (A, B, C))
+        check_servo(A, B, C, exo.F.expand(batch, -1, -1))
+        A, _, C = error_system(A, B, C, minimal_polynomial(exo.F.expand(batch, -1, -1)))
+    index = observability_index(A, C)
+    return max(2, int(index.max()))
+
+
+def _check_servo_config(config: dict, plant) -> None:
+    """What the servo formulation cannot do (yet), refused before anything runs."""
+    method = config["learner"]["method"]
+    if method in ("critic", "bptt"):
+        raise ConfigError(f"cost.formulation: servo is learned by value_iteration, policy_iteration, hybrid or "
+                          f"identify; learner.method {method} supports only cost.formulation: lqt")
+    if is_black_box(plant):
+        raise ConfigError(f"cost.formulation: servo needs a plant model (state_space, continuous or "
+                          f"ups_inverter) in this version; a {config['plant']['kind']} plant runs under "
+                          "cost.formulation: lqt")
+
+
+def _check_model(problem: TrackingProblem, window: int, servo: bool = False) -> None:
     """The method's assumptions, on the model: observability, window, discount, stabilizability."""
     plant, exo, gamma = problem.plant, problem.exo, problem.gamma
+    what = "the servo error system's (Ce, Ae)" if servo else "(A, C)"
     index = observability_index(plant.A, plant.C)
     if (index == 0).any():
         b = int(torch.nonzero(index == 0)[0])
-        raise PlantError(f"plant: (A, C) is not observable (episode {b}); the state cannot be "
+        raise PlantError(f"plant: {what} is not observable (episode {b}); the state cannot be "
                          "reconstructed from input/output data, so output feedback cannot learn it")
     if window < int(index.max()):
         raise ConfigError(f"learner.window: {window} is shorter than the observability index "
-                          f"{int(index.max())} of (A, C); set learner.window >= {int(index.max())}")
+                          f"{int(index.max())} of {what}; set learner.window >= {int(index.max())}")
+    if exo.nstates == 0:                # the servo error system: no reference to discount
+        _check_stabilizable(plant.A, plant.B, gamma)
+        return
     rho = torch.sqrt(gamma) * _spectral_radius(exo.F)
     if (rho >= 1 - 1e-12).any():
         b = int(torch.nonzero(rho >= 1 - 1e-12)[0])
         raise PlantError(f"cost.gamma: sqrt(gamma) F is not stable (episode {b}: spectral radius "
                          f"{float(rho[b]):.6f}); the discounted cost of tracking is infinite. Use "
-                         "gamma < 1 for a persistent reference such as a sinusoid")
+                         "gamma < 1 for a persistent reference such as a sinusoid, or cost.formulation: servo "
+                         "(gamma 1 allowed)")
     _check_stabilizable(plant.A, plant.B, gamma)
 
 
@@ -333,7 +385,8 @@ def bptt_settings(config: dict) -> BPTTSettings:
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:
     """The config's probing, checked first for persistency of excitation (:mod:`excitation`)."""
     ex = config["learner"]["exploration"]
-    scale = relative_scale(ex["scale"], problem.exo) if ex["relative"] else ex["scale"]
+    reference = problem.servo.exo if problem.servo is not None else problem.exo    # the user's reference
+    scale = relative_scale(ex["scale"], reference) if ex["relative"] else ex["scale"]
     K0 = config["learner"]["initial_gain"]
     check_excitation(ex["signal"], scale, problem.plant.ninputs, problem.exo, problem.window,
                      zero_initial_gain=K0 is None or not np.any(np.array(K0, dtype=float)))

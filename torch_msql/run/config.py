@@ -18,6 +18,7 @@ import numpy as np
 import yaml
 
 from ..errors import ConfigError
+from ..system.servo import FORMULATIONS
 from .build import LEARNERS
 
 __all__ = ["load_config", "resolve_config", "apply_overrides", "parse_override", "SCHEMA",
@@ -283,15 +284,20 @@ SCHEMA = Section(doc="top level", fields={
         "R": Field(as_weight, 0.001, "input weight: positive scalar or SPD (m, m) matrix"),
         "gamma": Field(as_number_or_list, 0.009, "discount in (0, 1]; a list gives one episode per value",
                        bounds=(0.0, 1.0, True, False)),
+        "formulation": Field(as_str, "lqt", "lqt: the paper's discounted tracking cost (keeps a steady-state "
+                             "error); servo: the internal-model error system, cost e'Qe + v'Rv on the filtered "
+                             "input v = phi(q) u, exact asymptotic tracking, gamma 1 allowed", choices=FORMULATIONS),
     }),
     "learner": Section(doc="the learning algorithm", fields={
         "method": Field(as_str, "value_iteration", "learning algorithm: " + ", ".join(
                         f"{name} ({entry.doc})" for name, entry in LEARNERS.items()), choices=METHODS),
-        "window": Field(as_int, 2, "N, the input/output window (>= observability index)",
-                        bounds=(1, math.inf, False, True)),
+        "window": Field(optional(as_int), None, "N, the input/output window (>= observability index); null: "
+                        "the model's observability index (the error system's under servo), at least 2; 2 "
+                        "where there is no model", bounds=(1, math.inf, False, True)),
         "beta": Field(as_float, 4.0, "step-size rule N_j = 1 + floor(beta sqrt(j)); 0: one-step VI",
                       bounds=(0.0, math.inf, False, True)),
-        "samples": Field(as_int, 30, "least-squares rows per iteration per episode", bounds=(1, math.inf, False, True)),
+        "samples": Field(optional(as_int), None, "least-squares rows per iteration per episode; null: the "
+                         "unknowns of H plus 10, at least 30", bounds=(1, math.inf, False, True)),
         "max_iterations": Field(as_int, 50, "iteration limit", bounds=(1, math.inf, False, True)),
         "tol": Field(as_float, 1e-10, "stop when max|H^(j+1) - H^j| <= tol max|H^(j+1)|", bounds=POS),
         "initial_gain": Field(optional(as_matrix_or_batch), None, "K^0 (m, l - m); zeros if omitted"),

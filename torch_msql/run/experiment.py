@@ -39,6 +39,7 @@ from .limits import check_data_size
 from ..errors import ConfigError
 from ..formatting import JsonRecord, json_floats as _floats, yaml_text
 from ..system.evaluation import closed_loop_radius, evaluation_rms
+from ..system.tracking import tracking_ratio
 from ..system.protocol import is_black_box, model_problem
 from ..system.fused import subproblem
 from ..system.policy_cost import CostReport, LoopMaps, cost_report, initial_moment, loop_maps, policy_cost
@@ -109,6 +110,10 @@ class _Logger:
         if result.get("excess_cost") is not None:
             excess = [math.inf if v is None else v for v in result["excess_cost"]]
             self.writer.add_scalar("eval/excess_cost_max", max(excess), 0)
+        for key in ("ratio", "ratio_star") if result.get("tracking") else ():
+            values = [math.inf if v is None else v for v in result["tracking"][key] or []]
+            if values:
+                self.writer.add_scalar(f"eval/tracking_{key}_max", max(values), 0)
         self.writer.flush()
         self.writer.close()
 
@@ -257,6 +262,7 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
             radius=radius, radius_star=radius_star)
     monitor = learner.monitor
     H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None and truth is not None else None
+    tracking = tracking_fields(model, learner.K, truth)
     result = {
         "name": config["name"],
         "method": config["learner"]["method"],
@@ -282,10 +288,29 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         "truth": truth_source(config, truth),
         "history": history,
         "evaluation": evaluation,
+        "formulation": config["cost"]["formulation"],
+        "tracking": tracking,
+        "internal_model": internal_model_fields(problem),
         "learn_time_s": learn_time,
     }
     result.update(learner.result_extras())
     return result
+
+
+def tracking_fields(model, K: torch.Tensor, truth) -> dict | None:
+    """How well K and K* track (:func:`~torch_msql.system.tracking.tracking_ratio`): the steady-state
+    RMS(e)/RMS(r) of each on the model (None without one)."""
+    if model is None:
+        return None
+    star = _floats(tracking_ratio(model, truth.K)) if truth is not None else None
+    return {"ratio": _floats(tracking_ratio(model, K)), "ratio_star": star}
+
+
+def internal_model_fields(problem) -> dict | None:
+    """The servo controller's internal model for the export: phi's ``a`` and ``Cr`` per episode."""
+    if problem.servo is None:
+        return None
+    return {"a": _floats(problem.servo.model.a), "Cr": _floats(problem.servo.exo.Cr.expand(problem.batch, -1, -1))}
 
 
 def truth_source(config: dict, truth) -> str | None:

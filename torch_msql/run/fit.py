@@ -297,6 +297,9 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     """Learn from the log ``data`` with the resolved ``config`` (``given``: see
     :func:`resolve_fit_config`); returns the result written to ``run_dir``/result.json."""
     start = time.perf_counter()
+    if config["cost"]["formulation"] != "lqt":
+        raise ConfigError("cost.formulation: fit learns the lqt formulation from a log in this version; "
+                          "servo needs a plant model (torch-msql train)")
     torch.manual_seed(config["seed"])
     set_threads(config.get("threads", 0))
     like = dict(dtype=DTYPES[config["dtype"]], device=resolve_device(config["device"]))
@@ -305,6 +308,8 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     batch, gamma = _batch(rec, config, like)
     sig = _signals(rec, batch, like)
     m, p, q = sig["u"].shape[-1], sig["y"].shape[-1], sig["w"].shape[-1]
+    if config["learner"]["window"] is None:     # null: 2, as for a plant without a model
+        config["learner"]["window"] = 2
     N = config["learner"]["window"]
     l = (m + p) * N + q + m
     rows, f = rec.samples - N, num_features(l)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import math
 from collections import Counter
 
+from ..system.tracking import LQT_TRACKS
+
 __all__ = ["format_summary"]
 
 MAX_FLAGGED = 5          # episodes whose status message is printed
@@ -20,6 +22,21 @@ def _stats(values, keep_inf: bool = False) -> tuple[float, float, float]:
     mid = len(finite) // 2
     median = finite[mid] if len(finite) % 2 else 0.5 * (finite[mid - 1] + finite[mid])
     return finite[0], median, finite[-1]
+
+
+def _inf(values):
+    """JSON's null for an infinite ratio back to inf."""
+    return [math.inf if v is None else v for v in values]
+
+
+def _tracking_note(result: dict) -> list[str]:
+    """Under lqt, one line where K* itself does not track (steady-state RMS(e)/RMS(r) > LQT_TRACKS)."""
+    ratios = [v for v in ((result.get("tracking") or {}).get("ratio_star") or []) if v is not None]
+    if result.get("formulation", "lqt") != "lqt" or not ratios or max(ratios) <= LQT_TRACKS:
+        return []
+    return ["", f"note: the discounted optimum K* does not track at these weights (steady-state RMS(e)/RMS(r) "
+            f"up to {max(ratios):.3g} > {LQT_TRACKS:g}): set cost.formulation: servo (cost.gamma: 1) for exact "
+            "tracking, or raise cost.gamma and cost.Q / cost.R"]
 
 
 def format_summary(result: dict, run_dir) -> str:
@@ -38,6 +55,9 @@ def format_summary(result: dict, run_dir) -> str:
           if result.get("status_detail") and "switched_at" in result["status_detail"][0] else []),
         ("tracking RMS, learned K", result["evaluation"]["tracking_rms"], "{:.4e}"),
         ("tracking RMS, K*", result["evaluation"]["tracking_rms_star"], "{:.4e}"),
+        *([("RMS(e)/RMS(r), learned K", _inf(result["tracking"]["ratio"]), "{:.3e}"),
+           ("RMS(e)/RMS(r), K*", _inf(result["tracking"]["ratio_star"]), "{:.3e}")]
+          if result.get("tracking") and result["tracking"]["ratio_star"] is not None else []),
         *([("closed-loop radius, K", result["closed_loop_radius"]["learned"], "{:.4f}"),
            ("closed-loop radius, K*", result["closed_loop_radius"]["optimal"], "{:.4f}")]
           if result.get("closed_loop_radius") else []),
@@ -72,6 +92,7 @@ def format_summary(result: dict, run_dir) -> str:
     if unstable:
         lines += ["", f"note: K* itself does not stabilize the plant in episode(s) {unstable[:MAX_FLAGGED]}: "
                   "a discounted optimum only needs sqrt(gamma) radius < 1; raise cost.gamma"]
+    lines += _tracking_note(result)
     if result.get("K_star") is None:
         lines += ["", "note: no model, no K*: the plant was seen only through reset/step, so H*, K*, the errors "
                   "and the closed-loop radius are n/a; give validation: {kind: state_space, A, B, C} to "

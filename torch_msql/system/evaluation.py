@@ -174,7 +174,7 @@ def excited_windows(problem: TrackingProblem, count: int, *, seed: int, state_sc
     dtype, device = problem.x0.dtype, problem.x0.device
     episodes = torch.arange(batch) if problem.episodes is None else problem.episodes
     draw = lambda part, shape: keyed_normal(seed, STREAMS["windows"], episodes, part, shape).to(device, dtype)  # noqa: E731
-    amp = problem.exo.w0.norm(dim=-1).clamp_min(torch.finfo(dtype).tiny).reshape(batch, 1, 1)
+    amp = problem.reference_amplitude().clamp_min(torch.finfo(dtype).tiny).reshape(batch, 1, 1)
     x, w = state_scale * amp * draw(0, (S, n)), amp * draw(1, (S, q))
     u = input_scale * amp.unsqueeze(-1) * draw(2, (S, N, m))
     state = LoopState(x, w, problem.recon.empty(batch, S, dtype=dtype, device=device))

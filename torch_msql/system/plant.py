@@ -7,6 +7,7 @@ Each episode (batch element) has its own matrices. Shapes, batch first:
 
 from __future__ import annotations
 
+import math
 
 import torch
 from torch import nn
@@ -17,7 +18,8 @@ __all__ = ["LinearPlant", "zero_order_hold", "ups_inverter_continuous", "batched
 def batched_matvec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``M (batch, r, c)`` times ``v (batch, *S, c)`` -> ``(batch, *S, r)``, episode by episode."""
     batch, *extra, c = v.shape
-    out = torch.einsum("brc,bsc->bsr", M, v.reshape(batch, -1, c))
+    # math.prod, not -1: with c = 0 (no exosystem state, the servo formulation) -1 is ambiguous
+    out = torch.einsum("brc,bsc->bsr", M, v.reshape(batch, math.prod(extra), c))
     return out.reshape(batch, *extra, M.shape[-2])
 
 

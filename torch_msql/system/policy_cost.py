@@ -102,7 +102,7 @@ def initial_map(problem: TrackingProblem, state_scale: float = 1.0, input_scale:
     for i in range(N):
         state, _, _ = problem.plant_step(state, E[..., n + q + i * m:n + q + (i + 1) * m])
     L = flat_state(state).transpose(-1, -2)                         # (batch, D, V)
-    amp = problem.exo.w0.norm(dim=-1).clamp_min(torch.finfo(L.dtype).tiny)
+    amp = problem.reference_amplitude().clamp_min(torch.finfo(L.dtype).tiny)
     scale = torch.cat([torch.full((n,), state_scale, **like), torch.ones(q, **like),
                        torch.full((N * m,), input_scale, **like)])
     return L * (amp.reshape(-1, 1, 1) * scale)
@@ -148,6 +148,8 @@ def _loop_rho(problem: TrackingProblem, radius: torch.Tensor) -> torch.Tensor:
     """The spectral radius of the loop on S ``(batch,)`` from :func:`.evaluation.closed_loop_radius`:
     S's w block is driven by nothing else (w[k+1] = F w[k]), so the spectrum of the loop on S is
     that of the loop without the reference and that of F (one eigvals of size D less)."""
+    if problem.exo.nstates == 0:              # no reference state (the servo error system)
+        return radius
     return torch.maximum(radius, torch.linalg.eigvals(problem.exo.F).abs().amax(-1).to(radius))
 
 

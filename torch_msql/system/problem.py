@@ -127,6 +127,12 @@ class TrackingProblem(WindowSizes, nn.Module):
     def batch(self) -> int:
         return self.plant.batch
 
+    def reference_amplitude(self) -> torch.Tensor:
+        """``(batch,)`` |w0|, the reference's size that scales the cost's initial windows; under the
+        servo formulation (no reference state) that of the reference it came from."""
+        exo = self.servo.exo if self.servo is not None else self.exo
+        return exo.w0.norm(dim=-1).expand(self.batch)
+
     # -- simulation ----------------------------------------------------------------------------
     def initial_state(self) -> LoopState:
         """x0, w0 and an empty window. The window is valid only after N steps (see ``warm_up``).
@@ -150,6 +156,11 @@ class TrackingProblem(WindowSizes, nn.Module):
     # The global indices (batch,) of these episodes in their sweep when it is one shard or chunk
     # of a larger batch (set by torch_msql.run.episodes); None: 0 ... batch - 1. They key the draws.
     episodes = None
+    # The servo formulation's parts (a torch_msql.system.servo.ServoParts) where this problem is the
+    # error system of a tracking problem; its growth test's columns of z and signal size (batch,).
+    servo = None
+    growth_columns = None
+    signal_scale = None
 
     def step(self, state: LoopState, u: torch.Tensor, noisy: bool = False):
         """Apply ``u (batch, *S, m)``. Returns the next state, ``U (batch, *S)`` and the tracking

@@ -1,0 +1,130 @@
+"""How well a gain tracks: the steady-state RMS(e)/RMS(r) of its loop around the true plant.
+
+Both formulations close a linear loop ``X[k+1] = G X[k]`` whose state holds the reference's w,
+with ``e = Ee X`` and ``r = Er X``:
+
+  * lqt: the problem's own loop, ``X = [x; ubar; ybar; wbar; w]`` (:func:`.fused.closed_loop`),
+    from the warm start;
+  * servo: the true plant, the servo controller (:func:`.servo.servo_controller`, its internal
+    model inside) and the reference, ``X = [x; controller state; w]``, plant at x0 and
+    controller at rest.
+
+The transient decays as ``rho^k`` with rho the spectral radius of the loop without the
+reference's modes; the ratio is taken over ``[a, a + M)`` with ``rho^a <= TRANSIENT`` and M a
+hundred periods of the reference's slowest oscillation (at least ``MIN_AVERAGE`` steps): the start by one matrix power,
+the average from the samples, BLOCK at a time.
+A loop that does not settle (rho >= 1) has ratio Inf. Uses the model: measurement only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .evaluation import closed_loop_radius, warm_start
+from .fused import closed_loop, flatten_state, fusable
+from .problem import TrackingProblem
+from .servo import servo_controller
+
+__all__ = ["tracking_ratio", "servo_loop", "TRANSIENT", "MIN_AVERAGE", "LQT_TRACKS"]
+
+# What is left of the transient where the averaging starts (relative to the start).
+TRANSIENT = 1e-12
+MIN_AVERAGE = 4096
+# Steps at most of the transient (the matrix power costs log2 of them) and of the average.
+MAX_STEPS = 2 ** 26
+MAX_AVERAGE = 2 ** 20
+# Samples of the average computed per product.
+BLOCK = 64
+# The steady-state RMS(e)/RMS(r) above which the discounted optimum "does not track" (issue 19).
+LQT_TRACKS = 0.05
+
+
+def _average_steps(F: torch.Tensor) -> int:
+    """A hundred periods of the slowest oscillation of ``F (batch, q, q)`` (MIN_AVERAGE at least)."""
+    angles = torch.linalg.eigvals(F).angle().abs() if F.shape[-1] else torch.zeros(1)
+    slow = angles[angles > 1e-12]
+    period = 2 * math.pi / float(slow.min()) if len(slow) else 1.0
+    return int(min(MAX_AVERAGE, max(MIN_AVERAGE, math.ceil(100 * period))))
+
+
+def servo_loop(problem: TrackingProblem, K: torch.Tensor):
+    """``(G (batch, D, D), Ee (batch, p, D), Er (batch, p, D), X0 (batch, D), transient (batch, D', D'))``
+    of the true plant under the servo controller of ``K (batch, m, (m + p) N)``; ``transient`` is
+    the loop without the reference (plant and controller)."""
+    sp = problem.servo
+    A, B, C = (M.expand(problem.batch, -1, -1) for M in (sp.plant.A, sp.plant.B, sp.plant.C))
+    F, Cr, w0 = sp.exo.F, sp.exo.Cr, sp.exo.w0
+    Ac, Bc, Cc = servo_controller(K, problem.window, sp.model.a, Cr)
+    batch, n, p, q, S = A.shape[0], A.shape[-1], C.shape[-2], F.shape[-1], Ac.shape[-1]
+    like = dict(dtype=A.dtype, device=A.device)
+    D = n + S + q
+    G = torch.zeros(batch, D, D, **like)
+    G[:, :n, :n], G[:, :n, n:n + S] = A, B @ Cc
+    G[:, n:n + S, :n], G[:, n:n + S, n:n + S], G[:, n:n + S, n + S:] = Bc[..., :p] @ C, Ac, Bc[..., p:]
+    G[:, n + S:, n + S:] = F
+    Ee, Er = torch.zeros(batch, p, D, **like), torch.zeros(batch, p, D, **like)
+    Ee[:, :, :n], Ee[:, :, n + S:], Er[:, :, n + S:] = C, -Cr, Cr
+    X0 = torch.cat([sp.x0, torch.zeros(batch, S, **like), w0], -1)
+    return G, Ee, Er, X0, G[:, :n + S, :n + S]
+
+
+def _lqt_loop(problem: TrackingProblem, K: torch.Tensor):
+    G, parts = closed_loop(problem, K)
+    q, D = problem.exo.nstates, G.shape[-1]
+    Er = torch.zeros(problem.batch, problem.plant.noutputs, D, dtype=G.dtype, device=G.device)
+    Er[:, :, D - q:] = problem.exo.Cr
+    return G, parts.Ce, Er, flatten_state(warm_start(problem)), None
+
+
+def _tail_sums(G: torch.Tensor, maps, X: torch.Tensor, count: int) -> list[torch.Tensor]:
+    """``sum_{k<count} |M G^k X|^2`` ``(batch,)`` for each ``M (batch, p, D)`` of ``maps``, from the
+    samples themselves, BLOCK steps per product (``[M; M G; ...] X``). Not as a quadratic form of
+    a Gramian: a servo loop's e is the small difference of large terms, and the Gramian's rounding
+    (eps times its size) would swamp it."""
+    stacked, P = [], torch.eye(G.shape[-1], dtype=G.dtype, device=G.device).expand_as(G)
+    for _ in range(BLOCK):
+        stacked.append(P)
+        P = G @ P
+    powers = torch.cat(stacked, -2)                                     # (batch, BLOCK D, D)
+    D = G.shape[-1]
+    blocks = [torch.cat([M @ powers[:, i * D:(i + 1) * D] for i in range(BLOCK)], -2) for M in maps]
+    sums = [torch.zeros(G.shape[0], dtype=G.dtype, device=G.device) for _ in maps]
+    done = 0
+    while done < count:
+        take = min(BLOCK, count - done)
+        for total, block in zip(sums, blocks):
+            p = block.shape[-2] // BLOCK
+            total += (block[:, :take * p] @ X).pow(2).sum((-1, -2))
+        X, done = P @ X, done + take
+    return sums
+
+
+def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
+    """Steady-state RMS(e)/RMS(r) ``(batch,)`` of ``K (batch, m, nzp)`` (module docstring): the lqt
+    problem's own loop, or for a servo problem the true plant under the exported controller. NaN
+    where the plant has no model (a plant seen only through reset/step)."""
+    with torch.no_grad():
+        if problem.servo is None and not fusable(problem):
+            return torch.full((problem.batch,), math.nan, dtype=torch.float64)
+        if problem.servo is not None:
+            G, Ee, Er, X0, inner = servo_loop(problem, K)
+            rho = torch.linalg.eigvals(inner).abs().amax(-1)
+            F = problem.servo.exo.F
+        else:
+            G, Ee, Er, X0, _ = _lqt_loop(problem, K)
+            rho = closed_loop_radius(problem, K)
+            F = problem.exo.F
+        ratio = torch.full((problem.batch,), math.inf, dtype=torch.float64, device=G.device)
+        settles = torch.isfinite(rho) & (rho < 1)
+        if not bool(settles.any()):
+            return ratio.cpu()
+        slowest = float(rho[settles].max())
+        start = MAX_STEPS if slowest <= 0 else min(MAX_STEPS, math.ceil(math.log(TRANSIENT) / math.log(slowest)))
+        start = max(start, 1)
+        count = _average_steps(F)
+        Xa = torch.linalg.matrix_power(G, start) @ X0.unsqueeze(-1)                 # (batch, D, 1)
+        sums = _tail_sums(G, (Ee, Er), Xa, count)
+        value = (sums[0] / sums[1].clamp_min(torch.finfo(G.dtype).tiny)).sqrt()
+        return torch.where(settles, value, ratio).cpu().double()
