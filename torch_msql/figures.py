@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
-__all__ = ["tracking_figure", "error_figure", "dH_figure", "gain_figure", "input_figure",
+__all__ = ["tracking_figure", "run_tracking_figure", "error_figure", "dH_figure", "gain_figure", "input_figure",
            "probing_figure", "ro_sweep_figure", "step_size_figure", "error_per_iteration_figure",
            "load_step_figure", "save", "to_tensorboard"]
 
@@ -95,6 +95,31 @@ def tracking_figure(t, y, r, learn_end=None, unit="V", time_unit="s", title="Fig
     ax.set_xlabel(_label("time", time_unit))
     ax.set_ylabel(_label("output and reference", unit))
     ax.legend(loc="lower left", framealpha=0.9)
+    return fig
+
+
+@_styled
+def run_tracking_figure(t, r, curves: dict, unit="", time_unit="s", title="tracking of r by y"):
+    """What a run's controller does: ``r (T, p)`` and for each label of ``curves`` (e.g. learned K,
+    K*) its ``y (T, p)`` above, its ``e = y - r`` below, against ``t (T,)``."""
+    t, r = _np(t), _np(r).reshape(len(t), -1)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=TALL, dpi=DPI, layout="constrained", sharex=True)
+    top.set_title(title)
+    for ax in (top, bottom):
+        ax.grid(True, alpha=0.3)
+    for j in range(r.shape[1]):
+        top.plot(t, r[:, j], color="k", lw=1.0, ls="--", label="reference r" if j == 0 else None)
+    for i, (label, y) in enumerate(curves.items()):
+        y = _np(y).reshape(len(t), -1)
+        for j in range(y.shape[1]):
+            kw = dict(color=COLORS[i % len(COLORS)], ls=STYLES[i % len(STYLES)], lw=1.2)
+            top.plot(t, y[:, j], label=f"y, {label}" if j == 0 else None, **kw)
+            bottom.plot(t, y[:, j] - r[:, j], label=f"e, {label}" if j == 0 else None, **kw)
+    top.set_ylabel(_label("output and reference", unit))
+    bottom.set_ylabel(_label("tracking error e = y - r", unit))
+    bottom.set_xlabel(_label("time", time_unit))
+    top.legend(loc="upper right", framealpha=0.9)
+    bottom.legend(loc="upper right", framealpha=0.9)
     return fig
 
 

@@ -395,6 +395,8 @@ SCHEMA = Section(doc="top level", fields={
     }),
     "logging": Section(doc="outputs", fields={
         "tensorboard": Field(as_bool, True, "write TensorBoard event files"),
+        "figures": Field(as_bool, True, "draw tracking.png / .pdf (y and r against time, learned K and K*, "
+                         "episode 0) into the run folder and TensorBoard"),
         "progress": Field(as_str, "auto", "progress bar", choices=("auto", "always", "never")),
     }),
 })

@@ -40,6 +40,7 @@ from ..errors import ConfigError
 from ..formatting import JsonRecord, json_floats as _floats, yaml_text
 from ..system.evaluation import closed_loop_radius, evaluation_rms
 from ..system.tracking import tracking_ratio
+from .tracking_plot import write_tracking_figure
 from ..system.protocol import is_black_box, model_problem
 from ..system.fused import subproblem
 from ..system.policy_cost import CostReport, LoopMaps, cost_report, initial_moment, loop_maps, policy_cost
@@ -445,6 +446,9 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
     result["wall_time_s"] = wall()
     atomic_write_json(run_dir / "result.json", result, compact=True)
     logger.close(result)
+    if config["logging"]["figures"]:
+        write_tracking_figure(run_dir, config, model_problem(problem), learner.K,
+                              truth.K if truth is not None else None, config["logging"]["tensorboard"])
     if echo:
         print(format_summary(result, run_dir))
     return result

@@ -9,6 +9,9 @@ output u, its state the window). The command writes the same controller's matric
 python-control: NPZ arrays ``A, B, C, D`` (``s[k+1] = A s + B [y; w]``, ``u = C s + D [y; w]``),
 ``dt`` (the sampling period in seconds, NaN where the run has none), ``inputs``, ``outputs``,
 ``states`` (the signal names), ``K`` (episode I's gain, ``(m, nzp)``) and ``window`` (N).
+A run of the servo formulation (``cost.formulation: servo``) exports the same contract, inputs
+y and w, output u, with its internal model inside (state: past v, e and u; result.json's
+``internal_model``), so a user closes the loop without knowing which formulation learned it.
 
 The sizes come from the run: N from ``learner.window``, m and ``nzp = (m + p) N + q`` from K,
 q from the log's sizes (``fit``) or the reference (a sinusoid: 2; an exosystem: its F). The
@@ -46,6 +49,7 @@ class RunController(NamedTuple):
     nexo: int                 # q
     dt: float | None          # sampling period, s (None: the run has none)
     episode: int
+    internal_model: tuple | None = None   # servo: (a (d,), Cr (p, q)); lqt: None
 
 
 def _read(run_dir: Path, name: str, parse):
@@ -115,6 +119,17 @@ def load_run_controller(run_dir: str | Path, episode: int = 0) -> RunController:
         raise ConfigError(f"{where}: episode {episode}'s K holds NaN or Inf (status "
                           f"{(result.get('status') or ['?'] * batch)[episode]!r}); nothing to export")
     N = int(config["learner"]["window"])
+    im = result.get("internal_model")
+    if result.get("formulation") == "servo":      # K acts on [vbar; ebar]; w enters through e
+        if not im:
+            raise ConfigError(f"{where}: a servo run's result.json lacks internal_model; config.yaml and "
+                              "result.json do not belong together")
+        a, Cr = np.asarray(im["a"][episode], dtype=float), np.asarray(im["Cr"][episode], dtype=float)
+        p, q = Cr.shape
+        if nzp != (m + p) * N:
+            raise ConfigError(f"{where}: K has {nzp} columns, but the servo window needs (m + p) N = "
+                              f"{(m + p) * N}; config.yaml and result.json do not belong together")
+        return RunController(K[episode], N, p, q, _period(config, episode), episode, (a, Cr))
     q = _nexo(config, result, where)
     p, rest = divmod(nzp - q, N)
     p -= m
@@ -130,7 +145,7 @@ def controller_from_result(run_dir: str | Path, episode: int = 0):
     the run's sampling period, ``True`` where it has none). Needs python-control (the extra
     ``control``; else one :class:`MsqlInputError` line)."""
     c = load_run_controller(run_dir, episode)
-    return controller_to_control(c.K, c.window, c.noutputs, c.nexo, dt=c.dt)
+    return controller_to_control(c.K, c.window, c.noutputs, c.nexo, dt=c.dt, internal_model=c.internal_model)
 
 
 def export_npz(run_dir: str | Path, out: str | Path, episode: int = 0) -> RunController:
@@ -144,7 +159,7 @@ def export_npz(run_dir: str | Path, out: str | Path, episode: int = 0) -> RunCon
     if not out.parent.is_dir():
         raise ConfigError(f"--out {str(out)!r}: the folder {str(out.parent)!r} does not exist")
     c = load_run_controller(run_dir, episode)
-    M = controller_matrices(c.K, c.window, c.noutputs, c.nexo)
+    M = controller_matrices(c.K, c.window, c.noutputs, c.nexo, internal_model=c.internal_model)
     buffer = io.BytesIO()
     np.savez(buffer, A=M.A, B=M.B, C=M.C, D=M.D, dt=np.float64(math.nan if c.dt is None else c.dt),
              inputs=np.array(M.inputs), outputs=np.array(M.outputs), states=np.array(M.states),
@@ -165,8 +180,11 @@ def _parser():
 
 def _export(args) -> int:
     c = export_npz(args.run_dir, args.out, args.episode)
-    print(f"wrote {args.out}: episode {c.episode}'s controller, {c.window * (c.K.shape[0] + c.noutputs + c.nexo)} "
-          f"states, inputs y (p = {c.noutputs}) and w (q = {c.nexo}), output u (m = {c.K.shape[0]}), "
+    m = c.K.shape[0]
+    states = c.window * (m + c.noutputs) + len(c.internal_model[0]) * m if c.internal_model is not None \
+        else c.window * (m + c.noutputs + c.nexo)
+    print(f"wrote {args.out}: episode {c.episode}'s {'servo ' if c.internal_model is not None else ''}controller, "
+          f"{states} states, inputs y (p = {c.noutputs}) and w (q = {c.nexo}), output u (m = {c.K.shape[0]}), "
           f"dt = {'unspecified' if c.dt is None else f'{c.dt:g} s'}")
     return 0
 

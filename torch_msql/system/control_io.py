@@ -194,26 +194,30 @@ class ControllerMatrices(NamedTuple):
 
 
 def controller_to_control(K: torch.Tensor, window: int, noutputs: int, nexo: int, episode: int = 0,
-                          dt: float | None = None):
+                          dt: float | None = None, internal_model=None):
     """The policy ``u = -K zp`` as a discrete ``control.StateSpace`` (timing: module docstring).
 
     ``K (batch, m, nzp)`` or ``(m, nzp)`` with ``nzp = (m + p) N + q``; ``window`` N,
     ``noutputs`` p, ``nexo`` q. Inputs ``y[i]`` (p) then ``w[i]`` (q), output ``u[i]`` (m),
     state the window ``[ubar; ybar; wbar]`` (``N (m + p + q)``, see :func:`controller_state`).
-    ``dt``: the sampling period (default ``True``, unspecified).
+    ``dt``: the sampling period (default ``True``, unspecified). ``internal_model``: ``(a (d,),
+    Cr (p, q))`` for a gain of the servo formulation (``nzp = (m + p) N``, on the window of past v
+    and e): the same inputs and output, the internal model inside (:func:`.servo.servo_controller`).
     """
     control = import_control()
-    M = controller_matrices(K, window, noutputs, nexo, episode)
+    M = controller_matrices(K, window, noutputs, nexo, episode, internal_model)
     return control.ss(M.A, M.B, M.C, M.D, dt=_dt(dt), name="controller",
                       inputs=M.inputs, outputs=M.outputs, states=M.states)
 
 
 def controller_matrices(K: torch.Tensor, window: int, noutputs: int, nexo: int,
-                        episode: int = 0) -> ControllerMatrices:
+                        episode: int = 0, internal_model=None) -> ControllerMatrices:
     """:func:`controller_to_control`'s matrices and names, in numpy (no python-control needed)."""
     K = K if K.dim() == 3 else K.unsqueeze(0)
     m, nzp = K.shape[-2:]
     N, p, q = window, noutputs, nexo
+    if internal_model is not None:
+        return _servo_matrices(K[_episode(K.shape[0], episode)], N, *internal_model)
     if nzp != (m + p) * N + q:
         raise MsqlInputError(f"controller: K has {nzp} columns but (m + p) N + q = ({m} + {p}) {N} + {q} "
                              f"= {(m + p) * N + q}; check window, noutputs and nexo")
@@ -235,6 +239,18 @@ def controller_matrices(K: torch.Tensor, window: int, noutputs: int, nexo: int,
               for j in range(N) for i in range(size)]
     return ControllerMatrices(Ac, Bc, Cc, np.zeros((m, p + q)), _names("y", p) + _names("w", q),
                               _names("u", m), states)
+
+
+def _servo_matrices(K: torch.Tensor, window: int, a, Cr) -> ControllerMatrices:
+    """The servo controller of ``K (m, (m + p) N)`` with phi's ``a (d,)`` and ``Cr (p, q)``."""
+    from .servo import servo_controller, servo_state_names       # servo imports the problem
+    K = torch.as_tensor(_numpy(torch.as_tensor(K)))
+    a, Cr = (torch.as_tensor(np.asarray(v, dtype=np.float64)) for v in (a, Cr))
+    Ac, Bc, Cc = (_numpy(M[0]) for M in servo_controller(K.unsqueeze(0), window, a.reshape(1, -1),
+                                                         Cr.reshape(1, *Cr.shape[-2:])))
+    m, p, q = K.shape[0], Cr.shape[-2], Cr.shape[-1]
+    return ControllerMatrices(Ac, Bc, Cc, np.zeros((m, p + q)), _names("y", p) + _names("w", q),
+                              _names("u", m), servo_state_names(window, m, p, a.shape[-1]))
 
 
 def controller_state(window: Window, episode: int = 0) -> np.ndarray:

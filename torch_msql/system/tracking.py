@@ -27,7 +27,7 @@ from .fused import closed_loop, flatten_state, fusable
 from .problem import TrackingProblem
 from .servo import servo_controller
 
-__all__ = ["tracking_ratio", "servo_loop", "TRANSIENT", "MIN_AVERAGE", "LQT_TRACKS"]
+__all__ = ["tracking_ratio", "tracking_trajectory", "plot_steps", "servo_loop", "TRANSIENT", "MIN_AVERAGE", "LQT_TRACKS"]
 
 # What is left of the transient where the averaging starts (relative to the start).
 TRANSIENT = 1e-12
@@ -128,3 +128,42 @@ def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
         sums = _tail_sums(G, (Ee, Er), Xa, count)
         value = (sums[0] / sums[1].clamp_min(torch.finfo(G.dtype).tiny)).sqrt()
         return torch.where(settles, value, ratio).cpu().double()
+
+
+# The plotted trajectory: the transient and a few periods of the reference, within these bounds.
+PLOT_MIN, PLOT_MAX = 200, 4000
+
+
+def plot_steps(problem: TrackingProblem, K: torch.Tensor) -> int:
+    """A length that shows episode 0's transient (to 1e-3 of its start) and three periods of the
+    reference's slowest oscillation, between PLOT_MIN and PLOT_MAX samples."""
+    with torch.no_grad():
+        if problem.servo is not None:
+            rho = torch.linalg.eigvals(servo_loop(problem, K[:1].expand_as(K))[4][:1]).abs().amax(-1)
+            F = problem.servo.exo.F[:1]
+        else:
+            rho, F = closed_loop_radius(problem, K)[:1], problem.exo.F[:1]
+    rho = float(rho[0])
+    transient = math.ceil(math.log(1e-3) / math.log(rho)) if 0 < rho < 1 else PLOT_MAX
+    period = _average_steps(F) / 100 if F.shape[-1] else 1
+    return int(min(PLOT_MAX, max(PLOT_MIN, transient + 3 * period)))
+
+
+def tracking_trajectory(problem: TrackingProblem, K: torch.Tensor, steps: int):
+    """``y (batch, steps, p)`` and ``r (batch, steps, p)`` of ``K``'s noise-free loop: the lqt
+    problem's own from the warm start, a servo problem's around the true plant (plant at x0,
+    controller at rest). Needs a model (a plant seen only through reset/step: lqt only)."""
+    from .evaluation import rollout
+    with torch.no_grad():
+        if problem.servo is None:
+            out = rollout(problem, K, steps)
+            return out.y, out.r
+        G, Ee, Er, X, _ = servo_loop(problem, K)
+        n = problem.servo.plant.nstates
+        Ey = torch.zeros_like(Ee)
+        Ey[..., :n] = Ee[..., :n]                                         # y = C x
+        ys, rs, X = [], [], X.unsqueeze(-1)
+        for _ in range(steps):
+            ys.append((Ey @ X)[..., 0]), rs.append((Er @ X)[..., 0])
+            X = G @ X
+        return torch.stack(ys, 1), torch.stack(rs, 1)
