@@ -54,8 +54,13 @@ def check_stabilizing(problem: TrackingProblem, K: torch.Tensor, key: str = "lea
     if bad:
         b = bad[0]
         zero = bool((K[b] == 0).all())
-        what = "K0 = 0 (the default), so the plant runs open loop and is itself unstable" if zero \
-            else "this gain does not stabilize the plant"
+        if zero and problem.servo is not None:
+            what = ("K0 = 0 (the default): under cost.formulation servo the internal model's modes (the "
+                    "reference's, on the unit circle) then run open loop")
+        elif zero:
+            what = "K0 = 0 (the default), so the plant runs open loop and is itself unstable"
+        else:
+            what = "this gain does not stabilize the plant"
         raise PlantError(
             f"{key}: policy_iteration needs a stabilizing initial gain, but u = -K0 zp gives a "
             f"closed-loop spectral radius of {float(radius[b]):.4f} >= 1 in episode {b} "

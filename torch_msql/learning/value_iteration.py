@@ -114,13 +114,13 @@ class MultistepQLearner(IterativeLearner):
         self.exo_invariants = exosystem_invariants(problem.exo.F, problem.exo.w0, l,
                                                    r.window * (r.ninputs + r.noutputs))
         if signal_scale is None:        # a problem may say what its signals' size is (the servo one)
-            signal_scale = problem.signal_scale
+            signal_scale = getattr(problem, "signal_scale", None)
         if signal_scale is None:
             signal_scale = problem.zp(self.state).abs().flatten(1).amax(-1)
         self.monitor = EpisodeMonitor(batch, num_features(l), signal_scale,
                                       settings.divergence_limit,
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window), dtype=like["dtype"],
-                                      columns=problem.growth_columns)
+                                      columns=getattr(problem, "growth_columns", None))
         self.safety = SafeGain(self.H, self.K)          # the last safe kernel and gain (.safety)
 
     # -- one iteration ------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from ..system.problem import TrackingProblem, weight_matrix
 from ..system.protocol import BlackBoxPlant, build_python_plant, is_black_box, model_problem
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
-from ..system.servo import check_servo, error_system, minimal_polynomial, servo_problem
+from ..system.servo import black_box_servo_problem, check_servo, error_system, minimal_polynomial, servo_problem
 
 __all__ = ["resolve_device", "build_problem", "build_learner", "build_ground_truth", "DTYPES", "LEARNERS",
            "register", "kernel_learner", "kernel_builder", "settings_from", "learner_settings", "guard_settings",
@@ -194,7 +194,8 @@ def _check_black_box(config: dict, plant: BlackBoxPlant) -> None:
                           "only y); put the disturbance into the plant itself and set noise.process: 0")
 
 
-def _validation_problem(config: dict, plant, exo, Q, R, gamma, batch: int, like) -> TrackingProblem | None:
+def _validation_problem(config: dict, plant, exo, Q, R, gamma, batch: int, like,
+                        servo: bool = False) -> TrackingProblem | None:
     """The model problem of ``validation:`` (None: kind none), with the plant's sizes and episodes."""
     vc = config["validation"]
     if vc["kind"] == "none":
@@ -209,6 +210,8 @@ def _validation_problem(config: dict, plant, exo, Q, R, gamma, batch: int, like)
     if model.batch not in (1, batch):
         raise ConfigError(f"validation: gives {model.batch} episodes but the plant gives {batch}; one model "
                           "per episode or a single one")
+    if servo:       # the model's error system, from rest like the plant after its reset
+        return servo_problem(model, exo, Q, R, gamma, config["learner"]["window"], batch=batch)
     return TrackingProblem(model, exo, Q, R, gamma, config["learner"]["window"], batch=batch)
 
 
@@ -243,18 +246,22 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     if is_black_box(plant) and batch != plant.batch:
         raise ConfigError(f"plant: gives {plant.batch} episode(s) but other keys give {batch}; a "
                           f"{config['plant']['kind']} plant sets the episodes (plant.num_envs, or its batch)")
-    servo = cost["formulation"] == "servo"
+    servo = cost.get("formulation", "lqt") == "servo"
     if servo:
         _check_servo_config(config, plant)
     window = config["learner"]["window"]
     if window is None:                  # null: the model's observability index, written back
-        window = config["learner"]["window"] = _default_window(plant, exo, servo)
+        model = _build_plant(config["validation"], like, prefix="validation.")[0] \
+            if is_black_box(plant) and config["validation"]["kind"] != "none" else plant
+        window = config["learner"]["window"] = _default_window(model, exo, servo)
     # the episodes may come from cost.gamma, plant.x0 or noise lists: the problem broadcasts all
-    if servo:
+    if servo and is_black_box(plant):
+        problem = black_box_servo_problem(plant, exo, Q, R, gamma, window, batch)
+    elif servo:
         problem = servo_problem(plant, exo, Q, R, gamma, window, x0, batch=batch)
     else:
         problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0, batch=batch)
-    problem.validation = _validation_problem(config, plant, exo, Q, R, gamma, batch, like)
+    problem.validation = _validation_problem(config, plant, exo, Q, R, gamma, batch, like, servo)
     model = model_problem(problem)
     if model is not None:
         _check_model(model, window, servo)
@@ -278,9 +285,9 @@ def _default_window(plant, exo: Exosystem, servo: bool) -> int:
     system), at least 2; 2 for a plant without a model."""
     if is_black_box(plant):
         if servo:
-            raise ConfigError("learner.window: a plant without a model needs the window set explicitly; "
-                              "under servo at least the observability index of the error system (n + p d "
-                              "states, d the degree of the reference's minimal polynomial)")
+            raise ConfigError("learner.window: a plant without a model (and no validation model) needs the "
+                              "window set explicitly; under servo at least the observability index of the "
+                              "error system (n + p d states, d the degree of the reference's minimal polynomial)")
         return 2
     A, B, C = plant.A, plant.B, plant.C
     if servo:
@@ -298,10 +305,6 @@ def _check_servo_config(config: dict, plant) -> None:
     if method in ("critic", "bptt"):
         raise ConfigError(f"cost.formulation: servo is learned by value_iteration, policy_iteration, hybrid or "
                           f"identify; learner.method {method} supports only cost.formulation: lqt")
-    if is_black_box(plant):
-        raise ConfigError(f"cost.formulation: servo needs a plant model (state_space, continuous or "
-                          f"ups_inverter) in this version; a {config['plant']['kind']} plant runs under "
-                          "cost.formulation: lqt")
 
 
 def _check_model(problem: TrackingProblem, window: int, servo: bool = False) -> None:

@@ -14,6 +14,7 @@ from ..errors import ConfigError
 from ..system.exosystem import Exosystem
 from ..system.plant import LinearPlant
 from ..system.problem import TrackingProblem
+from ..system.servo import carry_servo
 
 __all__ = ["select_episodes", "split_range", "check_cuttable"]
 
@@ -44,6 +45,7 @@ def select_episodes(problem: TrackingProblem, start: int, stop: int) -> Tracking
     part = TrackingProblem(LinearPlant(cut(p.A), cut(p.B), cut(p.C)), Exosystem(cut(e.F), cut(e.w0), cut(e.Cr)),
                            cut(problem.Q), cut(problem.R), cut(problem.gamma), problem.window, cut(problem.x0),
                            batch=stop - start)
+    carry_servo(problem, part, slice(start, stop))
     base = torch.arange(problem.batch) if problem.episodes is None else problem.episodes
     part.episodes = base[start:stop].clone()
     if problem.noise is not None:

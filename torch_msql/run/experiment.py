@@ -289,7 +289,7 @@ def _result(config, problem, truth, learner, history, run_state: str, learn_time
         "truth": truth_source(config, truth),
         "history": history,
         "evaluation": evaluation,
-        "formulation": config["cost"]["formulation"],
+        "formulation": config["cost"].get("formulation", "lqt"),
         "tracking": tracking,
         "internal_model": internal_model_fields(problem),
         "learn_time_s": learn_time,
@@ -446,9 +446,11 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
     result["wall_time_s"] = wall()
     atomic_write_json(run_dir / "result.json", result, compact=True)
     logger.close(result)
-    if config["logging"]["figures"]:
+    if config["logging"].get("figures", True):
+        section = config["validation"] if is_black_box(problem.plant) else config["plant"]
         write_tracking_figure(run_dir, config, model_problem(problem), learner.K,
-                              truth.K if truth is not None else None, config["logging"]["tensorboard"])
+                              truth.K if truth is not None else None, config["logging"]["tensorboard"],
+                              section.get("kind"))
     if echo:
         print(format_summary(result, run_dir))
     return result

@@ -44,15 +44,17 @@ from ..learning.policy_iteration import PolicyIterationLearner
 from ..learning.recorded import fit_exosystem, missing_excitation, recorded_problem, recorded_transitions
 from ..learning.status import evaluation_limits, flag_unstable_evaluation
 from ..learning.value_iteration import MultistepQLearner
+from ..system.servo import InternalModel, carry_servo, no_reference
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
 from ..system.problem import TrackingProblem
 from .build import DTYPES, _build_plant, build_problem, initial_guess, learner_settings, resolve_device
 from .config import apply_overrides, parse_override
 from .datafile import DataError, Recording, load_recording
 from .exits import command_parser, run_main
-from .experiment import _Logger, cost_fields, set_threads
+from .experiment import _Logger, cost_fields, set_threads, tracking_fields
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from .summary import format_summary
+from .tracking_plot import write_tracking_figure
 
 __all__ = ["main", "fit_recording", "resolve_fit_config", "FIT_METHODS", "EXOSYSTEM_RTOL"]
 
@@ -178,12 +180,13 @@ def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tu
         cfg = apply_overrides(cfg, {"reference": {"kind": "exosystem", "F": exo.F.tolist(),
                                                   "w0": exo.w0.tolist(), "Cr": exo.Cr.tolist()}})
     problem = build_problem(cfg, device)
-    m, p, q = problem.plant.ninputs, problem.plant.noutputs, problem.exo.nstates
+    reference = problem.servo.exo if problem.servo is not None else problem.exo     # the user's
+    m, p, q = problem.plant.ninputs, problem.plant.noutputs, reference.nstates
     if (m, p, q) != sizes:
         raise ConfigError(f"{source}: the validation model has m = {m}, p = {p}, q = {q} but the log has "
                           f"m = {sizes[0]}, p = {sizes[1]}, q = {sizes[2]} (columns u, y, w)")
     for key in ("F", "Cr"):      # K* of another reference generator would validate nothing
-        given_M, logged = getattr(problem.exo, key), getattr(exo, key).to(problem.exo.F.dtype)
+        given_M, logged = getattr(reference, key), getattr(exo, key).to(reference.F.dtype)
         gap = (given_M - logged).abs().flatten(1).amax(-1) / logged.abs().flatten(1).amax(-1).clamp_min(1e-300)
         if bool((gap > EXOSYSTEM_RTOL).any()):
             raise ConfigError(f"reference: its {key} differs from the one the logged w and r follow "
@@ -193,8 +196,9 @@ def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tu
         if problem.batch != 1:
             raise ConfigError(f"{source}: the validation model gives {problem.batch} episodes but the log "
                               f"{batch}; one model per episode or a single one")
-        problem = TrackingProblem(problem.plant, problem.exo, problem.Q, problem.R, problem.gamma,
-                                  problem.window, problem.x0, batch=batch)
+        part = TrackingProblem(problem.plant, problem.exo, problem.Q, problem.R, problem.gamma,
+                               problem.window, problem.x0, batch=batch)
+        problem = carry_servo(problem, part, torch.zeros(batch, dtype=torch.long))
     return problem, problem.ground_truth()
 
 
@@ -236,6 +240,36 @@ def _record(info, learner, truth) -> dict:
             "H_error": _floats(_max_abs(learner.H, truth.H)) if truth is not None else _nulls(batch),
             "K_error": _floats(_max_abs(learner.K, truth.K)) if truth is not None else _nulls(batch),
             "rank": info.rank.cpu().tolist(), "cond": _floats(info.cond)}
+
+
+def servo_signals(sig: dict, a: torch.Tensor) -> dict:
+    """A log's signals ``(batch, T, .)`` as the servo error system sees them, ``(batch, T - d, .)``:
+    ``v[k] = u[k] + a_{d-1} u[k-1] + ... + a_0 u[k-d]`` and ``e[k] = y[k] - r[k]`` for k >= d, no
+    reference (r zero, w empty)."""
+    u, d = sig["u"], a.shape[-1]
+    T = u.shape[1]
+    v = u[:, d:].clone()
+    for i in range(d):
+        v = v + a[:, i].reshape(-1, 1, 1).to(u.dtype) * u[:, i:T - d + i]
+    e = (sig["y"] - sig["r"])[:, d:]
+    return {"u": v, "y": e, "r": torch.zeros_like(e), "w": e.new_zeros(*e.shape[:2], 0)}
+
+
+def _fit_window(config: dict, given: dict, exo, servo: bool, like) -> int:
+    """``learner.window: null`` in fit: 2 under lqt; under servo the validation model's error-system
+    observability index (at least 2) for the logged reference ``exo``, which a log alone does not tell."""
+    if not servo:
+        return 2
+    model, _ = truth_model(config, given)
+    if model is None:
+        raise ConfigError("learner.window: under cost.formulation servo give the window (at least the "
+                          "observability index of the error system, n + p d for d the degree of the "
+                          "reference's minimal polynomial), or a validation model to read it from")
+    cfg = apply_overrides(config, {"plant": model, "validation": None, "learner.window": None,
+                                   "learner.samples": 10 ** 9,
+                                   "reference": {"kind": "exosystem", "F": exo.F[:1].tolist(),
+                                                 "w0": exo.w0[:1].tolist(), "Cr": exo.Cr[:1].tolist()}})
+    return build_problem(cfg, like["device"]).window
 
 
 def _result(config, data_info: dict, learner, vproblem, truth, source, history, learn_time) -> dict:
@@ -297,9 +331,7 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     """Learn from the log ``data`` with the resolved ``config`` (``given``: see
     :func:`resolve_fit_config`); returns the result written to ``run_dir``/result.json."""
     start = time.perf_counter()
-    if config["cost"]["formulation"] != "lqt":
-        raise ConfigError("cost.formulation: fit learns the lqt formulation from a log in this version; "
-                          "servo needs a plant model (torch-msql train)")
+    servo = config["cost"].get("formulation", "lqt") == "servo"
     torch.manual_seed(config["seed"])
     set_threads(config.get("threads", 0))
     like = dict(dtype=DTYPES[config["dtype"]], device=resolve_device(config["device"]))
@@ -308,20 +340,24 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     batch, gamma = _batch(rec, config, like)
     sig = _signals(rec, batch, like)
     m, p, q = sig["u"].shape[-1], sig["y"].shape[-1], sig["w"].shape[-1]
-    if config["learner"]["window"] is None:     # null: 2, as for a plant without a model
-        config["learner"]["window"] = 2
-    N = config["learner"]["window"]
-    l = (m + p) * N + q + m
-    rows, f = rec.samples - N, num_features(l)
-    if rows < f:
-        raise DataError(f"{where}: {rec.samples} samples per episode give {max(rows, 0)} rows (T - N, "
-                        f"N = {N}), fewer than the {f} unknowns of H (l(l+1)/2, l = {l}); record at "
-                        f"least {f + N} samples per episode")
     exo, res_w, res_r = fit_exosystem(sig["w"], sig["r"])
     _check_exosystem(res_w, res_r, rec, where)
+    internal = InternalModel.of(exo.F, exo.Cr) if servo else None
+    if servo:                   # the log as the error system sees it: v = phi(q) u and e = y - r
+        sig = servo_signals(sig, internal.a)
+    if config["learner"]["window"] is None:     # null: 2, as for a plant without a model
+        config["learner"]["window"] = _fit_window(config, given, exo, servo, like)
+    N = config["learner"]["window"]
+    samples, q_learn = sig["u"].shape[1], sig["w"].shape[-1]
+    l = (m + p) * N + q_learn + m
+    rows, f = samples - N, num_features(l)
+    if rows < f:
+        raise DataError(f"{where}: {rec.samples} samples per episode give {max(rows, 0)} rows (T - N"
+                        f"{' - d' if servo else ''}, N = {N}), fewer than the {f} unknowns of H (l(l+1)/2, "
+                        f"l = {l}); record at least {f + rec.samples - rows} samples per episode")
     Q = _weight(config["cost"]["Q"], p, "cost.Q", "outputs", like)
     R = _weight(config["cost"]["R"], m, "cost.R", "inputs", like)
-    problem = recorded_problem(exo, m, Q, R, gamma, N)
+    problem = recorded_problem(no_reference(batch, p, like) if servo else exo, m, Q, R, gamma, N)
     transitions, scale = recorded_transitions(problem, sig["u"], sig["y"], sig["r"], sig["w"])
     missing = missing_excitation(problem, transitions)
     if missing:
@@ -355,9 +391,17 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     learn_time = time.perf_counter() - learning
     result = _result(config, data_info, learner, vproblem, truth, truth_model(config, given)[1], history,
                      learn_time)
+    result["formulation"] = "servo" if servo else "lqt"
+    result["tracking"] = tracking_fields(vproblem, learner.K, truth)
+    result["internal_model"] = None if internal is None else {
+        "a": _floats(internal.a), "Cr": _floats(exo.Cr.expand(batch, -1, -1))}
     result["wall_time_s"] = time.perf_counter() - start
     atomic_write_json(run_dir / "result.json", result)
     logger.close(result)
+    if config["logging"].get("figures", True):
+        model = truth_model(config, given)[0]
+        write_tracking_figure(run_dir, config, vproblem, learner.K, truth.K if truth is not None else None,
+                              config["logging"]["tensorboard"], model["kind"] if model else None)
     if echo:
         print(_summary(result, run_dir))
     return result

@@ -25,9 +25,10 @@ def _period(problem) -> float | None:
 
 
 def write_tracking_figure(run_dir: Path, config: dict, model, K: torch.Tensor, K_star: torch.Tensor | None,
-                          tensorboard: bool) -> Path | None:
+                          tensorboard: bool, model_kind: str | None = None) -> Path | None:
     """Draw episode 0's loop under ``K`` (and ``K_star``) on the problem ``model`` (None: no model,
-    nothing drawn); returns the PNG's path."""
+    nothing drawn); ``model_kind``: the config kind of the model (ups_inverter: volts); returns
+    the PNG's path."""
     if model is None or not torch.isfinite(K[0]).all():
         return None
     from .. import figures              # matplotlib: only when a figure is drawn
@@ -41,8 +42,8 @@ def write_tracking_figure(run_dir: Path, config: dict, model, K: torch.Tensor, K
         ys[label] = y[0]
     T = _period(model)
     t = torch.arange(steps, dtype=torch.float64) * (T if T else 1.0)
-    unit = "V" if config["plant"]["kind"] == "ups_inverter" else ""
-    title = f"{config['name']}: tracking of r by y ({config['cost']['formulation']}, episode 0)"
+    title = f"{config['name']}: tracking of r by y ({config['cost'].get('formulation', 'lqt')}, episode 0)"
+    unit = "V" if model_kind == "ups_inverter" else ""
     fig = figures.run_tracking_figure(t, r[0], ys, unit=unit, time_unit="s" if T else "samples", title=title)
     path = figures.save(fig, Path(run_dir) / FIGURE)
     if tensorboard:

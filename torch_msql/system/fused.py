@@ -91,9 +91,11 @@ def subproblem(problem: TrackingProblem, idx: torch.Tensor) -> TrackingProblem:
     """The episodes ``idx`` of a problem with a :class:`LinearPlant`, as a problem of their own
     (no hooks, no noise: for noise-free side computations such as the evaluation)."""
     p, e = problem.plant, problem.exo
-    return TrackingProblem(LinearPlant(p.A[idx], p.B[idx], p.C[idx]), Exosystem(e.F[idx], e.w0[idx], e.Cr[idx]),
+    part = TrackingProblem(LinearPlant(p.A[idx], p.B[idx], p.C[idx]), Exosystem(e.F[idx], e.w0[idx], e.Cr[idx]),
                            problem.Q[idx], problem.R[idx], problem.gamma[idx], problem.window,
                            problem.x0[idx])
+    from .servo import carry_servo          # servo imports this module's problem
+    return carry_servo(problem, part, idx)
 
 
 def _padded(width: int) -> int:

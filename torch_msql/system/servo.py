@@ -32,7 +32,8 @@ from .exosystem import Exosystem
 from .plant import LinearPlant
 from .problem import TrackingProblem
 
-__all__ = ["FORMULATIONS", "InternalModel", "ServoParts", "servo_problem", "no_reference", "reference_peak", "minimal_polynomial", "error_system", "error_initial_state",
+__all__ = ["FORMULATIONS", "InternalModel", "ServoParts", "carry_servo", "servo_problem", "InternalModelPlant",
+           "black_box_servo_problem", "no_reference", "reference_peak", "minimal_polynomial", "error_system", "error_initial_state",
            "check_servo", "servo_controller", "servo_state_names", "servo_closed_loop", "steady_state_ratio"]
 
 # cost.formulation: lqt is the paper's discounted tracking cost; servo this module's error system.
@@ -232,6 +233,25 @@ class ServoParts:
     exo: Exosystem
     x0: torch.Tensor            # (batch, n), the true plant's initial state
 
+    def select(self, idx) -> "ServoParts":
+        """The episodes ``idx`` (an index tensor or a slice) of every per-episode tensor (a problem
+        with a model: one seen only through reset/step keeps its episodes, see episodes.py)."""
+        p, e = self.plant, self.exo
+        plant = LinearPlant(p.A[idx], p.B[idx], p.C[idx])
+        plant.sampling_period = p.sampling_period
+        return ServoParts(InternalModel(self.model.a[idx], self.model.Cr[idx]), plant,
+                          Exosystem(e.F[idx], e.w0[idx], e.Cr[idx]), self.x0[idx])
+
+
+def carry_servo(source: TrackingProblem, target: TrackingProblem, idx) -> TrackingProblem:
+    """Give ``target``, episodes ``idx`` of ``source`` as a problem of their own, the servo parts
+    and growth test of those episodes (nothing where ``source`` is not a servo problem)."""
+    if source.servo is not None:
+        target.servo = source.servo.select(idx)
+        target.growth_columns = source.growth_columns
+        target.signal_scale = source.signal_scale[idx]
+    return target
+
 
 def no_reference(batch: int, p: int, like) -> Exosystem:
     """An exosystem with no state (q = 0): the error system is a regulation problem."""
@@ -267,7 +287,75 @@ def servo_problem(plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, 
     errors = LinearPlant(Ae, Be, Ce)
     errors.sampling_period = plant.sampling_period
     problem = TrackingProblem(errors, no_reference(batch, plant.noutputs, like), Q, R, gamma, window, s0, batch=batch)
-    problem.servo = ServoParts(model, plant, exo, x0)
+    true_plant = LinearPlant(A, B, C)
+    true_plant.sampling_period = plant.sampling_period
+    problem.servo = ServoParts(model, true_plant, Exosystem(F, w0, Cr), x0)
+    N, m, p = window, plant.ninputs, plant.noutputs
+    problem.growth_columns = torch.arange(N * m, N * (m + p))
+    problem.signal_scale = reference_peak(Exosystem(F, w0, Cr))
+    return problem
+
+
+class InternalModelPlant:
+    """A plant seen only through reset/step (a :class:`~.protocol.BlackBoxPlant`) as the servo
+    formulation's learner sees it: input v, output e, computed exactly from what the plant takes
+    and returns. ``step(v)`` applies ``u[k] = v[k] - sum_j a_{d-j} u[k-j]`` and returns
+    ``e[k+1] = y[k+1] - Cr w[k+1]``, with the reference ``w`` run on this side; :meth:`reset` runs d
+    steps of zero input after the plant's own reset, so that v and e obey the error system from
+    the first sample the learner sees. ``save``/``restore`` exist where the plant has them.
+
+    ``model``: the internal model, ``F (batch, q, q)`` and ``w0 (batch, q)`` the reference."""
+
+    def __init__(self, inner, model: InternalModel, F: torch.Tensor, w0: torch.Tensor):
+        self.inner, self.model, self.F, self.w0 = inner, model, F, w0
+        self.batch, self.ninputs, self.noutputs = inner.batch, inner.ninputs, inner.noutputs
+        self.name = getattr(inner, "name", "plant")
+        like = dict(dtype=F.dtype, device=F.device)
+        self.u = torch.zeros(self.batch, model.degree, self.ninputs, **like)        # u[k-1], ..., u[k-d]
+        self.w = w0.clone()
+        if callable(getattr(inner, "save", None)) and callable(getattr(inner, "restore", None)):
+            self.save, self.restore = self._save, self._restore
+
+    def _error(self, y: torch.Tensor) -> torch.Tensor:
+        return y - (self.model.Cr @ self.w.unsqueeze(-1))[..., 0]
+
+    def reset(self) -> torch.Tensor:
+        y = self.inner.reset()
+        self.u, self.w = torch.zeros_like(self.u), self.w0.clone()
+        for _ in range(self.model.degree):
+            y = self.inner.step(torch.zeros_like(self.u[:, 0]))
+            self.w = (self.F @ self.w.unsqueeze(-1))[..., 0]
+        return self._error(y)
+
+    def step(self, v: torch.Tensor) -> torch.Tensor:
+        d = self.model.degree
+        a = self.model.a.to(v.dtype)
+        u = v - sum(a[:, d - j].unsqueeze(-1) * self.u[:, j - 1] for j in range(1, d + 1))
+        y = self.inner.step(u)
+        self.u = torch.cat([u.unsqueeze(1), self.u[:, :-1]], 1)
+        self.w = (self.F @ self.w.unsqueeze(-1))[..., 0]
+        return self._error(y)
+
+    def _save(self):
+        return self.inner.save(), self.u.clone(), self.w.clone()
+
+    def _restore(self, s) -> None:
+        inner, u, w = s
+        self.inner.restore(inner)
+        self.u, self.w = u.clone(), w.clone()
+
+
+def black_box_servo_problem(plant, exo: Exosystem, Q, R, gamma, window: int, batch: int) -> TrackingProblem:
+    """The servo formulation of a plant seen only through reset/step (``plant`` a
+    :class:`~.protocol.BlackBoxPlant`): its learner drives :class:`InternalModelPlant`."""
+    from .protocol import BlackBoxPlant
+    F, Cr, w0 = exo.F.expand(batch, -1, -1), exo.Cr.expand(batch, -1, -1), exo.w0.expand(batch, -1)
+    model = InternalModel.of(F, Cr)
+    errors = BlackBoxPlant(InternalModelPlant(plant, model, F, w0), dtype=plant.dtype, device=plant.device,
+                           name=plant.name)
+    like = dict(dtype=plant.dtype, device=plant.device)
+    problem = TrackingProblem(errors, no_reference(batch, plant.noutputs, like), Q, R, gamma, window, batch=batch)
+    problem.servo = ServoParts(model, None, Exosystem(F, w0, Cr), None)
     N, m, p = window, plant.ninputs, plant.noutputs
     problem.growth_columns = torch.arange(N * m, N * (m + p))
     problem.signal_scale = reference_peak(Exosystem(F, w0, Cr))

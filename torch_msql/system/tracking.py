@@ -46,7 +46,7 @@ def _average_steps(F: torch.Tensor) -> int:
     angles = torch.linalg.eigvals(F).angle().abs() if F.shape[-1] else torch.zeros(1)
     slow = angles[angles > 1e-12]
     period = 2 * math.pi / float(slow.min()) if len(slow) else 1.0
-    return int(min(MAX_AVERAGE, max(MIN_AVERAGE, math.ceil(100 * period))))
+    return int(min(MAX_AVERAGE, max(MIN_AVERAGE, round(100 * period))))      # whole periods where it has one
 
 
 def servo_loop(problem: TrackingProblem, K: torch.Tensor):
