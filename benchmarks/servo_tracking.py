@@ -45,7 +45,7 @@ def optimum_table() -> None:
 def learned_table(noise: float) -> None:
     cases = {"inverter (configs/servo.yaml)": load_config(ROOT / "configs" / "servo.yaml")}
     cases.update({name: resolve_config(servo_config(name)) for name in sorted(SERVO_PLANTS)})
-    print(f"\n| plant | status | K error | iterations | transitions | RMS(e)/RMS(r), learned K |"
+    print("\n| plant | status | K error | iterations | transitions | RMS(e)/RMS(r), learned K |"
           + (f" (measurement noise {noise:g})" if noise else ""))
     print("| --- | --- | --- | --- | --- | --- |")
     with tempfile.TemporaryDirectory() as root:

@@ -3,7 +3,6 @@ reference it tracks: (continuous Ac, Bc, C, sampling period T) and an exosystem 
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

@@ -164,3 +164,99 @@ def test_result_json_carries_the_internal_model(tmp_path):
     a = np.asarray(saved["internal_model"]["a"][0])
     theta = 2 * np.pi * 50.0 * 1e-4
     np.testing.assert_allclose(a, [1.0, -2 * np.cos(theta)], rtol=0, atol=1e-12)
+
+
+# -- the other doors: plants without a model (python, gymnasium) and a recorded log ----------------
+HIDDEN = ROOT / "tests" / "system"
+
+
+def _hidden_validation(seeds):
+    import sys
+    sys.path.insert(0, str(HIDDEN))
+    from hidden_plants import matrices
+    A, B, C = zip(*(matrices(s) for s in seeds))
+    return {"kind": "state_space", **{k: [M.tolist() for M in Ms] for k, Ms in zip("ABC", (A, B, C))}}, (A, B, C)
+
+
+@pytest.mark.parametrize("plant, learner", [
+    ({"kind": "python", "target": "hidden_plants:make_batch", "kwargs": {"seeds": [0, 1]}}, {}),
+    # one physical trajectory per env (no save/restore): bursts, with beta 1 (beta 4's longer
+    # windows under the first gains trip the guard, whose message names learner.beta)
+    ({"kind": "gymnasium", "env": "hidden_plants:HiddenLinearEnv", "kwargs": [{"seed": 0}, {"seed": 1}]},
+     {"beta": 1.0, "exploration": {"schedule": "bursts"}}),
+], ids=["python", "gymnasium"])
+def test_servo_on_plants_without_a_model(plant, learner, tmp_path, monkeypatch):
+    """The learner sees the hidden plants only through reset/step; v and e are formed from the u it
+    applies and the y it gets. K reaches the validation model's error-system K* within 1e-6, and the
+    exported controller tracks the hidden plant (its matrices, closed in plain numpy)."""
+    monkeypatch.syspath_prepend(str(HIDDEN))
+    validation, (As, Bs, Cs) = _hidden_validation((0, 1))
+    T = 1e-3
+    raw = {"name": "hidden", "plant": plant, "validation": validation,
+           "reference": {"kind": "sinusoid", "T": T, "freq_hz": 50.0, "amplitude": 1.0},
+           "cost": {"Q": 1.0, "R": 0.01, "gamma": 1.0, "formulation": "servo"},
+           "learner": {"max_iterations": 100, **learner}, "logging": {"tensorboard": False}}
+    result, run_dir = _train(raw, tmp_path)
+    assert result["status"] == ["ok", "ok"], [d["message"] for d in result["status_detail"]]
+    F, w0, Cr = _reference(raw["reference"], T)
+    for b in (0, 1):
+        K, K_star = np.asarray(result["K"][b]), np.asarray(result["K_star"][b])
+        assert np.abs(K - K_star).max() <= 1e-6 * np.abs(K_star).max()
+        npz = tmp_path / f"c{b}.npz"
+        export_npz(run_dir, npz, episode=b)
+        assert closed_loop_ratio(npz, As[b], Bs[b], Cs[b], F, w0, Cr, 4000, 1000) <= 1e-9
+
+
+def _inverter_log(path: Path, samples: int, seed: int = 0) -> Path:
+    """White noise into the inverter (zero-order hold by scipy) tracking nothing: u, y, r, w logged."""
+    import csv
+    Ac, Bc, C = _inverter()
+    A, B = _zoh(Ac, Bc, 1e-4)
+    F, w, Cr = _reference({"kind": "sinusoid", "freq_hz": 50.0, "amplitude": 1.0}, 1e-4)
+    rng, x = np.random.default_rng(seed), np.zeros(2)
+    with open(path, "w", newline="") as fh:
+        out = csv.writer(fh)
+        out.writerow(["u1", "y1", "r1", "w1", "w2"])
+        for _ in range(samples):
+            u = rng.standard_normal(1)
+            out.writerow([repr(float(v)) for v in (*u, *(np.asarray(C) @ x), *(Cr @ w), *w)])
+            x, w = A @ x + B @ u, F @ w
+    return path
+
+
+@pytest.mark.parametrize("method", ["value_iteration", "identify"])
+def test_fit_learns_the_servo_controller_from_a_log(method, tmp_path):
+    """torch-msql fit under servo: the log's u becomes v = phi(q) u with phi from the fitted reference
+    generator, e = y - r; K within 1e-6 of the error-system K* of the validation model, and the
+    exported controller tracks the true inverter."""
+    import yaml
+    from torch_msql.run import fit
+    log = _inverter_log(tmp_path / "log.csv", 400)
+    cfg = {"name": "fitservo", "cost": {"Q": 0.1, "R": 1e-3, "gamma": 1.0, "formulation": "servo"},
+           "learner": {"method": method, "max_iterations": 300, "tol": 1e-12},
+           "validation": {"kind": "ups_inverter"}, "logging": {"tensorboard": False, "figures": False}}
+    path = tmp_path / "fit.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    run_dir = tmp_path / "run"
+    assert fit.main(["--config", str(path), "--data", str(log), "--out", str(run_dir)]) == 0
+    result = json.loads((run_dir / "result.json").read_text())
+    assert result["status"] == ["ok"] and result["formulation"] == "servo"
+    assert _relative_K_error(result) <= 1e-6
+    export_npz(run_dir, tmp_path / "c.npz")
+    Ac, Bc, C = _inverter()
+    A, B = _zoh(Ac, Bc, 1e-4)
+    F, w0, Cr = _reference({"kind": "sinusoid", "freq_hz": 50.0, "amplitude": 1.0}, 1e-4)
+    assert closed_loop_ratio(tmp_path / "c.npz", A, B, np.asarray(C), F, w0, Cr, 4000, 2000) <= 1e-9
+
+
+def test_train_and_fit_draw_the_tracking_figure(tmp_path):
+    """tracking.png and .pdf in the run folder (y and r of the learned K and K*), and the image in
+    TensorBoard's events."""
+    cfg = resolve_config(load_config(ROOT / "configs" / "servo.yaml"))
+    run_experiment(cfg, root=tmp_path / "runs", echo=False)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert (run_dir / "tracking.png").stat().st_size > 10_000 and (run_dir / "tracking.pdf").is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(str(run_dir), size_guidance={"images": 0})
+    events.Reload()
+    assert "eval/tracking" in events.Tags()["images"]

@@ -41,6 +41,7 @@ import contextlib
 import logging
 import math
 import warnings
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,6 +52,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from ..errors import ConfigError
 from ..learning.base import IterationInfo, IterativeLearner, max_abs, max_abs_error, step_size
+from ..learning.features import default_samples
 from ..system.plant import batched_matvec
 from ..system.evaluation import cost_horizon, cost_ratio, excited_windows
 from ..system.problem import TrackingProblem
@@ -79,7 +81,7 @@ class CriticSettings:
     The defaults are the config schema's (``run.build.critic_settings`` fills them from it)."""
 
     beta: float = 4.0
-    samples: int = 30
+    samples: int | None = None          # None: features.default_samples of the problem
     max_iterations: int = 50
     schedule: str = "window_start"
     hidden: tuple[int, ...] = (64, 64)
@@ -287,6 +289,8 @@ class CriticLearner(IterativeLearner):
 
     def __init__(self, problem: TrackingProblem, settings: CriticSettings, probing: Probing,
                  K0: torch.Tensor | None = None, truth: GroundTruth | None = None):
+        if settings.samples is None:
+            settings = dataclasses.replace(settings, samples=default_samples(problem.nz))
         self.problem, self.settings, self.probing, self.truth = problem, settings, probing, truth
         batch, l, m = problem.batch, problem.nz, problem.plant.ninputs
         like = dict(dtype=problem.x0.dtype, device=problem.x0.device)

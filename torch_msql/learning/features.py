@@ -16,6 +16,17 @@ def num_features(l: int) -> int:
     return l * (l + 1) // 2
 
 
+# The paper's rows per iteration (L = 30), the default wherever they determine the unknowns.
+PAPER_ROWS = 30
+
+
+def default_samples(l: int) -> int:
+    """Rows per iteration when ``samples`` is None: the paper's 30 where they determine the
+    l(l+1)/2 unknowns of H, else the unknowns plus 10."""
+    f = num_features(l)
+    return PAPER_ROWS if f <= PAPER_ROWS else f + 10
+
+
 def quadratic_features(z: torch.Tensor) -> torch.Tensor:
     """``z (..., l)`` -> ``zbar (..., l(l+1)/2)``."""
     l = z.shape[-1]

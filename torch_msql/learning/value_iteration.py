@@ -20,11 +20,12 @@ its invariants).
 from __future__ import annotations
 
 import math
+import dataclasses
 from dataclasses import dataclass
 
 import torch
 
-from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
+from .features import (default_samples, greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
                        theta_to_kernel)
 from .identifiability import (Invariants, exact_invariants, exosystem_invariants, gain_features, nonzero_columns,
                              project_out, z_labels)
@@ -57,7 +58,9 @@ class LearnerSettings:
     """Settings of the iterative learners (see the README's config reference)."""
 
     beta: float = 4.0
-    samples: int = 30
+    # None: the paper's 30 where they determine the unknowns, else the unknowns plus 10
+    # (features.default_samples, filled in by the learner)
+    samples: int | None = None
     max_iterations: int = 50
     tol: float = 1e-10
     schedule: str = "window_start"
@@ -92,6 +95,8 @@ class MultistepQLearner(IterativeLearner):
     def __init__(self, problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
                  H0: torch.Tensor | None = None, K0: torch.Tensor | None = None,
                  signal_scale: torch.Tensor | None = None):
+        if settings.samples is None:
+            settings = dataclasses.replace(settings, samples=default_samples(problem.nz))
         self.problem, self.settings, self.probing = problem, settings, probing
         batch, l, m = problem.batch, problem.nz, problem.plant.ninputs
         like = dict(dtype=problem.x0.dtype, device=problem.x0.device)

@@ -18,7 +18,7 @@ from ..baselines.identify import IdentifyLearner
 from ..errors import ConfigError, PlantError
 from ..learning.base import IterativeLearner
 from ..learning.excitation import check_excitation
-from ..learning.features import num_features
+from ..learning.features import default_samples, num_features
 from ..learning.guard import GuardSettings, guarded
 from ..learning.hybrid import HybridLearner
 from ..learning.policy_iteration import PolicyIterationLearner, check_stabilizing
@@ -273,11 +273,6 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
         raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
                           f"the {nf} unknowns of H (l = {problem.nz}); set learner.samples >= {nf}")
     return problem
-
-
-def default_samples(nz: int) -> int:
-    """``learner.samples: null``: the l(l+1)/2 unknowns of H plus 10, at least 30 (the paper's)."""
-    return max(30, num_features(nz) + 10)
 
 
 def _default_window(plant, exo: Exosystem, servo: bool) -> int:

@@ -297,7 +297,8 @@ SCHEMA = Section(doc="top level", fields={
         "beta": Field(as_float, 4.0, "step-size rule N_j = 1 + floor(beta sqrt(j)); 0: one-step VI",
                       bounds=(0.0, math.inf, False, True)),
         "samples": Field(optional(as_int), None, "least-squares rows per iteration per episode; null: the "
-                         "unknowns of H plus 10, at least 30", bounds=(1, math.inf, False, True)),
+                         "paper's 30 where they determine the l(l+1)/2 unknowns of H, else the unknowns plus 10",
+                         bounds=(1, math.inf, False, True)),
         "max_iterations": Field(as_int, 50, "iteration limit", bounds=(1, math.inf, False, True)),
         "tol": Field(as_float, 1e-10, "stop when max|H^(j+1) - H^j| <= tol max|H^(j+1)|", bounds=POS),
         "initial_gain": Field(optional(as_matrix_or_batch), None, "K^0 (m, l - m); zeros if omitted"),

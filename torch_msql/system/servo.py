@@ -33,8 +33,8 @@ from .plant import LinearPlant
 from .problem import TrackingProblem
 
 __all__ = ["FORMULATIONS", "InternalModel", "ServoParts", "carry_servo", "servo_problem", "InternalModelPlant",
-           "black_box_servo_problem", "no_reference", "reference_peak", "minimal_polynomial", "error_system", "error_initial_state",
-           "check_servo", "servo_controller", "servo_state_names", "servo_closed_loop", "steady_state_ratio"]
+           "black_box_servo_problem", "no_reference", "reference_peak", "minimal_polynomial", "error_system",
+           "error_initial_state", "check_servo", "servo_controller", "servo_state_names"]
 
 # cost.formulation: lqt is the paper's discounted tracking cost; servo this module's error system.
 FORMULATIONS = ("lqt", "servo")
@@ -193,29 +193,6 @@ def servo_state_names(window: int, ninputs: int, noutputs: int, degree: int) -> 
     return ([f"v[k-{j + 1}][{i}]" for j in range(N) for i in range(m)]
             + [f"e[k-{j + 1}][{i}]" for j in range(N) for i in range(p)]
             + [f"u[k-{j + 1}][{i}]" for j in range(d) for i in range(m)])
-
-
-def servo_closed_loop(A, B, C, F, controller, x0, w0, steps: int):
-    """Simulate the true plant ``(A, B, C)`` (numpy, one episode) with the reference ``w[k+1] = F w[k]``
-    under a discrete controller ``(Ac, Bc, Cc, Dc)`` with inputs ``[y; w]`` and output u, from
-    ``x0`` and the controller at rest. Plain numpy, sharing nothing with the learner. Returns
-    ``y (steps, p)`` and ``w (steps, q)``."""
-    Ac, Bc, Cc, Dc = controller
-    x, w, s = np.asarray(x0, float), np.asarray(w0, float), np.zeros(Ac.shape[0])
-    ys, ws = [], []
-    for _ in range(steps):
-        y = C @ x
-        yw = np.concatenate([y, w])
-        u = Cc @ s + Dc @ yw
-        ys.append(y), ws.append(w)
-        x, s, w = A @ x + B @ u, Ac @ s + Bc @ yw, F @ w
-    return np.array(ys), np.array(ws)
-
-
-def steady_state_ratio(e: np.ndarray, r: np.ndarray, tail: float = 0.25) -> float:
-    """RMS(e)/RMS(r) over the last ``tail`` fraction of ``e, r (steps, p)``."""
-    start = int(round(e.shape[0] * (1 - tail)))
-    return float(np.sqrt((e[start:] ** 2).sum(-1).mean() / max((r[start:] ** 2).sum(-1).mean(), 1e-300)))
 
 
 # Steps of the reference over which its peak is taken (the growth test's scale, below).

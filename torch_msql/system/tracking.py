@@ -27,7 +27,8 @@ from .fused import closed_loop, flatten_state, fusable
 from .problem import TrackingProblem
 from .servo import servo_controller
 
-__all__ = ["tracking_ratio", "tracking_trajectory", "plot_steps", "servo_loop", "TRANSIENT", "MIN_AVERAGE", "LQT_TRACKS"]
+__all__ = ["tracking_ratio", "tracking_trajectory", "plot_steps", "servo_loop", "TRANSIENT", "MIN_AVERAGE",
+           "LQT_TRACKS"]
 
 # What is left of the transient where the averaging starts (relative to the start).
 TRANSIENT = 1e-12
