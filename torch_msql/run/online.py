@@ -38,13 +38,14 @@ from torch.utils.tensorboard import SummaryWriter
 
 from .build import BLACK_BOX_KINDS, build_learner, build_probing, build_problem
 from .config import resolve_config
-from .experiment import cost_fields
+from .experiment import cost_fields, internal_model_fields, tracking_fields
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .limits import check_data_size
 from ..errors import ConfigError
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.features import quadratic_form
 from ..system.load_step import LoadStep
+from .tracking_plot import write_tracking_figure
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
 from ..formatting import json_floats as _floats, yaml_text   # shape-preserving: K stays (batch, m, nzp)
 from ..system.trace import Trace
@@ -224,6 +225,9 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
         **{f"{key}_after": value for key, value in cost_fields(after, learner.K, truth_after, full=False).items()},
         "status": learner.status(), "history": history,
         "detector_armed": armed.tolist(),
+        "formulation": config["cost"].get("formulation", "lqt"),
+        "tracking_after": tracking_fields(after, learner.K, truth_after),
+        "internal_model": internal_model_fields(after),
         **learner.result_extras(),
         "wall_time_s": wall,
     }
@@ -232,6 +236,9 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
     T_run = arrays["e"].shape[1]
     result["_series"] = {**arrays, **{k: torch.stack(v[:T_run], 1) for k, v in series.items()}}
     _figure(result, run_dir, config)
+    if config["logging"].get("figures", True):       # the final gain on the plant after the step
+        write_tracking_figure(run_dir, config, after, learner.K, truth_after.K, config["logging"]["tensorboard"],
+                              config["plant"]["kind"])
     if config["logging"]["tensorboard"]:
         _scalars(run_dir, history, result["_series"], result["phases"])
     if echo:

@@ -13,7 +13,8 @@ function of :class:`Context` returning a :class:`Section` (its text, numbers and
   (the inverter only);  (c) gamma x method, and (c') the same on an open-loop
   unstable plant;  (d) every_step against the bias-free schedule;
   (e) the one-trajectory bursts schedule and its guard;  policy iteration's stabilizing start;
-  (f) the load step (online mode; with --online-config or an online section).
+  (f) the load step (online mode; with --online-config or an online section);  (g) tracking:
+  the lqt and servo formulations, and both gains after a load step without relearning.
 
 A section that does not apply to the config says so in one line. ``--out DIR`` receives
 ``report.md``, ``report.json`` and ``figures/`` (PDF and 300-dpi PNG of each); it may be docs/,
@@ -44,13 +45,14 @@ from .methods import method_table, unstable_method_table
 from .paper import convergence, printed_numbers
 from .refusal import refusal
 from .schedules import bias, bursts
+from .tracking import tracking
 from .trajectory import ro_sweep, time_plots
 
 __all__ = ["PAPER", "QUICK", "SECTIONS", "TITLE", "Budget", "Context", "Section", "build_report",
            "comparison_link", "main"]
 
 SECTIONS = (printed_numbers, convergence, time_plots, ro_sweep, method_table, unstable_method_table, bias, bursts,
-            refusal, load_step)
+            refusal, load_step, tracking)
 TITLE = "# torch_msql: "          # every report's first line starts so (how --out recognises one)
 COMPARISON = "comparison.md"      # the baselines' study, linked when it sits beside the report
 
