@@ -41,7 +41,7 @@ class SaturatingInverterEnv(gym.Env):
         E = scipy.linalg.expm(np.block([[Ac, Bc], [np.zeros((1, 3))]]) * T)     # exact ZOH
         self._A, self._B, self.v_dc = E[:2, :2], E[:2, 2:], v_dc
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float64)
-        self.action_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float64)
+        self.action_space = gym.spaces.Box(-v_dc, v_dc, (1,), np.float64)     # the bus: what can be applied
         self._x = np.zeros(2)
 
     def reset(self, *, seed=None, options=None):

@@ -200,6 +200,42 @@ def test_the_worked_example_builds(monkeypatch):
         assert abs(y[0] - float(model.output(x))) <= 1e-9 * abs(y[0])
 
 
+def _inverter_K_star(gamma: float, window: int) -> np.ndarray:
+    """K* of the linear inverter inside the limits, by scipy's DARE on the augmented system of
+    SPEC section 2 (independent of the run and of the project's Riccati code), mapped to the
+    window's zp by Lemma 1 (SPEC section 3)."""
+    import scipy.linalg
+    from torch_msql.system.reconstruction import reconstruction_matrices
+    plant, exo = LinearPlant.ups_inverter(), Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4)
+    A, B, C = (M[0].numpy() for M in (plant.A, plant.B, plant.C))
+    F, Cr = exo.F[0].numpy(), exo.Cr[0].numpy()
+    Tm, B1 = scipy.linalg.block_diag(A, F), np.vstack([B, np.zeros((2, 1))])
+    C1 = np.hstack([C, -Cr])
+    Q, R = 0.1 * C1.T @ C1, np.array([[0.001]])
+    P = scipy.linalg.solve_discrete_are(gamma ** 0.5 * Tm, gamma ** 0.5 * B1, Q, R)
+    K_X = np.linalg.solve(R + gamma * B1.T @ P @ B1, gamma * B1.T @ P @ Tm)
+    M = torch.cat(reconstruction_matrices(plant.A, plant.B, plant.C, exo.F, window), -1)[0].numpy()
+    return K_X @ M
+
+
+def test_the_worked_example_learns_k_star_behind_the_bus_limits(tmp_path, monkeypatch):
+    """examples/saturating_inverter.py at 320 V (grazed by the transients) and 280 V (clipped at
+    every peak of the 311 V reference): the env's action space is the bus, the clipped command is
+    recorded as the applied input, and the data are exact for the linear inverter, so policy
+    iteration reaches the linearization's K* (1e-6 relative: a few orders above the 1e-10 that
+    the unclipped bus reaches, far below the 0.69 of recording the command)."""
+    examples = Path(__file__).resolve().parents[2] / "examples"
+    monkeypatch.syspath_prepend(str(examples))
+    import saturating_inverter as ex
+    cfg = apply_overrides(ex.CONFIG, ["plant.kwargs=[{v_dc: 320.0}, {v_dc: 280.0}]", "learner.max_iterations=12",
+                                      "evaluation.steps=400"])
+    result = train.run_experiment(cfg, tmp_path / "run", echo=False)
+    K, K_star = np.array(result["K"]), _inverter_K_star(0.5, 2)
+    rel = np.abs(K - K_star).reshape(2, -1).max(-1) / np.abs(K_star).max()
+    assert result["status"] == ["ok", "ok"]
+    assert rel.max() < 1e-6, rel
+
+
 def test_resume_is_refused_for_a_plant_that_keeps_its_state(tmp_path):
     (tmp_path / "old").mkdir()
     with pytest.raises(MsqlInputError, match="resume: a plant of kind python keeps its state to itself"):
@@ -222,7 +258,7 @@ def test_a_vector_env_a_registered_id_and_a_list_of_envs_step_alike():
     for plant in plants:
         assert (plant.batch, plant.ninputs, plant.noutputs) == (2, 1, 1)
         plant.reset()
-        outputs.append(torch.stack([plant.step(u * k) for k in range(1, 5)]))
+        outputs.append(torch.stack([plant.step(u * k)[0] for k in range(1, 5)]))
     A, B, C = matrices(3)
     x, expected = np.zeros(2), []
     for k in range(1, 5):

@@ -39,14 +39,15 @@ class HiddenLinearEnv(gym.Env):
 
 class HiddenBatch:
     """A batched torch plant of ``len(seeds)`` hidden linear systems, with save/restore when
-    ``branchable``; ``bad_shape``: step() returns the wrong shape (for the refusal test)."""
+    ``branchable``; ``bad_shape``: step() returns the wrong shape (for the refusal test); ``u_max``:
+    the actuator saturates at +-u_max and step() reports the input applied, ``(y, u_applied)``."""
 
-    def __init__(self, seeds=(0,), branchable: bool = True, bad_shape: bool = False):
+    def __init__(self, seeds=(0,), branchable: bool = True, bad_shape: bool = False, u_max: float | None = None):
         A, B, C = (torch.tensor(np.stack(M), dtype=torch.float64) for M in zip(*(matrices(s) for s in seeds)))
         self._A, self._B, self._C = A, B, C
         self.batch, self.ninputs, self.noutputs = len(seeds), B.shape[-1], C.shape[-2]
         self._x = torch.zeros(self.batch, A.shape[-1], dtype=torch.float64)
-        self._bad = bad_shape
+        self._bad, self._u_max = bad_shape, u_max
         if not branchable:
             self.save = self.restore = None
 
@@ -55,9 +56,12 @@ class HiddenBatch:
         return torch.einsum("bpn,bn->bp", self._C, self._x)
 
     def step(self, u):
+        if self._u_max is not None:
+            u = u.clamp(-self._u_max, self._u_max)
         self._x = torch.einsum("bij,bj->bi", self._A, self._x) + torch.einsum("bij,bj->bi", self._B, u)
         y = torch.einsum("bpn,bn->bp", self._C, self._x)
-        return y[:, :0] if self._bad else y
+        y = y[:, :0] if self._bad else y
+        return y if self._u_max is None else (y, u)
 
     def save(self):
         return self._x.clone()

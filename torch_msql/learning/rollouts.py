@@ -35,7 +35,7 @@ from typing import NamedTuple
 import torch
 
 from ..system.fused import FusedLoop, flatten_state, fusable, unflatten_state
-from ..system.problem import LoopState, TrackingProblem, stack_states
+from ..system.problem import LoopState, TrackingProblem, applied_input, stack_states
 from ..system.protocol import is_black_box
 from ..system.reconstruction import Window
 from .probing import Probing
@@ -88,13 +88,15 @@ def restart(problem: TrackingProblem, state: LoopState, k: int, probing: Probing
 
 def run_behaviour(problem: TrackingProblem, state: LoopState, k: int, K: torch.Tensor,
                   probing: Probing, steps: int, record_states: bool = False):
-    """``steps`` steps of ``u = -K zp + probing``. Returns (Trajectory, final state, k)."""
+    """``steps`` steps of ``u = -K zp + probing``. Returns (Trajectory, final state, k); its ``u``
+    is the input applied (:func:`~..system.problem.applied_input`: a saturating plant's, not the
+    command), the one the plant is linear in."""
     zps, us, Us, after = [], [], [], []
     for _ in range(steps):
         zp = problem.zp(state)
         u = problem.policy(K, state) + probing(k)
         state, U, _ = problem.step(state, u, noisy=True)
-        zps.append(zp), us.append(u), Us.append(U)
+        zps.append(zp), us.append(applied_input(state)), Us.append(U)
         if record_states:
             after.append(state)
         k += 1

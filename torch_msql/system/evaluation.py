@@ -12,7 +12,7 @@ import torch
 
 from .draws import STREAMS, keyed_normal
 from .fused import closed_loop, flatten_state, fusable, subproblem
-from .problem import LoopState, TrackingProblem
+from .problem import LoopState, TrackingProblem, applied_input
 from .reconstruction import Window
 
 __all__ = ["Rollout", "rollout", "tracking_rms", "evaluation_rms", "closed_form_rms", "gramian",
@@ -21,7 +21,8 @@ __all__ = ["Rollout", "rollout", "tracking_rms", "evaluation_rms", "closed_form_
 
 
 class Rollout(NamedTuple):
-    """``y (batch, T, p)``, ``r (batch, T, p)``, ``e = y - r``, ``u (batch, T, m)``, ``U (batch, T)``."""
+    """``y (batch, T, p)``, ``r (batch, T, p)``, ``e = y - r``, ``u (batch, T, m)`` (the input
+    applied: a saturating plant's, not the command), ``U (batch, T)``."""
 
     y: torch.Tensor
     r: torch.Tensor
@@ -48,7 +49,7 @@ def rollout(problem: TrackingProblem, K: torch.Tensor, steps: int,
         u = problem.policy(K, state)
         y, r = problem.plant.output(state.x), problem.exo.reference(state.w)
         state, U, e = problem.step(state, u)
-        ys.append(y), rs.append(r), es.append(e), us.append(u), Us.append(U)
+        ys.append(y), rs.append(r), es.append(e), us.append(applied_input(state)), Us.append(U)
     return Rollout(*(torch.stack(v, 1) for v in (ys, rs, es, us, Us)))
 
 

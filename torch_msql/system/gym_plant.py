@@ -1,7 +1,10 @@
 """Gymnasium environments as protocol plants (:mod:`.protocol`): observation y, action u.
 
 The reward is ignored (the utility comes from the config's ``cost``); ``terminated`` or
-``truncated`` end the one trajectory the learner needs, so they are an error, not a reset.
+``truncated`` end the one trajectory the learner needs, so they are an error, not a reset. An
+action outside a bounded Box is clipped to it here, before the env sees it, and the clipped
+action is reported as the input applied (:mod:`.protocol`): an actuator's limits are the
+action space's bounds, and the data then record what the plant received.
 ``gymnasium`` is an optional extra, imported only here and only when such a plant is built.
 """
 
@@ -33,6 +36,11 @@ def _space_size(space, what: str, key: str) -> int:
     return int(shape[0])
 
 
+def _bound(space, name: str, default: float, size: int) -> np.ndarray:
+    """The action space's ``low`` or ``high`` as ``(size,)`` float64 (``default`` for a space without)."""
+    return np.broadcast_to(np.asarray(getattr(space, name, default), dtype=np.float64), (size,))
+
+
 class GymPlant:
     """``batch`` Gymnasium envs stepped together (or one ``VectorEnv`` of ``num_envs``).
 
@@ -51,11 +59,16 @@ class GymPlant:
         if self.vector:
             self.batch = int(envs.num_envs)
             obs, act = envs.single_observation_space, envs.single_action_space
+            spaces = [act] * self.batch
         else:
             self.batch = len(envs)
             obs, act = envs[0].observation_space, envs[0].action_space
+            spaces = [env.action_space for env in envs]
         self.noutputs = _space_size(obs, "observation", key)
         self.ninputs = _space_size(act, "action", key)
+        # each env's own bounds (batch, m): the envs of a list may limit their actuators differently
+        self.low = np.stack([_bound(s, "low", -np.inf, self.ninputs) for s in spaces])
+        self.high = np.stack([_bound(s, "high", np.inf, self.ninputs) for s in spaces])
         self._seeded = False
 
     def _tensor(self, obs) -> torch.Tensor:
@@ -70,19 +83,21 @@ class GymPlant:
         return self._tensor(np.stack([np.asarray(env.reset(seed=s)[0], dtype=np.float64).reshape(-1)
                                       for env, s in zip(self.envs, seeds)]))
 
-    def step(self, u: torch.Tensor) -> torch.Tensor:
-        actions = u.detach().cpu().numpy()
+    def step(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``u (batch, m)`` -> ``(y (batch, p), u_applied (batch, m))``: u clipped to the action space."""
+        actions = np.clip(u.detach().cpu().numpy().astype(np.float64), self.low, self.high)
+        applied = self._tensor(actions)
         if self.vector:
             obs, _, terminated, truncated, _ = self.envs.step(actions)
             self._check_done(np.asarray(terminated) | np.asarray(truncated))
-            return self._tensor(obs)
+            return self._tensor(obs), applied
         out, done = [], []
         for env, a in zip(self.envs, actions):
             obs, _, terminated, truncated, _ = env.step(a)
             out.append(np.asarray(obs, dtype=np.float64).reshape(-1))
             done.append(bool(terminated or truncated))
         self._check_done(np.array(done))
-        return self._tensor(np.stack(out))
+        return self._tensor(np.stack(out)), applied
 
     def _check_done(self, done: np.ndarray) -> None:
         if done.any():

@@ -19,7 +19,8 @@ from .protocol import is_black_box
 from .reconstruction import Window, WindowedReconstruction
 from .riccati import GroundTruth, ground_truth
 
-__all__ = ["LoopState", "TrackingProblem", "WindowSizes", "StepHook", "stack_states", "weight_matrix"]
+__all__ = ["LoopState", "TrackingProblem", "WindowSizes", "StepHook", "stack_states", "weight_matrix",
+           "applied_input"]
 
 
 class LoopState(NamedTuple):
@@ -38,6 +39,13 @@ def stack_states(states: list[LoopState], dim: int = 1) -> LoopState:
         torch.stack([s.w for s in states], dim),
         Window(*(torch.stack([getattr(s.window, f) for s in states], dim) for f in Window._fields)),
     )
+
+
+def applied_input(state: LoopState) -> torch.Tensor:
+    """The input of the step that led to ``state`` (the newest in its window), ``(batch, *S, m)``:
+    the plant's applied input where it differs from the command (saturation), and whatever a
+    step hook sent in place of the caller's (the guard's safe gain, the load step)."""
+    return state.window.ubar[..., 0, :]
 
 
 def weight_matrix(W: torch.Tensor, size: int) -> torch.Tensor:
@@ -179,17 +187,23 @@ class TrackingProblem(WindowSizes, nn.Module):
             del self.step_hooks[last]
 
     def plant_step(self, state: LoopState, u: torch.Tensor, noisy: bool = False):
-        """:meth:`step` without the hooks: this problem's plant, cost and window update."""
+        """:meth:`step` without the hooks: this problem's plant, cost and window update. The window
+        and ``U`` hold the input the plant applied (a black-box plant may report one other than
+        ``u``, :mod:`.protocol`); :func:`applied_input` reads it off the next state."""
         noisy = noisy and self.noise is not None
         y = self.plant.output(state.x)
         if noisy:
             y = self.noise.measure(y)
         e = y - self.exo.reference(state.w)
+        if is_black_box(self.plant):
+            # the input the plant received (saturated, ...) is what the cost and the window record
+            x_next, u = self.plant.advance(state.x, u)
+        else:
+            x_next = self.plant(state.x, u)
         U = torch.einsum("bsi,bij,bsj->bs", *self._flat(e, self.Q)) \
             + torch.einsum("bsi,bij,bsj->bs", *self._flat(u, self.R))
         U = U.reshape(e.shape[:-1])
         window = self.recon.push(state.window, u, y, state.w)
-        x_next = self.plant(state.x, u)
         if noisy:
             x_next = self.noise.disturb(x_next)
         return LoopState(x_next, self.exo(state.w), window), U, e

@@ -3,11 +3,18 @@
 A plant is anything with ``batch``, ``ninputs``, ``noutputs`` (and ``dtype``, ``device``) and
 
     reset() -> y (batch, p)          the first measured output of each episode
-    step(u (batch, m)) -> y (batch, p)   apply u, return the next measured output
+    step(u (batch, m)) -> y (batch, p), or (y (batch, p), u_applied (batch, m))
+                                     apply u, return the next measured output and, optionally,
+                                     the input the plant actually received (saturated, rate-
+                                     limited, quantized); plain y means it received u
     save() -> s, restore(s)          optional: the plant's whole state, so that rows of the
                                      window_start schedule can branch off the behaviour
 
-The reference stays on the learner's side; the plant only maps u to y. :class:`LinearPlant`
+A plant that is linear in the input it actually received is learned exactly when that input is
+what the data record: the window's ubar, the rows' u[k] and the utility u'Ru (the cost of what
+the plant paid for) all use ``u_applied``; recording the command instead is windup (a clipped
+command is not the input that moved the state). The reference stays on the learner's side; the
+plant only maps u to y. :class:`LinearPlant`
 satisfies it too. :class:`BlackBoxPlant` lets :class:`TrackingProblem` drive such a plant: the
 loop's ``x`` is the last measured ``y (batch, p)`` (``output(x) = x``) and ``forward`` calls
 ``step``, so the plant runs one trajectory per episode and nothing can be simulated in
@@ -39,7 +46,7 @@ class Plant(Protocol):
 
     def reset(self) -> torch.Tensor: ...
 
-    def step(self, u: torch.Tensor) -> torch.Tensor: ...
+    def step(self, u: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]: ...
 
 
 def can_branch(plant: Any) -> bool:
@@ -60,9 +67,9 @@ class BlackBoxPlant(nn.Module):
         dtype, device: of the learner's tensors (the plant's outputs are converted to them).
         name: the config key the plant came from, for messages (``plant``).
 
-    Every output's shape is checked: ``(batch, p)``, else :class:`PlantError`. A non-finite
-    output is passed on: the learner's monitor flags that episode (diverged) and freezes it, as it
-    does for the project's own simulator.
+    Every output's shape is checked: ``(batch, p)``, and an applied input's ``(batch, m)``, else
+    :class:`PlantError`. A non-finite output is passed on: the learner's monitor flags that
+    episode (diverged) and freezes it, as it does for the project's own simulator.
     """
 
     def __init__(self, plant: Any, dtype: torch.dtype = torch.float64, device=None, name: str = "plant"):
@@ -103,12 +110,28 @@ class BlackBoxPlant(nn.Module):
 
     def step(self, u: torch.Tensor) -> torch.Tensor:
         """``u (batch, m)`` -> ``y (batch, p)``."""
+        return self.step_applied(u)[0]
+
+    def step_applied(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``u (batch, m)`` -> ``(y (batch, p), u_applied (batch, m))``: the input the plant reports
+        having received, or ``u`` itself when it reports none."""
         if tuple(u.shape) != (self._batch, self._m):
             raise ValueError(f"{self.name}: a black-box plant steps one trajectory per episode: u must be "
                              f"({self._batch}, {self._m}), got {tuple(u.shape)}")
-        y = self._measured(self.inner.step(u.detach()), "step()")
+        out = self.inner.step(u.detach())
+        applied = u
+        if isinstance(out, tuple):
+            if len(out) != 2:
+                raise PlantError(f"{self.name}: step() returned a tuple of {len(out)}; expected y or "
+                                 "(y, u_applied)")
+            out, applied = out
+            applied = torch.as_tensor(applied, dtype=self.dtype, device=self.device)
+            if tuple(applied.shape) != (self._batch, self._m):
+                raise PlantError(f"{self.name}: step() returned an applied input of shape "
+                                 f"{tuple(applied.shape)}; expected (batch, m) = ({self._batch}, {self._m})")
+        y = self._measured(out, "step()")
         self.steps += 1
-        return y
+        return y, applied
 
     def save(self):
         return self.inner.save()
@@ -132,6 +155,10 @@ class BlackBoxPlant(nn.Module):
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The next measured output; ``x`` (the last one) is the plant's own business."""
         return self.step(u)
+
+    def advance(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` and the input actually applied: ``(x_next (batch, p), u_applied (batch, m))``."""
+        return self.step_applied(u)
 
 
 class LinearSimulator:
