@@ -40,6 +40,7 @@ from ..errors import ConfigError
 from ..formatting import JsonRecord, json_floats as _floats, yaml_text
 from ..system.evaluation import closed_loop_radius, evaluation_rms
 from ..system.protocol import is_black_box, model_problem
+from ..system.validation import check_fields, recording
 from ..system.fused import subproblem
 from ..system.policy_cost import CostReport, LoopMaps, cost_report, initial_moment, loop_maps, policy_cost
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
@@ -383,17 +384,18 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
     bar = _progress(config, learner.settings.max_iterations)
     cost = IterationCost(problem, truth)
     try:
-        while not learner.done and stop.requested is None:
-            info = learner.step()
-            record = _record(info, learner, truth, cost)
-            history.append(record)
-            snap = snapshot(fingerprint, learner, problem, history, elapsed + wall())
-            save_checkpoint(run_dir, snap)
-            logger.iteration(info.iteration, record)
-            if bar is not None:
-                bar.update(1)
-            if on_iteration is not None:
-                on_iteration(learner, record)
+        with recording(problem) as recorder:   # the validation model's check, on the plant's data
+            while not learner.done and stop.requested is None:
+                info = learner.step()
+                record = _record(info, learner, truth, cost)
+                history.append(record)
+                snap = snapshot(fingerprint, learner, problem, history, elapsed + wall())
+                save_checkpoint(run_dir, snap)
+                logger.iteration(info.iteration, record)
+                if bar is not None:
+                    bar.update(1)
+                if on_iteration is not None:
+                    on_iteration(learner, record)
     except INTERRUPTS as exc:          # a second signal, inside an iteration
         stop.requested = stop.requested or signal_name(exc)
         history, _ = restore(snap, learner, problem)        # back to the last completed one
@@ -417,6 +419,7 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
         logger.close(result)
         raise RunInterrupted(stop.requested, run_dir, learner.iteration)
     result = _result(config, problem, truth, learner, history, "completed", learn_time, True, cost)
+    result.update(check_fields(problem, recorder))
     result["wall_time_s"] = wall()
     atomic_write_json(run_dir / "result.json", result, compact=True)
     logger.close(result)

@@ -18,7 +18,9 @@ targets, iterated on the same rows), ``policy_iteration`` from ``learner.initial
 
 Before learning, each with one message, exit 2 and nothing written: the file's format, columns
 and numbers; enough samples for the l(l+1)/2 unknowns; the reference generator fits the logged
-w and r; the log excites every direction K needs (the missing ones are named). Then a fresh run
+w and r; the log excites every direction K needs (the missing ones are named); the validation
+model, if any, predicts the logged y from the logged u within what measurement noise explains
+(:mod:`..system.validation`: a wrong sampling period or another plant is refused). Then a fresh run
 folder (:mod:`.rundir`, never an existing one) gets ``config.yaml``, ``result.json`` (the keys of
 ``torch-msql train``'s where they apply, plus ``data``) and TensorBoard scalars.
 """
@@ -41,11 +43,13 @@ from ..formatting import json_floats as _floats, yaml_text
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.features import num_features
 from ..learning.policy_iteration import PolicyIterationLearner
-from ..learning.recorded import fit_exosystem, missing_excitation, recorded_problem, recorded_transitions
+from ..learning.recorded import (_windows, fit_exosystem, missing_excitation, recorded_problem,
+                                 recorded_transitions)
 from ..learning.status import evaluation_limits, flag_unstable_evaluation
 from ..learning.value_iteration import MultistepQLearner
 from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
 from ..system.problem import TrackingProblem
+from ..system.validation import mismatch_text, prediction_residual
 from .build import DTYPES, _build_plant, build_problem, initial_guess, learner_settings, resolve_device
 from .config import apply_overrides, parse_override
 from .datafile import DataError, Recording, load_recording
@@ -198,6 +202,19 @@ def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tu
     return problem, problem.ground_truth()
 
 
+def _check_model_fits(vproblem: TrackingProblem, u: torch.Tensor, y: torch.Tensor, N: int, where: str,
+                      source: str) -> None:
+    """The validation model's one-step prediction residual on the logged u, y
+    (:mod:`..system.validation`): a model the log refutes validates nothing, so it is refused."""
+    windows = _windows(u, y, u[..., :0], N)[:, :-1]            # [ubar; ybar] before k = N .. T-1
+    res = prediction_residual(vproblem, windows, y[:, N:])
+    text = mismatch_text(res, "the log")
+    if text is not None:
+        raise DataError(f"{where}: {text.replace('the validation model', f'the {source} model', 1)}; a wrong "
+                        f"sampling period ({source}.T) or another plant: give the model the log was "
+                        f"recorded from, or leave {source} out")
+
+
 class _FitLogger(_Logger):
     """``train``'s TensorBoard scalars; without a model no ``error/`` tags (nothing to measure
     against) rather than NaN ones."""
@@ -326,6 +343,8 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
                         f"needs{others}: {what}; record with an exciting input (for example white "
                         "noise added to u)")
     vproblem, truth = _validation(config, given, exo, batch, rows, (m, p, q), like["device"])
+    if vproblem is not None:
+        _check_model_fits(vproblem, sig["u"], sig["y"], N, where, truth_model(config, given)[1])
     H0, K0 = initial_guess(config, problem)
     learner = FIT_METHODS[config["learner"]["method"]](problem, learner_settings(config), None,
                                                       H0=H0, K0=K0, signal_scale=scale)

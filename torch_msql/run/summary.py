@@ -72,6 +72,9 @@ def format_summary(result: dict, run_dir) -> str:
     if unstable:
         lines += ["", f"note: K* itself does not stabilize the plant in episode(s) {unstable[:MAX_FLAGGED]}: "
                   "a discounted optimum only needs sqrt(gamma) radius < 1; raise cost.gamma"]
+    warning = (result.get("validation_check") or {}).get("warning")
+    if warning:
+        lines += ["", f"warning: {warning}"]
     if result.get("K_star") is None:
         lines += ["", "note: no model, no K*: the plant was seen only through reset/step, so H*, K*, the errors "
                   "and the closed-loop radius are n/a; give validation: {kind: state_space, A, B, C} to "
