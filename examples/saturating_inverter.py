@@ -1,13 +1,15 @@
 """Worked example: the paper's UPS inverter behind a saturating PWM stage, as a Gymnasium env.
 
 The bridge cannot deliver more than its DC bus: the voltage applied to the LC filter is the
-command u clipped to ``[-v_dc, v_dc]`` (linear inside), held over each period T. The learner
-sees only the env (observation v_o, action u: the command, not what the bridge applied); the
-plant inside the limits is the paper's linear inverter, given as ``validation`` so that
-result.json carries its K* to compare with. Three envs, three bus voltages (never reached,
-grazed by the optimal loop's transients, cut into at every peak of the 311 V reference), are
-three episodes of one run, each learned on one trajectory (bursts) by policy iteration from
-K = 0 (the open-loop plant is stable). Run from the repository root:
+command u clipped to ``[-v_dc, v_dc]`` (linear inside), held over each period T. The env's
+action space is that interval, so the learner's Gymnasium adapter clips the command to it and
+records the clipped voltage as the input applied (the plant is linear in it: no windup). The
+learner sees only the env (observation v_o); the plant inside the limits is the paper's linear
+inverter, given as ``validation`` so that result.json carries its K* to compare with (and the
+check that it predicts the env's data). Three envs, three bus voltages (never reached, grazed
+by the optimal loop's transients, cut into at every peak of the 311 V reference), are three
+episodes of one run, each learned on one trajectory (bursts) by policy iteration from K = 0
+(the open-loop plant is stable). Run from the repository root:
 
     python examples/saturating_inverter.py [--out examples] [--set learner.method=value_iteration]
 
@@ -109,12 +111,12 @@ def main(argv=None) -> int:
         ax_y.plot(t[keep], runs["learned K"].r[b, keep, 0].numpy(), "k:", lw=1.2, label="reference r")
         for (name, run), style in zip(runs.items(), ("C0-", "C3--")):
             ax_y.plot(t[keep], run.y[b, keep, 0].numpy(), style, lw=1.0, label=name)
-            u = run.u[b, keep, 0].numpy()
-            ax_u.plot(t[keep], np.clip(u, -BUS[b], BUS[b]), style, lw=1.0, label=name)
+            ax_u.plot(t[keep], run.u[b, keep, 0].numpy(), style, lw=1.0, label=name)    # as applied
         ax_u.axhline(BUS[b], color="0.5", lw=0.8), ax_u.axhline(-BUS[b], color="0.5", lw=0.8)
         ax_y.set(xlabel="time (s)", ylabel="v_o (V)", title=f"output, bus {BUS[b]:g} V")
         ax_u.set(xlabel="time (s)", ylabel="applied bridge voltage (V)", title="applied input (grey: bus)")
-        ax_y.legend(loc="lower left")
+        ax_y.set_ylim(-1.8 * AMPLITUDE, 1.2 * AMPLITUDE)          # room for the legend below the troughs
+        ax_y.legend(loc="lower center", ncol=2, fontsize="small")
     path = figures.save(fig, out / "saturating_inverter")
     print(f"\nfigure: {path}")
     return 0

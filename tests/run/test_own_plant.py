@@ -218,17 +218,21 @@ def _inverter_K_star(gamma: float, window: int) -> np.ndarray:
     return K_X @ M
 
 
-def test_the_worked_example_learns_k_star_behind_the_bus_limits(tmp_path, monkeypatch):
+@pytest.mark.parametrize("learner", [
+    ["learner.max_iterations=12"],
+    pytest.param(["learner.method=value_iteration", "learner.beta=0"], marks=pytest.mark.slow)],
+    ids=["policy_iteration", "one_step_value_iteration"])
+def test_the_worked_example_learns_k_star_behind_the_bus_limits(tmp_path, monkeypatch, learner):
     """examples/saturating_inverter.py at 320 V (grazed by the transients) and 280 V (clipped at
     every peak of the 311 V reference): the env's action space is the bus, the clipped command is
-    recorded as the applied input, and the data are exact for the linear inverter, so policy
-    iteration reaches the linearization's K* (1e-6 relative: a few orders above the 1e-10 that
-    the unclipped bus reaches, far below the 0.69 of recording the command)."""
+    recorded as the applied input, and the one-step rows are exact for the linear inverter, so
+    policy iteration and one-step value iteration reach the linearization's K* (1e-6 relative:
+    a few orders above the 1e-10 they reach, far below the 0.69 of recording the command)."""
     examples = Path(__file__).resolve().parents[2] / "examples"
     monkeypatch.syspath_prepend(str(examples))
     import saturating_inverter as ex
-    cfg = apply_overrides(ex.CONFIG, ["plant.kwargs=[{v_dc: 320.0}, {v_dc: 280.0}]", "learner.max_iterations=12",
-                                      "evaluation.steps=400"])
+    cfg = apply_overrides(ex.CONFIG, ["plant.kwargs=[{v_dc: 320.0}, {v_dc: 280.0}]", "evaluation.steps=400",
+                                      *learner])
     result = train.run_experiment(cfg, tmp_path / "run", echo=False)
     K, K_star = np.array(result["K"]), _inverter_K_star(0.5, 2)
     rel = np.abs(K - K_star).reshape(2, -1).max(-1) / np.abs(K_star).max()

@@ -222,7 +222,8 @@ BLACK_BOX_KINDS = {
     },
     "python": {
         "target": Field(as_str, doc="'module:factory' returning a batched plant with batch, ninputs, noutputs, "
-                        "reset() -> y (batch, p), step(u (batch, m)) -> y, optional save()/restore(s)"),
+                        "reset() -> y (batch, p), step(u (batch, m)) -> y or (y, u_applied), optional "
+                        "save()/restore(s)"),
         "kwargs": Field(as_kwargs, {}, "keyword arguments of the factory"),
     },
 }
