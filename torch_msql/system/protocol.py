@@ -14,11 +14,11 @@ A plant that is linear in the input it actually received is learned exactly when
 what the data record: the window's ubar, the rows' u[k] and the utility u'Ru (the cost of what
 the plant paid for) all use ``u_applied``; recording the command instead is windup (a clipped
 command is not the input that moved the state). The reference stays on the learner's side; the
-plant only maps u to y. :class:`LinearPlant`
-satisfies it too. :class:`BlackBoxPlant` lets :class:`TrackingProblem` drive such a plant: the
-loop's ``x`` is the last measured ``y (batch, p)`` (``output(x) = x``) and ``forward`` calls
-``step``, so the plant runs one trajectory per episode and nothing can be simulated in
-parallel rows (``x`` with extra dimensions is refused).
+plant only maps u to y. :class:`LinearPlant` satisfies it too. :class:`BlackBoxPlant` lets
+:class:`TrackingProblem` drive such a plant: the loop's ``x`` is the last measured
+``y (batch, p)`` (``output(x) = x``) and ``forward`` calls ``step``, so the plant runs one
+trajectory per episode and nothing can be simulated in parallel rows (``x`` with extra
+dimensions is refused).
 """
 
 from __future__ import annotations
