@@ -1,0 +1,84 @@
+"""Physical plants at default settings, as a new user would run them (issue 20).
+
+    PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/physical_plants.py [--methods value_iteration,identify]
+        [--plants cruise_control,...] [--set KEY=VALUE ...] [--json OUT]
+
+Runs each plant of :mod:`torch_msql.studies.physical_plants` from K = 0 through
+``run_experiment`` (the command line's own path: config, checks, learner, result.json) once per
+learner method on the same data budget (the config's samples and max_iterations), and prints
+per plant and method: status, the relative gain error ``max|K - K*| / max|K*|`` against the
+Riccati K* (``problem.ground_truth()``), the excess cost J(K)/J(K*) - 1, the transitions (plant
+steps) used and the iterations. ``--set`` applies to every plant (for example
+``learner.exploration.relative=false``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torch_msql.run.config import parse_override  # noqa: E402
+from torch_msql.run.experiment import run_experiment  # noqa: E402
+from torch_msql.studies import physical_plants  # noqa: E402
+
+
+def relative_k_error(result: dict) -> float:
+    """max|K - K*| / max|K*| of episode 0 of a result.json dict."""
+    import numpy as np
+    K, K_star = np.array(result["K"][0], dtype=float), np.array(result["K_star"][0], dtype=float)
+    return float(np.abs(K - K_star).max() / np.abs(K_star).max())
+
+
+def measure(name: str, method: str, overrides: dict, root: Path) -> dict:
+    """One run of plant ``name`` with ``learner.method`` ``method``; the table's numbers."""
+    config = physical_plants.config(name, {"learner.method": method, **overrides})
+    start = time.perf_counter()
+    result = run_experiment(config, root=root, echo=False)
+    detail = result["status_detail"][0]
+    excess = result["excess_cost"][0] if result["excess_cost"] is not None else None
+    return {"plant": name, "method": method, "status": result["status"][0],
+            "K_error": relative_k_error(result), "excess_cost": excess,
+            "transitions": int(result["transitions"][0]), "iterations": int(result["iterations"][0]),
+            "seconds": time.perf_counter() - start, "message": detail["message"]}
+
+
+def _fmt(v) -> str:
+    return "inf" if v is None else f"{v:.2g}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--methods", default="value_iteration,identify")
+    ap.add_argument("--plants", default=",".join(physical_plants.names()))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--json", type=Path, help="write the rows as JSON here")
+    ap.add_argument("--messages", action="store_true", help="print each run's status message")
+    args = ap.parse_args(argv)
+    overrides = dict(parse_override(s) for s in args.set)
+    rows = []
+    print(f"{'plant':20s} {'method':16s} {'status':16s} {'K err':>8s} {'excess':>8s} {'trans':>7s} "
+          f"{'iters':>5s} {'s':>5s}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.plants.split(","):
+            for method in args.methods.split(","):
+                row = measure(name, method, overrides, Path(tmp))
+                rows.append(row)
+                print(f"{name:20s} {method:16s} {row['status']:16s} {row['K_error']:8.2g} "
+                      f"{_fmt(row['excess_cost']):>8s} {row['transitions']:7d} {row['iterations']:5d} "
+                      f"{row['seconds']:5.1f}", flush=True)
+                if args.messages:
+                    print("    " + row["message"])
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
