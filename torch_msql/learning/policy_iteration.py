@@ -33,8 +33,7 @@ from ..system.problem import TrackingProblem
 from .features import quadratic_features
 from .lstsq import LstsqResult
 from .rollouts import Transitions
-from .safety import (ADMISSIBLE_RTOL, MAX_BACKTRACKS, admissible_kernel, eigenvalue_error, growth_reason,
-                     hold_limit)
+from .safety import ADMISSIBLE_RTOL, MAX_BACKTRACKS, admissible_kernel, eigenvalue_error
 from .status import Status, message
 from .value_iteration import MultistepQLearner
 
@@ -107,7 +106,7 @@ class PolicyIterationLearner(MultistepQLearner):
         failing the test is not admissible. A gain that passes is safe, its evaluation beside it."""
         ok = self._test[0].to(active.device)
         known = self.safety.known
-        grew = active & (size.to(active.device) > hold_limit(self.settings.divergence_limit))
+        grew, growth = self.grew(active, size, self._loop)
         failed = active & ~grew & ~ok
         back = active & (grew & self.restarts | failed) & known
         # K^0 itself: nothing to go back to; it is evaluated again on fresh data (noise can fail
@@ -116,9 +115,8 @@ class PolicyIterationLearner(MultistepQLearner):
         retry = first & (self.safety.streak.to(first.device) < MAX_BACKTRACKS)
         self.inadmissible |= first & ~retry
         self.safety.keep(active & ~grew & ok, H_new, ran[1])
-        limit = hold_limit(self.settings.divergence_limit)
         margin = self._test[1]
-        reasons = {b: growth_reason(float(size[b]), limit) if bool(grew[b]) else
+        reasons = {b: growth[b] if bool(grew[b]) else
                    f"the evaluated kernel of the running gain is indefinite (lambda_min / lambda_max "
                    f"{float(margin[b]):.3g}, beyond its statistical margin), so that gain is not admissible"
                    for b in torch.nonzero((back | retry).cpu()).flatten().tolist()}

@@ -46,7 +46,7 @@ from .features import greedy_gain, kernel_to_theta, quadratic_features
 
 __all__ = ["ADMISSIBLE_RTOL", "ADMISSIBLE_SIGMAS", "ADMISSIBLE_MAX_SLACK", "MAX_BACKTRACKS", "eigenvalue_error",
            "admissible_kernel", "positive_definite", "SafeGain", "growth_reason", "hold_limit", "HOLD_GROWTH",
-           "NOT_PD_REASON"]
+           "NOT_PD_REASON", "LOOP_RTOL", "LOOP_COND", "loop_radius", "loop_growth", "loop_growth_reason"]
 
 # A learned kernel counts as indefinite when its smallest eigenvalue is below -ADMISSIBLE_RTOL
 # times its largest (beyond the statistical margin): far below what float64 least squares leaves
@@ -70,6 +70,18 @@ ADMISSIBLE_MAX_SLACK = 0.25
 HOLD_GROWTH = 10.0
 # Consecutive halvings towards the last safe kernel before holding it.
 MAX_BACKTRACKS = 6
+# Directions of the (column-scaled) behaviour windows below LOOP_RTOL s_max count as not visited
+# by the data: the loop radius is taken on the subspace the windows span (with a redundant
+# window, pN > n, the consistent windows are a proper subspace, invariant under the loop). Real
+# directions of fast-sampled plants lie far down (the aircraft pitch at T 10 ms: 1e-9 s_max, and
+# cutting it leaves a subspace that is not invariant: radius 1272 for a loop of 0.9985), rounding
+# near eps: the cut-off sits between.
+LOOP_RTOL = 1e-12
+# Condition number of the visited (column-scaled) registers up to which the loop radius counts
+# as resolved. Measured under K* and K = 0 (benchmarks/physical_plants.py's plants and the paper's):
+# up to 1e5 (cart-pendulum, quarter-car) the radius was right to 1e-5 or better; the aircraft
+# pitch sampled at 10 ms had 5e7 to 1e9 and its radius 0.9985 came out 1.1 to 1.5.
+LOOP_COND = 1e6
 
 
 def eigenvalue_error(Phi: torch.Tensor, Y: torch.Tensor, H: torch.Tensor, rank: torch.Tensor | None = None
@@ -232,3 +244,86 @@ def growth_reason(growth: float, limit: float) -> str:
 
 
 NOT_PD_REASON = "H_uu of the new kernel is not positive definite, so its greedy gain minimizes nothing"
+
+
+def _window_loop(c: torch.Tensor, K: torch.Tensor, window: int, ninputs: int) -> torch.Tensor:
+    """The loop's map of the input/output registers ``[ubar; ybar]`` under ``u = -K zp`` (the
+    reference and the probing left out): ``G (batch, d, d)``, d = N(m + p). ``c (batch, p, d)``
+    predicts the newest output from the registers; ``K (batch, m, nzp)``, its first d columns."""
+    batch, p, d = c.shape
+    N, m = window, ninputs
+    nu = N * m
+    G = c.new_zeros(batch, d, d)
+    G[:, :m] = -K[..., :d]                                          # u[k] = -K zp[k]
+    G[:, m:nu, :nu - m] = torch.eye(nu - m, dtype=c.dtype, device=c.device)
+    G[:, nu:nu + p] = c                                             # y[k] = c [ubar; ybar]
+    G[:, nu + p:, nu:d - p] = torch.eye(d - nu - p, dtype=c.dtype, device=c.device)
+    return G
+
+
+def _fitted_radius(X: torch.Tensor, Y: torch.Tensor, K: torch.Tensor, window: int, ninputs: int
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`loop_radius` from registers ``X (batch, pairs, d)`` and the outputs ``Y (batch,
+    pairs, p)`` that followed them (finite): ``radius (batch,)``, the visited rank and the
+    condition number of the visited part of the column-scaled registers."""
+    tiny = torch.finfo(X.dtype).tiny
+    col = X.norm(dim=1).clamp_min(tiny)                             # (batch, d)
+    U, S, Vh = torch.linalg.svd(X / col.unsqueeze(1), full_matrices=False)
+    keep = S > LOOP_RTOL * S[:, :1]
+    inv = torch.where(keep, 1.0 / S.clamp_min(tiny), torch.zeros_like(S))
+    c_s = ((Vh.mT * inv.unsqueeze(1)) @ (U.mT @ Y)).mT              # min norm: y = c_s (x / col)
+    G = _window_loop(c_s / col.unsqueeze(1), torch.nan_to_num(K), window, ninputs)
+    Gs = col.unsqueeze(-1) * G / col.unsqueeze(1)                   # D G D^-1
+    V = Vh.mT * keep.unsqueeze(1)                                   # the visited directions
+    radius = torch.linalg.eigvals(V.mT @ Gs @ V).abs().amax(-1)     # zero columns add zeros
+    low = torch.where(keep, S, torch.full_like(S, math.inf)).amin(-1)
+    return radius, keep.sum(-1), S[:, 0] / low.clamp_min(tiny)
+
+
+def loop_radius(z: torch.Tensor, K: torch.Tensor, window: int, ninputs: int, noutputs: int,
+                lengths: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The spectral radius of the running gain's loop, as its own behaviour shows it.
+
+    ``z (batch, rows, l)``: the behaviour rows under ``K (batch, m, nzp)``, in pieces of
+    consecutive steps of ``lengths`` rows (restarts between them). Within a piece the next row's
+    newest output y[k] follows row k; with N at least the observability index y[k] is a linear
+    function of the registers [ubar; ybar] (Lemma 1), fitted by least squares. The loop's map of
+    the registers (:func:`_window_loop`) is then known, and its eigenvalues on the subspace the
+    windows span (column-scaled, :data:`LOOP_RTOL`) are the closed loop's: the reference-driven
+    response and the transient from rest do not enter, only the loop's own rate of growth.
+
+    Returns ``radius (batch,)``, ``determined (batch,)``: finite data with at least as many
+    pairs as visited directions (elsewhere radius is NaN), and ``resolved (batch,)``: the visited
+    registers are conditioned within :data:`LOOP_COND` (where the windows are nearly degenerate,
+    as for a plant sampled 100x faster than its dynamics, a cluster of eigenvalues near 1 moves
+    by a root of the rounding error and the estimate is not to be trusted)."""
+    N, m, p = window, ninputs, noutputs
+    d = N * (m + p)
+    starts = [sum(lengths[:i]) for i in range(len(lengths))]
+    pairs = torch.tensor([r for f, n in zip(starts, lengths) for r in range(f, f + n - 1)],
+                         dtype=torch.long, device=z.device)
+    X = z[:, pairs, :d]                                             # registers at k
+    Y = z[:, pairs + 1, N * m:N * m + p]                            # y[k], newest in the next row
+    finite = torch.isfinite(X).flatten(1).all(-1) & torch.isfinite(Y).flatten(1).all(-1)
+    X = torch.where(finite.reshape(-1, 1, 1), X, torch.zeros_like(X))
+    Y = torch.where(finite.reshape(-1, 1, 1), Y, torch.zeros_like(Y))
+    radius, rank, cond = _fitted_radius(X, Y, K, N, m)
+    determined = finite & (rank > 0) & (len(pairs) >= rank)
+    resolved = determined & (cond <= LOOP_COND)
+    nan = torch.full_like(radius, float("nan"))
+    return torch.where(determined, radius, nan), determined, resolved
+
+
+def loop_growth(radius: torch.Tensor, steps: int) -> torch.Tensor:
+    """What the loop of spectral radius ``radius (batch,)`` grows its own signals by over a piece of
+    ``steps`` behaviour steps (below 1: it shrinks them, whatever the transient from rest)."""
+    return radius.double() ** steps
+
+
+def loop_growth_reason(growth: float, radius: float, steps: int, limit: float) -> str:
+    """The reason of a hold for signals that grew ``growth`` times under a loop of ``radius``
+    whose own growth over ``steps`` passed ``limit``."""
+    return (f"the behaviour signals under the running gain grew to {growth:.3g} times their initial size, and "
+            f"its loop, as those data show it, has spectral radius {radius:.4g}: it grows its own signals "
+            f"{float(loop_growth(torch.tensor(radius), steps)):.3g} times over a piece of {steps} steps "
+            f"(hold bound {limit:g})")

@@ -36,8 +36,9 @@ from ..system.fused import fusable
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
-from .rollouts import Transitions, collect, default_segment, warm_up
-from .safety import MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, hold_limit, positive_definite
+from .rollouts import Transitions, _segment_lengths, collect, default_segment, warm_up
+from .safety import (MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, hold_limit, loop_growth,
+                     loop_growth_reason, loop_radius, positive_definite)
 from .status import DIVERGED_ADVICE, EpisodeMonitor, Status, message
 
 from .base import IterationInfo, IterativeLearner, step_size
@@ -232,6 +233,7 @@ class MultistepQLearner(IterativeLearner):
         unresolved = (resolution > UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
         # A gain the data show to be unsafe is not adopted (.safety): held episodes back off
         # towards the last safe kernel instead of diverging; grown without one is a fault.
+        self._loop = self.running_loop(z, ran[1])
         held, grown = self.judge(active, ran, grown, H_new, res, self.monitor.size(z))
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
@@ -268,22 +270,54 @@ class MultistepQLearner(IterativeLearner):
         return self.last
 
     # -- safe adoption (issue 13, .safety) -------------------------------------------------------
+    def running_loop(self, z: torch.Tensor, K: torch.Tensor) -> tuple | None:
+        """``(radius, determined, resolved, steps)``: the spectral radius of the loop of the gain
+        ``K`` that ran, from its behaviour rows ``z (batch, rows, l)``, whether the data determine
+        and resolve it (:func:`.safety.loop_radius`), and the behaviour steps of one restarted
+        piece; None where the rows are not pieces of consecutive
+        behaviour steps (restarts only: window_start with restart, not a log)."""
+        if not self.restarts:
+            return None
+        lengths = _segment_lengths(z.shape[1], self.segment())
+        r = self.problem.recon
+        radius, determined, resolved = loop_radius(z, K, r.window, r.ninputs, r.noutputs, lengths)
+        return radius.cpu(), determined.cpu(), resolved.cpu(), max(lengths) + r.window + 1
+
+    def grew(self, active: torch.Tensor, size: torch.Tensor, loop: tuple | None) -> tuple[torch.Tensor, dict]:
+        """``(unsafe (batch,), reasons)``: where the data resolve the running gain's loop
+        (``loop``: :meth:`running_loop`'s), that loop grows its own signals past the hold bound
+        over one piece (its radius to the piece's steps): a stable gain's transient from rest (a
+        set point reached from x0 grows the signals 10-900x) is not growth of the loop. Elsewhere
+        the signals grew past the bound (``size``: this iteration's max|z| over the initial size)
+        and the loop, where determined, does not show them bounded. ``reasons``: a text per unsafe
+        episode."""
+        limit = hold_limit(self.settings.divergence_limit)
+        unsafe = active.cpu() & (size.cpu() > limit)
+        if loop is not None:
+            radius, determined, resolved, steps = loop
+            loop_grows = loop_growth(radius, steps) > limit
+            # a resolved loop decides alone; an unresolved one only clears signals that grew
+            unsafe = active.cpu() & torch.where(resolved, loop_grows, unsafe & ~(determined & ~loop_grows))
+        reasons = {}
+        for b in torch.nonzero(unsafe).flatten().tolist():
+            reasons[b] = (loop_growth_reason(float(size[b]), float(loop[0][b]), loop[3], limit)
+                          if loop is not None and bool(loop[1][b]) else growth_reason(float(size[b]), limit))
+        return unsafe.to(active.device), reasons
+
     def judge(self, active, ran, grown, H_new, res, size) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(held, grown)`` per episode: the update is not adopted where the running gain made
-        the signals grow past the hold bound (:func:`.safety.hold_limit`; ``size (batch,)``: this
-        iteration's max|z| over the initial size) and a safe kernel is known, or where the new
-        kernel's H_uu is not positive definite; ``grown`` is what is left a fault (no safe kernel
-        to go back to). The gain that ran counts as safe where its signals stayed within the hold
-        bound. Holding needs restarted behaviour (window_start with restart): on one trajectory
-        the grown state stays, and the guard (bursts) is what protects it."""
+        """``(held, grown)`` per episode: the update is not adopted where the running gain's data
+        show it unsafe (:meth:`grew`) and a safe kernel is known, or where the new kernel's H_uu is
+        not positive definite; ``grown`` is what is left a fault (no safe kernel to go back to).
+        The gain that ran counts as safe where it was not unsafe. Holding needs restarted
+        behaviour (window_start with restart): on one trajectory the grown state stays, and the
+        guard (bursts) is what protects it."""
         m = self.problem.plant.ninputs
-        unsafe = active & (size.to(active.device) > hold_limit(self.settings.divergence_limit))
+        unsafe, growth = self.grew(active, size, self._loop)
         back = unsafe & self.safety.known & self.restarts
         refused = active & ~unsafe & torch.isfinite(H_new).flatten(1).all(-1) & \
             ~positive_definite(H_new[:, -m:, -m:]) & self.restarts
         self.safety.keep(active & ~unsafe, *ran)
-        reasons = {b: growth_reason(float(size[b]), hold_limit(self.settings.divergence_limit))
-                   for b in torch.nonzero(back.cpu()).flatten().tolist()}
+        reasons = {b: growth[b] for b in torch.nonzero(back.cpu()).flatten().tolist()}
         reasons.update({b: NOT_PD_REASON for b in torch.nonzero(refused.cpu()).flatten().tolist()})
         self._fraction = self.safety.held(active, back | refused, self.iteration + 1, reasons)
         self._back = back
