@@ -73,15 +73,16 @@ MAX_BACKTRACKS = 6
 # Directions of the (column-scaled) behaviour windows below LOOP_RTOL s_max count as not visited
 # by the data: the loop radius is taken on the subspace the windows span (with a redundant
 # window, pN > n, the consistent windows are a proper subspace, invariant under the loop). Real
-# directions of fast-sampled plants lie far down (the aircraft pitch at T 10 ms: 1e-9 s_max, and
-# cutting it leaves a subspace that is not invariant: radius 1272 for a loop of 0.9985), rounding
-# near eps: the cut-off sits between.
+# directions of fast-sampled plants lie far down (the aircraft pitch at T 10 ms: 1e-9 s_max;
+# cutting it leaves a subspace that is not invariant: radius 0.9865 for a loop of 0.9985303,
+# kept: 0.9985304), rounding near eps: the cut-off sits between.
 LOOP_RTOL = 1e-12
 # Condition number of the visited (column-scaled) registers up to which the loop radius counts
-# as resolved. Measured under K* and K = 0 (benchmarks/physical_plants.py's plants and the paper's):
-# up to 1e5 (cart-pendulum, quarter-car) the radius was right to 1e-5 or better; the aircraft
-# pitch sampled at 10 ms had 5e7 to 1e9 and its radius 0.9985 came out 1.1 to 1.5.
-LOOP_COND = 1e6
+# as resolved; beyond it (the default learner.cond_limit) the fit resolves nothing. Measured
+# under K* and K = 0 (studies/physical_plants.py's plants and the paper's): the aircraft pitch
+# sampled at 10 ms has 1e9 and its radius 0.9985304 came out 0.9985304 (3e-8 off), the others
+# (cond 2 to 1e5) to 1e-9.
+LOOP_COND = 1e12
 
 
 def eigenvalue_error(Phi: torch.Tensor, Y: torch.Tensor, H: torch.Tensor, rank: torch.Tensor | None = None
@@ -273,7 +274,7 @@ def _fitted_radius(X: torch.Tensor, Y: torch.Tensor, K: torch.Tensor, window: in
     inv = torch.where(keep, 1.0 / S.clamp_min(tiny), torch.zeros_like(S))
     c_s = ((Vh.mT * inv.unsqueeze(1)) @ (U.mT @ Y)).mT              # min norm: y = c_s (x / col)
     G = _window_loop(c_s / col.unsqueeze(1), torch.nan_to_num(K), window, ninputs)
-    Gs = col.unsqueeze(-1) * G / col.unsqueeze(1)                   # D G D^-1
+    Gs = G * col.unsqueeze(1) / col.unsqueeze(-1)                   # in the coordinates x / col
     V = Vh.mT * keep.unsqueeze(1)                                   # the visited directions
     radius = torch.linalg.eigvals(V.mT @ Gs @ V).abs().amax(-1)     # zero columns add zeros
     low = torch.where(keep, S, torch.full_like(S, math.inf)).amin(-1)
@@ -294,9 +295,8 @@ def loop_radius(z: torch.Tensor, K: torch.Tensor, window: int, ninputs: int, nou
 
     Returns ``radius (batch,)``, ``determined (batch,)``: finite data with at least as many
     pairs as visited directions (elsewhere radius is NaN), and ``resolved (batch,)``: the visited
-    registers are conditioned within :data:`LOOP_COND` (where the windows are nearly degenerate,
-    as for a plant sampled 100x faster than its dynamics, a cluster of eigenvalues near 1 moves
-    by a root of the rounding error and the estimate is not to be trusted)."""
+    registers are conditioned within :data:`LOOP_COND` (beyond it the fit resolves nothing, and
+    the size of the signals decides instead, :meth:`~.value_iteration.MultistepQLearner.grew`)."""
     N, m, p = window, ninputs, noutputs
     d = N * (m + p)
     starts = [sum(lengths[:i]) for i in range(len(lengths))]
