@@ -227,3 +227,116 @@ def test_safety_state_round_trips_through_state_dict():
     for key in ("H", "K", "known", "count", "streak", "last", "iteration"):
         assert torch.equal(getattr(a.safety, key), getattr(b.safety, key))
     assert a.safety.reason == b.safety.reason
+
+
+# -- the loop's own growth, not the size of a transient (issue 20) -------------------------------
+def _physical(name, **overrides):
+    from torch_msql.studies import physical_plants
+    return physical_plants.config(name, overrides)
+
+
+def _behaviour(learner, K):
+    """One iteration's behaviour rows under ``K`` from x0 (after the learner's warm-up), as the
+    learner collects them (window start, restarted pieces): its loop estimate and the old size
+    measure."""
+    from torch_msql.learning.rollouts import collect
+    data, _, _ = collect("window_start", learner.problem, learner.state, learner.k, K, learner.probing,
+                         learner.settings.samples, 1, segment=learner.segment())
+    return learner.running_loop(data.z, K), learner.monitor.size(data.z)
+
+
+def _built(config):
+    problem = build_problem(config)
+    return problem, build_learner(config, problem), problem.ground_truth()
+
+
+def _measured_configs(names=None):
+    """The physical plants (``names``: those of them; None: all) and the paper's at gamma 0.9."""
+    from torch_msql.studies import physical_plants
+    configs = {name: physical_plants.config(name) for name in names or physical_plants.names()}
+    configs["paper_gamma09"] = _gamma09("value_iteration", 0.0, episodes=1, samples=30)
+    return configs
+
+
+# the issue's kinds: a set point in newtons, an integrator sampled fast, open-loop unstable with
+# two outputs, kN and cm
+ISSUE_PLANTS = ("cruise_control", "aircraft_pitch", "cart_pendulum", "quarter_car")
+
+
+def test_the_loop_radius_from_behaviour_data_is_the_closed_loop_radius():
+    """On every physical plant and the paper's (and the cart-pendulum with a redundant window,
+    pN = 6 > n = 4, whose windows span a proper subspace): the radius fitted from one
+    iteration's behaviour rows under K*, K = 0 and 2 K* is the model's closed-loop radius
+    (closed_loop_matrix, read off the simulator). Tolerance: the fit's rounding, eps times the
+    registers' condition number (1e9 for the aircraft pitch at T 10 ms: measured 3e-8)."""
+    configs = _measured_configs()
+    configs["cart_pendulum_N3"] = _physical("cart_pendulum", **{"learner.window": 3, "learner.samples": 130})
+    for name, config in configs.items():
+        problem, learner, truth = _built(config)
+        for K in (truth.K, torch.zeros_like(truth.K), 2 * truth.K):
+            (radius, determined, resolved, _), _ = _behaviour(learner, K)
+            expected = closed_loop_radius(problem, K)
+            assert bool(determined.all() and resolved.all()), name
+            assert torch.allclose(radius, expected.cpu(), rtol=1e-6, atol=0), (name, radius, expected)
+
+
+def _destabilizing(problem, truth, g, target):
+    """K* plus a random direction, scaled until the closed loop's radius passes ``target``."""
+    D = torch.randn(truth.K.shape, generator=g, dtype=DT) * truth.K.abs().amax()
+    s = 0.01
+    while float(closed_loop_radius(problem, truth.K + s * D)[0]) < target:
+        s *= 1.5
+    return truth.K + s * D
+
+
+def _rates(configs, paths: bool):
+    """Over the measured sets: stable gains (K*, K*/2, 2 K*, K = 0 where it stabilizes, and with
+    ``paths`` every gain value iteration ran from K = 0) judged unsafe (false holds), gains whose
+    loop grows its signals past the hold bound over one piece (K* plus random directions to
+    radius 1.3, 2 and 4) judged safe (false accepts), and what the old test (size of the signals
+    alone) would have held of the stable ones. Returns the counts."""
+    from torch_msql.learning.safety import hold_limit
+    g = torch.Generator().manual_seed(0)
+    counts = dict(stable=0, false_holds=0, destabilizing=0, false_accepts=0, size_holds=0)
+    for name, config in configs.items():
+        problem, learner, truth = _built(config)
+        gains = [truth.K, 0.5 * truth.K, 2 * truth.K, torch.zeros_like(truth.K)]
+        gains += [_destabilizing(problem, truth, g, t) for t in (1.3, 2.0, 4.0, 1.3, 2.0, 4.0)]
+        if paths:
+            run = build_learner(config, problem)
+            while not run.done:
+                gains.append(run.K.clone())
+                run.step()
+        limit = hold_limit(config["learner"]["divergence_limit"])
+        for K in gains:
+            loop, size = _behaviour(learner, K)
+            unsafe, _ = learner.grew(torch.ones(1, dtype=torch.bool), size, loop)
+            radius = float(closed_loop_radius(problem, K)[0])
+            if radius < 1:
+                counts["stable"] += 1
+                counts["false_holds"] += int(unsafe[0])
+                counts["size_holds"] += int(size[0] > limit)
+            elif radius ** loop[3] > limit:
+                counts["destabilizing"] += 1
+                counts["false_accepts"] += int(~unsafe[0])
+    return counts
+
+
+def test_a_stable_gains_transient_from_rest_is_never_held_and_a_destabilizing_gain_never_adopted():
+    """The measured sets of :func:`_rates` on the issue's kinds of plant and the paper's at gamma
+    0.9: no false hold, no false accept (measured: 0 of 17 and 0 of 31). The stable set holds the
+    cases that matter: the size of the signals alone (the old test) would hold 6 of them."""
+    counts = _rates(_measured_configs(ISSUE_PLANTS), paths=False)
+    assert counts["false_holds"] == 0 and counts["false_accepts"] == 0, counts
+    assert counts["stable"] >= 15 and counts["destabilizing"] >= 25, counts
+    assert counts["size_holds"] >= 5, counts
+
+
+@pytest.mark.slow
+def test_no_false_hold_along_value_iterations_paths_on_the_physical_plants():
+    """The same on all the physical plants, with every gain that value iteration ran from K = 0
+    on each in the stable or destabilizing set (measured: 0 false holds of 294 stable gains, of
+    which the old test would have held 104; 0 false accepts of 67)."""
+    counts = _rates(_measured_configs(), paths=True)
+    assert counts["false_holds"] == 0 and counts["false_accepts"] == 0, counts
+    assert counts["stable"] >= 250 and counts["destabilizing"] >= 60, counts

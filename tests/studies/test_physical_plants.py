@@ -1,0 +1,88 @@
+"""The physical plants of studies/physical_plants.py at default settings from K = 0 (issue 20).
+
+Truth: the Riccati K* of each sampled model (``problem.ground_truth()``, scipy's DARE), and
+its closed-loop radius read off the simulator. The gain error is relative, ``max|K - K*| /
+max|K*|``, against the issue's bound 1e-6. Measured with benchmarks/physical_plants.py."""
+
+import pytest
+
+from torch_msql.run.build import build_learner, build_problem
+from torch_msql.studies import physical_plants
+from torch_msql.system.evaluation import closed_loop_radius
+
+
+def _learn(name, **overrides):
+    """Learner and relative K error of plant ``name`` at default settings (plus ``overrides``)."""
+    config = physical_plants.config(name, overrides)
+    problem = build_problem(config)
+    learner = build_learner(config, problem)
+    while not learner.done:
+        learner.step()
+    K_star = problem.ground_truth().K
+    return learner, float((learner.K - K_star).abs().max() / K_star.abs().max())
+
+
+def test_every_plant_builds_at_default_settings_and_its_optimum_stabilizes():
+    """Ten plants (at least), each a continuous model sampled by zero-order hold with its period,
+    accepted by the config's checks at the defaults; K* solves the discounted ARE (its residual)
+    and stabilizes the sampled plant (radius below 1: a learner runs its gains on the plant)."""
+    assert len(physical_plants.PLANTS) >= 10
+    for name, plant in physical_plants.PLANTS.items():
+        assert plant.doc and plant.units, name
+        config = physical_plants.config(name)
+        assert config["plant"]["kind"] == "continuous" and config["plant"]["T"] == plant.T
+        problem = build_problem(config)
+        truth = problem.ground_truth()
+        assert float(truth.residual.max()) < 1e-8, name            # relative: max|residual| / max|P|
+        assert float(closed_loop_radius(problem, truth.K)[0]) < 1.0, name
+
+
+def test_cruise_control_in_newtons_learns_k_star_at_default_settings():
+    """The issue's example: the set point reached from rest grows the signals 10x and more, which
+    the size test held for good (held_gain, K 0.41 off). The loop test adopts: ok within 1e-6."""
+    learner, error = _learn("cruise_control")
+    assert learner.status() == ["ok"], learner.status_details()[0]["message"]
+    assert error < 1e-6
+    assert learner.status_details()[0]["held"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["dc_motor_speed", "thermal", "servo_position", "mass_spring_damper"])
+def test_value_iteration_learns_k_star_at_default_settings(name):
+    """Measured before the loop test: held_gain on each of them (K 0.5 to 1.8 off)."""
+    learner, error = _learn(name)
+    assert learner.status() == ["ok"] and error < 1e-6, (learner.status_details()[0]["message"], error)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", physical_plants.names())
+def test_identify_then_design_learns_k_star_at_default_settings(name):
+    """The baseline on the same data budget: every plant ok within 1e-6 (measured 5e-7 for the
+    aircraft pitch, 3e-10 or better for the others; before the loop test half of them ended
+    held_gain on the exact K*, whose transient from rest the size test took for growth)."""
+    learner, error = _learn(name, **{"learner.method": "identify"})
+    assert learner.status() == ["ok"] and error < 1e-6, (learner.status_details()[0]["message"], error)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["two_tanks", "buck_converter"])
+def test_not_converged_names_max_iterations_and_more_iterations_reach_k_star(name):
+    """K is within 1e-6 long before H has settled (slow poles against T); the status says
+    not_converged and names learner.max_iterations, and 200 of them end ok within 1e-6
+    (measured at 63 and 69 iterations)."""
+    learner, _ = _learn(name)
+    assert learner.status() == ["not_converged"]
+    assert "learner.max_iterations" in learner.status_details()[0]["message"]
+    learner, error = _learn(name, **{"learner.max_iterations": 200})
+    assert learner.status() == ["ok"] and error < 1e-6, error
+
+
+@pytest.mark.slow
+def test_quarter_car_names_the_probing_scale_and_a_larger_one_reaches_k_star():
+    """Forces of kN, travel in cm: ok, but a weakly excited direction leaves K about 2e-6 off, and
+    the message names learner.exploration.scale; at 0.5 (ten times the default) K is within 1e-6
+    (measured 5e-8)."""
+    learner, error = _learn("quarter_car")
+    assert error > 1e-6 and "learner.exploration.scale" in learner.status_details()[0]["message"]
+    learner, error = _learn("quarter_car", **{"learner.exploration.scale": 0.5})
+    assert learner.status() == ["ok"] and error < 1e-6, error
