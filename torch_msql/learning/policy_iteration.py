@@ -101,9 +101,9 @@ class PolicyIterationLearner(MultistepQLearner):
         return H, res
 
     def judge(self, active, ran, grown, H_new, res, size) -> tuple[torch.Tensor, torch.Tensor]:
-        """The running gain is unsafe where its signals grew or its evaluation fails the test:
-        with an admissible gain before it, the update is held (:meth:`hold`); the initial gain
-        failing the test is not admissible. A gain that passes is safe, its evaluation beside it."""
+        """The running gain is unsafe where its loop grows (:meth:`grew`) or its evaluation fails
+        the test: with an admissible gain before it, the update is held (:meth:`hold`); the initial
+        gain failing the test is not admissible. A gain that passes is safe, its evaluation beside it."""
         ok = self._test[0].to(active.device)
         known = self.safety.known
         grew, growth = self.grew(active, size, self._loop)

@@ -3,9 +3,13 @@ adopted, and the admissibility test of policy iteration and the hybrid, one test
 
 What the data can show, per episode and iteration (no model involved):
 
-  * the behaviour signals under the running gain (restarted from x0 every few rows) grew beyond
-    :func:`hold_limit` times their initial size (value iteration, hybrid, policy iteration):
-    that gain destabilizes the loop;
+  * the running gain's loop grows its own signals beyond :func:`hold_limit` times over one piece
+    of its behaviour (restarted from x0 every few rows): its spectral radius, fitted from that
+    behaviour (:func:`loop_radius`), to the piece's steps (value iteration, hybrid, policy
+    iteration): that gain destabilizes the loop. Not the size of the signals: a stable gain
+    tracking a set point from rest grows them 10-900x while it settles (issue 20). Only where
+    the data do not resolve the loop do the signals' size (beyond the bound times their initial
+    size) decide, and then a determined loop that does not grow clears them;
   * the new kernel's ``H_uu`` is not positive definite (value iteration, hybrid): its greedy
     gain minimizes nothing, the update is noise;
   * the evaluated kernel of the running gain fails :func:`admissible_kernel` (policy iteration):
@@ -62,11 +66,15 @@ ADMISSIBLE_SIGMAS = 4.5
 # eigenvalue is uncertain by more cannot show that the gain is admissible (safety needs positive
 # evidence), and no estimation noise in a usable evaluation reaches that far below zero.
 ADMISSIBLE_MAX_SLACK = 0.25
-# Growth of the restarted behaviour (max|z| over its size after the warm-up) beyond which a gain
-# counts as unsafe. Measured on the paper's plant at gamma 0.9, noise 1e-3 (the configuration of
+# Growth over one restarted piece of behaviour beyond which a gain counts as unsafe: of the loop
+# itself (radius^steps, :func:`loop_radius`), so a loop of radius below HOLD_GROWTH^(1/steps)
+# (1.29 over 9 steps) passes, as value iteration needs on open-loop unstable plants from K = 0;
+# where the loop is not resolved, of the signals (max|z| over its size after the warm-up).
+# Measured for the latter on the paper's plant at gamma 0.9, noise 1e-3 (the configuration of
 # test_noise_1e3_at_gamma09_..., value iteration, seed 0, growth of each iteration's rows against
 # the closed-loop radius of the gain that ran): stabilizing gains 1 to 4, radius 1.06 to 1.4: 4
-# to 18 (so a mildly unstable gain can pass), radius 2.7 to 4: 300 to 4e4.
+# to 18 (so a mildly unstable gain can pass), radius 2.7 to 4: 300 to 4e4; a set point from rest
+# (studies/physical_plants.py): stable gains up to 900 (tests/learning/test_safety.py).
 HOLD_GROWTH = 10.0
 # Consecutive halvings towards the last safe kernel before holding it.
 MAX_BACKTRACKS = 6

@@ -274,8 +274,8 @@ class MultistepQLearner(IterativeLearner):
         """``(radius, determined, resolved, steps)``: the spectral radius of the loop of the gain
         ``K`` that ran, from its behaviour rows ``z (batch, rows, l)``, whether the data determine
         and resolve it (:func:`.safety.loop_radius`), and the behaviour steps of one restarted
-        piece; None where the rows are not pieces of consecutive
-        behaviour steps (restarts only: window_start with restart, not a log)."""
+        piece; None where the rows are not pieces of consecutive behaviour steps (restarts only:
+        window_start with restart, not a log)."""
         if not self.restarts:
             return None
         lengths = _segment_lengths(z.shape[1], self.segment())
