@@ -10,6 +10,27 @@ per plant and method: status, the relative gain error ``max|K - K*| / max|K*|`` 
 Riccati K* (``problem.ground_truth()``), the excess cost J(K)/J(K*) - 1, the transitions (plant
 steps) used and the iterations. ``--set`` applies to every plant (for example
 ``learner.exploration.relative=false``).
+
+Measured (float64, 2 shared cores; status, K error, transitions; value iteration | identify),
+before the loop test of safe adoption (commit 4ee0a2c) and after it:
+
+    plant               before                                          after
+    dc_motor_speed      held_gain 0.59 30393 | held_gain 4e-16 2400     ok 9e-12 5029 | ok 3e-15 96
+    cruise_control      held_gain 0.32 29340 | held_gain 1e-16 2250     ok 1e-11 8610 | ok 2e-15 90
+    aircraft_pitch      rank_deficient 5e-3 31073 | ok 5e-7 414         unchanged
+    cart_pendulum       ill_conditioned 1 44688 | held_gain 2e-11 3150  ill_conditioned 8e-4 6632 | ok 3e-10 441
+    quarter_car         ok 2e-6 6614 | ok 8e-11 198                     unchanged
+    thermal             not_converged 1.8 30393 | held_gain 2e-14 2400  ok 6e-10 13513 | ok 3e-14 96
+    two_tanks           not_converged 7e-13 30393 | ok 3e-13 96         unchanged
+    buck_converter      not_converged 2e-14 30393 | ok 4e-16 96         unchanged
+    servo_position      held_gain 0.5 30393 | held_gain 2e-15 2400      ok 3e-13 1576 | ok 2e-15 96
+    mass_spring_damper  held_gain 0.9 37064 | held_gain 4e-15 2750      ok 6e-10 6732 | ok 1e-15 110
+
+The settings the remaining statuses name: two_tanks and buck_converter (not_converged, K
+already right) end ok at learner.max_iterations 200 (63 and 69 iterations, 42859 and 49068
+transitions); quarter_car (ok, 2e-6, a weakly excited direction) at learner.exploration.scale
+0.5: ok 5e-8. Not fixed: aircraft_pitch and cart_pendulum (their messages name no setting that
+reaches 1e-6; at exploration.scale 0.5 both end ok with K 1e-2 and 9e-4 off).
 """
 
 from __future__ import annotations
