@@ -81,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", type=Path, help="write the rows as JSON here")
     ap.add_argument("--messages", action="store_true", help="print each run's status message")
+    ap.add_argument("--input-scale", action="store_true", help="probe each plant at its input's natural "
+                    "size (learner.exploration.input_scale: Bryson's u_max, 1 / sqrt(R))")
     args = ap.parse_args(argv)
     overrides = dict(parse_override(s) for s in args.set)
     rows = []
@@ -89,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.plants.split(","):
             for method in args.methods.split(","):
-                row = measure(name, method, overrides, Path(tmp))
+                extra = {"learner.exploration.input_scale": physical_plants.PLANTS[name].R ** -0.5} \
+                    if args.input_scale else {}
+                row = measure(name, method, {**overrides, **extra}, Path(tmp))
                 rows.append(row)
                 print(f"{name:20s} {method:16s} {row['status']:16s} {row['K_error']:8.2g} "
                       f"{_fmt(row['excess_cost']):>8s} {row['transitions']:7d} {row['iterations']:5d} "

@@ -37,17 +37,20 @@ class Probing:
     ``none``. Input channel c > 0 of ``paper`` runs at time ``k (1 + 0.37 c)`` so that channels
     are not copies of each other (the paper's plant has one input).
 
-    ``scale``: a number, or ``(batch,)`` one per episode (:func:`relative_scale` makes it a
-    fraction of each episode's reference size). ``episodes (batch,)``: the global indices of the
-    episodes (default 0 ... batch - 1), which key the draws."""
+    ``scale``: a number, ``(batch,)`` one per episode (:func:`relative_scale` makes it a
+    fraction of each episode's reference size), or ``(batch, m)`` one per episode and input (the
+    inputs' natural sizes, ``learner.exploration.input_scale``). ``episodes (batch,)``: the
+    global indices of the episodes (default 0 ... batch - 1), which key the draws."""
 
     def __init__(self, signal: str, scale, batch: int, ninputs: int, *, seed: int,
                  dtype=torch.float64, device=None, episodes: torch.Tensor | None = None):
         if signal not in PROBING_SIGNALS:
             raise ValueError(f"unknown probing signal {signal!r}; choose one of {PROBING_SIGNALS}")
         self.signal = signal
-        # (batch, 1), on the CPU beside the generator; the draws are scaled before moving
-        self.scale = torch.as_tensor(scale, dtype=dtype).reshape(-1, 1).expand(batch, 1).cpu()
+        # (batch, 1) or (batch, m), on the CPU beside the generator; the draws are scaled before moving
+        scale = torch.as_tensor(scale, dtype=dtype)
+        per_input = scale.dim() == 2 and scale.shape[-1] == ninputs and ninputs > 1
+        self.scale = (scale.reshape(-1, ninputs) if per_input else scale.reshape(-1, 1)).expand(batch, -1).cpu()
         self.batch, self.ninputs, self.dtype, self.device = batch, ninputs, dtype, device
         # drawn on the CPU, so identical on every device; nothing to carry but (seed, episodes)
         self.seed = seed
@@ -64,7 +67,7 @@ class Probing:
         shape = (self.batch, *steps.shape, self.ninputs)
         if self.signal == "none" or not bool(self.scale.any()):
             return torch.zeros(shape, dtype=self.dtype, device=self.device)
-        scale = self.scale.reshape(-1, *([1] * (steps.dim() + 1)))
+        scale = self.scale.reshape(self.batch, *([1] * steps.dim()), -1)
         if self.signal == "gaussian":
             draw = keyed_normal(self.seed, STREAMS["probing"], self.episodes, steps, (self.ninputs,), self.dtype)
             return (scale * draw).to(self.device)

@@ -330,10 +330,23 @@ def bptt_settings(config: dict) -> BPTTSettings:
     return settings_from(BPTTSettings, lc["bptt"], lc, seed=config["seed"])
 
 
+def _input_scale(value, problem: TrackingProblem) -> torch.Tensor:
+    """``learner.exploration.input_scale`` as ``(batch, m)``: one number for every input, or one
+    per input."""
+    m = problem.plant.ninputs
+    t = torch.as_tensor(value, dtype=problem.x0.dtype).reshape(-1)
+    if t.numel() not in (1, m):
+        raise ConfigError(f"learner.exploration.input_scale: gives {t.numel()} sizes but the plant has m = {m} "
+                          "inputs; give one number or one per input")
+    return t.expand(m).reshape(1, m).expand(problem.batch, m)
+
+
 def build_probing(config: dict, problem: TrackingProblem) -> Probing:
     """The config's probing, checked first for persistency of excitation (:mod:`excitation`)."""
     ex = config["learner"]["exploration"]
     scale = relative_scale(ex["scale"], problem.exo) if ex["relative"] else ex["scale"]
+    if ex["input_scale"] is not None:
+        scale = ex["scale"] * _input_scale(ex["input_scale"], problem)
     K0 = config["learner"]["initial_gain"]
     check_excitation(ex["signal"], scale, problem.plant.ninputs, problem.exo, problem.window,
                      zero_initial_gain=K0 is None or not np.any(np.array(K0, dtype=float)))

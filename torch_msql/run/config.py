@@ -318,6 +318,11 @@ SCHEMA = Section(doc="top level", fields={
             "relative": Field(as_bool, True, "scale times the reference size ||Cr|| ||w0|| (its amplitude), "
                               "so 1 V and 311 V learn alike; false: scale in input units (also where "
                               "the reference is zero)"),
+            "input_scale": Field(optional(as_number_or_list), None, "the natural size of each input, in its "
+                                 "own units (a number: every input; a list: one per input, e.g. an actuator's "
+                                 "range); the probing is then scale times it, per input, instead of relative to "
+                                 "the reference (an input of 1e2-1e5 times the output's size is probed too "
+                                 "weakly otherwise); null: relative decides", bounds=POS),
             "segment": Field(optional(as_int), None, "window_start with restart: rows per behaviour "
                              "trajectory, restarted from x0 between (w runs on), so that unstable plants "
                              "learn from K = 0; null: l, the length of z; 0: one trajectory",
