@@ -50,7 +50,8 @@ from .features import greedy_gain, kernel_to_theta, quadratic_features
 
 __all__ = ["ADMISSIBLE_RTOL", "ADMISSIBLE_SIGMAS", "ADMISSIBLE_MAX_SLACK", "MAX_BACKTRACKS", "eigenvalue_error",
            "admissible_kernel", "positive_definite", "SafeGain", "growth_reason", "hold_limit", "HOLD_GROWTH",
-           "NOT_PD_REASON", "LOOP_RTOL", "LOOP_COND", "loop_radius", "loop_growth", "loop_growth_reason"]
+           "NOT_PD_REASON", "LOOP_RTOL", "LOOP_COND", "LOOP_RESIDUAL", "loop_radius", "loop_growth",
+           "loop_growth_reason"]
 
 # A learned kernel counts as indefinite when its smallest eigenvalue is below -ADMISSIBLE_RTOL
 # times its largest (beyond the statistical margin): far below what float64 least squares leaves
@@ -91,6 +92,11 @@ LOOP_RTOL = 1e-12
 # sampled at 10 ms has 1e9 and its radius 0.9985304 came out 0.9985304 (3e-8 off), the others
 # (cond 2 to 1e5) to 1e-9.
 LOOP_COND = 1e12
+# Relative residual of the output fit up to which the loop counts as resolved: exact data fit to
+# rounding (1e-14 and below on the physical plants), measurement noise leaves about its own size
+# relative to the signals, and with noise in the regressors the fit is biased (measured: noise
+# 0.1 of the reference, tests/system/test_noise.py, a destabilizing gain cleared, then diverged).
+LOOP_RESIDUAL = 1e-8
 
 
 def eigenvalue_error(Phi: torch.Tensor, Y: torch.Tensor, H: torch.Tensor, rank: torch.Tensor | None = None
@@ -271,22 +277,24 @@ def _window_loop(c: torch.Tensor, K: torch.Tensor, window: int, ninputs: int) ->
 
 
 def _fitted_radius(X: torch.Tensor, Y: torch.Tensor, K: torch.Tensor, window: int, ninputs: int
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`loop_radius` from registers ``X (batch, pairs, d)`` and the outputs ``Y (batch,
-    pairs, p)`` that followed them (finite): ``radius (batch,)``, the visited rank and the
-    condition number of the visited part of the column-scaled registers."""
+    pairs, p)`` that followed them (finite): ``radius (batch,)``, the visited rank, the
+    condition number of the visited part of the column-scaled registers and the fit's relative
+    residual |Y - fit| / |Y|."""
     tiny = torch.finfo(X.dtype).tiny
     col = X.norm(dim=1).clamp_min(tiny)                             # (batch, d)
     U, S, Vh = torch.linalg.svd(X / col.unsqueeze(1), full_matrices=False)
     keep = S > LOOP_RTOL * S[:, :1]
     inv = torch.where(keep, 1.0 / S.clamp_min(tiny), torch.zeros_like(S))
     c_s = ((Vh.mT * inv.unsqueeze(1)) @ (U.mT @ Y)).mT              # min norm: y = c_s (x / col)
+    resid = (Y - (X / col.unsqueeze(1)) @ c_s.mT).flatten(1).norm(dim=-1) / Y.flatten(1).norm(dim=-1).clamp_min(tiny)
     G = _window_loop(c_s / col.unsqueeze(1), torch.nan_to_num(K), window, ninputs)
     Gs = G * col.unsqueeze(1) / col.unsqueeze(-1)                   # in the coordinates x / col
     V = Vh.mT * keep.unsqueeze(1)                                   # the visited directions
     radius = torch.linalg.eigvals(V.mT @ Gs @ V).abs().amax(-1)     # zero columns add zeros
     low = torch.where(keep, S, torch.full_like(S, math.inf)).amin(-1)
-    return radius, keep.sum(-1), S[:, 0] / low.clamp_min(tiny)
+    return radius, keep.sum(-1), S[:, 0] / low.clamp_min(tiny), resid
 
 
 def loop_radius(z: torch.Tensor, K: torch.Tensor, window: int, ninputs: int, noutputs: int,
@@ -303,8 +311,9 @@ def loop_radius(z: torch.Tensor, K: torch.Tensor, window: int, ninputs: int, nou
 
     Returns ``radius (batch,)``, ``determined (batch,)``: finite data with at least as many
     pairs as visited directions (elsewhere radius is NaN), and ``resolved (batch,)``: the visited
-    registers are conditioned within :data:`LOOP_COND` (beyond it the fit resolves nothing, and
-    the size of the signals decides instead, :meth:`~.value_iteration.MultistepQLearner.grew`)."""
+    registers are conditioned within :data:`LOOP_COND` and the outputs fit them to
+    :data:`LOOP_RESIDUAL` (noisy data do not: the regressors are noisy too, which biases the fit;
+    there the size of the signals decides, :meth:`~.value_iteration.MultistepQLearner.grew`)."""
     N, m, p = window, ninputs, noutputs
     d = N * (m + p)
     starts = [sum(lengths[:i]) for i in range(len(lengths))]
@@ -315,9 +324,9 @@ def loop_radius(z: torch.Tensor, K: torch.Tensor, window: int, ninputs: int, nou
     finite = torch.isfinite(X).flatten(1).all(-1) & torch.isfinite(Y).flatten(1).all(-1)
     X = torch.where(finite.reshape(-1, 1, 1), X, torch.zeros_like(X))
     Y = torch.where(finite.reshape(-1, 1, 1), Y, torch.zeros_like(Y))
-    radius, rank, cond = _fitted_radius(X, Y, K, N, m)
+    radius, rank, cond, resid = _fitted_radius(X, Y, K, N, m)
     determined = finite & (rank > 0) & (len(pairs) >= rank)
-    resolved = determined & (cond <= LOOP_COND)
+    resolved = determined & (cond <= LOOP_COND) & (resid <= LOOP_RESIDUAL)
     nan = torch.full_like(radius, float("nan"))
     return torch.where(determined, radius, nan), determined, resolved
 

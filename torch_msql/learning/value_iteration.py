@@ -288,20 +288,18 @@ class MultistepQLearner(IterativeLearner):
         (``loop``: :meth:`running_loop`'s), that loop grows its own signals past the hold bound
         over one piece (its radius to the piece's steps): a stable gain's transient from rest (a
         set point reached from x0 grows the signals 10-900x) is not growth of the loop. Elsewhere
-        the signals grew past the bound (``size``: this iteration's max|z| over the initial size)
-        and the loop, where determined, does not show them bounded. ``reasons``: a text per unsafe
-        episode."""
+        (noisy data, a log) the signals grew past the bound (``size``: this iteration's max|z|
+        over the initial size). ``reasons``: a text per unsafe episode."""
         limit = hold_limit(self.settings.divergence_limit)
         unsafe = active.cpu() & (size.cpu() > limit)
         if loop is not None:
-            radius, determined, resolved, steps = loop
+            radius, _, resolved, steps = loop
             loop_grows = loop_growth(radius, steps) > limit
-            # a resolved loop decides alone; an unresolved one only clears signals that grew
-            unsafe = active.cpu() & torch.where(resolved, loop_grows, unsafe & ~(determined & ~loop_grows))
+            unsafe = active.cpu() & torch.where(resolved, loop_grows, unsafe)   # resolved: the loop decides
         reasons = {}
         for b in torch.nonzero(unsafe).flatten().tolist():
             reasons[b] = (loop_growth_reason(float(size[b]), float(loop[0][b]), loop[3], limit)
-                          if loop is not None and bool(loop[1][b]) else growth_reason(float(size[b]), limit))
+                          if loop is not None and bool(loop[2][b]) else growth_reason(float(size[b]), limit))
         return unsafe.to(active.device), reasons
 
     def judge(self, active, ran, grown, H_new, res, size) -> tuple[torch.Tensor, torch.Tensor]:
