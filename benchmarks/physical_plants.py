@@ -31,6 +31,12 @@ already right) end ok at learner.max_iterations 200 (63 and 69 iterations, 42859
 transitions); quarter_car (ok, 2e-6, a weakly excited direction) at learner.exploration.scale
 0.5: ok 5e-8. Not fixed: aircraft_pitch and cart_pendulum (their messages name no setting that
 reaches 1e-6; at exploration.scale 0.5 both end ok with K 1e-2 and 9e-4 off).
+
+With --input-scale (the probing 0.05 of Bryson's u_max per input instead of 0.05 of the
+reference), value iteration: cart_pendulum ok 3e-5 (13070 transitions), quarter_car ok 3e-5
+(worse than 2e-6), aircraft_pitch rank_deficient 1e-2, two_tanks and buck_converter still
+not_converged (K 4e-9, 3e-13), the other five ok (2e-10 or better); identify: all ten ok, 2e-7
+(aircraft_pitch) or better. The inputs' units are not what limits these five.
 """
 
 from __future__ import annotations
