@@ -3,9 +3,13 @@ adopted, and the admissibility test of policy iteration and the hybrid, one test
 
 What the data can show, per episode and iteration (no model involved):
 
-  * the behaviour signals under the running gain (restarted from x0 every few rows) grew beyond
-    :func:`hold_limit` times their initial size (value iteration, hybrid, policy iteration):
-    that gain destabilizes the loop;
+  * the running gain's loop grows its own signals beyond :func:`hold_limit` times over one piece
+    of its behaviour (restarted from x0 every few rows): its spectral radius, fitted from that
+    behaviour (:func:`loop_radius`), to the piece's steps (value iteration, hybrid, policy
+    iteration): that gain destabilizes the loop. Not the size of the signals: a stable gain
+    tracking a set point from rest grows them 10-900x while it settles (issue 20). Only where
+    the data do not resolve the loop do the signals' size (beyond the bound times their initial
+    size) decide, and then a determined loop that does not grow clears them;
   * the new kernel's ``H_uu`` is not positive definite (value iteration, hybrid): its greedy
     gain minimizes nothing, the update is noise;
   * the evaluated kernel of the running gain fails :func:`admissible_kernel` (policy iteration):
@@ -46,7 +50,8 @@ from .features import greedy_gain, kernel_to_theta, quadratic_features
 
 __all__ = ["ADMISSIBLE_RTOL", "ADMISSIBLE_SIGMAS", "ADMISSIBLE_MAX_SLACK", "MAX_BACKTRACKS", "eigenvalue_error",
            "admissible_kernel", "positive_definite", "SafeGain", "growth_reason", "hold_limit", "HOLD_GROWTH",
-           "NOT_PD_REASON"]
+           "NOT_PD_REASON", "LOOP_RTOL", "LOOP_COND", "LOOP_RESIDUAL", "loop_radius", "loop_growth",
+           "loop_growth_reason"]
 
 # A learned kernel counts as indefinite when its smallest eigenvalue is below -ADMISSIBLE_RTOL
 # times its largest (beyond the statistical margin): far below what float64 least squares leaves
@@ -62,14 +67,36 @@ ADMISSIBLE_SIGMAS = 4.5
 # eigenvalue is uncertain by more cannot show that the gain is admissible (safety needs positive
 # evidence), and no estimation noise in a usable evaluation reaches that far below zero.
 ADMISSIBLE_MAX_SLACK = 0.25
-# Growth of the restarted behaviour (max|z| over its size after the warm-up) beyond which a gain
-# counts as unsafe. Measured on the paper's plant at gamma 0.9, noise 1e-3 (the configuration of
+# Growth over one restarted piece of behaviour beyond which a gain counts as unsafe: of the loop
+# itself (radius^steps, :func:`loop_radius`), so a loop of radius below HOLD_GROWTH^(1/steps)
+# (1.29 over 9 steps) passes, as value iteration needs on open-loop unstable plants from K = 0;
+# where the loop is not resolved, of the signals (max|z| over its size after the warm-up).
+# Measured for the latter on the paper's plant at gamma 0.9, noise 1e-3 (the configuration of
 # test_noise_1e3_at_gamma09_..., value iteration, seed 0, growth of each iteration's rows against
 # the closed-loop radius of the gain that ran): stabilizing gains 1 to 4, radius 1.06 to 1.4: 4
-# to 18 (so a mildly unstable gain can pass), radius 2.7 to 4: 300 to 4e4.
+# to 18 (so a mildly unstable gain can pass), radius 2.7 to 4: 300 to 4e4; a set point from rest
+# (studies/physical_plants.py): stable gains up to 900 (tests/learning/test_safety.py).
 HOLD_GROWTH = 10.0
 # Consecutive halvings towards the last safe kernel before holding it.
 MAX_BACKTRACKS = 6
+# Directions of the (column-scaled) behaviour windows below LOOP_RTOL s_max count as not visited
+# by the data: the loop radius is taken on the subspace the windows span (with a redundant
+# window, pN > n, the consistent windows are a proper subspace, invariant under the loop). Real
+# directions of fast-sampled plants lie far down (the aircraft pitch at T 10 ms: 1e-9 s_max;
+# cutting it leaves a subspace that is not invariant: radius 0.9865 for a loop of 0.9985303,
+# kept: 0.9985304), rounding near eps: the cut-off sits between.
+LOOP_RTOL = 1e-12
+# Condition number of the visited (column-scaled) registers up to which the loop radius counts
+# as resolved; beyond it (the default learner.cond_limit) the fit resolves nothing. Measured
+# under K* and K = 0 (studies/physical_plants.py's plants and the paper's): the aircraft pitch
+# sampled at 10 ms has 1e9 and its radius 0.9985304 came out 0.9985304 (3e-8 off), the others
+# (cond 2 to 1e5) to 1e-9.
+LOOP_COND = 1e12
+# Relative residual of the output fit up to which the loop counts as resolved: exact data fit to
+# rounding (1e-14 and below on the physical plants), measurement noise leaves about its own size
+# relative to the signals, and with noise in the regressors the fit is biased (measured: noise
+# 0.1 of the reference, tests/system/test_noise.py, a destabilizing gain cleared, then diverged).
+LOOP_RESIDUAL = 1e-8
 
 
 def eigenvalue_error(Phi: torch.Tensor, Y: torch.Tensor, H: torch.Tensor, rank: torch.Tensor | None = None
@@ -232,3 +259,88 @@ def growth_reason(growth: float, limit: float) -> str:
 
 
 NOT_PD_REASON = "H_uu of the new kernel is not positive definite, so its greedy gain minimizes nothing"
+
+
+def _window_loop(c: torch.Tensor, K: torch.Tensor, window: int, ninputs: int) -> torch.Tensor:
+    """The loop's map of the input/output registers ``[ubar; ybar]`` under ``u = -K zp`` (the
+    reference and the probing left out): ``G (batch, d, d)``, d = N(m + p). ``c (batch, p, d)``
+    predicts the newest output from the registers; ``K (batch, m, nzp)``, its first d columns."""
+    batch, p, d = c.shape
+    N, m = window, ninputs
+    nu = N * m
+    G = c.new_zeros(batch, d, d)
+    G[:, :m] = -K[..., :d]                                          # u[k] = -K zp[k]
+    G[:, m:nu, :nu - m] = torch.eye(nu - m, dtype=c.dtype, device=c.device)
+    G[:, nu:nu + p] = c                                             # y[k] = c [ubar; ybar]
+    G[:, nu + p:, nu:d - p] = torch.eye(d - nu - p, dtype=c.dtype, device=c.device)
+    return G
+
+
+def _fitted_radius(X: torch.Tensor, Y: torch.Tensor, K: torch.Tensor, window: int, ninputs: int
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`loop_radius` from registers ``X (batch, pairs, d)`` and the outputs ``Y (batch,
+    pairs, p)`` that followed them (finite): ``radius (batch,)``, the visited rank, the
+    condition number of the visited part of the column-scaled registers and the fit's relative
+    residual |Y - fit| / |Y|."""
+    tiny = torch.finfo(X.dtype).tiny
+    col = X.norm(dim=1).clamp_min(tiny)                             # (batch, d)
+    U, S, Vh = torch.linalg.svd(X / col.unsqueeze(1), full_matrices=False)
+    keep = S > LOOP_RTOL * S[:, :1]
+    inv = torch.where(keep, 1.0 / S.clamp_min(tiny), torch.zeros_like(S))
+    c_s = ((Vh.mT * inv.unsqueeze(1)) @ (U.mT @ Y)).mT              # min norm: y = c_s (x / col)
+    resid = (Y - (X / col.unsqueeze(1)) @ c_s.mT).flatten(1).norm(dim=-1) / Y.flatten(1).norm(dim=-1).clamp_min(tiny)
+    G = _window_loop(c_s / col.unsqueeze(1), torch.nan_to_num(K), window, ninputs)
+    Gs = G * col.unsqueeze(1) / col.unsqueeze(-1)                   # in the coordinates x / col
+    V = Vh.mT * keep.unsqueeze(1)                                   # the visited directions
+    radius = torch.linalg.eigvals(V.mT @ Gs @ V).abs().amax(-1)     # zero columns add zeros
+    low = torch.where(keep, S, torch.full_like(S, math.inf)).amin(-1)
+    return radius, keep.sum(-1), S[:, 0] / low.clamp_min(tiny), resid
+
+
+def loop_radius(z: torch.Tensor, K: torch.Tensor, window: int, ninputs: int, noutputs: int,
+                lengths: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The spectral radius of the running gain's loop, as its own behaviour shows it.
+
+    ``z (batch, rows, l)``: the behaviour rows under ``K (batch, m, nzp)``, in pieces of
+    consecutive steps of ``lengths`` rows (restarts between them). Within a piece the next row's
+    newest output y[k] follows row k; with N at least the observability index y[k] is a linear
+    function of the registers [ubar; ybar] (Lemma 1), fitted by least squares. The loop's map of
+    the registers (:func:`_window_loop`) is then known, and its eigenvalues on the subspace the
+    windows span (column-scaled, :data:`LOOP_RTOL`) are the closed loop's: the reference-driven
+    response and the transient from rest do not enter, only the loop's own rate of growth.
+
+    Returns ``radius (batch,)``, ``determined (batch,)``: finite data with at least as many
+    pairs as visited directions (elsewhere radius is NaN), and ``resolved (batch,)``: the visited
+    registers are conditioned within :data:`LOOP_COND` and the outputs fit them to
+    :data:`LOOP_RESIDUAL` (noisy data do not: the regressors are noisy too, which biases the fit;
+    there the size of the signals decides, :meth:`~.value_iteration.MultistepQLearner.grew`)."""
+    N, m, p = window, ninputs, noutputs
+    d = N * (m + p)
+    starts = [sum(lengths[:i]) for i in range(len(lengths))]
+    pairs = torch.tensor([r for f, n in zip(starts, lengths) for r in range(f, f + n - 1)],
+                         dtype=torch.long, device=z.device)
+    X = z[:, pairs, :d]                                             # registers at k
+    Y = z[:, pairs + 1, N * m:N * m + p]                            # y[k], newest in the next row
+    finite = torch.isfinite(X).flatten(1).all(-1) & torch.isfinite(Y).flatten(1).all(-1)
+    X = torch.where(finite.reshape(-1, 1, 1), X, torch.zeros_like(X))
+    Y = torch.where(finite.reshape(-1, 1, 1), Y, torch.zeros_like(Y))
+    radius, rank, cond, resid = _fitted_radius(X, Y, K, N, m)
+    determined = finite & (rank > 0) & (len(pairs) >= rank)
+    resolved = determined & (cond <= LOOP_COND) & (resid <= LOOP_RESIDUAL)
+    nan = torch.full_like(radius, float("nan"))
+    return torch.where(determined, radius, nan), determined, resolved
+
+
+def loop_growth(radius: torch.Tensor, steps: int) -> torch.Tensor:
+    """What the loop of spectral radius ``radius (batch,)`` grows its own signals by over a piece of
+    ``steps`` behaviour steps (below 1: it shrinks them, whatever the transient from rest)."""
+    return radius.double() ** steps
+
+
+def loop_growth_reason(growth: float, radius: float, steps: int, limit: float) -> str:
+    """The reason of a hold for signals that grew ``growth`` times under a loop of ``radius``
+    whose own growth over ``steps`` passed ``limit``."""
+    return (f"the behaviour signals under the running gain grew to {growth:.3g} times their initial size, and "
+            f"its loop, as those data show it, has spectral radius {radius:.4g}: it grows its own signals "
+            f"{float(loop_growth(torch.tensor(radius), steps)):.3g} times over a piece of {steps} steps "
+            f"(hold bound {limit:g})")
