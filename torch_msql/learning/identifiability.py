@@ -110,27 +110,37 @@ def exosystem_invariants(F: torch.Tensor, w0: torch.Tensor, l: int, offset: int)
     return out
 
 
-def exact_invariants(z: torch.Tensor, exo: torch.Tensor, ninputs: int) -> Invariants:
+def exact_invariants(z: torch.Tensor, exo: torch.Tensor, ninputs: int, *, rows: torch.Tensor | None = None,
+                     scale: torch.Tensor | None = None) -> Invariants:
     """The exact invariants of one iteration's rows ``z (batch, rows, l)`` together with the
-    exosystem's ``exo (batch, f, d)`` (:func:`exosystem_invariants`)."""
-    batch, rows, l = z.shape
+    exosystem's ``exo (batch, f, d)`` (:func:`exosystem_invariants`). With ``rows (batch,)`` and
+    ``scale (batch, l)``, ``z (batch, l, l)`` is instead the triangular factor of that many rows
+    and ``scale`` their max|z| per entry (:mod:`.kept_rows`): the same singular values and vectors."""
+    batch, nrows, l = z.shape
     eps = torch.finfo(z.dtype).eps
     tiny = torch.finfo(z.dtype).tiny
     z = torch.where(torch.isfinite(z), z, torch.zeros_like(z))
-    scale = z.abs().amax(1)                                                 # (batch, l)
+    if scale is None:
+        scale = z.abs().amax(1)                                             # (batch, l)
+    else:
+        scale = torch.where(torch.isfinite(scale), scale, torch.zeros_like(scale))
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
     zs = z / scale.unsqueeze(1)
     s = torch.linalg.svdvals(zs)
     size = torch.cat([s, torch.zeros(batch, max(0, l - s.shape[-1]), dtype=s.dtype, device=s.device)], -1)
     # rounding of the entries of z: relative eps each, times the number of terms in a row or
     # column of the SVD (the rank cut-off of numpy and LAPACK's drivers)
-    null = size <= eps * max(rows, l) * s[..., :1]
+    if rows is None:
+        null = size <= eps * max(nrows, l) * s[..., :1]
+    else:
+        null = size <= eps * rows.clamp_min(l).to(s.dtype).unsqueeze(-1) * s[..., :1]
+        nrows = l
     # right singular vectors only where there is a null direction: all of V (its null columns),
     # U only as far as rows < l forces full matrices
     V = torch.zeros(batch, l, l, dtype=z.dtype, device=z.device)            # (batch, l, l)
     some = torch.nonzero(null.any(-1)).flatten()
     if len(some):
-        V[some] = torch.linalg.svd(zs[some], full_matrices=rows < l)[2].transpose(-1, -2)
+        V[some] = torch.linalg.svd(zs[some], full_matrices=nrows < l)[2].transpose(-1, -2)
     linear = null & (V[:, l - ninputs:, :].abs().amax(1) <= GAIN_TOL)       # no u[k] in it
     n = V / scale.unsqueeze(-1)                                             # unscaled relations
     n = n / n.norm(dim=1, keepdim=True).clamp_min(tiny)

@@ -22,7 +22,8 @@ import torch
 
 from .identifiability import NullSpace, lost_directions, project_out
 
-__all__ = ["LstsqResult", "solve_bellman_lstsq", "weakest_of", "rank_cutoff", "WEAK_RTOL", "MAX_WEAK"]
+__all__ = ["LstsqResult", "solve_bellman_lstsq", "weakest_of", "rank_cutoff", "equilibrated_constraints",
+           "WEAK_RTOL", "MAX_WEAK"]
 
 # Kept directions whose singular value is below WEAK_RTOL s_max are reported as weak (real but
 # poorly excited); the MAX_WEAK weakest of them per episode are returned.
@@ -51,16 +52,31 @@ class LstsqResult(NamedTuple):
     scaled: torch.Tensor | None = None
 
 
-def rank_cutoff(s: torch.Tensor, rows: int, cols: int, rtol: float | None = None) -> torch.Tensor:
+def rank_cutoff(s: torch.Tensor, rows: int | torch.Tensor, cols: int, rtol: float | None = None) -> torch.Tensor:
     """Absolute cut-off ``(batch, 1)`` for singular values ``s (batch, k)`` (descending) of a
-    ``rows x cols`` matrix: ``rtol s_max``, or by default ``eps max(rows, cols) s_max``."""
-    rel = torch.finfo(s.dtype).eps * max(rows, cols) if rtol is None else float(rtol)
+    ``rows x cols`` matrix (``rows``: an int, or ``(batch,)`` per episode): ``rtol s_max``, or
+    by default ``eps max(rows, cols) s_max``."""
+    if rtol is not None:
+        rel = float(rtol)
+    elif isinstance(rows, torch.Tensor):
+        rel = torch.finfo(s.dtype).eps * rows.to(s.device).clamp_min(cols).to(s.dtype).unsqueeze(-1)
+    else:
+        rel = torch.finfo(s.dtype).eps * max(rows, cols)
     return rel * s[..., :1]
+
+
+def equilibrated_constraints(constraints: torch.Tensor, col_scale: torch.Tensor) -> torch.Tensor:
+    """``(batch, e, f)``: the rows ``E' D^-1`` (each normalized) that append the exact invariants
+    ``constraints (batch, f, e)`` to a system equilibrated by ``col_scale (batch, f)``."""
+    tiny = torch.finfo(col_scale.dtype).tiny
+    Cs = constraints.to(col_scale.dtype) / col_scale.unsqueeze(-1)          # E' D^-1 theta_s = 0
+    return (Cs / Cs.norm(dim=1, keepdim=True).clamp_min(tiny)).transpose(-1, -2)
 
 
 def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float | None = None,
                         constraints: torch.Tensor | None = None,
-                        ninputs: int | None = None, weak: bool = False, stash: dict | None = None) -> LstsqResult:
+                        ninputs: int | None = None, weak: bool = False, stash: dict | None = None,
+                        data_rows: torch.Tensor | None = None, col_max: torch.Tensor | None = None) -> LstsqResult:
     """Solve every episode's system in one ``torch.linalg.lstsq`` call (gels, QR) on the episodes
     of full rank, and one SVD with vectors on those that lose rank beyond their invariants.
 
@@ -74,10 +90,14 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         weak: also return the weakest kept directions.
         stash: a dict that receives what :func:`weakest_of` needs to find them later for some
             episodes (the equilibrated system, its singular values and rank), when not ``weak``.
+        data_rows, col_max: ``Phi``, ``Y`` stand for ``data_rows (batch,)`` rows whose max|Phi| per
+            column is ``col_max (batch, f)``: ``Phi`` the triangular factor of those rows and ``Y``
+            their ``Q'Y`` (:mod:`.kept_rows`). Equilibration and the rank cut-off are then those of
+            the rows themselves.
     """
     batch, rows, f = Phi.shape
     tiny = torch.finfo(Phi.dtype).tiny
-    col_max = _abs_max(Phi)                                                # (batch, f)
+    col_max = _abs_max(Phi) if col_max is None else col_max                # (batch, f)
     y_max = _abs_max(Y.unsqueeze(-1))[..., 0]                              # (batch,)
     # max|.| carries NaN and Inf, so the episodes with non-finite data are read off it
     finite = torch.isfinite(col_max).all(-1) & torch.isfinite(y_max)
@@ -101,8 +121,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     grad = Phi.requires_grad or Y.requires_grad
     Cs = Phi.new_zeros(batch, 0, f)
     if ncon:
-        Cs = constraints.to(Phi.dtype) / col_scale.unsqueeze(-1)           # E' D^-1 theta_s = 0
-        Cs = (Cs / Cs.norm(dim=1, keepdim=True).clamp_min(tiny)).transpose(-1, -2)   # (batch, ncon, f)
+        Cs = equilibrated_constraints(constraints, col_scale)              # (batch, ncon, f)
     if grad:                      # out= and in-place writes record no graph: the same system by cat
         A = torch.cat([Phi / col_scale.unsqueeze(1), Cs, Phi.new_zeros(batch, pad, f)], 1)
         b = torch.cat([Y / y_scale, Y.new_zeros(batch, ncon + pad)], 1)
@@ -114,7 +133,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         b = torch.zeros(batch, used + pad, dtype=Y.dtype, device=Y.device)
         torch.div(Y, y_scale, out=b[:, :rows])
     s = torch.linalg.svdvals(A)
-    cut = rank_cutoff(s, used, f, rank_rtol)
+    cut = rank_cutoff(s, used if data_rows is None else data_rows + ncon, f, rank_rtol)
     rank = (s > cut).sum(-1)
     full = rank == f
     null = None
@@ -152,8 +171,11 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         theta = torch.where(lost.unsqueeze(-1) & (col_max == 0), torch.zeros_like(theta), theta)
     kept = torch.gather(s, -1, (rank - 1).clamp(0, s.shape[-1] - 1).unsqueeze(-1))[..., 0]
     cond = s[..., 0] / kept.clamp_min(tiny)
-    if rows < f and constraints is None:       # fewer rows than unknowns: rank deficient by design
-        cond = torch.full_like(cond, float("inf"))
+    if constraints is None:                    # fewer rows than unknowns: rank deficient by design
+        if data_rows is None and rows < f:
+            cond = torch.full_like(cond, float("inf"))
+        elif data_rows is not None:
+            cond = torch.where(data_rows.to(cond.device) < f, torch.full_like(cond, float("inf")), cond)
     ncons = (constraints.abs().sum(1) > 0).sum(-1) if constraints is not None else torch.zeros_like(rank)
     if not all_finite:
         theta = torch.where(finite.unsqueeze(-1), theta, torch.zeros_like(theta))

@@ -31,7 +31,8 @@ from .identifiability import (Invariants, exact_invariants, exosystem_invariants
 from .instruments import instrumental_system, instruments
 from . import active as active_mod
 from .active import ActiveSubset, scatter_result
-from .lstsq import MAX_WEAK, LstsqResult, solve_bellman_lstsq, weakest_of
+from .kept_rows import KeptRows, check_reuse, reuse_window, target_kernel
+from .lstsq import MAX_WEAK, LstsqResult, equilibrated_constraints, rank_cutoff, solve_bellman_lstsq, weakest_of
 from ..system.fused import fusable
 from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
@@ -40,13 +41,20 @@ from .rollouts import Transitions, collect, default_segment, warm_up
 from .safety import MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, hold_limit, positive_definite
 from .status import DIVERGED_ADVICE, EpisodeMonitor, Status, message
 
-from .base import IterationInfo, IterativeLearner, step_size
+from .base import IterationInfo, IterativeLearner, max_abs, step_size
 
 __all__ = ["LearnerSettings", "MultistepQLearner", "TOL_EPS"]
 
 # The stopping tolerance is at least this many eps of the working dtype: dH of a converged run
 # sits at the rounding floor of the solve, a few hundred eps times the conditioning.
 TOL_EPS = 1000.0
+# learner.reuse: at most this many value-iteration sweeps on the kept rows per collection (one
+# step VI contracts at about gamma per sweep: 0.9 needs some 300 from H = 0 to rounding); a run
+# whose sweeps stop short goes on from there with the next collection.
+MAX_SWEEPS = 1000
+# ... and they stop where a sweep changes H by at most this fraction of the stopping tolerance
+# (what is left to the fixed point is about gamma / (1 - gamma) times the last change).
+SWEEP_TOL = 1e-2
 # Below float64, an iteration whose K is resolved only to worse than this (relative) is not used:
 # a gain that far off can destabilize the plant, and float64 resolves the same data.
 UNRESOLVED = 0.1
@@ -81,6 +89,10 @@ class LearnerSettings:
     # lstsq: least squares on the rows; iv: instrumental variables (.instruments), consistent
     # under measurement noise.
     estimator: str = "lstsq"
+    # one-step value iteration only (beta 0, .kept_rows): keep the rows of every collection
+    # ("all"), of the last N ("window N") or none; with kept rows each collection is followed by
+    # sweeps to the fixed point on them. auto: all where that is exact, none elsewhere.
+    reuse: str = "none"
 
 
 class MultistepQLearner(IterativeLearner):
@@ -119,6 +131,11 @@ class MultistepQLearner(IterativeLearner):
                                       settings.divergence_limit,
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window), dtype=like["dtype"])
         self.safety = SafeGain(self.H, self.K)          # the last safe kernel and gain (.safety)
+        plain = type(self) is MultistepQLearner
+        self.reuse = check_reuse(settings.reuse, settings.beta, plain, settings.estimator)
+        self.kept_rows = None if self.reuse == "none" or probing is None else \
+            KeptRows(reuse_window(self.reuse), problem.gamma.to(**like), m)
+        self.fixed_rows = None                          # (data, KeptRows) of a recorded log (fix_rows)
 
     # -- one iteration ------------------------------------------------------------------------
     def horizon(self) -> int:
@@ -146,6 +163,10 @@ class MultistepQLearner(IterativeLearner):
     def solve(self, data: Transitions, invariants: Invariants | None = None) -> tuple[torch.Tensor, LstsqResult]:
         """The new kernel ``(batch, l, l)`` from one batched least squares. ``invariants``: those
         of ``data.z`` if already computed (they depend on the rows' z alone, not the targets)."""
+        if self.fixed_rows is not None and data is self.fixed_rows[0]:
+            if self.fixed_rows[1] is None:          # factored at the first iteration that uses them
+                self.fixed_rows = (data, KeptRows.fixed(data, self.problem.plant.ninputs))
+            return self.solve_kept(self.fixed_rows[1], self.H, self.K)
         Phi, Y = self.targets(data)
         m = self.problem.plant.ninputs
         if self.settings.estimator == "iv":        # the behaviour's gain K is still self.K here
@@ -160,6 +181,84 @@ class MultistepQLearner(IterativeLearner):
                                   constraints=self.invariants.basis, ninputs=m, weak=not lazy, stash=self._kept)
         self.null = res.null
         return theta_to_kernel(res.theta, self.problem.nz), res
+
+    def fix_rows(self, data: Transitions) -> None:
+        """``data``: one-step rows that every :meth:`learn` call will be given (a recorded log,
+        :mod:`torch_msql.run.fit`). Their features are fixed and only the targets change, so
+        they are factored once (:mod:`.kept_rows`) and each iteration costs ``Q'Y`` and a solve
+        of the small triangular system instead of a least squares on every row."""
+        if type(self).targets is MultistepQLearner.targets and type(self).solve is MultistepQLearner.solve \
+                and self.settings.estimator == "lstsq" \
+                and int(data.z.shape[1]) > 0 and bool((data.discount == self.problem.gamma).all()):
+            self.fixed_rows = (data, None)
+
+    def solve_kept(self, kept: KeptRows, H: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, LstsqResult]:
+        """:meth:`solve` on every row of ``kept`` for the target of ``H`` and ``K``."""
+        m = self.problem.plant.ninputs
+        self.invariants = kept.invariants(self.exo_invariants)
+        lazy = self.lazy_weak()
+        self._kept = {} if lazy else None
+        R, QtY = kept.system(H, K)
+        res = solve_bellman_lstsq(R, QtY, rank_rtol=self.settings.rank_rtol, constraints=self.invariants.basis,
+                                  ninputs=m, weak=not lazy, stash=self._kept, data_rows=kept.rows.rows,
+                                  col_max=kept.rows.col_max)
+        self.null = res.null
+        return theta_to_kernel(res.theta, self.problem.nz), res
+
+    def sweep_kept(self) -> tuple[torch.Tensor, LstsqResult]:
+        """Value iteration to its fixed point on the kept rows (``learner.reuse``), from the
+        current H and K: every sweep is ``Q'Y`` of the compressed rows and one product with the
+        least-squares map of their factor (the minimum-norm solution of the equilibrated system
+        with the invariants appended, the cut-off of :func:`.lstsq.rank_cutoff`). The kernel
+        returned and its diagnostics are those of an ordinary solve at the last sweep's target."""
+        kept, m, l = self.kept_rows, self.problem.plant.ninputs, self.problem.nz
+        inv = kept.invariants(self.exo_invariants)
+        X, cond = self._sweep_map(kept, inv.basis)
+        tol = torch.clamp(torch.finfo(self.H.dtype).eps * cond, min=self.tolerance())
+        # theta = X Q'Y = X c + gamma X P theta_p(G): the products with X once per collection
+        f = X.shape[-1]
+        R = kept.rows.R
+        Xc = (X @ R[..., -1:])[..., 0]
+        XP = kept.discount.reshape(-1, 1, 1) * (X @ R[..., f:-1])
+        H, K = self.H, self.K
+        sweeping = self.active.clone() & torch.isfinite(X).flatten(1).all(-1)
+        last = torch.full_like(cond, float("inf"))
+        for _ in range(MAX_SWEEPS):
+            theta = Xc + (XP @ kernel_to_theta(target_kernel(H, K)).unsqueeze(-1))[..., 0]
+            H_new = theta_to_kernel(theta, l)
+            change = max_abs(H_new - H)
+            good = sweeping & torch.isfinite(change)
+            size = max_abs(H_new)
+            H = torch.where(good.reshape(-1, 1, 1), H_new, H)
+            K = torch.where(good.reshape(-1, 1, 1), greedy_gain(H, m), K)
+            # done: settled well inside the tolerance, or within it and no longer shrinking (the
+            # rounding floor of the solve)
+            settled = (change <= SWEEP_TOL * tol * size) | ((change >= last) & (change <= tol * size))
+            sweeping = good & ~settled
+            last = change
+            if not bool(sweeping.any()):
+                break
+        return self.solve_kept(kept, H, K)
+
+    def _sweep_map(self, kept: KeptRows, constraints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(X (batch, f, f), cond (batch,))``: theta = X Q'Y solves the kept rows' least squares
+        (unscaled coordinates), from one SVD of the equilibrated factor with the invariants."""
+        R, rows = kept.rows.R[..., :kept.rows.R.shape[1]], kept.rows
+        f = R.shape[-1]
+        col_max = rows.col_max
+        finite = torch.isfinite(col_max).all(-1) & torch.isfinite(R).flatten(1).all(-1)
+        keep = finite.reshape(-1, 1, 1)
+        col_scale = torch.where(finite.unsqueeze(-1) & (col_max > 0), col_max, torch.ones_like(col_max))
+        M = torch.cat([R / col_scale.unsqueeze(1), equilibrated_constraints(constraints, col_scale)], 1)
+        M = torch.where(keep, M, torch.zeros_like(M))
+        U, s, Vh = torch.linalg.svd(M, full_matrices=False)
+        cut = rank_cutoff(s, rows.rows + constraints.shape[-1], f, self.settings.rank_rtol)
+        kept_s = s > cut
+        inv = torch.where(kept_s, 1.0 / s.clamp_min(torch.finfo(s.dtype).tiny), torch.zeros_like(s))
+        X = (Vh.transpose(-1, -2) * inv.unsqueeze(-2)) @ U[:, :f].transpose(-1, -2) / col_scale.unsqueeze(-1)
+        X = torch.where(keep, X, torch.full_like(X, float("nan")))
+        low = torch.gather(s, -1, (kept_s.sum(-1) - 1).clamp_min(0).unsqueeze(-1))[..., 0]
+        return X, s[..., 0] / low.clamp_min(torch.finfo(s.dtype).tiny)
 
     def undetermined(self, res: LstsqResult) -> torch.Tensor:
         """``(batch, f, e)``, e <= f: the exact invariants and the lost rank of the last solve
@@ -193,6 +292,13 @@ class MultistepQLearner(IterativeLearner):
         N_j = self.horizon()
         if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
             self.restart_behaviour()
+        if self.kept_rows is not None:     # learner.reuse: the new rows join the kept ones
+            data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
+                                               self.K, self.probing, self.settings.samples, N_j,
+                                               lead=self.settings.lead, segment=self.segment())
+            self.kept_rows.add(data, self.active)
+            H_new, res = self.sweep_kept()
+            return self.learn(data, N_j, solved=(H_new, res, data.z))
         idx = self.active_only(self.active)
         if idx is None:
             data, self.state, self.k = collect(self.settings.schedule, self.problem, self.state, self.k,
@@ -243,6 +349,11 @@ class MultistepQLearner(IterativeLearner):
         self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
         self.hold(held)
+        if self.kept_rows is not None:
+            # The rows of a gain shown unsafe are kept (the gain is not): a one-step row is exact
+            # whatever gain ran it, and under measurement noise of a fixed size the grown signals
+            # are the best excited (measured: issue 21's noise study, docs/reuse.md).
+            self.kept_rows.commit()
         scale = H_new.abs().flatten(1).amax(-1)
         Kmax = K_new.abs().flatten(1).amax(-1)
         # Settled: the determined part of H and K changed by at most tol, or by what the solve
@@ -328,7 +439,7 @@ class MultistepQLearner(IterativeLearner):
         changing a result (:mod:`.active`), else None: plain value iteration (a subclass solves
         its own way), a linear plant without step hooks, a behaviour restarted every iteration."""
         st = self.settings
-        if not active_mod.ENABLED or bool(active.all()) or not bool(active.any()) \
+        if not active_mod.ENABLED or bool(active.all()) or not bool(active.any()) or self.kept_rows is not None \
                 or type(self).solve is not MultistepQLearner.solve \
                 or type(self).targets is not MultistepQLearner.targets \
                 or st.schedule != "window_start" or not st.restart or not fusable(self.problem):
@@ -404,9 +515,19 @@ class MultistepQLearner(IterativeLearner):
         return details
 
     # -- persistence --------------------------------------------------------------------------
+    def relearn(self, mask: torch.Tensor) -> None:
+        """As :meth:`IterativeLearner.relearn`; the kept rows of those episodes are of the plant
+        before the change, so they are dropped."""
+        super().relearn(mask)
+        if self.kept_rows is not None:
+            self.kept_rows.clear(mask)
+
     def state_dict(self) -> dict:
-        return {"H": self.H, **self.progress_state(), **self.behaviour_state(),
-                "monitor": self.monitor.state_dict(), "safety": self.safety.state_dict()}
+        sd = {"H": self.H, **self.progress_state(), **self.behaviour_state(),
+              "monitor": self.monitor.state_dict(), "safety": self.safety.state_dict()}
+        if self.kept_rows is not None:
+            sd["kept_rows"] = self.kept_rows.state_dict()
+        return sd
 
     def load_state_dict(self, sd: dict) -> None:
         self.H = sd["H"]
@@ -416,3 +537,5 @@ class MultistepQLearner(IterativeLearner):
             self.monitor.load_state_dict(sd["monitor"])
         if "safety" in sd:
             self.safety.load_state_dict(sd["safety"])
+        if self.kept_rows is not None and "kept_rows" in sd:
+            self.kept_rows.load_state_dict(sd["kept_rows"])

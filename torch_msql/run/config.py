@@ -18,6 +18,7 @@ import numpy as np
 import yaml
 
 from ..errors import ConfigError
+from ..learning.kept_rows import parse_reuse
 from .build import LEARNERS
 
 __all__ = ["load_config", "resolve_config", "apply_overrides", "parse_override", "SCHEMA",
@@ -66,6 +67,11 @@ def as_str(value, where):
     if not isinstance(value, str):
         raise ConfigError(f"{where}: expected a string, got {_type_name(value)} ({value!r})")
     return value
+
+
+def as_reuse(value, where):
+    """``learner.reuse``: all, none, auto, ``window N`` or an integer N (normalized to a string)."""
+    return parse_reuse(value, where)
 
 
 def as_bool(value, where):
@@ -303,6 +309,10 @@ SCHEMA = Section(doc="top level", fields={
         "estimator": Field(as_str, "lstsq", "Bellman least squares: lstsq (ordinary), iv (instrumental "
                            "variables: lagged windows and the probing; consistent under measurement noise, "
                            "needs window_start or every_step)", choices=("lstsq", "iv")),
+        "reuse": Field(as_reuse, "none", "value_iteration with one-step targets (beta 0): keep the rows of "
+                       "every collection (all), of the last N (window N) or none, and after each collection "
+                       "sweep value iteration to its fixed point on them (max_iterations counts collections); "
+                       "auto: all where exact (beta 0, lstsq), else none"),
         "cond_limit": Field(as_float, 1e12, "condition number above which an episode is flagged", bounds=POS),
         "divergence_limit": Field(as_float, 1e6, "an episode whose measured signals exceed this many times "
                                   "their size after the warm-up is flagged diverged and frozen",

@@ -343,6 +343,8 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     logger = _FitLogger(run_dir, config["logging"]["tensorboard"], config, learner, truth is not None)
     history = []
     learning = time.perf_counter()
+    if isinstance(learner, MultistepQLearner):
+        learner.fix_rows(transitions)       # the same rows every iteration: factored once
     while not learner.done:
         info = learner.learn(transitions, 1)
         history.append(_record(info, learner, truth))
