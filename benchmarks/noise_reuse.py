@@ -1,0 +1,61 @@
+"""Issue 21: what keeping one-step rows across collections (``learner.reuse``) does to the excess
+cost under measurement noise, against identify-then-design on the same total rows.
+
+    OMP_NUM_THREADS=1 PYTHONPATH=. python benchmarks/noise_reuse.py [--probing config default] [--methods ...]
+
+Base: configs/paper_gamma09.yaml (the paper's inverter at gamma 0.9), measurement noise 1e-3 of
+the 1 V reference, ``learner.samples: 1000``, ``learner.max_iterations: 10`` (10,000 rows in all),
+three episodes with their own draws. Probing: ``config`` (the file's: eq. 47, scale 0.001) or
+``default`` (the schema's: gaussian, 0.05 of the reference). Methods: value iteration with
+one-step targets (beta 0) keeping every row (reuse all) or none, and identify (which re-fits on
+every row so far). Printed per case: the three excess costs J(K)/J(K*) - 1 (exact from the
+noise-free model, system/policy_cost), their median, the statuses and the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+from torch_msql.run.build import build_learner, build_probing, build_problem
+from torch_msql.run.config import apply_overrides, load_config
+from torch_msql.studies.noise_study import excess_cost
+
+ROOT = Path(__file__).resolve().parent.parent
+PROBING = {"config": {}, "default": {"learner.exploration.signal": "gaussian", "learner.exploration.scale": 0.05}}
+METHODS = {
+    "VI beta 0, reuse all": {"learner.beta": 0.0, "learner.reuse": "all"},
+    "VI beta 0, reuse none": {"learner.beta": 0.0, "learner.reuse": "none"},
+    "identify": {"learner.method": "identify"},
+}
+
+
+def run(probing: str, method: str) -> tuple[list[float], list[str], float]:
+    config = apply_overrides(load_config(ROOT / "configs/paper_gamma09.yaml"), {
+        "noise.measurement": [1e-3] * 3, "learner.samples": 1000, "learner.max_iterations": 10,
+        **PROBING[probing], **METHODS[method]})
+    problem = build_problem(config)
+    learner = build_learner(config, problem, build_probing(config, problem))
+    start = time.perf_counter()
+    while not learner.done:
+        learner.step()
+    return excess_cost(config, learner.K).tolist(), [str(s) for s in learner.status()], time.perf_counter() - start
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--probing", nargs="+", default=list(PROBING), choices=list(PROBING))
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    args = p.parse_args()
+    print(f"{'probing':8} {'method':24} {'median':>9}  excess cost of the 3 episodes, statuses, time")
+    for probing in args.probing:
+        for method in args.methods:
+            excess, status, seconds = run(probing, method)
+            print(f"{probing:8} {method:24} {statistics.median(excess):9.3g}  "
+                  f"{' '.join(f'{e:.3g}' for e in excess)}  {' '.join(status)}  {seconds:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()

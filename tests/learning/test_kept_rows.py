@@ -1,0 +1,186 @@
+"""Rows kept across collections (``learner.reuse``, learning/kept_rows.py): the compressed
+factor solves the same least squares as a fresh solve on every row, value iteration swept on the
+kept rows reaches the Riccati truth, and the settings that are not exact are refused."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torch_msql as tm
+from torch_msql.errors import ConfigError
+from torch_msql.learning.features import quadratic_features, quadratic_form
+from torch_msql.learning.identifiability import exact_invariants, exosystem_invariants
+from torch_msql.learning.kept_rows import KeptRows, check_reuse, parse_reuse
+from torch_msql.learning.lstsq import solve_bellman_lstsq
+from torch_msql.learning.rollouts import Transitions
+from torch_msql.system.noise import Noise
+
+from conftest import max_abs
+
+DT = torch.float64
+
+
+def _rows(batch: int, rows: int, l: int, seed: int, scale: float = 1.0) -> Transitions:
+    g = torch.Generator().manual_seed(seed)
+    z = scale * torch.randn(batch, rows, l, generator=g, dtype=DT)
+    zp_end = scale * torch.randn(batch, rows, l - 1, generator=g, dtype=DT)
+    cost = torch.rand(batch, rows, generator=g, dtype=DT)
+    return Transitions(z, cost, zp_end, torch.full((batch,), 0.9, dtype=DT), rows)
+
+
+def _cat(parts: list[Transitions]) -> Transitions:
+    return Transitions(*(torch.cat([getattr(p, k) for p in parts], 1) for k in ("z", "cost", "zp_end")),
+                       parts[0].discount, sum(p.steps for p in parts))
+
+
+def _targets(data: Transitions, H, K):
+    """The one-step targets the plain learner builds (value_iteration.targets), written out."""
+    z_end = torch.cat([data.zp_end, -(data.zp_end @ K.transpose(-1, -2))], -1)
+    return quadratic_features(data.z), data.cost + data.discount.unsqueeze(-1) * quadratic_form(H, z_end)
+
+
+@pytest.mark.parametrize("sizes", [(40, 25, 60), (10, 30)])        # some blocks shorter than f = 28
+def test_compressed_rows_solve_the_least_squares_on_every_row(sizes):
+    l, batch = 7, 3
+    parts = [_rows(batch, n, l, seed, scale=10.0 ** i) for i, (seed, n) in enumerate(zip((1, 2, 3), sizes))]
+    kept = KeptRows(None, parts[0].discount, 1)
+    for part in parts:
+        kept.add(part)
+        kept.commit()
+    g = torch.Generator().manual_seed(9)
+    H = torch.randn(batch, l, l, generator=g, dtype=DT)
+    H = H @ H.transpose(-1, -2)
+    K = torch.randn(batch, 1, l - 1, generator=g, dtype=DT)
+    R, QtY = kept.system(H, K)
+    got = solve_bellman_lstsq(R, QtY, data_rows=kept.rows.rows, col_max=kept.rows.col_max)
+    Phi, Y = _targets(_cat(parts), H, K)
+    want = solve_bellman_lstsq(Phi, Y)
+    assert torch.equal(got.rank, want.rank) and int(kept.rows.rows[0]) == sum(sizes)
+    # both backward stable on the same equilibrated system: theta agrees to eps cond (relative)
+    bound = 1e3 * torch.finfo(DT).eps * want.cond
+    assert bool((max_abs(got.theta, want.theta) <= bound * want.theta.abs().amax(-1)).all())
+    assert torch.allclose(got.cond, want.cond, rtol=1e-8)
+
+
+def test_invariants_from_the_factor_are_those_of_the_rows():
+    """A redundant input (u(k-2) = u(k-1) on every row) and a sinusoid's amplitude invariant."""
+    l, batch = 7, 2
+    data = _rows(batch, 50, l, 4)
+    z = data.z.clone()
+    z[..., 1] = z[..., 0]
+    exo = tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4)
+    F, w0 = exo.F.expand(batch, 2, 2), exo.w0.expand(batch, 2)
+    w, ws = w0, []
+    for _ in range(50):
+        ws.append(w)
+        w = (F @ w.unsqueeze(-1))[..., 0]
+    z[..., 4:6] = torch.stack(ws, 1)
+    exo_inv = exosystem_invariants(F, w0, l, 4)
+    want = exact_invariants(z, exo_inv, 1)
+    kept = KeptRows(None, data.discount, 1)
+    for half in (slice(0, 20), slice(20, 50)):
+        kept.add(data._replace(z=z[:, half], cost=data.cost[:, half], zp_end=data.zp_end[:, half]))
+        kept.commit()
+    got = kept.invariants(exo_inv)
+    assert torch.equal(got.count, want.count) and torch.equal(got.linear, want.linear) and int(want.count[0]) > 1
+    # the same subspace: projectors agree to rounding
+    P = lambda b: b @ b.transpose(-1, -2)                                  # noqa: E731
+    assert float((P(got.basis) - P(want.basis)).abs().max()) < 1e-10
+
+
+def _paper(gamma: float, noise: float | None = None, batch: int = 1) -> tm.TrackingProblem:
+    plant = tm.LinearPlant.ups_inverter()
+    ref = tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4)
+    problem = tm.TrackingProblem(plant, ref, 0.1, 0.001, gamma, 2, batch=batch)
+    if noise is not None:
+        problem.noise = Noise(noise, 0.0, problem.batch, seed=0)
+    return problem
+
+
+def _learner(problem, reuse: str, samples: int, max_iterations: int, seed: int = 0) -> tm.MultistepQLearner:
+    settings = tm.LearnerSettings(beta=0.0, samples=samples, max_iterations=max_iterations, reuse=reuse)
+    probing = tm.Probing("gaussian", 0.05, problem.batch, 1, seed=seed)
+    return tm.MultistepQLearner(problem, settings, probing)
+
+
+def test_reuse_all_reaches_the_riccati_gain_in_few_collections():
+    """Noise-free: the one-step Bellman equation of H* holds on every row, so the fixed point of
+    the sweeps on the first rows is H* already (to rounding) and the second collection confirms
+    it. Without reuse one-step value iteration needs many iterations at gamma 0.9 (SPEC 6)."""
+    problem = _paper(0.9)
+    truth = problem.ground_truth()
+    learner = _learner(problem, "all", 60, 5)
+    while not learner.done:
+        learner.step()
+    assert learner.status() == ["ok"] and learner.iteration <= 3
+    assert float(max_abs(learner.K, truth.K)[0]) < 1e-7 * float(truth.K.abs().max())
+    assert int(learner.kept_rows.rows.rows[0]) == 60 * learner.iteration
+    plain = _learner(problem, "none", 60, 5)
+    while not plain.done:
+        plain.step()
+    assert float(max_abs(plain.K, truth.K)[0]) > 1e3 * float(max_abs(learner.K, truth.K)[0])
+
+
+def test_window_keeps_the_last_collections_only():
+    problem = _paper(0.9, noise=1e-6)                    # noise: the episode does not converge
+    learner = _learner(problem, "window 2", 40, 4)
+    for j in range(4):
+        assert bool(learner.active[0])
+        learner.step()
+        assert int(learner.kept_rows.rows.rows[0]) == 40 * min(j + 1, 2)
+
+
+def test_resumed_learner_continues_bit_for_bit():
+    problem = _paper(0.9, batch=2)
+    a = _learner(problem, "all", 40, 6)
+    a.settings.tol = 1e-300
+    a.step()
+    sd = {k: v for k, v in a.state_dict().items()}
+    b = _learner(problem, "all", 40, 6)
+    b.settings.tol = 1e-300
+    b.load_state_dict(sd)
+    a.step()
+    b.step()
+    assert torch.equal(a.H, b.H) and torch.equal(a.K, b.K)
+
+
+@pytest.mark.parametrize("value,beta,plain,estimator,expect", [
+    ("all", 4.0, True, "lstsq", "learner.beta: 0"),
+    ("window 3", 1.0, True, "lstsq", "learner.beta: 0"),
+    ("all", 0.0, False, "lstsq", "learner.reuse: none"),
+    ("all", 0.0, True, "iv", "learner.estimator: lstsq"),
+    ("some", 0.0, True, "lstsq", "expected all, none, auto or window N"),
+    ("window 0", 0.0, True, "lstsq", "expected all, none, auto or window N"),
+    (True, 0.0, True, "lstsq", "expected all, none, auto or window N"),
+])
+def test_inexact_or_bad_reuse_is_refused_with_one_line(value, beta, plain, estimator, expect):
+    with pytest.raises(ConfigError, match=expect) as err:
+        check_reuse(value, beta, plain, estimator)
+    assert "\n" not in str(err.value)
+
+
+def test_reuse_values_and_auto():
+    assert [parse_reuse(v) for v in ("all", "None", 3, "window  5")] == ["all", "none", "window 3", "window 5"]
+    assert check_reuse("auto", 0.0, True) == "all" and check_reuse("auto", 4.0, True) == "none"
+    assert check_reuse("auto", 0.0, False) == "none" and check_reuse("auto", 0.0, True, "iv") == "none"
+
+
+def test_config_refuses_multistep_reuse_with_exit_2(tmp_path, capsys):
+    from torch_msql.run import experiment
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("learner: {reuse: all, max_iterations: 1}\nplant: {kind: ups_inverter}\n"
+                   "reference: {kind: sinusoid}\nlogging: {tensorboard: false, progress: never}\n")
+    code = experiment.main(["--config", str(cfg), "--run-dir", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "learner.beta: 0" in err and len(err.splitlines()) == 1
+
+
+def test_kept_rows_solution_is_theta_of_its_kernel():
+    """The sweep map and the final ordinary solve agree at the fixed point (noise-free rows)."""
+    problem = _paper(0.9)
+    learner = _learner(problem, "all", 60, 1)
+    learner.step()
+    kept = learner.kept_rows
+    H2, _ = learner.solve_kept(kept, learner.H, learner.K)
+    assert float(max_abs(H2, learner.H)[0]) < 1e-9 * float(learner.H.abs().max())
