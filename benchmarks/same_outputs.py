@@ -4,8 +4,9 @@ the TensorBoard scalars of the same configs, each run in a fresh process of each
     python benchmarks/same_outputs.py --base /path/to/other/checkout [--cases ro_sweep noise ...]
 
 Every field of result.json but the timings must be equal, history.jsonl equal byte for byte,
-every tensor of checkpoint.pt equal (bits, NaN included) but the learning time, and every scalar
-TensorBoard logged equal. Prints one line per case and exits 1 on any difference.
+every tensor of checkpoint.pt equal (bits, NaN included) but the learning time and the config's
+fingerprint, config.yaml equal in every key both have (a key new in one revision is named), and
+every scalar TensorBoard logged equal. Prints one line per case and exits 1 on any difference.
 """
 
 from __future__ import annotations
@@ -93,6 +94,28 @@ def scalars(run_dir: Path) -> dict:
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
+def _flat(node, prefix=""):
+    if isinstance(node, dict):
+        out = {}
+        for k, v in node.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+def _config_keys(a: Path, b: Path) -> list[str] | None:
+    """The keys that only one of two config.yaml files has, or None where a shared key differs."""
+    import yaml
+    fa, fb = (_flat(yaml.safe_load(p.read_text())) for p in (a, b))
+    if any(not same_json(fa[k], fb[k]) for k in fa.keys() & fb.keys()):
+        return None
+    return sorted(fa.keys() ^ fb.keys())
+
+
+def new_keys(a: Path, b: Path) -> list[str]:
+    return _config_keys(a / "config.yaml", b / "config.yaml") or []
+
+
 def compare(a: Path, b: Path) -> list[str]:
     import torch
     bad = []
@@ -103,10 +126,15 @@ def compare(a: Path, b: Path) -> list[str]:
     if (a / "history.jsonl").read_bytes() != (b / "history.jsonl").read_bytes():
         bad.append("history.jsonl")
     ca, cb = (torch.load(d / "checkpoint.pt", weights_only=True) for d in (a, b))
-    ca = {k: v for k, v in ca.items() if k != "elapsed"}
-    cb = {k: v for k, v in cb.items() if k != "elapsed"}
+    # the fingerprint of the resolved config changes with every new config key; config.yaml is
+    # compared instead (keys only one revision has are reported, not counted as a difference)
+    ca = {k: v for k, v in ca.items() if k not in ("elapsed", "config_sha256")}
+    cb = {k: v for k, v in cb.items() if k not in ("elapsed", "config_sha256")}
     if not same_tensors(ca, cb):
         bad.append("checkpoint.pt")
+    new = _config_keys(a / "config.yaml", b / "config.yaml")
+    if new is None:
+        bad.append("config.yaml")
     if not same_json(scalars(a), scalars(b)):
         bad.append("tensorboard scalars")
     return bad
@@ -125,7 +153,9 @@ def main() -> int:
             run(ROOT, CASES[name], b)
             bad = compare(a, b)
             failed |= bool(bad)
-            print(f"{name}: {'same' if not bad else 'DIFFERENT: ' + ', '.join(bad)}")
+            added = new_keys(a, b) if not bad else []
+            note = f" (config keys of one revision only: {', '.join(added)})" if added else ""
+            print(f"{name}: {'same' + note if not bad else 'DIFFERENT: ' + ', '.join(bad)}")
     return 1 if failed else 0
 
 
