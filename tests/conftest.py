@@ -29,10 +29,10 @@ def sinusoid_reference(p: int, T: float = 1e-3) -> tm.Exosystem:
 
 
 def learn(problem: tm.TrackingProblem, *, beta=4.0, samples=None, max_iterations=100,
-          schedule="window_start", signal="gaussian", scale=0.5, seed=0, tol=1e-10):
+          schedule="window_start", signal="gaussian", scale=0.5, seed=0, tol=1e-10, reuse="auto"):
     nf = problem.nz * (problem.nz + 1) // 2
     settings = tm.LearnerSettings(beta=beta, samples=samples or nf + 10,
-                                  max_iterations=max_iterations, tol=tol, schedule=schedule)
+                                  max_iterations=max_iterations, tol=tol, schedule=schedule, reuse=reuse)
     probing = tm.Probing(signal, scale, problem.batch, problem.plant.ninputs, seed=seed)
     learner = tm.MultistepQLearner(problem, settings, probing)
     while not learner.done:

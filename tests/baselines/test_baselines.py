@@ -21,8 +21,9 @@ def _problem(batch=4, gamma=0.5, radius=0.9, seed=3):
     return tm.TrackingProblem(plants, sinusoid_reference(1), 1.0, 0.3, gamma, 2)
 
 
-def _learn(cls, problem, beta=4.0, max_iterations=80, K0=None, schedule="window_start"):
-    settings = tm.LearnerSettings(beta=beta, samples=38, max_iterations=max_iterations, schedule=schedule)
+def _learn(cls, problem, beta=4.0, max_iterations=80, K0=None, schedule="window_start", reuse="auto"):
+    settings = tm.LearnerSettings(beta=beta, samples=38, max_iterations=max_iterations, schedule=schedule,
+                                  reuse=reuse)
     learner = cls(problem, settings, tm.Probing("gaussian", 0.5, problem.batch, 1, seed=0), K0=K0)
     while not learner.done:
         learner.step()
@@ -54,7 +55,8 @@ def test_identify_needs_two_iterations_and_policy_iteration_few():
     assert ident.iterations.tolist() == [2] * problem.batch
     pi = _learn(PolicyIterationLearner, problem)
     assert pi.converged.all()
-    vi = _learn(tm.MultistepQLearner, problem, beta=0.0, max_iterations=int(pi.iterations.max()) + 2)
+    vi = _learn(tm.MultistepQLearner, problem, beta=0.0, max_iterations=int(pi.iterations.max()) + 2,
+                reuse="none")                      # one solve per collection (no kept rows)
     assert not vi.converged.any()
 
 

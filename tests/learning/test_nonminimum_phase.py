@@ -53,11 +53,12 @@ def _exact_value_iteration(problem: tm.TrackingProblem, iterations: int) -> list
     return gains
 
 
-def _learn(learner_cls, beta: float, max_iterations: int = 40, **kwargs):
-    """Documented settings: samples = features + 10, gaussian probing 0.05, seeded."""
+def _learn(learner_cls, beta: float, max_iterations: int = 40, reuse: str = "none", **kwargs):
+    """Documented settings: samples = features + 10, gaussian probing 0.05, seeded; one solve per
+    collection (``reuse: none``) unless asked."""
     problem = _problem()
     nf = problem.nz * (problem.nz + 1) // 2
-    settings = tm.LearnerSettings(beta=beta, samples=nf + 10, max_iterations=max_iterations)
+    settings = tm.LearnerSettings(beta=beta, samples=nf + 10, max_iterations=max_iterations, reuse=reuse)
     learner = learner_cls(problem, settings, tm.Probing("gaussian", 0.05, 1, 1, seed=0), **kwargs)
     while not learner.done:
         learner.step()
@@ -122,6 +123,14 @@ def test_advised_methods_reach_K_star(method):
     assert error < 1e-6
 
 
+def test_kept_rows_skip_the_destabilizing_gain():
+    """One-step value iteration swept to its fixed point on the kept rows (learner.reuse: all)
+    never runs the intermediate gains of the recursion: noise-free, that fixed point is K*."""
+    learner, error, problem = _learn(tm.MultistepQLearner, 0.0, reuse="all")
+    assert learner.status() == [Status.OK] and int(learner.iteration) <= 5
+    assert error < 1e-6 and float(closed_loop_radius(problem, learner.K)[0]) < 1
+
+
 def test_default_beta_reaches_K_star():
     """At the documented beta 4 the multistep horizons carry value iteration past the
     destabilizing gain of the one-step recursion: ok, K within 1e-6 of K*."""
@@ -137,7 +146,8 @@ def test_following_the_advice_through_the_config(tmp_path):
     l = problem.nz
     raw = {"name": "nmp", "plant": {"kind": "state_space", **{k: getattr(problem.plant, k)[0].tolist() for k in "ABC"}},
            "reference": {"kind": "sinusoid", "freq_hz": 50.0, "T": 1e-3}, "cost": {"Q": 1.0, "R": 1.0, "gamma": GAMMA},
-           "learner": {"window": WINDOW, "beta": 0.0, "samples": l * (l + 1) // 2 + 10, "max_iterations": 40},
+           "learner": {"window": WINDOW, "beta": 0.0, "reuse": "none", "samples": l * (l + 1) // 2 + 10,
+                       "max_iterations": 40},
            "evaluation": {"steps": 50}, "logging": {"tensorboard": False}}
     config = resolve_config(raw)
     first = run_experiment(config, tmp_path / "vi", echo=False)

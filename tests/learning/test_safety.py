@@ -52,6 +52,7 @@ def _gamma09(method, noise, seed=0, samples=1000, iterations=12, episodes=3, **e
     reference, beta 0, measurement noise ``noise`` of the 1 V reference in every episode."""
     return apply_overrides(load_config("configs/paper_gamma09.yaml"), {
         "seed": seed, "learner.method": method, "learner.samples": samples, "learner.beta": 0.0,
+        "learner.reuse": "none",
         "learner.exploration.signal": "gaussian", "learner.exploration.scale": 0.05,
         "learner.max_iterations": iterations, "noise.measurement": [noise] * episodes,
         "evaluation.steps": 200, "logging.tensorboard": False, "logging.progress": "never", **extra})

@@ -143,12 +143,14 @@ def test_one_step_and_multistep_both_converge_multistep_faster():
     plants = random_plants(4, 2, 1, 1, 0.9, seed=5)
     problem = tm.TrackingProblem(plants, sinusoid_reference(1), 1.0, 1.0, 0.5, 2)
     truth = problem.ground_truth()
-    one = learn(problem, beta=0.0, max_iterations=200)
+    one = learn(problem, beta=0.0, max_iterations=200, reuse="none")       # one solve per collection
     multi = learn(problem, beta=4.0, max_iterations=200)
-    for learner in (one, multi):
+    kept = learn(problem, beta=0.0, max_iterations=200)    # reuse auto: swept on every row kept
+    for learner in (one, multi, kept):
         assert learner.converged.all()
         assert max_abs(learner.K, truth.K).max() < 1e-6
     assert (multi.iterations < one.iterations).all()
+    assert (kept.iterations < multi.iterations).all()
 
 
 @pytest.mark.parametrize("n,m,p,radius,gamma", [

@@ -309,7 +309,7 @@ SCHEMA = Section(doc="top level", fields={
         "estimator": Field(as_str, "lstsq", "Bellman least squares: lstsq (ordinary), iv (instrumental "
                            "variables: lagged windows and the probing; consistent under measurement noise, "
                            "needs window_start or every_step)", choices=("lstsq", "iv")),
-        "reuse": Field(as_reuse, "none", "value_iteration with one-step targets (beta 0): keep the rows of "
+        "reuse": Field(as_reuse, "auto", "value_iteration with one-step targets (beta 0): keep the rows of "
                        "every collection (all), of the last N (window N) or none, and after each collection "
                        "sweep value iteration to its fixed point on them (max_iterations counts collections); "
                        "auto: all where exact (beta 0, lstsq), else none"),
