@@ -135,7 +135,7 @@ class MultistepQLearner(IterativeLearner):
         self.reuse = check_reuse(settings.reuse, settings.beta, plain, settings.estimator)
         self.kept_rows = None if self.reuse == "none" or probing is None else \
             KeptRows(reuse_window(self.reuse), problem.gamma.to(**like), m)
-        self.fixed_rows = None                          # (data, KeptRows) of a recorded log (fix_rows)
+        self.fixed_rows = None                          # (data, KeptRows[, max|z|]) of a log (fix_rows)
 
     # -- one iteration ------------------------------------------------------------------------
     def horizon(self) -> int:
@@ -165,7 +165,7 @@ class MultistepQLearner(IterativeLearner):
         of ``data.z`` if already computed (they depend on the rows' z alone, not the targets)."""
         if self.fixed_rows is not None and data is self.fixed_rows[0]:
             if self.fixed_rows[1] is None:          # factored at the first iteration that uses them
-                self.fixed_rows = (data, KeptRows.fixed(data, self.problem.plant.ninputs))
+                self.fixed_rows = (data, KeptRows.fixed(data, self.problem.plant.ninputs), *self.fixed_rows[2:])
             return self.solve_kept(self.fixed_rows[1], self.H, self.K)
         Phi, Y = self.targets(data)
         m = self.problem.plant.ninputs
@@ -191,6 +191,17 @@ class MultistepQLearner(IterativeLearner):
                 and self.settings.estimator == "lstsq" \
                 and int(data.z.shape[1]) > 0 and bool((data.discount == self.problem.gamma).all()):
             self.fixed_rows = (data, None)
+
+    def monitored(self, data: Transitions) -> torch.Tensor:
+        """What the monitor reads of ``data`` (its max|z|, NaN as 0): ``data.z``, or for the fixed
+        rows of a log their largest magnitudes ``(batch, 1, l)``, found once."""
+        if self.fixed_rows is None or data is not self.fixed_rows[0]:
+            return data.z
+        if len(self.fixed_rows) == 2:
+            z = data.z.detach().abs()
+            peak = torch.where(torch.isnan(z), torch.zeros_like(z), z).amax(1, keepdim=True)
+            self.fixed_rows = (*self.fixed_rows, peak)
+        return self.fixed_rows[2]
 
     def solve_kept(self, kept: KeptRows, H: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, LstsqResult]:
         """:meth:`solve` on every row of ``kept`` for the target of ``H`` and ``K``."""
@@ -326,7 +337,7 @@ class MultistepQLearner(IterativeLearner):
         scattered back to the whole batch (:meth:`step`)."""
         active = self.active.clone()
         ran = (self.H.clone(), self.K.clone())         # the kernel and gain the data ran under
-        H_new, res, z = solved if solved is not None else (*self.solve(data), data.z)
+        H_new, res, z = solved if solved is not None else (*self.solve(data), self.monitored(data))
         self.transitions += active.cpu().long() * data.steps
         grown = self.monitor.grown(z, active)          # behaviour beyond the divergence bound
         K_new = greedy_gain(H_new, self.problem.plant.ninputs)
