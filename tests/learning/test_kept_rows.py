@@ -184,3 +184,11 @@ def test_kept_rows_solution_is_theta_of_its_kernel():
     kept = learner.kept_rows
     H2, _ = learner.solve_kept(kept, learner.H, learner.K)
     assert float(max_abs(H2, learner.H)[0]) < 1e-9 * float(learner.H.abs().max())
+
+
+def test_relearning_drops_the_rows_of_the_old_plant():
+    problem = _paper(0.9, noise=1e-6, batch=2)
+    learner = _learner(problem, "all", 40, 4)
+    learner.step()
+    learner.relearn(torch.tensor([True, False]))
+    assert learner.kept_rows.rows.rows.tolist() == [0, 40] and learner.iteration == 0
