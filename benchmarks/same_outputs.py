@@ -37,6 +37,10 @@ CASES = {
     "bptt": ("configs/bptt.yaml", [], None),
     "very_noisy": ("configs/ro_sweep.yaml", ["noise.measurement=0.05", "learner.max_iterations=8"], None),
     "unstable_gains": ("configs/ro_sweep.yaml", ["noise.measurement=10.0", "learner.max_iterations=6"], None),
+    # one-step value iteration (with --this-set learner.reuse=none against a revision before it)
+    "one_step": ("configs/ro_sweep.yaml", ["learner.beta=0", "learner.max_iterations=12"], None),
+    "one_step_noise": ("configs/paper_gamma09.yaml", ["learner.beta=0", "noise.measurement=[0.001,0.001]",
+                                                      "learner.samples=200", "learner.max_iterations=6"], None),
 }
 
 WORKER = """
@@ -54,8 +58,9 @@ run_experiment(config, Path(sys.argv[2]), echo=False)
 """
 
 
-def run(revision: Path, case: tuple, out: Path) -> None:
+def run(revision: Path, case: tuple, out: Path, extra: list[str] = ()) -> None:
     config, overrides, episodes = case
+    overrides = [*overrides, *extra]
     env = {**os.environ, "PYTHONPATH": str(revision), "OMP_NUM_THREADS": "1"}
     subprocess.run([sys.executable, "-c", WORKER, str(ROOT / config), str(out), str(episodes or 0), *overrides],
                    env=env, check=True, cwd=revision)
@@ -145,13 +150,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", type=Path, required=True, help="checkout of the revision to compare with")
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--this-set", dest="this_set", metavar="KEY=VALUE", action="append", default=[],
+                    help="an override for this revision only (a key the other revision does not have, "
+                    "set to what it did: --this-set learner.reuse=none)")
     args = ap.parse_args()
     failed = False
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.cases:
             a, b = Path(tmp) / f"{name}-base", Path(tmp) / f"{name}-this"
             run(args.base.resolve(), CASES[name], a)
-            run(ROOT, CASES[name], b)
+            run(ROOT, CASES[name], b, args.this_set)
             bad = compare(a, b)
             failed |= bool(bad)
             added = new_keys(a, b) if not bad else []

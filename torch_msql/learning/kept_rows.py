@@ -65,7 +65,7 @@ def reuse_window(reuse: str) -> int | None:
     return int(reuse.split()[1])
 
 
-def check_reuse(reuse: str, beta: float, plain: bool, estimator: str = "lstsq") -> str:
+def check_reuse(reuse: str, beta: float, plain: bool, estimator: str = "lstsq", learner: str = "") -> str:
     """The resolved ``learner.reuse`` (``auto``: all for one-step value iteration by least
     squares, none otherwise), or a :class:`ConfigError` where keeping rows is not exact or not
     implemented. ``plain``: the learner is value iteration itself (its subclasses solve their
@@ -74,8 +74,10 @@ def check_reuse(reuse: str, beta: float, plain: bool, estimator: str = "lstsq") 
     if reuse == "auto":
         return "all" if plain and beta == 0 and estimator == "lstsq" else "none"
     if reuse != "none" and not plain:
-        raise ConfigError(f"learner.reuse: {reuse} keeps one-step rows of value iteration, "
-                          "which this learner.method does not solve; use learner.reuse: none")
+        what = f" ({learner})" if learner else ""
+        raise ConfigError(f"learner.reuse: {reuse} keeps one-step rows of plain value iteration; this "
+                          f"learner{what} solves its own way (policy iteration, hybrid, identify, the bursts "
+                          "guard); use learner.reuse: none")
     if reuse != "none" and estimator != "lstsq":
         raise ConfigError(f"learner.reuse: {reuse} keeps rows for least squares; learner.estimator: "
                           f"{estimator} weighs each collection by its own instruments (not kept); use "

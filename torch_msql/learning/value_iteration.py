@@ -132,7 +132,7 @@ class MultistepQLearner(IterativeLearner):
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window), dtype=like["dtype"])
         self.safety = SafeGain(self.H, self.K)          # the last safe kernel and gain (.safety)
         plain = type(self) is MultistepQLearner
-        self.reuse = check_reuse(settings.reuse, settings.beta, plain, settings.estimator)
+        self.reuse = check_reuse(settings.reuse, settings.beta, plain, settings.estimator, type(self).__name__)
         self.kept_rows = None if self.reuse == "none" or probing is None else \
             KeptRows(reuse_window(self.reuse), problem.gamma.to(**like), m)
         self.fixed_rows = None                          # (data, KeptRows[, max|z|]) of a log (fix_rows)
