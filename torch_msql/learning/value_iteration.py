@@ -12,7 +12,9 @@ invariants of :mod:`.identifiability` and lost rank removed from the difference)
 settled as far as that tolerance on H implies (:meth:`MultistepQLearner.gain_sensitivity`); its H
 and K are frozen from then on while the others go on. The tolerance is never below what the working dtype can reach
 (:meth:`MultistepQLearner.tolerance`) nor below what the solve resolves, eps cond of the scaled
-features (once H sits at that rounding floor, dH only fluctuates there). beta = 0 is one-step value iteration.
+features (once H sits at that rounding floor, dH only fluctuates there). beta = 0 is one-step value iteration;
+there ``learner.reuse`` keeps the rows of past collections (:mod:`.kept_rows`) and sweeps value
+iteration to its fixed point on all of them after each collection.
 No model enters the learning: only u, y, w (and the designer's reference generator F, w0, for
 its invariants).
 """
