@@ -4,8 +4,9 @@ the TensorBoard scalars of the same configs, each run in a fresh process of each
     python benchmarks/same_outputs.py --base /path/to/other/checkout [--cases ro_sweep noise ...]
 
 Every field of result.json but the timings must be equal, history.jsonl equal byte for byte,
-every tensor of checkpoint.pt equal (bits, NaN included) but the learning time, and every scalar
-TensorBoard logged equal. Prints one line per case and exits 1 on any difference.
+every tensor of checkpoint.pt equal (bits, NaN included) but the learning time and the config's
+fingerprint, config.yaml equal in every key both have (a key new in one revision is named), and
+every scalar TensorBoard logged equal. Prints one line per case and exits 1 on any difference.
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ CASES = {
     "bptt": ("configs/bptt.yaml", [], None),
     "very_noisy": ("configs/ro_sweep.yaml", ["noise.measurement=0.05", "learner.max_iterations=8"], None),
     "unstable_gains": ("configs/ro_sweep.yaml", ["noise.measurement=10.0", "learner.max_iterations=6"], None),
+    # one-step value iteration (with --this-set learner.reuse=none against a revision before it)
+    "one_step": ("configs/ro_sweep.yaml", ["learner.beta=0", "learner.max_iterations=12"], None),
+    "one_step_noise": ("configs/paper_gamma09.yaml", ["learner.beta=0", "noise.measurement=[0.001,0.001]",
+                                                      "learner.samples=200", "learner.max_iterations=6"], None),
 }
 
 WORKER = """
@@ -53,8 +58,9 @@ run_experiment(config, Path(sys.argv[2]), echo=False)
 """
 
 
-def run(revision: Path, case: tuple, out: Path) -> None:
+def run(revision: Path, case: tuple, out: Path, extra: list[str] = ()) -> None:
     config, overrides, episodes = case
+    overrides = [*overrides, *extra]
     env = {**os.environ, "PYTHONPATH": str(revision), "OMP_NUM_THREADS": "1"}
     subprocess.run([sys.executable, "-c", WORKER, str(ROOT / config), str(out), str(episodes or 0), *overrides],
                    env=env, check=True, cwd=revision)
@@ -90,7 +96,30 @@ def scalars(run_dir: Path) -> dict:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+    # lists, not tuples: same_json compares NaN equal inside lists (a tuple's == does not)
+    return {tag: [[e.step, e.value] for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def _flat(node, prefix=""):
+    if isinstance(node, dict):
+        out = {}
+        for k, v in node.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+def _config_keys(a: Path, b: Path) -> list[str] | None:
+    """The keys that only one of two config.yaml files has, or None where a shared key differs."""
+    import yaml
+    fa, fb = (_flat(yaml.safe_load(p.read_text())) for p in (a, b))
+    if any(not same_json(fa[k], fb[k]) for k in fa.keys() & fb.keys()):
+        return None
+    return sorted(fa.keys() ^ fb.keys())
+
+
+def new_keys(a: Path, b: Path) -> list[str]:
+    return _config_keys(a / "config.yaml", b / "config.yaml") or []
 
 
 def compare(a: Path, b: Path) -> list[str]:
@@ -103,10 +132,15 @@ def compare(a: Path, b: Path) -> list[str]:
     if (a / "history.jsonl").read_bytes() != (b / "history.jsonl").read_bytes():
         bad.append("history.jsonl")
     ca, cb = (torch.load(d / "checkpoint.pt", weights_only=True) for d in (a, b))
-    ca = {k: v for k, v in ca.items() if k != "elapsed"}
-    cb = {k: v for k, v in cb.items() if k != "elapsed"}
+    # the fingerprint of the resolved config changes with every new config key; config.yaml is
+    # compared instead (keys only one revision has are reported, not counted as a difference)
+    ca = {k: v for k, v in ca.items() if k not in ("elapsed", "config_sha256")}
+    cb = {k: v for k, v in cb.items() if k not in ("elapsed", "config_sha256")}
     if not same_tensors(ca, cb):
         bad.append("checkpoint.pt")
+    new = _config_keys(a / "config.yaml", b / "config.yaml")
+    if new is None:
+        bad.append("config.yaml")
     if not same_json(scalars(a), scalars(b)):
         bad.append("tensorboard scalars")
     return bad
@@ -116,16 +150,21 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", type=Path, required=True, help="checkout of the revision to compare with")
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--this-set", dest="this_set", metavar="KEY=VALUE", action="append", default=[],
+                    help="an override for this revision only (a key the other revision does not have, "
+                    "set to what it did: --this-set learner.reuse=none)")
     args = ap.parse_args()
     failed = False
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.cases:
             a, b = Path(tmp) / f"{name}-base", Path(tmp) / f"{name}-this"
             run(args.base.resolve(), CASES[name], a)
-            run(ROOT, CASES[name], b)
+            run(ROOT, CASES[name], b, args.this_set)
             bad = compare(a, b)
             failed |= bool(bad)
-            print(f"{name}: {'same' if not bad else 'DIFFERENT: ' + ', '.join(bad)}")
+            added = new_keys(a, b) if not bad else []
+            note = f" (config keys of one revision only: {', '.join(added)})" if added else ""
+            print(f"{name}: {'same' + note if not bad else 'DIFFERENT: ' + ', '.join(bad)}")
     return 1 if failed else 0
 
 
