@@ -66,8 +66,8 @@ def test_active_only_equals_all_episodes_on_random_mimo_plants(monkeypatch):
     def problem():
         return tm.TrackingProblem(random_plants(6, 3, 2, 2, 0.9, seed=11), sinusoid_reference(2), 1.0, 0.1,
                                   torch.linspace(0.3, 0.9, 6), 3)
-    ref, _ = _learn(problem(), False, monkeypatch, scale=0.5, samples=110)
-    got, subsets = _learn(problem(), True, monkeypatch, scale=0.5, samples=110)
+    ref, _ = _learn(problem(), False, monkeypatch, scale=0.5, samples=136)   # l = 16: 136 unknowns
+    got, subsets = _learn(problem(), True, monkeypatch, scale=0.5, samples=136)
     # cond is of the features with the invariants appended as unit rows after column scaling,
     # which depends on the basis chosen for the invariants' span (how many columns the batch
     # needs), not only on the span: it differs by up to 1e-3 however the batch is made up

@@ -8,12 +8,23 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["num_features", "quadratic_features", "theta_to_kernel", "kernel_to_theta",
+from ..errors import ConfigError
+
+__all__ = ["num_features", "check_samples", "quadratic_features", "theta_to_kernel", "kernel_to_theta",
            "quadratic_form", "greedy_gain"]
 
 
 def num_features(l: int) -> int:
     return l * (l + 1) // 2
+
+
+def check_samples(samples: int, l: int) -> None:
+    """The least squares of eq. 31-33 need at least one row per unknown of H: else a
+    :class:`ConfigError` naming ``learner.samples`` (``LearnerSettings.samples``)."""
+    nf = num_features(l)
+    if samples < nf:
+        raise ConfigError(f"learner.samples: {samples} rows cannot determine the {nf} unknowns of H "
+                          f"(l = {l}); set learner.samples (LearnerSettings.samples) >= {nf}")
 
 
 def quadratic_features(z: torch.Tensor) -> torch.Tensor:

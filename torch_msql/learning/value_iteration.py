@@ -24,7 +24,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .features import (greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
+from ..errors import ConfigError
+from ..threads import default_threads
+from .features import (check_samples, greedy_gain, kernel_to_theta, num_features, quadratic_features, quadratic_form,
                        theta_to_kernel)
 from .identifiability import (Invariants, exact_invariants, exosystem_invariants, gain_features, nonzero_columns,
                              project_out, z_labels)
@@ -95,6 +97,12 @@ class MultistepQLearner(IterativeLearner):
         self.problem, self.settings, self.probing = problem, settings, probing
         batch, l, m = problem.batch, problem.nz, problem.plant.ninputs
         like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
+        default_threads()           # the command line's 1 thread, unless chosen (torch_msql.threads)
+        if probing is not None:     # a recorded log's rows are what they are (torch_msql.run.fit)
+            check_samples(settings.samples, l)
+            if probing.dtype != like["dtype"]:
+                raise ConfigError(f"probing: dtype {probing.dtype} differs from the problem's {like['dtype']}; "
+                                  "build it with Probing(..., dtype=problem.x0.dtype)")
         self.H = torch.zeros(batch, l, l, **like) if H0 is None else H0.to(**like).expand(batch, l, l).clone()
         self.K = torch.zeros(batch, m, l - m, **like) if K0 is None else K0.to(**like).expand(batch, m, l - m).clone()
         self.iteration = 0

@@ -15,10 +15,10 @@ import torch
 
 from ..baselines.bptt import BPTTLearner, BPTTSettings
 from ..baselines.identify import IdentifyLearner
-from ..errors import ConfigError, PlantError
+from ..errors import ConfigError
 from ..learning.base import IterativeLearner
 from ..learning.excitation import check_excitation
-from ..learning.features import num_features
+from ..learning.features import check_samples
 from ..learning.guard import GuardSettings, guarded
 from ..learning.hybrid import HybridLearner
 from ..learning.policy_iteration import PolicyIterationLearner, check_stabilizing
@@ -29,7 +29,6 @@ from ..system.noise import Noise
 from ..system.plant import LinearPlant
 from ..system.problem import TrackingProblem, weight_matrix
 from ..system.protocol import BlackBoxPlant, build_python_plant, is_black_box, model_problem
-from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
 
 __all__ = ["resolve_device", "build_problem", "build_learner", "build_ground_truth", "DTYPES", "LEARNERS",
@@ -142,33 +141,6 @@ def _weight(value, size: int, key: str, like) -> torch.Tensor:
     return W
 
 
-def _spectral_radius(M: torch.Tensor) -> torch.Tensor:
-    return torch.linalg.eigvals(M).abs().amax(-1)
-
-
-def _check_stabilizable(A: torch.Tensor, B: torch.Tensor, gamma: torch.Tensor) -> None:
-    """PBH test of (sqrt(gamma) A, B): every mode with sqrt(gamma)|lambda| >= 1 must be reachable
-    from u, else no gain has a finite discounted cost (and the ARE has no stabilizing solution)."""
-    A_np, B_np = A.detach().cpu().numpy(), B.detach().cpu().numpy()
-    g_np = gamma.detach().cpu().numpy().astype(float).reshape(-1)
-    eigs = np.linalg.eigvals(A_np)                  # all episodes in one call, as each one alone
-    slow = np.nonzero((np.sqrt(g_np)[:, None] * np.abs(eigs) >= 1 - 1e-12).any(-1))[0]
-    for b in slow.tolist():                         # only episodes with a mode to test
-        a, bb, g = A_np[b], B_np[b], float(g_np[b])
-        n = a.shape[0]
-        for lam in eigs[b]:
-            if np.sqrt(g) * abs(lam) < 1 - 1e-12:
-                continue
-            M = np.concatenate([a - lam * np.eye(n), bb.astype(complex)], axis=1)
-            s = np.linalg.svd(M, compute_uv=False)
-            if s[-1] <= 1e-9 * max(s[0], 1e-300) or s.shape[0] < n:
-                raise PlantError(
-                    f"plant: (A, B) is not stabilizable under the discount (episode {b}): the mode "
-                    f"lambda = {lam:.6g} of A has sqrt(gamma)|lambda| = {np.sqrt(g) * abs(lam):.4g} >= 1 and "
-                    "u cannot move it (rank [A - lambda I, B] < n); check plant.B, or make "
-                    f"cost.gamma < {1 / abs(lam) ** 2:.4g}".replace("\n", " "))
-
-
 def build_noise(config: dict, batch: int, like) -> Noise | None:
     """The learner's measurement noise and process disturbance (None when both are zero)."""
     nc = config["noise"]
@@ -246,35 +218,11 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     # the episodes may come from cost.gamma, plant.x0 or noise lists: the problem broadcasts all
     problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0, batch=batch)
     problem.validation = _validation_problem(config, plant, exo, Q, R, gamma, batch, like)
-    model = model_problem(problem)
-    if model is not None:
-        _check_model(model, window)
+    # the model's assumptions (observability, window, discount, stabilizability) were checked by
+    # TrackingProblem itself: the plant's, or the validation model's
     problem.noise = build_noise(config, batch, like)
-    nf = num_features(problem.nz)
-    if config["learner"]["samples"] < nf:
-        raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
-                          f"the {nf} unknowns of H (l = {problem.nz}); set learner.samples >= {nf}")
+    check_samples(config["learner"]["samples"], problem.nz)   # every method, as the learners do
     return problem
-
-
-def _check_model(problem: TrackingProblem, window: int) -> None:
-    """The method's assumptions, on the model: observability, window, discount, stabilizability."""
-    plant, exo, gamma = problem.plant, problem.exo, problem.gamma
-    index = observability_index(plant.A, plant.C)
-    if (index == 0).any():
-        b = int(torch.nonzero(index == 0)[0])
-        raise PlantError(f"plant: (A, C) is not observable (episode {b}); the state cannot be "
-                         "reconstructed from input/output data, so output feedback cannot learn it")
-    if window < int(index.max()):
-        raise ConfigError(f"learner.window: {window} is shorter than the observability index "
-                          f"{int(index.max())} of (A, C); set learner.window >= {int(index.max())}")
-    rho = torch.sqrt(gamma) * _spectral_radius(exo.F)
-    if (rho >= 1 - 1e-12).any():
-        b = int(torch.nonzero(rho >= 1 - 1e-12)[0])
-        raise PlantError(f"cost.gamma: sqrt(gamma) F is not stable (episode {b}: spectral radius "
-                         f"{float(rho[b]):.6f}); the discounted cost of tracking is infinite. Use "
-                         "gamma < 1 for a persistent reference such as a sinusoid")
-    _check_stabilizable(plant.A, plant.B, gamma)
 
 
 def build_ground_truth(problem: TrackingProblem) -> GroundTruth | None:

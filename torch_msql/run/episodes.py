@@ -43,7 +43,7 @@ def select_episodes(problem: TrackingProblem, start: int, stop: int) -> Tracking
     p, e = problem.plant, problem.exo
     part = TrackingProblem(LinearPlant(cut(p.A), cut(p.B), cut(p.C)), Exosystem(cut(e.F), cut(e.w0), cut(e.Cr)),
                            cut(problem.Q), cut(problem.R), cut(problem.gamma), problem.window, cut(problem.x0),
-                           batch=stop - start)
+                           batch=stop - start, check=False)
     base = torch.arange(problem.batch) if problem.episodes is None else problem.episodes
     part.episodes = base[start:stop].clone()
     if problem.noise is not None:

@@ -194,7 +194,7 @@ def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tu
             raise ConfigError(f"{source}: the validation model gives {problem.batch} episodes but the log "
                               f"{batch}; one model per episode or a single one")
         problem = TrackingProblem(problem.plant, problem.exo, problem.Q, problem.R, problem.gamma,
-                                  problem.window, problem.x0, batch=batch)
+                                  problem.window, problem.x0, batch=batch, check=False)
     return problem, problem.ground_truth()
 
 

@@ -11,16 +11,19 @@ import math
 import torch
 from torch import nn
 
-from .plant import batched_matvec
+from .plant import _as_batch, as_floating, batched_matvec
 
 __all__ = ["Exosystem"]
 
 
 class Exosystem(nn.Module):
-    """A batch of autonomous linear reference generators."""
+    """A batch of autonomous linear reference generators. ``F (batch, q, q)`` or ``(q, q)``,
+    ``w0 (batch, q)`` or ``(q,)``, ``Cr (batch, p, q)`` or ``(p, q)``: tensors or array-likes,
+    converted to one dtype as :class:`~.plant.LinearPlant`'s matrices are."""
 
     def __init__(self, F: torch.Tensor, w0: torch.Tensor, Cr: torch.Tensor):
         super().__init__()
+        F, w0, Cr = as_floating(("F", "w0", "Cr"), F, w0, Cr)     # one dtype, as LinearPlant's
         F = F if F.dim() == 3 else F.unsqueeze(0)
         w0 = w0 if w0.dim() == 2 else w0.unsqueeze(0)
         Cr = Cr if Cr.dim() == 3 else Cr.unsqueeze(0)
@@ -41,8 +44,8 @@ class Exosystem(nn.Module):
         ``F = expm([[0, w], [-w, 0]] T)`` (a rotation), ``w0 = amplitude [sin phase, cos phase]``,
         ``Cr = [1, 0]``. Any argument may be a list (one episode per value).
         """
-        args = [torch.as_tensor(v, dtype=dtype, device=device).reshape(-1)
-                for v in (freq_hz, amplitude, phase, T)]
+        args = [_as_batch(v, dtype, device, name)
+                for v, name in zip((freq_hz, amplitude, phase, T), ("freq_hz", "amplitude", "phase", "T"))]
         f, amp, ph, T = torch.broadcast_tensors(*args)
         angle = 2 * math.pi * f * T
         c, s = torch.cos(angle), torch.sin(angle)

@@ -93,7 +93,7 @@ def subproblem(problem: TrackingProblem, idx: torch.Tensor) -> TrackingProblem:
     p, e = problem.plant, problem.exo
     return TrackingProblem(LinearPlant(p.A[idx], p.B[idx], p.C[idx]), Exosystem(e.F[idx], e.w0[idx], e.Cr[idx]),
                            problem.Q[idx], problem.R[idx], problem.gamma[idx], problem.window,
-                           problem.x0[idx])
+                           problem.x0[idx], check=False)   # a part of a checked problem
 
 
 def _padded(width: int) -> int:

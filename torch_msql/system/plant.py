@@ -7,11 +7,50 @@ Each episode (batch element) has its own matrices. Shapes, batch first:
 
 from __future__ import annotations
 
+import functools
 
+import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["LinearPlant", "zero_order_hold", "ups_inverter_continuous", "batched_matvec", "common_period"]
+from ..errors import ConfigError
+
+__all__ = ["LinearPlant", "zero_order_hold", "ups_inverter_continuous", "batched_matvec", "common_period",
+           "WORKING_DTYPES", "as_floating", "common_dtype"]
+
+# The dtypes the method computes in: float64 (the default), or float32 where asked for throughout.
+WORKING_DTYPES = (torch.float64, torch.float32)
+
+
+def _as_tensor(value, name: str) -> torch.Tensor:
+    """A tensor as it is; numbers, NumPy arrays and nested lists as float64 (torch would make a
+    list float32); anything else that is not a number (a string, an object) refused."""
+    if isinstance(value, torch.Tensor):
+        return value
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf":
+        raise ConfigError(f"{name}: expected numbers, got {type(value).__name__} {value!r}"[:200])
+    return torch.as_tensor(arr.astype(np.float64))
+
+
+def common_dtype(*dtypes: torch.dtype) -> torch.dtype:
+    """The dtype several inputs are computed in: the widest of them (torch's type promotion, so
+    float32 with float64 is float64), float64 for integers."""
+    dtype = functools.reduce(torch.promote_types, dtypes)
+    return dtype if dtype.is_floating_point else torch.float64
+
+
+def as_floating(names: tuple[str, ...], *values, dtype: torch.dtype | None = None) -> list[torch.Tensor]:
+    """``values`` (tensors or array-likes) as tensors of one working dtype: ``dtype``, or else
+    :func:`common_dtype` of theirs. float16, bfloat16 and complex are refused (:class:`ConfigError`
+    naming the argument of ``names``): the method's least squares need float64 (or float32)."""
+    tensors = [_as_tensor(v, name) for v, name in zip(values, names)]
+    for t, name in zip(tensors, names):
+        if t.is_complex() or (t.is_floating_point() and t.dtype not in WORKING_DTYPES):
+            raise ConfigError(f"{name}: dtype {t.dtype} is not supported; torch_msql computes in float64 "
+                              "(the default) or float32: convert it, for example with .double()")
+    dtype = dtype or common_dtype(*(t.dtype for t in tensors))
+    return [t.to(dtype) for t in tensors]
 
 
 def batched_matvec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -45,8 +84,8 @@ def common_period(T, batch: int) -> float | tuple[float, ...]:
     return values[0] if all(v == values[0] for v in values) else tuple(values)
 
 
-def _as_batch(values, dtype, device) -> torch.Tensor:
-    return torch.as_tensor(values, dtype=dtype, device=device).reshape(-1)
+def _as_batch(values, dtype, device, name: str = "value") -> torch.Tensor:
+    return _as_tensor(values, name).to(dtype=dtype, device=device).reshape(-1)
 
 
 def ups_inverter_continuous(Lf, Cf, r, Ro, dtype=torch.float64, device=None):
@@ -56,7 +95,7 @@ def ups_inverter_continuous(Lf, Cf, r, Ro, dtype=torch.float64, device=None):
     per value and scalars are shared. Returns ``Ac (batch, 2, 2)``, ``Bc (batch, 2, 1)``,
     ``C (batch, 1, 2)``.
     """
-    params = [_as_batch(v, dtype, device) for v in (Lf, Cf, r, Ro)]
+    params = [_as_batch(v, dtype, device, name) for v, name in zip((Lf, Cf, r, Ro), ("Lf", "Cf", "r", "Ro"))]
     Lf, Cf, r, Ro = torch.broadcast_tensors(*params)
     batch = Lf.shape[0]
     Ac = torch.stack(
@@ -70,6 +109,10 @@ def ups_inverter_continuous(Lf, Cf, r, Ro, dtype=torch.float64, device=None):
 class LinearPlant(nn.Module):
     """A batch of discrete LTI plants. Differentiable in the state, the input and the matrices.
 
+    The matrices may be tensors or array-likes (NumPy arrays, nested lists: float64). They are
+    converted to one dtype, the widest of theirs (float32 with float64: float64); float16,
+    bfloat16 and complex are refused.
+
     Args:
         A: ``(batch, n, n)`` or ``(n, n)`` (shared by a batch of one).
         B: ``(batch, n, m)`` or ``(n, m)``.
@@ -78,6 +121,7 @@ class LinearPlant(nn.Module):
 
     def __init__(self, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor):
         super().__init__()
+        A, B, C = as_floating(("A", "B", "C"), A, B, C)       # one dtype (see as_floating)
         A, B, C = (M if M.dim() == 3 else M.unsqueeze(0) for M in (A, B, C))
         batch = max(A.shape[0], B.shape[0], C.shape[0])
         A, B, C = (M.expand(batch, *M.shape[1:]).clone() for M in (A, B, C))
@@ -93,7 +137,10 @@ class LinearPlant(nn.Module):
     @classmethod
     def from_continuous(cls, Ac, Bc, C, T) -> "LinearPlant":
         """Discretize ``(Ac, Bc)`` by zero-order hold with sampling period ``T`` (seconds; scalar or
-        one per episode), kept as :attr:`sampling_period`."""
+        one per episode), kept as :attr:`sampling_period`. Tensors or array-likes (NumPy, lists),
+        converted to one dtype as :class:`LinearPlant` does."""
+        Ac, Bc, C = as_floating(("Ac", "Bc", "C"), Ac, Bc, C)
+        (T,) = as_floating(("T",), T, dtype=Ac.dtype)         # a float T does not widen the plant
         Ac, Bc = (M if M.dim() == 3 else M.unsqueeze(0) for M in (Ac, Bc))
         batch = max(Ac.shape[0], Bc.shape[0])
         A, B = zero_order_hold(
@@ -108,7 +155,7 @@ class LinearPlant(nn.Module):
                      dtype=torch.float64, device=None) -> "LinearPlant":
         """The paper's inverter; any parameter may be a list (one episode per value)."""
         Ac, Bc, C = ups_inverter_continuous(Lf, Cf, r, Ro, dtype=dtype, device=device)
-        T = torch.broadcast_to(_as_batch(T, dtype, device), (Ac.shape[0],))
+        T = torch.broadcast_to(_as_batch(T, dtype, device, "T"), (Ac.shape[0],))
         return cls.from_continuous(Ac, Bc, C, T)
 
     @property

@@ -13,8 +13,9 @@ import torch
 from torch import nn
 
 from ..errors import PlantError
+from .assumptions import check_assumptions
 from .exosystem import Exosystem
-from .plant import LinearPlant, batched_matvec
+from .plant import LinearPlant, batched_matvec, common_dtype
 from .protocol import is_black_box
 from .reconstruction import Window, WindowedReconstruction
 from .riccati import GroundTruth, ground_truth
@@ -70,6 +71,21 @@ class WindowSizes:
         return self.recon.nzp + self.plant.ninputs
 
 
+def _one_dtype(plant, exo):
+    """``plant`` and ``exo`` in one working dtype (see :class:`TrackingProblem`)."""
+    if is_black_box(plant):
+        dtype = plant.dtype
+    else:
+        dtype = common_dtype(plant.A.dtype, exo.F.dtype)
+        if plant.A.dtype != dtype:
+            period = plant.sampling_period
+            plant = LinearPlant(plant.A.to(dtype), plant.B.to(dtype), plant.C.to(dtype))
+            plant.sampling_period = period
+    if exo.F.dtype != dtype:
+        exo = Exosystem(exo.F.to(dtype), exo.w0.to(dtype), exo.Cr.to(dtype))
+    return plant, exo
+
+
 class TrackingProblem(WindowSizes, nn.Module):
     """Plant + exosystem + windowed reconstruction + cost.
 
@@ -82,6 +98,14 @@ class TrackingProblem(WindowSizes, nn.Module):
         x0: ``(batch, n)`` initial plant state (zeros when omitted).
         batch: the number of episodes (default: the larger of the plant's and the reference's);
             every argument above gives that many or one, shared.
+        check: test the method's assumptions on a plant with a model (observability, a window
+            at least the observability index, sqrt(gamma) F stable, stabilizability;
+            :func:`~.assumptions.check_assumptions`): a one-line :class:`~torch_msql.errors.MsqlInputError`,
+            the command line's. False only for a part of a problem that passed them.
+
+    The problem computes in one dtype: the plant's and the reference's, the wider of the two
+    where they differ (a float32 plant with a float64 reference: float64), or a black-box plant's
+    own; the reference, the weights and ``x0`` are converted to it.
 
     ``step_hooks``: the :data:`StepHook` s between the caller and the plant, innermost first,
     added and removed by :meth:`step_hook`; the one added last runs first (it sees the caller's
@@ -89,8 +113,9 @@ class TrackingProblem(WindowSizes, nn.Module):
     """
 
     def __init__(self, plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, x0=None,
-                 batch: int | None = None):
+                 batch: int | None = None, *, check: bool = True):
         super().__init__()
+        plant, exo = _one_dtype(plant, exo)
         batch = batch or max(plant.batch, exo.batch)
         if not {plant.batch, exo.batch} <= {1, batch}:
             raise ValueError(f"plant batch {plant.batch} and reference batch {exo.batch} differ "
@@ -116,6 +141,8 @@ class TrackingProblem(WindowSizes, nn.Module):
         self.register_buffer("x0", as_batch(x0).expand(batch, plant.nstates).clone())
         self.recon = WindowedReconstruction(window, plant.ninputs, plant.noutputs, exo.nstates)
         self.step_hooks: list[StepHook] = []
+        if check and not is_black_box(plant):
+            check_assumptions(self.plant, self.exo, self.gamma, window)
 
     @staticmethod
     def _weight(W: torch.Tensor, size: int, batch: int) -> torch.Tensor:
