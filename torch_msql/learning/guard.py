@@ -88,8 +88,7 @@ class GuardedLearner:
             u = torch.where(self.guard_tripped.reshape(-1, *([1] * (u.dim() - 1))), safe, u)
         out = step(state, u, noisy)
         y = out[0].window.ybar[..., 0, :]                         # the output measured now
-        size = max_abs(y.detach())
-        size = torch.where(torch.isnan(size), torch.full_like(size, math.inf), size)
+        size = max_abs(y.detach())             # NaN stays NaN in the peak: the status says non_finite
         self.guard_peak = torch.maximum(self.guard_peak, size.cpu().double())
         self.guard_tripped = self.guard_tripped | ~(size <= self.guard_bound)
         return out
@@ -110,14 +109,26 @@ class GuardedLearner:
         self.K = torch.where(self.guard_tripped.reshape(-1, 1, 1), self.K_safe, self.K)
         return info
 
+    def _tripped_status(self, b: int) -> Status:
+        """A trip on a NaN or Inf output is non_finite (the plant gave it), else guard_tripped."""
+        return Status.GUARD_TRIPPED if math.isfinite(float(self.guard_peak[b])) else Status.NON_FINITE
+
     def status(self) -> list[str]:
         out = super().status()
-        return [Status.GUARD_TRIPPED if bool(self.guard_tripped[b]) else s for b, s in enumerate(out)]
+        return [self._tripped_status(b) if bool(self.guard_tripped[b]) else s for b, s in enumerate(out)]
 
     def status_details(self) -> list[dict]:
         out = super().status_details()
         for b, d in enumerate(out):
-            if bool(self.guard_tripped[b]):
+            if bool(self.guard_tripped[b]) and self._tripped_status(b) == Status.NON_FINITE:
+                j = int(self.guard_iteration[b])
+                d["status"] = Status.NON_FINITE
+                d["message"] = message(
+                    Status.NON_FINITE, iteration=j,
+                    detail=f"the measured output y (under the policy of iteration {j - 1})",
+                    advice="learning stopped and K fell back to the last gain that ran a whole iteration; "
+                           "check the plant's step() for the source of the NaN or Inf")
+            elif bool(self.guard_tripped[b]):
                 j = int(self.guard_iteration[b])
                 d["status"] = Status.GUARD_TRIPPED
                 d["message"] = message(

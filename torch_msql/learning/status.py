@@ -481,9 +481,14 @@ def flag_unstable_evaluation(details: list[dict], tracking_rms: list, limits, *,
         note = None
         if blown(rms, limit):
             if tracking_rms_star is not None and blown(rs, limit):
-                d["message"] += (f"; the noise-free evaluation grows under K* as well (tracking RMS "
-                                 f"{_g(rs)}): the discounted optimum does not stabilize this plant, "
-                                 "only sqrt(gamma) times its closed loop")
+                if r_star is not None and r_star < 1.0:     # K* is stable: the plant is at fault
+                    d["message"] += (f"; the noise-free evaluation fails under K* as well (tracking RMS "
+                                     f"{_g(rs)}) though K* stabilizes the model (spectral radius "
+                                     f"{_g(r_star)}): the plant itself gave NaN, Inf or growth there")
+                else:
+                    d["message"] += (f"; the noise-free evaluation grows under K* as well (tracking RMS "
+                                     f"{_g(rs)}): the discounted optimum does not stabilize this plant, "
+                                     "only sqrt(gamma) times its closed loop")
                 continue
             note = (f"the learned K does not stabilize the noise-free evaluation rollout "
                     f"(tracking RMS {_g(rms)})")

@@ -19,6 +19,7 @@ Exit status (:mod:`.exits`): 0 done, 1 internal error (traceback with --debug), 
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -36,7 +37,8 @@ from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, ru
 from .config import load_config
 from .episodes import select_episodes
 from .limits import check_data_size
-from ..errors import ConfigError
+from ..errors import ConfigError, MsqlInputError
+from ..threads import set_threads
 from ..formatting import JsonRecord, json_floats as _floats, yaml_text
 from ..system.evaluation import closed_loop_radius, evaluation_rms
 from ..system.protocol import is_black_box, model_problem
@@ -96,11 +98,15 @@ class _Logger:
             taken = [p == "policy_iteration" for p in record["phase"] if p is not None]
             w.add_scalar("schedule/phase", sum(taken) / max(len(taken), 1), j)
         w.add_scalar("data/rank_min", min(record["rank"]), j)
-        conds = [c for c in record["cond"] if c is not None]
+        conds = [c for c in record["cond"] if c is not None and c > 0]   # 0: a solve of NaN rows
         w.add_scalar("data/log10_cond_max", math.log10(max(conds)) if conds else math.inf, j)
 
-    def close(self, result: dict):
+    def close(self, result: dict | None):
+        """Flush and close; ``result``: its eval/ scalars first (None: none, the run is discarded)."""
         if self.writer is None:
+            return
+        if result is None:
+            self.writer.close()
             return
         for key in ("tracking_rms", "tracking_rms_star") if result.get("evaluation") else ():
             values = [v for v in result["evaluation"][key] or [] if v is not None]
@@ -295,14 +301,6 @@ def truth_source(config: dict, truth) -> str | None:
     return "validation" if config.get("validation", {}).get("kind", "none") != "none" else "plant"
 
 
-def set_threads(threads: int) -> None:
-    """Intra-op threads for this process (0: leave torch's default). The small batched matrices
-    of a run are 2-7x slower with 2 threads than with 1 (OpenMP barriers, torch and OpenBLAS
-    oversubscribing the cores; benchmarks/bench_threads.py), hence the default of 1."""
-    if threads and threads != torch.get_num_threads():
-        torch.set_num_threads(threads)
-
-
 def _open_run(config: dict, run_dir, root, resume: bool, fingerprint: str, learner, problem):
     """The run folder, its history and time so far, and the checkpoint to fall back on.
 
@@ -356,25 +354,29 @@ def run_experiment(config: dict, run_dir: str | Path | None = None, *, root: str
         raise Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} before the run "
                           f"started; {what}") from None
     fingerprint = config_fingerprint(config)
+    existed = run_dir is not None and Path(run_dir).is_dir()
     stop = GracefulStop(echo=echo)            # from here a first signal asks to stop in order
     with stop:
         try:
             run_dir, snap, history, elapsed = _open_run(config, run_dir, root, resume, fingerprint,
                                                         learner, problem)
+            # a run refused while it runs (bad input: exit 2) leaves nothing; a resumed one its folder
+            discard = None if resume else functools.partial(discard_run_dir, run_dir, keep_folder=existed)
         except INTERRUPTS as exc:      # a second signal while opening: nothing was kept
             raise Interrupted(signal_name(exc), f"interrupted by {signal_name(exc)} before the run "
                               "started; nothing was written") from None
         try:
             return _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, stop,
-                            fingerprint, echo, on_iteration)
+                            fingerprint, echo, on_iteration, discard)
         except INTERRUPTS as exc:      # a further signal while wrapping up: the checkpoint holds
             raise RunInterrupted(stop.requested or signal_name(exc), run_dir,
                                  int(load_checkpoint(run_dir, config)["iteration"])) from None
 
 
 def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, stop, fingerprint,
-             echo, on_iteration) -> dict:
-    """The iterations, each checkpointed, then result.json (under ``stop``'s signal handlers)."""
+             echo, on_iteration, discard=None) -> dict:
+    """The iterations, each checkpointed, then result.json (under ``stop``'s signal handlers).
+    ``discard()``: remove the run folder, for bad input found while running (None: keep it)."""
     logger = _Logger(run_dir, config["logging"]["tensorboard"], config, learner)
     learner.attach_run_dir(run_dir, config["logging"]["tensorboard"])   # the critic's own logger
 
@@ -398,6 +400,12 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
         stop.requested = stop.requested or signal_name(exc)
         history, _ = restore(snap, learner, problem)        # back to the last completed one
         save_checkpoint(run_dir, snap)
+    except MsqlInputError:                    # bad input (a plant that ends its episode): exit 2
+        if discard is None:
+            raise
+        logger.close(None)
+        discard()
+        raise
     except Exception as exc:                  # an internal error: keep what was completed
         history, _ = restore(snap, learner, problem)
         result = _result(config, problem, truth, learner, history, "failed", snap["elapsed"], False, cost)

@@ -46,6 +46,8 @@ class RunController(NamedTuple):
     nexo: int                 # q
     dt: float | None          # sampling period, s (None: the run has none)
     episode: int
+    status: str | None = None     # the episode's final status (None: result.json gives none)
+    run_state: str | None = None  # completed, interrupted or failed
 
 
 def _read(run_dir: Path, name: str, parse):
@@ -121,7 +123,16 @@ def load_run_controller(run_dir: str | Path, episode: int = 0) -> RunController:
     if rest or p < 1:
         raise ConfigError(f"{where}: K has {nzp} columns, which (m + p) N + q cannot give with m = {m}, "
                           f"N = {N}, q = {q}; config.yaml and result.json do not belong together")
-    return RunController(K[episode], N, p, q, _period(config, episode), episode)
+    status = (result.get("status") or [None] * batch)[episode]
+    return RunController(K[episode], N, p, q, _period(config, episode), episode, status, result.get("run_state"))
+
+
+def warning_line(c: RunController) -> str | None:
+    """One line when the exported gain is not a finished run's ``ok`` (None when it is)."""
+    if c.status == "ok" and c.run_state == "completed":
+        return None
+    return (f"warning: episode {c.episode}'s status is {c.status or 'unknown'} (run_state {c.run_state or 'unknown'}), "
+            "not ok: the exported controller is the gain that run ended with, not a converged one")
 
 
 def controller_from_result(run_dir: str | Path, episode: int = 0):
@@ -168,6 +179,9 @@ def _export(args) -> int:
     print(f"wrote {args.out}: episode {c.episode}'s controller, {c.window * (c.K.shape[0] + c.noutputs + c.nexo)} "
           f"states, inputs y (p = {c.noutputs}) and w (q = {c.nexo}), output u (m = {c.K.shape[0]}), "
           f"dt = {'unspecified' if c.dt is None else f'{c.dt:g} s'}")
+    warning = warning_line(c)
+    if warning is not None:
+        print(warning, file=sys.stderr)
     return 0
 
 

@@ -88,11 +88,14 @@ def claim_run_dir(path: str | Path, option: str = "--run-dir") -> Path:
 
 
 def discard_run_dir(path: str | Path, keep_folder: bool) -> None:
-    """Undo a run folder that never started: the files written into it, and the folder itself
-    unless it was there before (``keep_folder``). Only ever called on a folder found empty."""
+    """Undo a run folder that never started or was refused while running: the files written
+    into it (TensorBoard's too), and the folder itself unless it was there before
+    (``keep_folder``). Only ever called on a folder found empty."""
     path = Path(path)
     for name in ("config.yaml", "checkpoint.pt", "history.jsonl"):
         (path / name).unlink(missing_ok=True)
+    for events in path.glob("events.out.tfevents.*"):
+        events.unlink(missing_ok=True)
     if not keep_folder:
         try:
             path.rmdir()
