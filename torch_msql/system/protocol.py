@@ -17,6 +17,8 @@ parallel rows (``x`` with extra dimensions is refused).
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -165,14 +167,19 @@ class LinearSimulator:
 
 
 def load_target(spec: str, key: str):
-    """The object named by ``"package.module:attribute"`` (``key``: the config key, for messages)."""
+    """The object named by ``"package.module:attribute"`` (``key``: the config key, for messages),
+    imported with the current folder on ``sys.path`` (as ``python -m`` has it)."""
     module, sep, attr = spec.partition(":")
     if not sep or not module or not attr:
         raise ConfigError(f"{key}: expected 'module:name' (for example mypkg.plants:make), got {spec!r}")
+    # the current folder first, as `python -m` has it: the console script's sys.path[0] is its bin folder
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
     try:
         mod = importlib.import_module(module)
     except Exception as exc:          # ImportError, or the module's own failure while importing
-        raise ConfigError(f"{key}: cannot import module {module!r} ({type(exc).__name__}: {exc})"
+        raise ConfigError(f"{key}: cannot import module {module!r} ({type(exc).__name__}: {exc}; searched "
+                          f"the current folder {os.getcwd()!r}, PYTHONPATH and the installed packages)"
                           .replace("\n", " ")) from None
     obj = mod
     for part in attr.split("."):
