@@ -52,3 +52,21 @@ def ending_env(steps: int = 50):
             return C * self.x, 0.0, self.k >= steps, False, {}
 
     return Ending()
+
+
+class TwoOutputs:
+    """Two decoupled copies of the plant: p = 2 outputs, for a reference of the wrong size."""
+
+    batch, ninputs, noutputs = 1, 2, 2
+
+    def reset(self):
+        self.x = torch.zeros(1, 2, dtype=torch.float64)
+        return C * self.x
+
+    def step(self, u):
+        self.x = A * self.x + B * u
+        return C * self.x
+
+
+def two_outputs() -> TwoOutputs:
+    return TwoOutputs()

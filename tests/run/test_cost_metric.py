@@ -58,7 +58,7 @@ def test_infinite_cost_is_null_in_json_and_inf_in_the_summary(tmp_path):
     text = format_summary(broken, tmp_path / "run")
     row = next(line for line in text.splitlines() if line.startswith("excess cost"))
     assert row.split()[-3:] == ["inf"] * 3
-    assert "closed loop stable        0/1 episode(s)" in text and "excess cost infinite in 1" in text
+    assert "closed loop stable        0/1 episode(s)" in text and "discounted cost J(K) finite in 0/1" in text
 
 
 def test_history_cost_recomputes_only_changed_gains_and_agrees_with_a_fresh_computation(tmp_path):

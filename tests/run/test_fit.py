@@ -125,6 +125,37 @@ def test_csv_without_plant_recovers_the_riccati_gain(tmp_path, capsys, recorded)
     assert saved["plant"] is None and saved["learner"]["beta"] == 0
 
 
+def test_without_a_model_the_note_is_once_and_the_record_is_absolute(tmp_path, capsys, monkeypatch, recorded):
+    """The summary's no-model note is printed once and says the plant came from a log (not
+    reset/step); result.json keeps the data path absolute; config.yaml leaves out learner.samples
+    (the rows are the log's)."""
+    write_csv(tmp_path / "log.csv", recorded[0])
+    monkeypatch.chdir(tmp_path)
+    code, out = run_fit(capsys, write_config(tmp_path), "log.csv", tmp_path / "run")
+    assert code == 0, out.err
+    assert out.out.count("no model") == 1 and "reset/step" not in out.out
+    assert "learned from a recorded log" in out.out
+    assert result(tmp_path / "run")["data"]["path"] == str(tmp_path.resolve() / "log.csv")
+    assert "samples" not in yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["learner"]
+
+
+def test_a_nan_sample_is_refused_with_advice_that_works(tmp_path, capsys, recorded):
+    """Dropping the NaN sample (the old advice) leaves a gap that the w residual refuses; the
+    unbroken stretch after it (the advice now) is learned from."""
+    log = recorded[0]
+    rows = _nan(log)
+    path = tmp_path / "nan.csv"
+    with open(path, "w", newline="") as fh:
+        csv.writer(fh).writerows([COLUMNS, *rows])
+    cfg = write_config(tmp_path)
+    code, out = run_fit(capsys, cfg, path, tmp_path / "run")
+    assert code == 2 and "unbroken stretch" in out.err and "drop or repair" not in out.err, out.err
+    code, out = run_fit(capsys, cfg, write_csv(tmp_path / "dropped.csv", np.delete(log, 5, 0)), tmp_path / "run")
+    assert code == 2 and "does not follow" in out.err, out.err
+    code, out = run_fit(capsys, cfg, write_csv(tmp_path / "stretch.csv", log[6:]), tmp_path / "run")
+    assert code == 0 and result(tmp_path / "run")["status"] == ["ok"], out.err
+
+
 def test_config_plant_is_the_validation_truth(tmp_path, capsys, recorded):
     log, K_star = recorded
     data = write_csv(tmp_path / "log.csv", log)

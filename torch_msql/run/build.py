@@ -198,8 +198,14 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     exo = _build_reference(config["reference"], T, like)
     n, m, p = plant.nstates, plant.ninputs, plant.noutputs
     if exo.Cr.shape[-2] != p:
+        kind = config["plant"]["kind"]
+        outputs = {"gymnasium": "its observation", "python": "its step() output"}.get(kind, "rows of C")
+        if config["reference"]["kind"] == "sinusoid":     # Cr = [1, 0], which the user never wrote
+            raise ConfigError(f"reference: a sinusoid is one reference signal, but the {kind} plant has "
+                              f"p = {p} outputs ({outputs}); track {p} signals with reference.kind: exosystem "
+                              f"and a Cr of {p} rows, or give the plant one output")
         raise ConfigError(f"reference.Cr: gives a reference of size {exo.Cr.shape[-2]} but the plant "
-                          f"has p = {p} outputs")
+                          f"has p = {p} outputs ({outputs})")
     cost = config["cost"]
     Q = _weight(cost["Q"], p, "cost.Q", like)
     R = _weight(cost["R"], m, "cost.R", like)

@@ -30,6 +30,10 @@ __all__ = ["DataError", "Recording", "load_recording", "SIGNALS", "FORMATS"]
 SIGNALS = ("u", "y", "r", "w")
 FORMATS = {".csv": "csv", ".npz": "npz", ".parquet": "parquet", ".pq": "parquet"}
 _COLUMN = re.compile(r"^([uyrw])([1-9][0-9]*)$")
+# The rows are one trajectory: a dropped sample breaks w[k+1] = F w[k] and the plant's own
+# dynamics at the gap (the log is then refused for its w residual).
+REPAIR = ("repair those samples, or keep only an unbroken stretch of the log without them; dropping "
+          "single samples leaves a gap in the trajectory")
 
 
 class DataError(MsqlInputError):
@@ -108,7 +112,7 @@ def _read_csv(path: Path, where: str) -> tuple[dict[str, np.ndarray], list[int] 
                                 "number") from None
             if not math.isfinite(value):
                 raise DataError(f"{where}: line {line}, column {name} is {_finite_name(value)}; the "
-                                "learner needs finite numbers (drop or repair those samples)")
+                                f"learner needs finite numbers ({REPAIR})")
             columns[name].append(value)
     return {k: np.asarray(v, dtype=float) for k, v in columns.items()}, lines[1:]
 
@@ -238,7 +242,7 @@ def _check(rec: Recording, where: str) -> None:
             more = f" ({len(bad)} such values)" if len(bad) > 1 else ""
             raise DataError(f"{where}: {s}{c + 1} at sample {k} of episode {rec.episodes[e]} is "
                             f"{_finite_name(a[e, k, c])}{more}; the learner needs finite numbers "
-                            "(drop or repair those samples)")
+                            f"({REPAIR})")
 
 
 def _finite_name(v: float) -> str:

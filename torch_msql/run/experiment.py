@@ -45,7 +45,7 @@ from ..system.protocol import is_black_box, model_problem
 from ..system.fused import subproblem
 from ..system.policy_cost import CostReport, LoopMaps, cost_report, initial_moment, loop_maps, policy_cost
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, discard_run_dir, new_run_dir
-from ..learning.base import max_abs_error as _max_abs
+from ..learning.base import max_abs, max_abs_error as _max_abs
 from ..learning.status import evaluation_limits, flag_unstable_evaluation
 from .summary import format_summary
 
@@ -68,9 +68,11 @@ class RunInterrupted(Interrupted):
 class _Logger:
     """TensorBoard scalars grouped by phase (convergence/, error/, cost/, data/, schedule/, eval/)."""
 
-    def __init__(self, run_dir: Path, enabled: bool, config: dict, learner):
+    def __init__(self, run_dir: Path, enabled: bool, config: dict, learner, truth=None):
         self.writer = None
         self.has_kernel, self.schedule_tag = learner.has_kernel, learner.schedule_tag
+        # max|K*| per episode, for error/K_rel (the summary's max|K - K*| / max|K*|); None: no truth
+        self.K_scale = None if truth is None else _floats(max_abs(truth.K))
         if enabled:
             # imported here: TensorBoard's protobufs are 0.13 s of start-up (python -X importtime)
             from torch.utils.tensorboard import SummaryWriter
@@ -88,6 +90,11 @@ class _Logger:
             values = torch.tensor([v for v in record[key] if v is not None] or [math.nan])
             w.add_scalar(f"{tag}_max", values.max().item(), j)
             w.add_scalar(f"{tag}_median", values.median().item(), j)
+        rel = relative_errors(record["K_error"], self.K_scale)
+        if rel is not None:              # error/K_* are absolute, max|K - K*|; these relative to max|K*|
+            values = torch.tensor([v for v in rel if v is not None] or [math.nan])
+            w.add_scalar("error/K_rel_max", values.max().item(), j)
+            w.add_scalar("error/K_rel_median", values.median().item(), j)
         if record.get("excess_cost") is not None:     # null: infinite cost
             excess = torch.tensor([math.inf if v is None else v for v in record["excess_cost"]])
             w.add_scalar("cost/excess_max", excess.max().item(), j)
@@ -125,6 +132,13 @@ def _progress(config: dict, total: int):
     if not show:
         return None
     return tqdm(total=total, desc="iterations", unit="it", leave=False)
+
+
+def relative_errors(errors, scales):
+    """``errors[b] / scales[b]`` per episode (None where either is None), or None without both."""
+    if errors is None or scales is None:
+        return None
+    return [None if e is None or s is None or s == 0 else e / s for e, s in zip(errors, scales)]
 
 
 def truth_error(learned: torch.Tensor, truth, name: str):
@@ -377,7 +391,7 @@ def _iterate(config, run_dir, problem, truth, learner, snap, history, elapsed, s
              echo, on_iteration, discard=None) -> dict:
     """The iterations, each checkpointed, then result.json (under ``stop``'s signal handlers).
     ``discard()``: remove the run folder, for bad input found while running (None: keep it)."""
-    logger = _Logger(run_dir, config["logging"]["tensorboard"], config, learner)
+    logger = _Logger(run_dir, config["logging"]["tensorboard"], config, learner, truth)
     learner.attach_run_dir(run_dir, config["logging"]["tensorboard"])   # the critic's own logger
 
     start = time.perf_counter()

@@ -202,9 +202,9 @@ class _FitLogger(_Logger):
     """``train``'s TensorBoard scalars; without a model no ``error/`` tags (nothing to measure
     against) rather than NaN ones."""
 
-    def __init__(self, run_dir: Path, enabled: bool, config: dict, learner, has_truth: bool):
-        super().__init__(run_dir, enabled, config, learner)
-        self.has_truth = has_truth
+    def __init__(self, run_dir: Path, enabled: bool, config: dict, learner, truth):
+        super().__init__(run_dir, enabled, config, learner, truth)
+        self.has_truth = truth is not None
 
     def iteration(self, j: int, record: dict):
         if self.has_truth or self.writer is None:
@@ -214,7 +214,7 @@ class _FitLogger(_Logger):
         self.writer.add_scalar("convergence/dH_median", dH.median().item(), j)
         self.writer.add_scalar(self.schedule_tag, record["N_j"], j)
         self.writer.add_scalar("data/rank_min", min(record["rank"]), j)
-        conds = [c for c in record["cond"] if c is not None]
+        conds = [c for c in record["cond"] if c is not None and c > 0]   # 0: a solve of NaN rows
         self.writer.add_scalar("data/log10_cond_max", math.log10(max(conds)) if conds else math.inf, j)
 
 
@@ -288,8 +288,7 @@ def _summary(result: dict, run_dir) -> str:
     n = result["episodes"]
     shown = {**result, "H_error": _nulls(n), "K_error": _nulls(n), "H_error_determined": None,
              "evaluation": {"tracking_rms": _nulls(n), "tracking_rms_star": _nulls(n)}}
-    return (format_summary(shown, run_dir) + "\nno model: H*, K* and the evaluation are n/a (give the "
-            "config validation: {kind: state_space, A, B, C}, or a plant with a model, to validate against)")
+    return format_summary(shown, run_dir)       # which notes that there is no model, once
 
 
 def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Path | None = None, *,
@@ -330,7 +329,7 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     learner = FIT_METHODS[config["learner"]["method"]](problem, learner_settings(config), None,
                                                       H0=H0, K0=K0, signal_scale=scale)
     learner.transitions[:] = rec.samples
-    data_info = {"path": str(data), "format": rec.format, "sha256": _sha256(str(data)),
+    data_info = {"path": str(Path(data).resolve()), "format": rec.format, "sha256": _sha256(str(data)),
                  "episodes": rec.episodes, "samples": rec.samples, "rows": rows,
                  "sizes": {"m": m, "p": p, "q": q},
                  "reference": "config" if given["reference"] else "log",
@@ -339,8 +338,9 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
 
     # every check passed: from here on a fresh folder is written
     run_dir = claim_run_dir(run_dir) if run_dir is not None else new_run_dir(config["name"], root)
-    atomic_write_text(run_dir / "config.yaml", yaml_text(config))
-    logger = _FitLogger(run_dir, config["logging"]["tensorboard"], config, learner, truth is not None)
+    written = {**config, "learner": {k: v for k, v in config["learner"].items() if k != "samples"}}  # rows: the log's
+    atomic_write_text(run_dir / "config.yaml", yaml_text(written))
+    logger = _FitLogger(run_dir, config["logging"]["tensorboard"], written, learner, truth)
     history = []
     learning = time.perf_counter()
     while not learner.done:

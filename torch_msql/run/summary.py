@@ -22,12 +22,27 @@ def _stats(values, keep_inf: bool = False) -> tuple[float, float, float]:
     return finite[0], median, finite[-1]
 
 
+def _relative_K_error(result: dict) -> list | None:
+    """max|K - K*| / max|K*| per episode (TensorBoard's error/K_rel), None without K*."""
+    if result.get("K_star") is None or result.get("K_error") is None:
+        return None
+
+    def size(M):
+        return max((size(v) for v in M), default=0.0) if isinstance(M, list) else abs(M) if M is not None else 0.0
+    return [None if e is None or size(Ks) == 0 else e / size(Ks) for e, Ks in zip(result["K_error"], result["K_star"])]
+
+
+# What the printed wall time covers, by schedule (fit: "recorded"); start-up is never in it.
+WALL_TIME = {"recorded": "reading the log, learning and evaluation"}
+
+
 def format_summary(result: dict, run_dir) -> str:
     """A small fixed-width table: one row per figure, min / median / max over episodes."""
     n = result["episodes"]
     rows = [
         ("max|H - H*|", result["H_error"], "{:.3e}"),
         ("max|K - K*|", result["K_error"], "{:.3e}"),
+        *([("max|K - K*| / max|K*|", _relative_K_error(result), "{:.3e}")] if _relative_K_error(result) else []),
         *([("excess cost J(K)/J(K*)-1", [math.inf if v is None else v for v in result["excess_cost"]],
             "{:.3e}")] if result.get("excess_cost") is not None else []),
         *([("  ... determined part of H", result["H_error_determined"], "{:.3e}")]
@@ -58,8 +73,9 @@ def format_summary(result: dict, run_dir) -> str:
     stable = result.get("closed_loop_stable")
     if stable is not None:
         excess = result.get("excess_cost") or []
-        lines.append(f"closed loop stable        {sum(stable)}/{n} episode(s) (spectral radius < 1); excess cost "
-                     f"infinite in {sum(v is None for v in excess)}")
+        finite = n - sum(v is None for v in excess)
+        lines.append(f"closed loop stable        {sum(stable)}/{n} episode(s) (spectral radius < 1); discounted "
+                     f"cost J(K) finite in {finite}/{n} (sqrt(gamma) radius < 1)")
     flagged = [(b, d) for b, d in enumerate(result.get("status_detail") or []) if d["status"] != "ok"]
     if flagged:
         lines.append("")
@@ -73,8 +89,12 @@ def format_summary(result: dict, run_dir) -> str:
         lines += ["", f"note: K* itself does not stabilize the plant in episode(s) {unstable[:MAX_FLAGGED]}: "
                   "a discounted optimum only needs sqrt(gamma) radius < 1; raise cost.gamma"]
     if result.get("K_star") is None:
-        lines += ["", "note: no model, no K*: the plant was seen only through reset/step, so H*, K*, the errors "
+        seen = "learned from a recorded log" if result.get("schedule") == "recorded" else \
+            "seen only through reset/step"
+        lines += ["", f"note: no model, no K*: the plant was {seen}, so H*, K*, the errors, the evaluation "
                   "and the closed-loop radius are n/a; give validation: {kind: state_space, A, B, C} to "
                   "compare with a model"]
-    lines += ["", f"wall time  {result['wall_time_s']:.2f} s"]
+    covers = WALL_TIME.get(result.get("schedule"), "learning and evaluation")
+    lines += ["", f"wall time  {result['wall_time_s']:.2f} s of {covers} (not counted: starting Python and "
+              "torch, building the problem and K*)"]
     return "\n".join(lines)
