@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import difflib
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -37,14 +38,19 @@ def _type_name(value) -> str:
     return type(value).__name__
 
 
+_EXPONENT_FORM = re.compile(r"^[-+]?([0-9]+\.?[0-9]*|\.[0-9]+)[eE][-+]?[0-9]+$")
+
+
 def _number(value, where):
     if isinstance(value, bool):
         raise ConfigError(f"{where}: expected a number, got a boolean ({value!r})")
     if isinstance(value, str):
-        try:                        # PyYAML reads 1e-10 (no dot) as a string
-            value = float(value)
-        except ValueError:
-            raise ConfigError(f"{where}: expected a number, got the string {value!r}") from None
+        # PyYAML (YAML 1.1) reads exponent forms such as 1e-10 or 1.0e10 as strings: those alone are
+        # read as numbers; any other string ("0.01" in quotes, "abc") is refused
+        if not _EXPONENT_FORM.match(value.strip()):
+            raise ConfigError(f"{where}: expected a number, got the string {value!r} (write it without "
+                              "quotes)")
+        value = float(value)
     if not isinstance(value, (int, float)):
         raise ConfigError(f"{where}: expected a number, got {_type_name(value)} ({value!r})")
     if not math.isfinite(value):
@@ -86,9 +92,19 @@ def _has_bool(value) -> bool:
     return isinstance(value, bool)
 
 
+def _strings(value) -> list[str]:
+    if isinstance(value, (list, tuple)):
+        return [s for v in value for s in _strings(v)]
+    return [value] if isinstance(value, str) else []
+
+
 def _array(value, where) -> np.ndarray:
     if _has_bool(value):            # numpy would read true as 1.0
         raise ConfigError(f"{where}: expected numbers, got a boolean in {_short(value)}")
+    quoted = [t for t in _strings(value) if not _EXPONENT_FORM.match(t.strip())]
+    if quoted:                      # numpy would read "0.01" as 0.01 (see _number)
+        raise ConfigError(f"{where}: expected numbers, got the string {quoted[0]!r} in {_short(value)} "
+                          "(write it without quotes)")
     try:
         arr = np.array(value, dtype=float)
     except (ValueError, TypeError):
