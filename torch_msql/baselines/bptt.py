@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from ..system.evaluation import discounted_cost
+from ..threads import default_threads
 from ..learning.base import IterationInfo, IterativeLearner, max_abs, max_abs_error
 from ..system.evaluation import cost_horizon, excited_windows
 from ..system.problem import LoopState, TrackingProblem
@@ -73,6 +74,7 @@ class BPTTLearner(IterativeLearner):
         if settings.optimizer not in OPTIMIZERS:
             raise ValueError(f"unknown optimizer {settings.optimizer!r}; choose one of {OPTIMIZERS}")
         self.problem, self.settings = problem, settings
+        default_threads()           # the command line's 1 thread, unless chosen (torch_msql.threads)
         batch, l, m = problem.batch, problem.nz, problem.plant.ninputs
         like = dict(dtype=problem.x0.dtype, device=problem.x0.device)
         K = torch.zeros(batch, m, l - m, **like) if K0 is None else K0.to(**like).expand(batch, m, l - m).clone()
