@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["num_features", "quadratic_features", "theta_to_kernel", "kernel_to_theta",
+from ..errors import ConfigError
+
+__all__ = ["num_features", "check_samples", "quadratic_features", "theta_to_kernel", "kernel_to_theta",
            "quadratic_form", "greedy_gain"]
 
 
@@ -25,6 +27,15 @@ def default_samples(l: int) -> int:
     l(l+1)/2 unknowns of H, else the unknowns plus 10."""
     f = num_features(l)
     return PAPER_ROWS if f <= PAPER_ROWS else f + 10
+
+
+def check_samples(samples: int, l: int) -> None:
+    """The least squares of eq. 31-33 need at least one row per unknown of H: else a
+    :class:`ConfigError` naming ``learner.samples`` (``LearnerSettings.samples``)."""
+    nf = num_features(l)
+    if samples < nf:
+        raise ConfigError(f"learner.samples: {samples} rows cannot determine the {nf} unknowns of H "
+                          f"(l = {l}); set learner.samples (LearnerSettings.samples) >= {nf}")
 
 
 def quadratic_features(z: torch.Tensor) -> torch.Tensor:

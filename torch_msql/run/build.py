@@ -15,10 +15,10 @@ import torch
 
 from ..baselines.bptt import BPTTLearner, BPTTSettings
 from ..baselines.identify import IdentifyLearner
-from ..errors import ConfigError, PlantError
+from ..errors import ConfigError
 from ..learning.base import IterativeLearner
 from ..learning.excitation import check_excitation
-from ..learning.features import default_samples, num_features
+from ..learning.features import check_samples, default_samples
 from ..learning.guard import GuardSettings, guarded
 from ..learning.hybrid import HybridLearner
 from ..learning.policy_iteration import PolicyIterationLearner, check_stabilizing
@@ -143,33 +143,6 @@ def _weight(value, size: int, key: str, like) -> torch.Tensor:
     return W
 
 
-def _spectral_radius(M: torch.Tensor) -> torch.Tensor:
-    return torch.linalg.eigvals(M).abs().amax(-1)
-
-
-def _check_stabilizable(A: torch.Tensor, B: torch.Tensor, gamma: torch.Tensor) -> None:
-    """PBH test of (sqrt(gamma) A, B): every mode with sqrt(gamma)|lambda| >= 1 must be reachable
-    from u, else no gain has a finite discounted cost (and the ARE has no stabilizing solution)."""
-    A_np, B_np = A.detach().cpu().numpy(), B.detach().cpu().numpy()
-    g_np = gamma.detach().cpu().numpy().astype(float).reshape(-1)
-    eigs = np.linalg.eigvals(A_np)                  # all episodes in one call, as each one alone
-    slow = np.nonzero((np.sqrt(g_np)[:, None] * np.abs(eigs) >= 1 - 1e-12).any(-1))[0]
-    for b in slow.tolist():                         # only episodes with a mode to test
-        a, bb, g = A_np[b], B_np[b], float(g_np[b])
-        n = a.shape[0]
-        for lam in eigs[b]:
-            if np.sqrt(g) * abs(lam) < 1 - 1e-12:
-                continue
-            M = np.concatenate([a - lam * np.eye(n), bb.astype(complex)], axis=1)
-            s = np.linalg.svd(M, compute_uv=False)
-            if s[-1] <= 1e-9 * max(s[0], 1e-300) or s.shape[0] < n:
-                raise PlantError(
-                    f"plant: (A, B) is not stabilizable under the discount (episode {b}): the mode "
-                    f"lambda = {lam:.6g} of A has sqrt(gamma)|lambda| = {np.sqrt(g) * abs(lam):.4g} >= 1 and "
-                    "u cannot move it (rank [A - lambda I, B] < n); check plant.B, or make "
-                    f"cost.gamma < {1 / abs(lam) ** 2:.4g}".replace("\n", " "))
-
-
 def build_noise(config: dict, batch: int, like) -> Noise | None:
     """The learner's measurement noise and process disturbance (None when both are zero)."""
     nc = config["noise"]
@@ -230,8 +203,14 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     exo = _build_reference(config["reference"], T, like)
     n, m, p = plant.nstates, plant.ninputs, plant.noutputs
     if exo.Cr.shape[-2] != p:
+        kind = config["plant"]["kind"]
+        outputs = {"gymnasium": "its observation", "python": "its step() output"}.get(kind, "rows of C")
+        if config["reference"]["kind"] == "sinusoid":     # Cr = [1, 0], which the user never wrote
+            raise ConfigError(f"reference: a sinusoid is one reference signal, but the {kind} plant has "
+                              f"p = {p} outputs ({outputs}); track {p} signals with reference.kind: exosystem "
+                              f"and a Cr of {p} rows, or give the plant one output")
         raise ConfigError(f"reference.Cr: gives a reference of size {exo.Cr.shape[-2]} but the plant "
-                          f"has p = {p} outputs")
+                          f"has p = {p} outputs ({outputs})")
     cost = config["cost"]
     Q = _weight(cost["Q"], p, "cost.Q", like)
     R = _weight(cost["R"], m, "cost.R", like)
@@ -262,16 +241,12 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     else:
         problem = TrackingProblem(plant, exo, Q, R, gamma, window, x0, batch=batch)
     problem.validation = _validation_problem(config, plant, exo, Q, R, gamma, batch, like, servo)
-    model = model_problem(problem)
-    if model is not None:
-        _check_model(model, window, servo)
+    # the model's assumptions (observability, window, discount, stabilizability) were checked by
+    # TrackingProblem itself (servo_problem: on the error system): the plant's, or the validation model's
     problem.noise = build_noise(config, batch, like)
-    nf = num_features(problem.nz)
-    if config["learner"]["samples"] is None:      # null: the unknowns plus 10, written back
+    if config["learner"]["samples"] is None:      # null: see default_samples; written back
         config["learner"]["samples"] = default_samples(problem.nz)
-    if config["learner"]["samples"] < nf:
-        raise ConfigError(f"learner.samples: {config['learner']['samples']} rows cannot determine "
-                          f"the {nf} unknowns of H (l = {problem.nz}); set learner.samples >= {nf}")
+    check_samples(config["learner"]["samples"], problem.nz)   # every method, as the learners do
     return problem
 
 
@@ -300,31 +275,6 @@ def _check_servo_config(config: dict, plant) -> None:
     if method in ("critic", "bptt"):
         raise ConfigError(f"cost.formulation: servo is learned by value_iteration, policy_iteration, hybrid or "
                           f"identify; learner.method {method} supports only cost.formulation: lqt")
-
-
-def _check_model(problem: TrackingProblem, window: int, servo: bool = False) -> None:
-    """The method's assumptions, on the model: observability, window, discount, stabilizability."""
-    plant, exo, gamma = problem.plant, problem.exo, problem.gamma
-    what = "the servo error system's (Ce, Ae)" if servo else "(A, C)"
-    index = observability_index(plant.A, plant.C)
-    if (index == 0).any():
-        b = int(torch.nonzero(index == 0)[0])
-        raise PlantError(f"plant: {what} is not observable (episode {b}); the state cannot be "
-                         "reconstructed from input/output data, so output feedback cannot learn it")
-    if window < int(index.max()):
-        raise ConfigError(f"learner.window: {window} is shorter than the observability index "
-                          f"{int(index.max())} of {what}; set learner.window >= {int(index.max())}")
-    if exo.nstates == 0:                # the servo error system: no reference to discount
-        _check_stabilizable(plant.A, plant.B, gamma)
-        return
-    rho = torch.sqrt(gamma) * _spectral_radius(exo.F)
-    if (rho >= 1 - 1e-12).any():
-        b = int(torch.nonzero(rho >= 1 - 1e-12)[0])
-        raise PlantError(f"cost.gamma: sqrt(gamma) F is not stable (episode {b}: spectral radius "
-                         f"{float(rho[b]):.6f}); the discounted cost of tracking is infinite. Use "
-                         "gamma < 1 for a persistent reference such as a sinusoid, or cost.formulation: servo "
-                         "(gamma 1 allowed)")
-    _check_stabilizable(plant.A, plant.B, gamma)
 
 
 def build_ground_truth(problem: TrackingProblem) -> GroundTruth | None:

@@ -49,6 +49,8 @@ class RunController(NamedTuple):
     nexo: int                 # q
     dt: float | None          # sampling period, s (None: the run has none)
     episode: int
+    status: str | None = None     # the episode's final status (None: result.json gives none)
+    run_state: str | None = None  # completed, interrupted or failed
     internal_model: tuple | None = None   # servo: (a (d,), Cr (p, q)); lqt: None
 
 
@@ -119,6 +121,7 @@ def load_run_controller(run_dir: str | Path, episode: int = 0) -> RunController:
         raise ConfigError(f"{where}: episode {episode}'s K holds NaN or Inf (status "
                           f"{(result.get('status') or ['?'] * batch)[episode]!r}); nothing to export")
     N = int(config["learner"]["window"])
+    status = (result.get("status") or [None] * batch)[episode]
     im = result.get("internal_model")
     if result.get("formulation") == "servo":      # K acts on [vbar; ebar]; w enters through e
         if not im:
@@ -129,14 +132,23 @@ def load_run_controller(run_dir: str | Path, episode: int = 0) -> RunController:
         if nzp != (m + p) * N:
             raise ConfigError(f"{where}: K has {nzp} columns, but the servo window needs (m + p) N = "
                               f"{(m + p) * N}; config.yaml and result.json do not belong together")
-        return RunController(K[episode], N, p, q, _period(config, episode), episode, (a, Cr))
+        return RunController(K[episode], N, p, q, _period(config, episode), episode, status,
+                             result.get("run_state"), (a, Cr))
     q = _nexo(config, result, where)
     p, rest = divmod(nzp - q, N)
     p -= m
     if rest or p < 1:
         raise ConfigError(f"{where}: K has {nzp} columns, which (m + p) N + q cannot give with m = {m}, "
                           f"N = {N}, q = {q}; config.yaml and result.json do not belong together")
-    return RunController(K[episode], N, p, q, _period(config, episode), episode)
+    return RunController(K[episode], N, p, q, _period(config, episode), episode, status, result.get("run_state"))
+
+
+def warning_line(c: RunController) -> str | None:
+    """One line when the exported gain is not a finished run's ``ok`` (None when it is)."""
+    if c.status == "ok" and c.run_state == "completed":
+        return None
+    return (f"warning: episode {c.episode}'s status is {c.status or 'unknown'} (run_state {c.run_state or 'unknown'}), "
+            "not ok: the exported controller is the gain that run ended with, not a converged one")
 
 
 def controller_from_result(run_dir: str | Path, episode: int = 0):
@@ -186,6 +198,9 @@ def _export(args) -> int:
     print(f"wrote {args.out}: episode {c.episode}'s {'servo ' if c.internal_model is not None else ''}controller, "
           f"{states} states, inputs y (p = {c.noutputs}) and w (q = {c.nexo}), output u (m = {c.K.shape[0]}), "
           f"dt = {'unspecified' if c.dt is None else f'{c.dt:g} s'}")
+    warning = warning_line(c)
+    if warning is not None:
+        print(warning, file=sys.stderr)
     return 0
 
 

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ..errors import PlantError
+from .assumptions import check_assumptions
 from .exosystem import Exosystem
 from .plant import LinearPlant
 from .problem import TrackingProblem
@@ -263,7 +264,9 @@ def servo_problem(plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, 
     s0, _ = error_initial_state(A, C, F, Cr, model.a, x0, w0)
     errors = LinearPlant(Ae, Be, Ce)
     errors.sampling_period = plant.sampling_period
-    problem = TrackingProblem(errors, no_reference(batch, plant.noutputs, like), Q, R, gamma, window, s0, batch=batch)
+    no_ref = no_reference(batch, plant.noutputs, like)
+    problem = TrackingProblem(errors, no_ref, Q, R, gamma, window, s0, batch=batch, check=False)
+    check_assumptions(problem.plant, problem.exo, problem.gamma, window, what="the servo error system's (Ce, Ae)")
     true_plant = LinearPlant(A, B, C)
     true_plant.sampling_period = plant.sampling_period
     problem.servo = ServoParts(model, true_plant, Exosystem(F, w0, Cr), x0)
