@@ -52,15 +52,24 @@ def test_script_and_config_get_the_same_one_line_error(script, overrides, fragme
     assert type(from_script.value) is type(from_config.value)
 
 
-def test_learner_settings_defaults_refuse_too_few_rows():
-    """LearnerSettings() has 30 rows; a third-order plant with window 3 has l = 9, 45 unknowns."""
+def test_learner_settings_defaults_take_enough_rows_and_too_few_are_refused():
+    """A third-order plant with window 3 has l = 9, 45 unknowns. LearnerSettings() (samples None)
+    takes the unknowns plus 10 rows and learns K*; 30 rows asked for are refused in one line."""
     rng = np.random.default_rng(0)
     plant = tm.LinearPlant(0.5 * np.eye(3) + 0.1 * rng.standard_normal((3, 3)), rng.standard_normal((3, 1)),
                            rng.standard_normal((1, 3)))
     problem = tm.TrackingProblem(plant, tm.Exosystem.sinusoid(5.0, 1.0, 0.0, 0.01), 1.0, 0.1, 0.8, 3)
     assert problem.nz == 9
+    probing = tm.Probing("gaussian", 0.05, 1, 1, seed=0)
     with pytest.raises(ConfigError, match=r"learner.samples: 30 rows cannot determine the 45 unknowns"):
-        tm.MultistepQLearner(problem, tm.LearnerSettings(), tm.Probing("paper", 0.001, 1, 1, seed=0))
+        tm.MultistepQLearner(problem, tm.LearnerSettings(samples=30), probing)
+    learner = tm.MultistepQLearner(problem, tm.LearnerSettings(max_iterations=200), probing)
+    assert learner.settings.samples == 55
+    while not learner.done:
+        learner.step()
+    K_star = problem.ground_truth().K
+    assert learner.status() == ["ok"]
+    assert float((learner.K - K_star).abs().max() / K_star.abs().max()) <= 1e-6
 
 
 def test_float32_plant_is_computed_in_float64_and_learns_K_star():
