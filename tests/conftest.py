@@ -49,3 +49,15 @@ def paper_problem() -> tm.TrackingProblem:
     plant = tm.LinearPlant.ups_inverter()
     ref = tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4)
     return tm.TrackingProblem(plant, ref, 0.1, 0.001, 0.009, 2)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _no_run_figures():
+    """Runs in the tests draw no tracking figure unless a test asks for one (logging.figures: true):
+    matplotlib's PDF and PNG cost about 2 s a run, which hundreds of runs would pay for nothing.
+    The figure's own tests (tests/servo/test_servo_runs.py) set it."""
+    from torch_msql.run.config import SCHEMA
+    field = SCHEMA.fields["logging"].fields["figures"]
+    default, field.default = field.default, False
+    yield
+    field.default = default

@@ -305,7 +305,7 @@ def load_step_figure(result: dict, unit="V"):
     return fig
 
 
-def save(fig, path: str | Path, close: bool = True) -> Path:
+def save(fig, path: str | Path, close: bool = True, dpi: int = DPI) -> Path:
     """Write ``fig`` as ``path`` (a PNG at 300 dpi, 256-colour palette: line plots lose nothing
     visible and the file is about a third of the size) and beside it as a PDF of the same name
     (vector, for print); returns the PNG's path."""
@@ -314,10 +314,10 @@ def save(fig, path: str | Path, close: bool = True) -> Path:
     with plt.rc_context(SAVE_STYLE):
         fig.savefig(path.with_suffix(".pdf"), format="pdf")
     buffer = io.BytesIO()
-    fig.savefig(buffer, dpi=DPI, format="png")
+    fig.savefig(buffer, dpi=dpi, format="png")
     image = Image.open(buffer).convert("RGB")
     image.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(
-        path, optimize=True, dpi=(DPI, DPI))
+        path, optimize=True, dpi=(dpi, dpi))
     if close:
         plt.close(fig)
     return path

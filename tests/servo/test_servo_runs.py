@@ -234,7 +234,8 @@ def test_fit_learns_the_servo_controller_from_a_log(method, tmp_path):
     log = _inverter_log(tmp_path / "log.csv", 400)
     cfg = {"name": "fitservo", "cost": {"Q": 0.1, "R": 1e-3, "gamma": 1.0, "formulation": "servo"},
            "learner": {"method": method, "max_iterations": 300, "tol": 1e-12},
-           "validation": {"kind": "ups_inverter"}, "logging": {"tensorboard": False, "figures": False}}
+           "validation": {"kind": "ups_inverter"},
+           "logging": {"tensorboard": False, "figures": method == "identify"}}    # fit draws it too
     path = tmp_path / "fit.yaml"
     path.write_text(yaml.safe_dump(cfg))
     run_dir = tmp_path / "run"
@@ -247,12 +248,14 @@ def test_fit_learns_the_servo_controller_from_a_log(method, tmp_path):
     A, B = _zoh(Ac, Bc, 1e-4)
     F, w0, Cr = _reference({"kind": "sinusoid", "freq_hz": 50.0, "amplitude": 1.0}, 1e-4)
     assert closed_loop_ratio(tmp_path / "c.npz", A, B, np.asarray(C), F, w0, Cr, 4000, 2000) <= 1e-9
+    assert (run_dir / "tracking.png").is_file() == (method == "identify")
 
 
 def test_train_and_fit_draw_the_tracking_figure(tmp_path):
     """tracking.png and .pdf in the run folder (y and r of the learned K and K*), and the image in
     TensorBoard's events."""
     cfg = resolve_config(load_config(ROOT / "configs" / "servo.yaml"))
+    cfg["logging"]["figures"] = True                 # off by default in the tests (conftest.py)
     run_experiment(cfg, root=tmp_path / "runs", echo=False)
     (run_dir,) = (tmp_path / "runs").iterdir()
     assert (run_dir / "tracking.png").stat().st_size > 10_000 and (run_dir / "tracking.pdf").is_file()

@@ -17,6 +17,9 @@ from ..system.tracking import plot_steps, tracking_trajectory
 __all__ = ["write_tracking_figure", "FIGURE"]
 
 FIGURE = "tracking"
+# A screen's resolution: the run folder's picture is looked at, not printed (the PDF is vector);
+# at the report's 300 dpi it cost seconds a run.
+DPI = 120
 
 
 def _period(problem) -> float | None:
@@ -45,7 +48,7 @@ def write_tracking_figure(run_dir: Path, config: dict, model, K: torch.Tensor, K
     title = f"{config['name']}: tracking of r by y ({config['cost'].get('formulation', 'lqt')}, episode 0)"
     unit = "V" if model_kind == "ups_inverter" else ""
     fig = figures.run_tracking_figure(t, r[0], ys, unit=unit, time_unit="s" if T else "samples", title=title)
-    path = figures.save(fig, Path(run_dir) / FIGURE)
+    path = figures.save(fig, Path(run_dir) / FIGURE, dpi=DPI)
     if tensorboard:
         figures.to_tensorboard(run_dir, {f"eval/{FIGURE}": path})
     return path

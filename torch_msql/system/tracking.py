@@ -132,7 +132,7 @@ def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
 
 
 # The plotted trajectory: the transient and a few periods of the reference, within these bounds.
-PLOT_MIN, PLOT_MAX = 200, 4000
+PLOT_MIN, PLOT_MAX = 200, 1500
 
 
 def plot_steps(problem: TrackingProblem, K: torch.Tensor) -> int:

@@ -129,7 +129,11 @@ class DataRecorder:
         """The check on what was recorded (None: nothing was)."""
         if not self.phi:
             return None
-        return prediction_residual(model, torch.stack(self.phi, 1), torch.stack(self.y, 1))
+        phi, y = torch.stack(self.phi, 1), torch.stack(self.y, 1)
+        # a NaN or Inf the plant gave is the monitor's (non_finite), not a model mismatch: its rows
+        # become zero, which changes neither least squares nor the ratio of the two RMS
+        finite = (torch.isfinite(phi).all(-1) & torch.isfinite(y).all(-1)).unsqueeze(-1)
+        return prediction_residual(model, torch.where(finite, phi, 0.0), torch.where(finite, y, 0.0))
 
 
 @contextlib.contextmanager
