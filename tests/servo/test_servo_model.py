@@ -144,13 +144,14 @@ def test_optimal_servo_controller_tracks_and_tracking_ratio_agrees():
 
 
 def test_lqt_tracking_ratio_matches_a_long_rollout():
-    """The lqt loop's steady-state RMS(e)/RMS(r) (closed form start, sampled average) against the
-    plain rollout of the paper's K* over 100 periods after 2000 samples of transient."""
+    """The lqt loop's steady-state RMS(e)/RMS(r) (closed form start, sampled average over 100
+    periods) against the plain rollout of the paper's K* over 10 periods after 2000 samples of
+    transient (radius 0.89: 1e-100 of it is left)."""
     plant = tm.LinearPlant.ups_inverter()
     ref = tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4)
     problem = tm.TrackingProblem(plant, ref, 0.1, 1e-3, 0.5, 2)
     K = problem.ground_truth().K
-    out = tm.rollout(problem, K, 22000)
+    out = tm.rollout(problem, K, 4000)
     e, r = out.e[0, 2000:].numpy(), out.r[0, 2000:].numpy()
     plain = np.sqrt((e ** 2).mean() / (r ** 2).mean())
     # both average whole periods (200 samples each) of a settled loop: equal to rounding

@@ -107,6 +107,7 @@ def test_textbook_plants_learn_K_star_and_track(name, tmp_path):
     assert closed_loop_ratio(npz, A, B, np.asarray(plant["C"], float), F, w0, Cr, 6000, 1250) <= 1e-9
 
 
+@pytest.mark.slow
 def test_servo_keeps_tracking_after_a_load_step_where_lqt_drifts(tmp_path):
     """The inverter's Ro halved (50 -> 25 ohm) after learning, no relearning: the servo controller
     still tracks (internal model), the lqt controller of configs/paper.yaml tracks worse."""
@@ -178,6 +179,7 @@ def _hidden_validation(seeds):
     return {"kind": "state_space", **{k: [M.tolist() for M in Ms] for k, Ms in zip("ABC", (A, B, C))}}, (A, B, C)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plant, learner", [
     ({"kind": "python", "target": "hidden_plants:make_batch", "kwargs": {"seeds": [0, 1]}}, {}),
     # one physical trajectory per env (no save/restore): bursts, with beta 1 (beta 4's longer
@@ -224,6 +226,7 @@ def _inverter_log(path: Path, samples: int, seed: int = 0) -> Path:
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["value_iteration", "identify"])
 def test_fit_learns_the_servo_controller_from_a_log(method, tmp_path):
     """torch-msql fit under servo: the log's u becomes v = phi(q) u with phi from the fitted reference
@@ -251,8 +254,8 @@ def test_fit_learns_the_servo_controller_from_a_log(method, tmp_path):
     assert (run_dir / "tracking.png").is_file() == (method == "identify")
 
 
-def test_train_and_fit_draw_the_tracking_figure(tmp_path):
-    """tracking.png and .pdf in the run folder (y and r of the learned K and K*), and the image in
+def test_train_draws_the_tracking_figure(tmp_path):
+    """tracking.png and .pdf in the run folder (y and r of the learned K and K*; fit: in the fit test), and the image in
     TensorBoard's events."""
     cfg = resolve_config(load_config(ROOT / "configs" / "servo.yaml"))
     cfg["logging"]["figures"] = True                 # off by default in the tests (conftest.py)
