@@ -100,7 +100,7 @@ class LearnerSettings:
     # one-step value iteration only (beta 0, .kept_rows): keep the rows of every collection
     # ("all"), of the last N ("window N") or none; with kept rows each collection is followed by
     # sweeps to the fixed point on them. auto: all where that is exact, none elsewhere.
-    reuse: str = "auto"
+    reuse: str = "none"
 
 
 class MultistepQLearner(IterativeLearner):

@@ -333,10 +333,11 @@ SCHEMA = Section(doc="top level", fields={
         "estimator": Field(as_str, "lstsq", "Bellman least squares: lstsq (ordinary), iv (instrumental "
                            "variables: lagged windows and the probing; consistent under measurement noise, "
                            "needs window_start or every_step)", choices=("lstsq", "iv")),
-        "reuse": Field(as_reuse, "auto", "value_iteration with one-step targets (beta 0): keep the rows of "
+        "reuse": Field(as_reuse, "none", "value_iteration with one-step targets (beta 0): keep the rows of "
                        "every collection (all), of the last N (window N) or none, and after each collection "
                        "sweep value iteration to its fixed point on them (max_iterations counts collections); "
-                       "auto: all where exact (beta 0, lstsq), else none"),
+                       "auto: all where exact (beta 0, lstsq), else none. none (the paper's one-step VI, fresh "
+                       "rows each iteration) is the default so that beta 0 stays the paper's baseline"),
         "cond_limit": Field(as_float, 1e12, "condition number above which an episode is flagged", bounds=POS),
         "divergence_limit": Field(as_float, 1e6, "an episode whose measured signals exceed this many times "
                                   "their size after the warm-up is flagged diverged and frozen",
