@@ -44,10 +44,31 @@ LQT_TRACKS = 0.05
 
 def _average_steps(F: torch.Tensor) -> int:
     """A hundred periods of the slowest oscillation of ``F (batch, q, q)`` (MIN_AVERAGE at least)."""
-    angles = torch.linalg.eigvals(F).angle().abs() if F.shape[-1] else torch.zeros(1)
-    slow = angles[angles > 1e-12]
-    period = 2 * math.pi / float(slow.min()) if len(slow) else 1.0
-    return int(min(MAX_AVERAGE, max(MIN_AVERAGE, round(100 * period))))      # whole periods where it has one
+    return int(_episode_average_steps(F).max())
+
+
+def _episode_average_steps(F: torch.Tensor) -> torch.Tensor:
+    """:func:`_average_steps` of each episode alone ``(batch,)``, so that an episode's ratio does not
+    depend on the others in its batch (a shard equals the whole sweep bit for bit)."""
+    counts = []
+    for Fb in F:
+        angles = torch.linalg.eigvals(Fb).angle().abs() if Fb.shape[-1] else torch.zeros(1)
+        slow = angles[angles > 1e-12]
+        period = 2 * math.pi / float(slow.min()) if len(slow) else 1.0
+        counts.append(int(min(MAX_AVERAGE, max(MIN_AVERAGE, round(100 * period)))))  # whole periods
+    return torch.tensor(counts, dtype=torch.long)
+
+
+def _power_times(G: torch.Tensor, X: torch.Tensor, exponents: torch.Tensor) -> torch.Tensor:
+    """``G^a X`` for each episode's own ``a`` (``exponents (batch,)``), by binary powering."""
+    out, P, e = X, G, exponents.to(G.device).clone()
+    while bool((e > 0).any()):
+        bit = (e & 1).bool().reshape(-1, 1, 1)
+        out = torch.where(bit, P @ out, out)
+        e = e >> 1
+        if bool((e > 0).any()):
+            P = P @ P
+    return out
 
 
 def servo_loop(problem: TrackingProblem, K: torch.Tensor):
@@ -79,11 +100,24 @@ def _lqt_loop(problem: TrackingProblem, K: torch.Tensor):
     return G, parts.Ce, Er, flatten_state(warm_start(problem)), None
 
 
-def _tail_sums(G: torch.Tensor, maps, X: torch.Tensor, count: int) -> list[torch.Tensor]:
-    """``sum_{k<count} |M G^k X|^2`` ``(batch,)`` for each ``M (batch, p, D)`` of ``maps``, from the
-    samples themselves, BLOCK steps per product (``[M; M G; ...] X``). Not as a quadratic form of
-    a Gramian: a servo loop's e is the small difference of large terms, and the Gramian's rounding
-    (eps times its size) would swamp it."""
+def _aligned(G, Ee, Er, X0):
+    """The loop padded with zero states to a multiple of 8 doubles (64 bytes), so that every
+    episode's blocks are alike at any position in any batch: BLAS rounds differently on
+    differently aligned blocks, and a shard's ratio must equal the whole batch's bit for bit
+    (as :class:`.fused.FusedLoop` and the least squares are padded)."""
+    D = G.shape[-1]
+    pad = -(-D // 8) * 8 - D
+    if pad == 0:
+        return G, Ee, Er, X0
+    F = torch.nn.functional.pad
+    return F(G, (0, pad, 0, pad)), F(Ee, (0, pad)), F(Er, (0, pad)), F(X0, (0, pad))
+
+
+def _tail_sums(G: torch.Tensor, maps, X: torch.Tensor, counts: torch.Tensor) -> list[torch.Tensor]:
+    """``sum_{k<count} |M G^k X|^2`` ``(batch,)`` for each ``M (batch, p, D)`` of ``maps`` and each
+    episode's ``counts (batch,)``, from the samples themselves, BLOCK steps per product (``[M; M G;
+    ...] X``). Not as a quadratic form of a Gramian: a servo loop's e is the small difference of
+    large terms, and the Gramian's rounding (eps times its size) would swamp it."""
     stacked, P = [], torch.eye(G.shape[-1], dtype=G.dtype, device=G.device).expand_as(G)
     for _ in range(BLOCK):
         stacked.append(P)
@@ -92,13 +126,15 @@ def _tail_sums(G: torch.Tensor, maps, X: torch.Tensor, count: int) -> list[torch
     D = G.shape[-1]
     blocks = [torch.cat([M @ powers[:, i * D:(i + 1) * D] for i in range(BLOCK)], -2) for M in maps]
     sums = [torch.zeros(G.shape[0], dtype=G.dtype, device=G.device) for _ in maps]
-    done = 0
+    counts = counts.to(G.device)
+    done, count = 0, int(counts.max())
     while done < count:
-        take = min(BLOCK, count - done)
+        take = (counts - done).clamp(0, BLOCK)                           # (batch,) samples left here
         for total, block in zip(sums, blocks):
             p = block.shape[-2] // BLOCK
-            total += (block[:, :take * p] @ X).pow(2).sum((-1, -2))
-        X, done = P @ X, done + take
+            rows = torch.arange(BLOCK * p, device=G.device) < (take * p).unsqueeze(-1)      # (batch, rows)
+            total += torch.where(rows.unsqueeze(-1), block @ X, 0.0).pow(2).sum((-1, -2))
+        X, done = P @ X, done + BLOCK
     return sums
 
 
@@ -121,12 +157,13 @@ def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
         settles = torch.isfinite(rho) & (rho < 1)
         if not bool(settles.any()):
             return ratio.cpu()
-        slowest = float(rho[settles].max())
-        start = MAX_STEPS if slowest <= 0 else min(MAX_STEPS, math.ceil(math.log(TRANSIENT) / math.log(slowest)))
-        start = max(start, 1)
-        count = _average_steps(F)
-        Xa = torch.linalg.matrix_power(G, start) @ X0.unsqueeze(-1)                 # (batch, D, 1)
-        sums = _tail_sums(G, (Ee, Er), Xa, count)
+        G, Ee, Er, X0 = _aligned(G, Ee, Er, X0)
+        # each episode's own transient and average, so that its ratio is the same in any batch
+        safe = torch.where(settles, rho, torch.full_like(rho, 0.5)).clamp(1e-300, 1 - 1e-16).double().cpu()
+        start = torch.ceil(math.log(TRANSIENT) / torch.log(safe)).clamp(1, MAX_STEPS).long()
+        counts = _episode_average_steps(F.expand(problem.batch, -1, -1))
+        Xa = _power_times(G, X0.unsqueeze(-1), start)                                 # (batch, D, 1)
+        sums = _tail_sums(G, (Ee, Er), Xa, counts)
         value = (sums[0] / sums[1].clamp_min(torch.finfo(G.dtype).tiny)).sqrt()
         return torch.where(settles, value, ratio).cpu().double()
 
