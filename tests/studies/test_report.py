@@ -124,9 +124,9 @@ def test_report_command_on_a_config_that_is_not_the_papers(tmp_path, monkeypatch
     text = (out / "report.md").read_text()
     numbers = json.loads((out / "report.json").read_text())
     assert "paper reproduced" not in text.splitlines()[0]
-    for key in ("paper", "ro_sweep", "load_step"):
+    for key in ("paper", "ro_sweep", "load_step", "tracking"):    # tracking: the inverter's Ro step
         assert "skipped" in numbers[key], key
-    assert text.count("Skipped: ") == 3
+    assert text.count("Skipped: ") == 4
     for heading in ("## (b)", "## (c)", "## (c')", "## (d)", "## (e)", "stabilizing start"):
         assert heading in text
     assert numbers["bursts"]["features"] == 78           # l = 2*2 + 2*2 + 2 + 2 = 12 entries of z
