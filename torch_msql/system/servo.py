@@ -245,6 +245,13 @@ def reference_peak(exo: Exosystem, steps: int = PEAK_STEPS) -> torch.Tensor:
     return peak
 
 
+def _growth_test(problem: TrackingProblem, exo: Exosystem) -> None:
+    """The servo problem's growth test: its errors (ebar's columns of z) against the reference's peak."""
+    N, m, p = problem.window, problem.plant.ninputs, problem.plant.noutputs
+    problem.growth_columns = torch.arange(N * m, N * (m + p))
+    problem.signal_scale = reference_peak(exo)
+
+
 def servo_problem(plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, x0=None,
                   batch: int | None = None) -> TrackingProblem:
     """The servo formulation of tracking ``exo`` with ``plant``: a :class:`TrackingProblem` whose plant
@@ -270,9 +277,7 @@ def servo_problem(plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, 
     true_plant = LinearPlant(A, B, C)
     true_plant.sampling_period = plant.sampling_period
     problem.servo = ServoParts(model, true_plant, Exosystem(F, w0, Cr), x0)
-    N, m, p = window, plant.ninputs, plant.noutputs
-    problem.growth_columns = torch.arange(N * m, N * (m + p))
-    problem.signal_scale = reference_peak(Exosystem(F, w0, Cr))
+    _growth_test(problem, Exosystem(F, w0, Cr))
     return problem
 
 
@@ -336,7 +341,5 @@ def black_box_servo_problem(plant, exo: Exosystem, Q, R, gamma, window: int, bat
     like = dict(dtype=plant.dtype, device=plant.device)
     problem = TrackingProblem(errors, no_reference(batch, plant.noutputs, like), Q, R, gamma, window, batch=batch)
     problem.servo = ServoParts(model, None, Exosystem(F, w0, Cr), None)
-    N, m, p = window, plant.ninputs, plant.noutputs
-    problem.growth_columns = torch.arange(N * m, N * (m + p))
-    problem.signal_scale = reference_peak(Exosystem(F, w0, Cr))
+    _growth_test(problem, Exosystem(F, w0, Cr))
     return problem
