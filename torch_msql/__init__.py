@@ -34,8 +34,11 @@ from .system.reconstruction import Window, WindowedReconstruction, observability
 from .learning.status import Status
 from .system.riccati import GroundTruth, ground_truth
 from .run.export import controller_from_result
+from .run.learn import learn
+from .run.result import Result
 
 __all__ = [
+    "learn", "Result",
     "ConfigError", "MsqlInputError", "NumericalError", "PlantError", "RiccatiError",
     "Exosystem", "LinearPlant", "zero_order_hold", "TrackingProblem", "LoopState",
     "Plant", "BlackBoxPlant", "LinearSimulator", "controller_from_result",

@@ -28,8 +28,8 @@ __all__ = ["COMMANDS", "main"]
 
 # name -> (module with main(argv), one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "train": ("torch_msql.run.experiment", "learn a tracking controller from a config"),
-    "resume": ("torch_msql.run.experiment", "continue an interrupted run: torch-msql resume DIR"),
+    "train": ("torch_msql.run.train_command", "learn a tracking controller from a config"),
+    "resume": ("torch_msql.run.train_command", "continue an interrupted run: torch-msql resume DIR"),
     "online": ("torch_msql.run.online", "learn, detect a plant change and relearn"),
     "fit": ("torch_msql.run.fit", "learn from a recorded log (CSV, NPZ, Parquet): --config CFG --data FILE"),
     "export": ("torch_msql.run.export", "a run's learned controller as NPZ matrices: --run-dir D --out FILE.npz"),

@@ -105,7 +105,7 @@ def test_policy_iteration_refuses_an_unstable_start():
 
 
 def test_policy_iteration_refusal_is_exit_status_2(tmp_path, capsys):
-    from torch_msql.run.experiment import main
+    from torch_msql.run.train_command import main
     import yaml
     path = tmp_path / "pi.yaml"
     path.write_text(yaml.safe_dump(_config(method="policy_iteration")))

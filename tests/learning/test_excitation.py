@@ -34,7 +34,7 @@ def test_no_probing_is_refused(change, key):
 
 
 def test_no_probing_exits_2_and_writes_nothing(tmp_path, capsys):
-    from torch_msql.run.experiment import main
+    from torch_msql.run.train_command import main
     path = tmp_path / "none.yaml"
     path.write_text(yaml.safe_dump(apply_overrides(resolve_config(PAPER),
                                                    {"learner.exploration.signal": "none"})))

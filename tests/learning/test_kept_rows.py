@@ -167,11 +167,11 @@ def test_reuse_values_and_auto():
 
 
 def test_config_refuses_multistep_reuse_with_exit_2(tmp_path, capsys):
-    from torch_msql.run import experiment
+    from torch_msql.run import train_command
     cfg = tmp_path / "c.yaml"
     cfg.write_text("learner: {reuse: all, max_iterations: 1}\nplant: {kind: ups_inverter}\n"
                    "reference: {kind: sinusoid}\nlogging: {tensorboard: false, progress: never}\n")
-    code = experiment.main(["--config", str(cfg), "--run-dir", str(tmp_path / "run")])
+    code = train_command.main(["--config", str(cfg), "--run-dir", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "learner.beta: 0" in err and len(err.splitlines()) == 1
 

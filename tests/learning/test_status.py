@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import torch_msql.learning.value_iteration as learner_module
-from torch_msql.run import experiment as train
+from torch_msql.run import train_command as train
 from torch_msql.run.build import build_ground_truth, build_learner, build_problem
 from torch_msql.run.config import resolve_config
 from torch_msql.learning.features import num_features

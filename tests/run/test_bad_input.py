@@ -16,7 +16,7 @@ import pytest
 import torch
 import yaml
 
-from torch_msql.run import experiment as train
+from torch_msql.run import train_command as train
 
 ROOT = Path(__file__).resolve().parents[2]
 DELETE = object()

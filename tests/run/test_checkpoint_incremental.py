@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from torch_msql.run import checkpoint
-from torch_msql.run import experiment as train
+from torch_msql.run import experiment
+from torch_msql.run import train_command as train
 from torch_msql.run.config import resolve_config
 
 RAW = {
@@ -29,7 +30,7 @@ RAW = {
 
 
 def _strip(result: dict) -> dict:
-    return {k: v for k, v in result.items() if k not in train.TIMING_FIELDS}
+    return {k: v for k, v in result.items() if k not in experiment.TIMING_FIELDS}
 
 
 def _read(run_dir: Path) -> dict:
@@ -52,7 +53,7 @@ def _interrupted(run_dir: Path, j: int, on_saved=None):
         if record["iteration"] == j:
             os.kill(os.getpid(), signal.SIGINT)
 
-    with pytest.raises(train.RunInterrupted):
+    with pytest.raises(experiment.RunInterrupted):
         train.run_experiment(resolve_config(RAW), run_dir, echo=False, on_iteration=hook)
     return sizes
 
@@ -164,7 +165,7 @@ def test_resume_from_compacted_checkpoints_equals_the_uninterrupted_run(tmp_path
         if record["iteration"] == 2:
             os.kill(os.getpid(), signal.SIGINT)
 
-    with pytest.raises(train.RunInterrupted):
+    with pytest.raises(experiment.RunInterrupted):
         train.run_experiment(resolve_config(raw), run_dir, echo=False, on_iteration=stop)
     saved = torch.load(run_dir / checkpoint.CHECKPOINT, weights_only=True)
     assert saved["learner"]["monitor"]["basis"].shape == (16, 28, 0)

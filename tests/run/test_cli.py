@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from torch_msql.run import experiment as train
+from torch_msql.run import train_command as train
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -65,7 +65,7 @@ def test_history_cost_recomputes_only_changed_gains_and_agrees_with_a_fresh_comp
     """The history's cost fields (IterationCost: J(K*) once, only the episodes whose K moved)
     equal cost_fields computed afresh on the whole batch every iteration, while episodes of the
     sweep stop at different iterations."""
-    from torch_msql.run.experiment import cost_fields
+    from torch_msql.run.result import cost_fields
     config = apply_overrides(load_config("configs/ro_sweep.yaml"), {
         "cost.gamma": [0.009 + 0.04 * i for i in range(21)], "learner.max_iterations": 30,
         "evaluation.steps": 200, "logging.progress": "never",
@@ -90,7 +90,7 @@ def test_result_cost_fields_and_radius_reuse_the_last_record_and_agree_with_a_fr
     """result.json's cost fields and closed-loop radius come from the history's last report
     (IterationCost, episodes recomputed only when their K moved): they equal cost_fields and
     closed_loop_radius computed afresh on the whole batch at the final K."""
-    from torch_msql.run.experiment import cost_fields
+    from torch_msql.run.result import cost_fields
     config = apply_overrides(load_config("configs/ro_sweep.yaml"), {
         "cost.gamma": [0.009 + 0.04 * i for i in range(21)], "learner.max_iterations": 30,
         "evaluation.steps": 200, "logging.progress": "never", "logging.tensorboard": False})

@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from torch_msql import cli
-from torch_msql.run import experiment
+from torch_msql.run import train_command
 from torch_msql.run.export import controller_from_result
 
 QUIET = ["--set", "logging.tensorboard=false", "--set", "logging.progress=never", "--set", "evaluation.steps=50"]
@@ -27,7 +27,7 @@ def runs(tmp_path_factory):
     made = {}
     for name, config, extra in (("mimo", "configs/mimo.yaml", ["--set", "cost.gamma=[0.5, 0.6, 0.7]"]),
                                 ("paper", "configs/paper.yaml", ["--set", "plant.Ro=[40.0, 60.0]"])):
-        code = experiment.main(["--config", config, "--run-dir", str(root / name), *QUIET, *extra])
+        code = train_command.main(["--config", config, "--run-dir", str(root / name), *QUIET, *extra])
         assert code == 0
         made[name] = root / name
     return made

@@ -9,7 +9,7 @@ import json
 import pytest
 import yaml
 
-from torch_msql.run import experiment as train
+from torch_msql.run import train_command as train
 from torch_msql.run import export
 from torch_msql.run.config import resolve_config
 

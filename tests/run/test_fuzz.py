@@ -20,7 +20,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torch_msql.run import experiment as train
+from torch_msql.run import train_command as train
 from torch_msql.learning.status import STATUSES
 
 pytestmark = pytest.mark.slow

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from torch_msql.errors import ConfigError
-from torch_msql.run import experiment as train
+from torch_msql.run import train_command as train
 from torch_msql.run.build import build_problem
 from torch_msql.run.config import resolve_config
 from torch_msql.run.summary import format_summary

@@ -13,7 +13,8 @@ import pytest
 import torch
 import yaml
 
-from torch_msql.run import experiment as train
+from torch_msql.run import experiment
+from torch_msql.run import train_command as train
 from torch_msql.run import rundir
 from torch_msql.run.checkpoint import GracefulStop
 from torch_msql.run.config import resolve_config
@@ -57,20 +58,20 @@ def _one_error(rc, err, fragment):
 def test_interrupt_while_wrapping_up_names_the_resumable_run(tmp_path, capsys, monkeypatch):
     """A Ctrl-C after the last iteration (during the evaluation): config.yaml and checkpoint.pt
     exist, so the message must not say "nothing was written"; exit 130, and resume completes."""
-    real = train._result
+    real = experiment.result_fields
 
     def result(*args, **kwargs):
         if args[5] == "completed":
             raise KeyboardInterrupt
         return real(*args, **kwargs)
-    monkeypatch.setattr(train, "_result", result)
+    monkeypatch.setattr(experiment, "result_fields", result)
     run_dir = tmp_path / "run"
     rc, err = _main(["--config", str(_cfg(tmp_path)), "--run-dir", str(run_dir)], capsys)
     assert rc == 130 and len(err) == 1, err
     assert "nothing was written" not in err[0]
     assert err[0].startswith("interrupted by SIGINT after iteration 4;") and "resume" in err[0]
     assert {"config.yaml", "checkpoint.pt"} <= set(os.listdir(run_dir))
-    monkeypatch.setattr(train, "_result", real)
+    monkeypatch.setattr(experiment, "result_fields", real)
     assert train.main(["--resume", str(run_dir)]) == 0
     assert json.loads((run_dir / "result.json").read_text())["run_state"] == "completed"
 
@@ -78,7 +79,7 @@ def test_interrupt_while_wrapping_up_names_the_resumable_run(tmp_path, capsys, m
 def test_interrupt_before_the_run_folder_exists_writes_nothing(tmp_path, capsys, monkeypatch):
     def slow_truth(problem):
         raise KeyboardInterrupt
-    monkeypatch.setattr(train, "build_ground_truth", slow_truth)
+    monkeypatch.setattr(experiment, "build_ground_truth", slow_truth)
     monkeypatch.chdir(tmp_path)
     rc, err = _main(["--config", str(_cfg(tmp_path))], capsys)
     assert rc == 130 and err == ["interrupted by SIGINT before the run started; nothing was written"]
@@ -87,14 +88,14 @@ def test_interrupt_before_the_run_folder_exists_writes_nothing(tmp_path, capsys,
 
 def test_second_signal_while_opening_the_run_folder_removes_it(tmp_path, capsys, monkeypatch):
     """Two signals between config.yaml and the first checkpoint: no half-made run is left."""
-    real = train.save_checkpoint
+    real = experiment.save_checkpoint
 
     def save(run_dir, snap):
         if snap["iteration"] == 0:
             os.kill(os.getpid(), signal.SIGINT)
             os.kill(os.getpid(), signal.SIGINT)
         return real(run_dir, snap)
-    monkeypatch.setattr(train, "save_checkpoint", save)
+    monkeypatch.setattr(experiment, "save_checkpoint", save)
     run_dir = tmp_path / "run"
     rc, err = _main(["--config", str(_cfg(tmp_path)), "--run-dir", str(run_dir)], capsys)
     assert rc == 130 and err[-1] == "interrupted by SIGINT before the run started; nothing was written"
@@ -254,7 +255,7 @@ def _interrupted_run(tmp_path) -> Path:
     def hook(learner, record):
         if record["iteration"] == 2:
             os.kill(os.getpid(), signal.SIGINT)
-    with pytest.raises(train.RunInterrupted):
+    with pytest.raises(experiment.RunInterrupted):
         train.run_experiment(resolve_config(RAW), run_dir, echo=False, on_iteration=hook)
     return run_dir
 

@@ -11,7 +11,7 @@ import torch
 import yaml
 
 from torch_msql.errors import MsqlInputError
-from torch_msql.run import experiment as train
+from torch_msql.run import train_command as train
 from torch_msql.run.build import build_learner, build_problem
 from torch_msql.run.config import apply_overrides, resolve_config
 from torch_msql.system.riccati import ground_truth

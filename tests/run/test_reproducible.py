@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from torch_msql.run import experiment as train
+from torch_msql.run import experiment
+from torch_msql.run import train_command as train
 from torch_msql.run.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -22,7 +23,7 @@ PAPER = ROOT / "configs" / "paper.yaml"
 
 def _strip(result: dict) -> str:
     """result.json's content without the timing fields, as canonical JSON text."""
-    return json.dumps({k: v for k, v in result.items() if k not in train.TIMING_FIELDS}, sort_keys=True)
+    return json.dumps({k: v for k, v in result.items() if k not in experiment.TIMING_FIELDS}, sort_keys=True)
 
 
 def _paper():

@@ -16,7 +16,8 @@ import pytest
 import torch
 import yaml
 
-from torch_msql.run import experiment as train
+from torch_msql.run import experiment
+from torch_msql.run import train_command as train
 from torch_msql.run.config import resolve_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -37,7 +38,7 @@ RAW = {
 
 
 def _strip(result: dict) -> dict:
-    return {k: v for k, v in result.items() if k not in train.TIMING_FIELDS}
+    return {k: v for k, v in result.items() if k not in experiment.TIMING_FIELDS}
 
 
 def _read(run_dir: Path) -> dict:
@@ -69,7 +70,7 @@ def test_interrupt_then_resume_equals_uninterrupted(tmp_path, capsys, uninterrup
         seen[record["iteration"]] = (learner.H.clone(), learner.K.clone())
         _interrupt_at(j, times)(learner, record)
 
-    with pytest.raises(train.RunInterrupted) as info:
+    with pytest.raises(experiment.RunInterrupted) as info:
         train.run_experiment(resolve_config(RAW), run_dir, echo=False, on_iteration=hook)
     assert info.value.iteration == j and info.value.signal_name == "SIGINT"
     stopped = _read(run_dir)
@@ -144,7 +145,7 @@ def test_sigterm_subprocess_leaves_interrupted_run(tmp_path):
     assert torch.equal(torch.tensor(stopped["K"], dtype=torch.float64), ckpt["learner"]["K"])
     assert not list(run_dir.glob(".*.tmp"))                       # no half-written files
     j = stopped["iteration"]
-    with pytest.raises(train.RunInterrupted):
+    with pytest.raises(experiment.RunInterrupted):
         train.run_experiment(resolve_config(raw), tmp_path / "here", echo=False,
                              on_iteration=_interrupt_at(j))
     assert _read(tmp_path / "here")["history"] == stopped["history"]
@@ -258,7 +259,7 @@ def test_interrupt_inside_an_iteration_keeps_the_last_completed(tmp_path, capsys
 
     monkeypatch.setattr(learner_module.MultistepQLearner, "solve", solve)
     run_dir = tmp_path / "run"
-    with pytest.raises(train.RunInterrupted) as info:
+    with pytest.raises(experiment.RunInterrupted) as info:
         train.run_experiment(resolve_config(RAW), run_dir, echo=False)
     assert info.value.iteration == 2
     stopped = _read(run_dir)
@@ -289,7 +290,7 @@ def test_resume_keeps_the_safety_hold_state(tmp_path, capsys):
         held_before[record["iteration"]] = int(learner.safety.count.sum())
         _interrupt_at(3)(learner, record)
 
-    with pytest.raises(train.RunInterrupted):
+    with pytest.raises(experiment.RunInterrupted):
         train.run_experiment(config, tmp_path / "run", echo=False, on_iteration=hook)
     assert held_before[3] > 0                        # the checkpoint holds a nonzero safety state
     assert train.main(["--resume", str(tmp_path / "run")]) == 0

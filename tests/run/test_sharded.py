@@ -23,7 +23,7 @@ import torch
 import torch_msql.run.sharded as sharded
 from torch_msql.errors import ConfigError
 from torch_msql.learning.probing import Probing
-from torch_msql.run import experiment
+from torch_msql.run import train_command
 from torch_msql.run.build import build_learner, build_problem
 from torch_msql.run.config import apply_overrides, load_config
 from torch_msql.run.episodes import select_episodes
@@ -234,7 +234,7 @@ def test_interrupted_chunk_resumes_to_the_same_result(tmp_path, monkeypatch):
     assert json.loads((run_dir / "result.json").read_text())["run_state"] == "interrupted"
     assert json.loads((run_dir / "shards/rank_0/chunk_1/result.json").read_text())["run_state"] == "interrupted"
     assert not (run_dir / "shards/rank_0/chunk_2").exists()
-    assert experiment.main(["--resume", str(run_dir)]) == 0          # the CLI's resume path
+    assert train_command.main(["--resume", str(run_dir)]) == 0          # the CLI's resume path
     with pytest.raises(ConfigError, match="complete"):
         resume_sharded(run_dir, config)
     arrays = _npz(run_dir / "arrays.npz")

@@ -16,7 +16,7 @@ import scipy.linalg
 import torch
 import yaml
 
-from torch_msql.run import experiment as train
+from torch_msql.run import train_command as train
 from torch_msql.run import fit
 from torch_msql.run.build import build_problem
 from torch_msql.run.config import apply_overrides, resolve_config

@@ -45,17 +45,17 @@ from ..learning.features import num_features
 from ..learning.policy_iteration import PolicyIterationLearner
 from ..learning.recorded import (_windows, fit_exosystem, missing_excitation, recorded_problem,
                                  recorded_transitions)
-from ..learning.status import evaluation_limits, flag_unstable_evaluation
 from ..learning.value_iteration import MultistepQLearner
 from ..system.servo import InternalModel, carry_servo, no_reference
-from ..system.evaluation import closed_loop_radius, rollout, tracking_rms
 from ..system.problem import TrackingProblem
 from ..system.validation import mismatch_text, prediction_residual
 from .build import DTYPES, _build_plant, build_problem, initial_guess, learner_settings, resolve_device
 from .config import apply_overrides, parse_override
 from .datafile import DataError, Recording, load_recording
 from .exits import command_parser, run_main
-from .experiment import _Logger, cost_fields, set_threads, tracking_fields
+from ..threads import set_threads
+from .result import result_fields
+from .scalars import ScalarLogger
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from .summary import format_summary
 from .tracking_plot import write_tracking_figure
@@ -219,7 +219,7 @@ def _check_model_fits(vproblem: TrackingProblem, u: torch.Tensor, y: torch.Tenso
                         f"recorded from, or leave {source} out")
 
 
-class _FitLogger(_Logger):
+class _FitLogger(ScalarLogger):
     """``train``'s TensorBoard scalars; without a model no ``error/`` tags (nothing to measure
     against) rather than NaN ones."""
 
@@ -290,46 +290,15 @@ def _fit_window(config: dict, given: dict, exo, servo: bool, like) -> int:
 
 
 def _result(config, data_info: dict, learner, vproblem, truth, source, history, learn_time) -> dict:
-    """result.json: the keys of ``torch-msql train``'s result where they apply (null where they
-    need a model and the config gives none; ``truth``: the section the model is from, as in
-    train), plus ``data`` and ``exosystem_fit``."""
-    batch = learner.H.shape[0]
-    details = learner.status_details()
-    evaluation = radius = None
-    H_err = H_det = K_err = None
-    if truth is not None:
-        ev = config["evaluation"]
-        rms = _floats(tracking_rms(rollout(vproblem, learner.K, ev["steps"]).e, ev["tail"]))
-        rms_star = _floats(tracking_rms(rollout(vproblem, truth.K, ev["steps"]).e, ev["tail"]))
-        evaluation = {"steps": ev["steps"], "tail": ev["tail"], "tracking_rms": rms, "tracking_rms_star": rms_star}
-        radius = {"learned": _floats(closed_loop_radius(vproblem, learner.K)),
-                  "optimal": _floats(closed_loop_radius(vproblem, truth.K))}
-        details = flag_unstable_evaluation(details, rms, evaluation_limits(learner, vproblem),
-                                           tracking_rms_star=rms_star, radius=radius["learned"],
-                                           radius_star=radius["optimal"])
-        H_err, K_err = _floats(_max_abs(learner.H, truth.H)), _floats(_max_abs(learner.K, truth.K))
-        H_det = _floats(learner.monitor.determined_error(learner.H, truth.H))
-    return {
-        "name": config["name"], "method": config["learner"]["method"], "schedule": "recorded",
-        "run_state": "completed", "episodes": batch, "iteration": int(learner.iteration),
-        "H": _floats(learner.H), "K": _floats(learner.K),
-        "H_star": _floats(truth.H) if truth is not None else None,
-        "K_star": _floats(truth.K) if truth is not None else None,
-        "H_error": H_err, "H_error_determined": H_det, "K_error": K_err,
-        "converged": learner.converged.cpu().tolist(),
-        "status": [d["status"] for d in details], "status_detail": details,
-        "iterations": learner.iterations.tolist(), "transitions": learner.transitions.tolist(),
-        "riccati_residual": _floats(truth.residual) if truth is not None else None,
-        # the excess cost J(K)/J(K*) - 1 and the stability on the validation model, as train has them
-        **(cost_fields(vproblem, learner.K, truth) if truth is not None
-           else {"excess_cost": None, "closed_loop_stable": None}),
-        "closed_loop_radius": radius, "history": history, "evaluation": evaluation,
-        "learn_time_s": learn_time, "data": data_info,
-        "truth": source if truth is not None else None,
-        "validation": None if truth is None else {"plant": "config" if source == "plant" else source,
-                                                  "reference": data_info["reference"]},
-        **learner.result_extras(),
-    }
+    """result.json: the fields of ``torch-msql train``'s result (:func:`.result.result_fields`, judged
+    on the validation model; null where they need a model and the config gives none), plus
+    ``data`` and ``validation``."""
+    fields = result_fields(config, vproblem, truth, learner, history, "completed", learn_time,
+                           evaluate=truth is not None, schedule="recorded", source=source)
+    fields["data"] = data_info
+    fields["validation"] = None if truth is None else {"plant": "config" if source == "plant" else source,
+                                                       "reference": data_info["reference"]}
+    return fields
 
 
 def _summary(result: dict, run_dir) -> str:
@@ -412,8 +381,6 @@ def fit_recording(config: dict, given: dict, data: str | Path, run_dir: str | Pa
     learn_time = time.perf_counter() - learning
     result = _result(config, data_info, learner, vproblem, truth, truth_model(config, given)[1], history,
                      learn_time)
-    result["formulation"] = "servo" if servo else "lqt"
-    result["tracking"] = tracking_fields(vproblem, learner.K, truth)
     result["internal_model"] = None if internal is None else {
         "a": _floats(internal.a), "Cr": _floats(exo.Cr.expand(batch, -1, -1))}
     result["wall_time_s"] = time.perf_counter() - start

@@ -38,7 +38,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from .build import BLACK_BOX_KINDS, build_learner, build_probing, build_problem
 from .config import resolve_config
-from .experiment import cost_fields, internal_model_fields, tracking_fields
+from .result import cost_fields, internal_model_fields, tracking_fields
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .limits import check_data_size
 from ..errors import ConfigError

@@ -47,7 +47,8 @@ from .build import build_problem, initial_guess
 from .checkpoint import CHECKPOINT
 from .episodes import check_cuttable, split_range
 from .exits import INTERRUPTS, Interrupted, signal_name
-from .experiment import RunInterrupted, _Logger, run_experiment
+from .experiment import RunInterrupted, run_experiment
+from .scalars import ScalarLogger
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from .summary import format_summary
 
@@ -363,14 +364,14 @@ def _log_merged(run_dir: Path, config: dict, result: dict) -> None:
     """TensorBoard scalars of the whole sweep (each piece keeps its own in its folder)."""
     bptt = config["learner"]["method"] == "bptt"
     tags = SimpleNamespace(has_kernel=not bptt, schedule_tag="schedule/bptt_horizon" if bptt else "schedule/N_j")
-    logger = _Logger(run_dir, config["logging"]["tensorboard"], config, tags)
+    logger = ScalarLogger(run_dir, config["logging"]["tensorboard"], config, tags)
     for record in result["history"]:
         logger.iteration(record["iteration"], _loggable(record))
     logger.close(result)
 
 
 def _loggable(record: dict) -> dict:
-    """A merged history record for :class:`_Logger`: the None of the episodes of pieces that had
+    """A merged history record for :class:`ScalarLogger`: the None of the episodes of pieces that had
     stopped left out; the excess cost keeps its None (infinite cost) where the episode is there,
     aligned with ``closed_loop_stable``, whose None marks a stopped piece's episodes."""
     out = {k: ([v for v in vals if v is not None] or [math.nan]) if isinstance(vals, list) else vals

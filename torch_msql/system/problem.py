@@ -12,12 +12,12 @@ from typing import Callable, NamedTuple
 import torch
 from torch import nn
 
-from ..errors import PlantError
+from ..errors import MsqlInputError, PlantError
 from .assumptions import check_assumptions
 from .exosystem import Exosystem
 from .plant import LinearPlant, batched_matvec, common_dtype
 from .protocol import is_black_box
-from .reconstruction import Window, WindowedReconstruction
+from .reconstruction import Window, WindowedReconstruction, observability_index
 from .riccati import GroundTruth, ground_truth
 
 __all__ = ["LoopState", "TrackingProblem", "WindowSizes", "StepHook", "stack_states", "weight_matrix",
@@ -102,7 +102,8 @@ class TrackingProblem(WindowSizes, nn.Module):
         exo: batch of exosystems with the same batch size.
         Q: ``(batch, p, p)`` tracking-error weight. R: ``(batch, m, m)`` input weight.
         gamma: ``(batch,)`` discount in (0, 1].
-        window: N, the length of the input/output window.
+        window: N, the length of the input/output window; None: the plant's observability index
+            (at least 2), as ``learner.window: null`` in a config. A plant without a model needs it.
         x0: ``(batch, n)`` initial plant state (zeros when omitted).
         batch: the number of episodes (default: the larger of the plant's and the reference's);
             every argument above gives that many or one, shared.
@@ -120,7 +121,7 @@ class TrackingProblem(WindowSizes, nn.Module):
     ``u``) unless it asked to be innermost.
     """
 
-    def __init__(self, plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int, x0=None,
+    def __init__(self, plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int | None = None, x0=None,
                  batch: int | None = None, *, check: bool = True):
         super().__init__()
         plant, exo = _one_dtype(plant, exo)
@@ -147,6 +148,8 @@ class TrackingProblem(WindowSizes, nn.Module):
         self.register_buffer("gamma", as_batch(gamma).reshape(-1).expand(batch).clone())
         x0 = torch.zeros(batch, plant.nstates, dtype=dtype, device=device) if x0 is None else x0
         self.register_buffer("x0", as_batch(x0).expand(batch, plant.nstates).clone())
+        if window is None:
+            window = _default_window(plant)
         self.recon = WindowedReconstruction(window, plant.ninputs, plant.noutputs, exo.nstates)
         self.step_hooks: list[StepHook] = []
         if check and not is_black_box(plant):
@@ -258,3 +261,13 @@ class TrackingProblem(WindowSizes, nn.Module):
                              "give validation: {kind: state_space, A, B, C} to compare with one")
         p, e = self.plant, self.exo
         return ground_truth(p.A, p.B, p.C, e.F, e.Cr, self.Q, self.R, self.gamma, self.window)
+
+
+def _default_window(plant) -> int:
+    """``window=None``: the observability index of a plant with a model, at least 2 (0 where it is
+    unobservable: then the window check names that)."""
+    if is_black_box(plant):
+        raise MsqlInputError("window: a plant without a model needs the window given (at least its observability "
+                             "index: the number of samples that determine its state)")
+    index = int(observability_index(plant.A, plant.C).max())
+    return max(2, index) if index else plant.nstates

@@ -1,0 +1,134 @@
+"""``tm.learn`` and ``tm.Result``: the README's script, the command line's fields and errors."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+import torch_msql as tm
+from torch_msql.errors import ConfigError, MsqlInputError
+from torch_msql.run.build import build_problem
+from torch_msql.run.config import apply_overrides, resolve_config
+from torch_msql.run.experiment import run_experiment
+from torch_msql.run.result import TIMING_FIELDS
+from torch_msql.system.reconstruction import reconstruction_matrices
+
+ROOT = Path(__file__).resolve().parents[2]
+A, B, C = [[1.1, 0.3], [-0.2, 0.8]], [[0.0], [1.0]], [[1.0, 0.0]]
+CONFIG = {"name": "learn", "plant": {"kind": "state_space", "A": A, "B": B, "C": C},
+          "reference": {"kind": "sinusoid", "freq_hz": 0.05, "T": 1.0},
+          "cost": {"Q": 1.0, "R": 0.1, "gamma": 0.9}, "logging": {"tensorboard": False}}
+
+
+def _readme_script() -> str:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    block = re.search(r"<!-- learn-example:start -->\n```python\n(.*?)```\n<!-- learn-example:end -->", text, re.S)
+    assert block, "README.md lost its learn-example block"
+    return block.group(1)
+
+
+def _scipy_gain(gamma: float, window: int):
+    """K* by scipy's DARE on the augmented state X = [x; w] (SPEC section 2: independent of the
+    project's Riccati code), ``K_X (m, n + q)``, and its window form ``K_X M`` (Lemma 1)."""
+    plant, exo = tm.LinearPlant(A, B, C), tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0)
+    F, Cr = exo.F[0].numpy(), exo.Cr[0].numpy()
+    a, b, c = (np.array(M, dtype=float) for M in (A, B, C))
+    Tm, B1 = scipy.linalg.block_diag(a, F), np.vstack([b, np.zeros((2, 1))])
+    C1 = np.hstack([c, -Cr])
+    Q, R = 1.0 * C1.T @ C1, np.array([[0.1]])
+    P = scipy.linalg.solve_discrete_are(gamma ** 0.5 * Tm, gamma ** 0.5 * B1, Q, R)
+    K_X = np.linalg.solve(R + gamma * B1.T @ P @ B1, gamma * B1.T @ P @ Tm)
+    M = torch.cat(reconstruction_matrices(plant.A, plant.B, plant.C, exo.F, window), -1)[0].numpy()
+    return K_X, K_X @ M, Tm, B1
+
+
+def test_the_readme_script_reaches_k_star_and_its_controller_acts_as_k_star_on_the_plant(capsys):
+    """The README block, run as written: status ok, K within 1e-6 (relative) of scipy's K*; then
+    the exported controller, closed around the true plant in plain numpy, gives u[k] = -K*_X X[k]
+    once its window holds the trajectory (Lemma 1), to within ||K - K*|| ||s[k]|| and rounding."""
+    namespace: dict = {}
+    exec(compile(_readme_script(), "README.md", "exec"), namespace)
+    result, controller = namespace["result"], namespace["controller"]
+    window = namespace["problem"].window
+    assert window == 2                         # the observability index of (A, C)
+    K_X, K_star, Tm, B1 = _scipy_gain(0.9, window)
+    rel = np.abs(result.K[0] - K_star).max() / np.abs(K_star).max()
+    assert result.status == [tm.Status.OK] and rel < 1e-6, (result.status, rel)
+    assert result.K_error[0] == pytest.approx(rel, rel=1e-6, abs=1e-15)   # its own truth agrees
+    assert "ok" in capsys.readouterr().out.lower()
+
+    Ac, Bc, Cc = (np.asarray(M) for M in (controller.A, controller.B, controller.C))
+    dK = np.linalg.norm(result.K[0] - K_star, 2)
+    X, s = np.zeros(4), np.zeros(Ac.shape[0])
+    X[2:] = [0.0, 1.0]                        # w0 of the unit sinusoid: r = sin
+    worst = 0.0
+    for k in range(200):
+        y, w = (np.hstack([np.array(C, dtype=float), np.zeros((1, 2))]) @ X), X[2:]
+        u = Cc @ s                             # D = 0: u[k] from the window of past samples
+        s = Ac @ s + Bc @ np.concatenate([y, w])
+        if k >= window:                        # the window now holds the trajectory
+            bound = dK * np.linalg.norm(s) + 1e-9 * (1 + np.abs(u).max())
+            worst = max(worst, float(np.abs(u + K_X @ X).max() / bound))
+        X = Tm @ X + B1 @ u
+    assert worst <= 1.0, worst
+
+
+def test_learn_gives_the_fields_train_writes_key_by_key(tmp_path):
+    """One builder: learn() on the problem a config builds and train on that config agree in
+    every field but the timings and train's validation check."""
+    config = resolve_config(CONFIG)
+    written = run_experiment(config, tmp_path / "run", echo=False)
+    problem = build_problem(resolve_config(CONFIG))
+    result = tm.learn(problem, seed=config["seed"])
+    fields = result.to_json()
+    assert set(fields) == set(written) - {*TIMING_FIELDS, "validation_check"} | {"learn_time_s"}
+    for key in fields:
+        if key not in TIMING_FIELDS:
+            assert json.dumps(fields[key]) == json.dumps(written[key]), key
+    loaded = tm.Result.load(tmp_path / "run")
+    assert np.array_equal(loaded.K, result.K) and loaded.status == result.status
+    np.testing.assert_array_equal(loaded.controller_matrices().A, result.controller_matrices().A)
+
+
+def test_settings_are_checked_as_the_config_checks_them():
+    problem = build_problem(resolve_config(CONFIG))
+    with pytest.raises(ConfigError, match="did you mean 'beta'"):
+        tm.learn(problem, bta=0)
+    for key, value in (("beta", -1.0), ("signal", "pink"), ("max_iterations", "ten")):
+        with pytest.raises(ConfigError) as config_error:
+            resolve_config(apply_overrides(CONFIG, {f"learner.{'exploration.' if key == 'signal' else ''}{key}": value}))
+        with pytest.raises(ConfigError) as learn_error:
+            tm.learn(problem, **{key: value})
+        assert str(learn_error.value) == str(config_error.value)
+    with pytest.raises(ConfigError) as config_error:
+        build_problem(resolve_config(apply_overrides(CONFIG, {"learner.samples": 5})))
+    with pytest.raises(ConfigError, match="learner.samples: 5 rows cannot determine the 28 unknowns") as learn_error:
+        tm.learn(problem, samples=5)
+    assert str(learn_error.value) == str(config_error.value)
+    with pytest.raises(ConfigError, match="method 'value_iter' is not one of .*did you mean 'value_iteration'"):
+        tm.learn(problem, method="value_iter")
+
+
+def test_the_window_and_dtype_mistakes_of_a_script_give_the_configs_messages():
+    with pytest.raises(MsqlInputError) as config_error:
+        build_problem(resolve_config(apply_overrides(CONFIG, {"learner.window": 1})))
+    with pytest.raises(MsqlInputError) as api_error:
+        tm.TrackingProblem(tm.LinearPlant(A, B, C), tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1, 0.9,
+                           window=1)
+    assert str(api_error.value) == str(config_error.value)
+    # float32 matrices with the float64 reference compute in float64 and learn K*
+    plant = tm.LinearPlant(torch.tensor(A), torch.tensor(B), torch.tensor(C))
+    result = tm.learn(tm.TrackingProblem(plant, tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1, 0.9))
+    assert result.status == [tm.Status.OK] and result.K_error[0] < 1e-6
+
+
+def test_a_plant_without_a_model_needs_its_window():
+    sim = tm.BlackBoxPlant(tm.LinearSimulator(tm.LinearPlant(A, B, C)))
+    with pytest.raises(MsqlInputError, match="window: a plant without a model needs the window given"):
+        tm.TrackingProblem(sim, tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1, 0.9)
