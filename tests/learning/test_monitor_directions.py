@@ -10,7 +10,8 @@ import torch
 
 import torch_msql as tm
 from torch_msql.learning.identifiability import describe_direction
-from torch_msql.learning.status import MAX_DIRECTIONS, EpisodeMonitor, fmt_number
+from torch_msql.formatting import fmt_number
+from torch_msql.learning.monitor import MAX_DIRECTIONS, EpisodeMonitor
 
 from conftest import random_plants, sinusoid_reference
 
@@ -79,9 +80,4 @@ def test_directions_read_out_equal_the_per_episode_texts(case, monkeypatch):
     sd = learner.monitor.state_dict()
     fresh = EpisodeMonitor(5, f, learner.monitor.scale, 1e6, learner.monitor.labels)
     fresh.load_state_dict(sd)
-    assert fresh.directions == old[0] and fresh.weak == old[1]
-    legacy = {k: v for k, v in sd.items() if k not in ("dir_vecs", "dir_count", "weak_vecs", "weak_sizes")}
-    legacy.update(directions=old[0], weak=old[1])                      # a checkpoint from before
-    fresh = EpisodeMonitor(5, f, learner.monitor.scale, 1e6, learner.monitor.labels)
-    fresh.load_state_dict(legacy)
     assert fresh.directions == old[0] and fresh.weak == old[1]

@@ -12,7 +12,8 @@ from plant_suite import relative_K_error
 from torch_msql.learning.features import kernel_to_theta
 from torch_msql.learning.identifiability import exact_invariants, exosystem_invariants
 from torch_msql.learning.lstsq import rank_cutoff, solve_bellman_lstsq
-from torch_msql.learning.status import EpisodeMonitor, Status
+from torch_msql.learning.monitor import EpisodeMonitor
+from torch_msql.learning.status import Status
 
 DT = torch.float64
 

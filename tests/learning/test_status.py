@@ -17,8 +17,8 @@ from torch_msql.run.build import build_ground_truth, build_learner, build_proble
 from torch_msql.run.config import resolve_config
 from torch_msql.learning.features import num_features
 from torch_msql.learning.identifiability import describe_direction, z_labels
-from torch_msql.learning.status import (MESSAGES, STATUSES, Status, flag_unstable_evaluation, message,
-                                        resolve, worst)
+from torch_msql.learning.status import MESSAGES, STATUSES, Status, message, resolve, worst
+from torch_msql.learning.verdicts import flag_unstable_evaluation
 
 PAPER = {
     "name": "status",
@@ -227,7 +227,7 @@ def test_evaluation_limit_of_a_learner_without_monitor_is_the_reference_amplitud
     """For BPTT and the critic the limit is divergence_limit times the reference's amplitude (the
     paper's sine has r[0] = 0 but amplitude 1; taking r[0] made the limit 1e-302 and every such
     run diverged), so a good BPTT run ends ok."""
-    from torch_msql.learning.status import DIVERGENCE_LIMIT, evaluation_limits
+    from torch_msql.learning.verdicts import DIVERGENCE_LIMIT, evaluation_limits
     config = _config(learner__method="bptt", reference__amplitude=3.0)
     problem = build_problem(config)
     learner = build_learner(config, problem)

@@ -102,7 +102,8 @@ def test_settings_are_checked_as_the_config_checks_them():
         tm.learn(problem, bta=0)
     for key, value in (("beta", -1.0), ("signal", "pink"), ("max_iterations", "ten")):
         with pytest.raises(ConfigError) as config_error:
-            resolve_config(apply_overrides(CONFIG, {f"learner.{'exploration.' if key == 'signal' else ''}{key}": value}))
+            section = "learner.exploration" if key == "signal" else "learner"
+            resolve_config(apply_overrides(CONFIG, {f"{section}.{key}": value}))
         with pytest.raises(ConfigError) as learn_error:
             tm.learn(problem, **{key: value})
         assert str(learn_error.value) == str(config_error.value)

@@ -56,7 +56,7 @@ class IterativeLearner(abc.ABC):
     :meth:`state_dict` and :meth:`load_state_dict`. The rest has defaults to override.
     """
 
-    # An EpisodeMonitor (learning.status) where the learner keeps one: its signal scale bounds
+    # An EpisodeMonitor (learning.monitor) where the learner keeps one: its signal scale bounds
     # the evaluation rollout, and it knows which directions of H the data determined.
     monitor = None
     # Model rollouts (forward and backward passes) used, for learners that simulate the model

@@ -45,7 +45,8 @@ from .probing import Probing
 from .rollouts import Transitions, _segment_lengths, collect, default_segment, warm_up
 from .safety import (MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, hold_limit, loop_growth,
                      loop_growth_reason, loop_radius, positive_definite)
-from .status import DIVERGED_ADVICE, EpisodeMonitor, Status, message
+from .monitor import DIVERGED_ADVICE, EpisodeMonitor
+from .status import Status, message
 
 from .base import IterationInfo, IterativeLearner, max_abs, step_size
 

@@ -23,7 +23,8 @@ import torch
 from ..errors import MsqlInputError
 from ..formatting import JsonRecord, json_floats as _floats
 from ..learning.base import max_abs_error as _max_abs
-from ..learning.status import Status, evaluation_limits, flag_unstable_evaluation
+from ..learning.status import Status
+from ..learning.verdicts import evaluation_limits, flag_unstable_evaluation
 from ..system.control_io import ControllerMatrices, controller_matrices, controller_to_control
 from ..system.evaluation import closed_loop_radius, evaluation_rms
 from ..system.fused import subproblem
