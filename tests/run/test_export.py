@@ -125,7 +125,7 @@ def test_missing_python_control_is_one_line(monkeypatch, runs):
     import sys
 
     from torch_msql.errors import MsqlInputError
-    from torch_msql.system.control_io import INSTALL_HINT
+    from torch_msql.extras import INSTALL_HINT
     monkeypatch.setitem(sys.modules, "control", None)
     with pytest.raises(MsqlInputError) as info:
         controller_from_result(runs["paper"])

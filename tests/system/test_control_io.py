@@ -15,6 +15,7 @@ import pytest
 import scipy.linalg
 import torch
 
+from torch_msql.extras import INSTALL_HINT
 from torch_msql.errors import MsqlInputError
 from torch_msql.run.build import build_problem
 from torch_msql.run.config import apply_overrides, load_config
@@ -240,7 +241,7 @@ def test_missing_control_is_one_line(monkeypatch):
     monkeypatch.setitem(sys.modules, "control", None)       # import control -> ImportError
     with pytest.raises(MsqlInputError) as info:
         LinearPlant.from_control([])
-    assert str(info.value) == control_io.INSTALL_HINT and 'pip install -e ".[control]"' in str(info.value)
+    assert str(info.value) == INSTALL_HINT and 'pip install -e ".[control]"' in str(info.value)
 
 
 def test_readme_snippet_runs(capsys):

@@ -15,6 +15,8 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError
+from .discretize import zero_order_hold
+from .plant_control import matrices_from_control, plant_to_control
 
 __all__ = ["LinearPlant", "zero_order_hold", "ups_inverter_continuous", "batched_matvec", "common_period",
            "WORKING_DTYPES", "as_floating", "common_dtype"]
@@ -60,22 +62,6 @@ def batched_matvec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     # math.prod, not -1: with c = 0 (no exosystem state, the servo formulation) -1 is ambiguous
     out = torch.einsum("brc,bsc->bsr", M, v.reshape(batch, math.prod(extra), c))
     return out.reshape(batch, *extra, M.shape[-2])
-
-
-def zero_order_hold(Ac: torch.Tensor, Bc: torch.Tensor, T: torch.Tensor | float):
-    """Exact discretization of ``dx/dt = Ac x + Bc u`` with the input held over each period.
-
-    ``Ac (batch, n, n)``, ``Bc (batch, n, m)``, ``T`` scalar or ``(batch,)``. Returns ``A, B`` with
-    ``A = expm(Ac T)`` and ``B = int_0^T expm(Ac s) ds Bc`` from one exponential of the block
-    matrix ``[[Ac, Bc], [0, 0]] T`` (Van Loan), so no inverse of Ac is needed.
-    """
-    batch, n, m = Bc.shape
-    T = torch.as_tensor(T, dtype=Ac.dtype, device=Ac.device).reshape(-1, 1, 1)
-    block = torch.zeros(batch, n + m, n + m, dtype=Ac.dtype, device=Ac.device)
-    block[:, :n, :n] = Ac
-    block[:, :n, n:] = Bc
-    E = torch.linalg.matrix_exp(block * T)
-    return E[:, :n, :n], E[:, :n, n:]
 
 
 def common_period(T, batch: int) -> float | tuple[float, ...]:
@@ -184,7 +170,7 @@ class LinearPlant(nn.Module):
         """One step: ``x (batch, *S, n)``, ``u (batch, *S, m)`` -> ``x_next (batch, *S, n)``."""
         return batched_matvec(self.A, x) + batched_matvec(self.B, u)
 
-    # -- python-control (optional extra ``control``; see system/control_io.py) ------------------
+    # -- python-control (optional extra ``control``; see system/plant_control.py) ------------------
     # seconds, where known (from_continuous, ups_inverter, from_control): one float, or a tuple with
     # one per episode when the episodes' periods differ; None for plain matrices
     sampling_period: float | tuple[float, ...] | None = None
@@ -198,11 +184,12 @@ class LinearPlant(nn.Module):
     def from_control(cls, systems, T: float | None = None, dtype=torch.float64, device=None) -> "LinearPlant":
         """One episode per ``control.StateSpace`` (one or a list; same n, m, p; D = 0). A continuous
         system needs ``T`` and is discretized by zero-order hold; differing periods are refused."""
-        from .control_io import plant_from_control
-        return plant_from_control(systems, T, dtype=dtype, device=device)
+        A, B, C, period = matrices_from_control(systems, T, dtype=dtype, device=device)
+        plant = cls(A, B, C)
+        plant.sampling_period = period
+        return plant
 
     def to_control(self, episode: int = 0, dt: float | None = None):
         """Episode ``episode`` as a discrete ``control.StateSpace`` with ``dt`` (default the
         ``sampling_period``, ``True`` when unknown)."""
-        from .control_io import plant_to_control
         return plant_to_control(self, episode, dt)

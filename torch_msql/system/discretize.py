@@ -1,0 +1,23 @@
+"""Zero-order-hold discretization of a batch of continuous-time linear systems."""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["zero_order_hold"]
+
+
+def zero_order_hold(Ac: torch.Tensor, Bc: torch.Tensor, T: torch.Tensor | float):
+    """Exact discretization of ``dx/dt = Ac x + Bc u`` with the input held over each period.
+
+    ``Ac (batch, n, n)``, ``Bc (batch, n, m)``, ``T`` scalar or ``(batch,)``. Returns ``A, B`` with
+    ``A = expm(Ac T)`` and ``B = int_0^T expm(Ac s) ds Bc`` from one exponential of the block
+    matrix ``[[Ac, Bc], [0, 0]] T`` (Van Loan), so no inverse of Ac is needed.
+    """
+    batch, n, m = Bc.shape
+    T = torch.as_tensor(T, dtype=Ac.dtype, device=Ac.device).reshape(-1, 1, 1)
+    block = torch.zeros(batch, n + m, n + m, dtype=Ac.dtype, device=Ac.device)
+    block[:, :n, :n] = Ac
+    block[:, :n, n:] = Bc
+    E = torch.linalg.matrix_exp(block * T)
+    return E[:, :n, :n], E[:, :n, n:]
