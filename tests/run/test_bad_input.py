@@ -16,6 +16,7 @@ import pytest
 import torch
 import yaml
 
+from torch_msql.run import experiment
 from torch_msql.run import train_command as train
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -211,7 +212,7 @@ def test_internal_error_exit_1_traceback_only_with_debug(tmp_path, monkeypatch, 
     """An internal fault (here: a learner that raises) is exit 1, one line; --debug shows it all."""
     def broken(*args, **kwargs):
         raise RuntimeError("simulated internal fault")
-    monkeypatch.setattr(train, "build_learner", broken)
+    monkeypatch.setattr(experiment, "build_learner", broken)
     rc, err, _, _ = _run_cli(tmp_path, monkeypatch, capsys, yaml.safe_dump(UPS))
     assert rc == 1 and len(err) == 1
     assert err[0].startswith("internal error: RuntimeError: simulated internal fault")

@@ -16,6 +16,8 @@ import torch
 from ..baselines.bptt import BPTTLearner, BPTTSettings
 from ..baselines.identify import IdentifyLearner
 from ..errors import ConfigError
+from .arrays import batched, check_shape, common_batch, list_sizes
+from .plant_kinds import build_plant
 from ..learning.base import IterativeLearner
 from ..learning.excitation import check_excitation
 from ..learning.features import check_samples, default_samples
@@ -26,9 +28,8 @@ from ..learning.probing import Probing, relative_scale
 from ..learning.value_iteration import LearnerSettings, MultistepQLearner
 from ..system.exosystem import Exosystem
 from ..system.noise import Noise
-from ..system.plant import LinearPlant
 from ..system.problem import TrackingProblem, weight_matrix
-from ..system.protocol import BlackBoxPlant, build_python_plant, is_black_box, model_problem
+from ..system.protocol import BlackBoxPlant, is_black_box, model_problem
 from ..system.reconstruction import observability_index
 from ..system.riccati import GroundTruth
 from ..system.servo import black_box_servo_problem, check_servo, error_system, minimal_polynomial, servo_problem
@@ -48,90 +49,23 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _batched(value, ndim: int, key: str, like) -> torch.Tensor:
-    """A config matrix (ndim 2) or vector (ndim 1), with an optional leading episode list."""
-    t = torch.as_tensor(np.array(value, dtype=float), **like)
-    return t if t.dim() == ndim + 1 else t.unsqueeze(0)
-
-
-def _list_sizes(section: dict, keys, prefix: str) -> dict[str, int]:
-    """The episodes each of ``keys`` of a config section gives: a list's length, else 1."""
-    return {f"{prefix}{k}": len(section[k]) if isinstance(section[k], list) else 1 for k in keys}
-
-
-def _common_batch(sizes: dict[str, int]) -> int:
-    batch = max(sizes.values())
-    for key, size in sizes.items():
-        if size not in (1, batch):
-            others = ", ".join(f"{k}: {v}" for k, v in sizes.items() if v > 1)
-            raise ConfigError(f"{key}: gives {size} episodes but others give {batch} ({others}); "
-                              "lists must have one entry per episode or a single entry")
-    return batch
-
-
-def _check_shape(t: torch.Tensor, expected: tuple, key: str, meaning: str):
-    if tuple(t.shape[1:]) != expected:
-        raise ConfigError(f"{key}: expected shape {expected} ({meaning}), got {tuple(t.shape[1:])}")
-
-
-BLACK_BOX_KINDS = ("gymnasium", "python")
-
-
-def _build_black_box(cfg: dict, seed: int, like) -> BlackBoxPlant:
-    """A plant without a model (plant.kind gymnasium or python) behind the protocol adapter."""
-    if cfg["kind"] == "gymnasium":
-        from ..system.gym_plant import build_gym_plant    # gymnasium: an optional extra
-        inner = build_gym_plant(cfg["env"], cfg["kwargs"], cfg["num_envs"], seed, **like)
-        return BlackBoxPlant(inner, name="plant.env", **like)
-    return BlackBoxPlant(build_python_plant(cfg["target"], cfg["kwargs"]), name="plant.target", **like)
-
-
-def _build_plant(cfg: dict, like, seed: int = 0,
-                 prefix: str = "plant.") -> tuple[LinearPlant | BlackBoxPlant, torch.Tensor | None]:
-    """The plant of config section ``cfg`` (plant or validation) and its sampling period (or None);
-    ``seed``: the first reset of a Gymnasium env."""
-    kind = cfg["kind"]
-    if kind in BLACK_BOX_KINDS:
-        return _build_black_box(cfg, seed, like), None
-    if kind == "ups_inverter":
-        _common_batch(_list_sizes(cfg, ("Lf", "Cf", "r", "Ro", "T"), prefix))
-        plant = LinearPlant.ups_inverter(cfg["Lf"], cfg["Cf"], cfg["r"], cfg["Ro"], cfg["T"], **like)
-        T = torch.as_tensor(cfg["T"], **like).reshape(-1)
-        return plant, T
-    if kind == "state_space":
-        A, B, C = (_batched(cfg[k], 2, f"{prefix}{k}", like) for k in ("A", "B", "C"))
-        T = None
-    else:
-        A, B, C = (_batched(cfg[k], 2, f"{prefix}{k}", like) for k in ("Ac", "Bc", "C"))
-        T = torch.as_tensor([cfg["T"]], **like)
-    names = ("A", "B", "C") if kind == "state_space" else ("Ac", "Bc", "C")
-    n = A.shape[-1]
-    _check_shape(A, (n, n), prefix + names[0], "square, n x n")
-    m, p = B.shape[-1], C.shape[-2]
-    _check_shape(B, (n, m), prefix + names[1], f"n rows, n = {n} from {names[0]}")
-    _check_shape(C, (p, n), prefix + names[2], f"n columns, n = {n} from {names[0]}")
-    _common_batch({prefix + k: t.shape[0] for k, t in zip(names, (A, B, C))})
-    plant = LinearPlant(A, B, C) if kind == "state_space" else LinearPlant.from_continuous(A, B, C, T)
-    return plant, T
-
-
 def _build_reference(cfg: dict, T_plant, like) -> Exosystem:
     if cfg["kind"] == "sinusoid":
         T = cfg["T"] if cfg["T"] is not None else T_plant
         if T is None:
             raise ConfigError("reference.T: a sinusoid needs the sampling period; set reference.T "
                               "(a state_space plant does not carry one)")
-        _common_batch(_list_sizes(cfg, ("freq_hz", "amplitude", "phase"), "reference."))
+        common_batch(list_sizes(cfg, ("freq_hz", "amplitude", "phase"), "reference."))
         T = torch.as_tensor(T, **like).reshape(-1)
         return Exosystem.sinusoid(cfg["freq_hz"], cfg["amplitude"], cfg["phase"], T, **like)
-    F = _batched(cfg["F"], 2, "reference.F", like)
-    w0 = _batched(cfg["w0"], 1, "reference.w0", like)
-    Cr = _batched(cfg["Cr"], 2, "reference.Cr", like)
+    F = batched(cfg["F"], 2, "reference.F", like)
+    w0 = batched(cfg["w0"], 1, "reference.w0", like)
+    Cr = batched(cfg["Cr"], 2, "reference.Cr", like)
     q = F.shape[-1]
-    _check_shape(F, (q, q), "reference.F", "square, q x q")
-    _check_shape(w0, (q,), "reference.w0", f"q = {q} from F")
-    _check_shape(Cr, (Cr.shape[-2], q), "reference.Cr", f"q = {q} columns from F")
-    _common_batch({"reference.F": F.shape[0], "reference.w0": w0.shape[0], "reference.Cr": Cr.shape[0]})
+    check_shape(F, (q, q), "reference.F", "square, q x q")
+    check_shape(w0, (q,), "reference.w0", f"q = {q} from F")
+    check_shape(Cr, (Cr.shape[-2], q), "reference.Cr", f"q = {q} columns from F")
+    common_batch({"reference.F": F.shape[0], "reference.w0": w0.shape[0], "reference.Cr": Cr.shape[0]})
     return Exosystem(F, w0, Cr)
 
 
@@ -176,7 +110,7 @@ def _validation_problem(config: dict, plant, exo, Q, R, gamma, batch: int, like,
     if not is_black_box(plant):
         raise ConfigError(f"validation: only for a plant without a model (plant.kind gymnasium or python); "
                           f"a {config['plant']['kind']} plant is its own truth: remove validation")
-    model, _ = _build_plant(vc, like, prefix="validation.")
+    model, _ = build_plant(vc, like, prefix="validation.")
     if (model.ninputs, model.noutputs) != (plant.ninputs, plant.noutputs):
         raise ConfigError(f"validation: the model has m = {model.ninputs} inputs and p = {model.noutputs} "
                           f"outputs but the plant has m = {plant.ninputs}, p = {plant.noutputs}")
@@ -195,7 +129,7 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     model on its ``validation`` model, if any (``problem.validation``; see :func:`model_problem`)."""
     device = device or resolve_device(config["device"])
     like = dict(dtype=DTYPES[config["dtype"]], device=device)
-    plant, T = _build_plant(config["plant"], like, config["seed"])
+    plant, T = build_plant(config["plant"], like, config["seed"])
     if is_black_box(plant):
         _check_black_box(config, plant)
         T_model = config["validation"].get("T")     # a sinusoid's default sampling period
@@ -217,10 +151,10 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
     gamma = torch.as_tensor(cost["gamma"], **like).reshape(-1)
     x0 = config["plant"].get("x0")
     if x0 is not None:
-        x0 = _batched(x0, 1, "plant.x0", like)
-        _check_shape(x0, (n,), "plant.x0", f"n = {n}")
-    noise_sizes = _list_sizes(config["noise"], ("measurement", "process"), "noise.")
-    batch = _common_batch({"plant": plant.batch, "reference": exo.batch, "cost.gamma": gamma.shape[0],
+        x0 = batched(x0, 1, "plant.x0", like)
+        check_shape(x0, (n,), "plant.x0", f"n = {n}")
+    noise_sizes = list_sizes(config["noise"], ("measurement", "process"), "noise.")
+    batch = common_batch({"plant": plant.batch, "reference": exo.batch, "cost.gamma": gamma.shape[0],
                            **({"plant.x0": x0.shape[0]} if x0 is not None else {}), **noise_sizes})
     if is_black_box(plant) and batch != plant.batch:
         raise ConfigError(f"plant: gives {plant.batch} episode(s) but other keys give {batch}; a "
@@ -230,7 +164,7 @@ def build_problem(config: dict, device: torch.device | None = None) -> TrackingP
         _check_servo_config(config, plant)
     window = config["learner"]["window"]
     if window is None:                  # null: the model's observability index, written back
-        model = _build_plant(config["validation"], like, prefix="validation.")[0] \
+        model = build_plant(config["validation"], like, prefix="validation.")[0] \
             if is_black_box(plant) and config["validation"]["kind"] != "none" else plant
         window = config["learner"]["window"] = _default_window(model, exo, servo)
     # the episodes may come from cost.gamma, plant.x0 or noise lists: the problem broadcasts all
@@ -370,10 +304,10 @@ def initial_guess(config: dict, problem: TrackingProblem):
     l, m = problem.nz, problem.plant.ninputs
     K0 = config["learner"]["initial_gain"]
     if K0 is not None:
-        K0 = _own_episodes(_batched(K0, 2, "learner.initial_gain", like), problem)
-        _check_shape(K0, (m, problem.nzp), "learner.initial_gain",
+        K0 = _own_episodes(batched(K0, 2, "learner.initial_gain", like), problem)
+        check_shape(K0, (m, problem.nzp), "learner.initial_gain",
                      f"m x (mN + pN + q) = {m} x {problem.nzp}")
-        _common_batch({"learner.initial_gain": K0.shape[0], "episodes": problem.batch})
+        common_batch({"learner.initial_gain": K0.shape[0], "episodes": problem.batch})
         if K0.shape[0] not in (1, problem.batch):     # the episodes come from the plant
             raise ConfigError(f"learner.initial_gain: gives {K0.shape[0]} episodes but the plant gives "
                               f"{problem.batch}; one entry per episode or a single entry")
@@ -381,10 +315,10 @@ def initial_guess(config: dict, problem: TrackingProblem):
     if H0 is not None:
         H0 = weight_matrix(torch.as_tensor(np.array(H0, dtype=float), **like), l)
         H0 = _own_episodes(H0 if H0.dim() == 3 else H0.unsqueeze(0), problem)
-        _check_shape(H0, (l, l), "learner.initial_kernel", f"l x l with l = mN + pN + q + m = {l}")
+        check_shape(H0, (l, l), "learner.initial_kernel", f"l x l with l = mN + pN + q + m = {l}")
         if not torch.allclose(H0, H0.transpose(-1, -2)):
             raise ConfigError("learner.initial_kernel: must be symmetric")
-        _common_batch({"learner.initial_kernel": H0.shape[0], "episodes": problem.batch})
+        common_batch({"learner.initial_kernel": H0.shape[0], "episodes": problem.batch})
         if H0.shape[0] not in (1, problem.batch):     # the episodes come from the plant
             raise ConfigError(f"learner.initial_kernel: gives {H0.shape[0]} episodes but the plant gives "
                               f"{problem.batch}; one entry per episode or a single entry")

@@ -10,247 +10,28 @@ from __future__ import annotations
 import copy
 import difflib
 import math
-import re
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-import numpy as np
 import yaml
 
 from ..errors import ConfigError
-from ..learning.kept_rows import parse_reuse
 from ..system.servo import FORMULATIONS
 from .build import LEARNERS
+from .fields import (POS, REQUIRED, Field, Section, _type_name, as_bool, as_float, as_int, as_mapping,
+                     as_matrix_or_batch, as_number_or_list, as_number_or_matrix, as_reuse, as_sizes, as_str,
+                     as_vector_or_batch, as_weight, optional)
+from .plant_kinds import PLANT_KINDS, model_kinds
 
 __all__ = ["load_config", "resolve_config", "apply_overrides", "parse_override", "SCHEMA",
            "describe_schema", "METHODS"]
 
-REQUIRED = object()
 # learner.method's choices: the registered learners (run.build.LEARNERS, so build must not import
 # this module). value_iteration: eq. 28-30; policy_iteration: Algorithm 1 from one-step data;
 # identify: ARX identification, then the same ARE; critic: MLP actor-critic (Lightning) on the
 # same data; bptt: gradient descent through the model; hybrid: value iteration until the data
 # show the gain is admissible, then policy iteration.
 METHODS = tuple(LEARNERS)
-
-
-# -- value checkers: each returns the normalized value or raises ConfigError ------------------
-def _type_name(value) -> str:
-    return type(value).__name__
-
-
-_EXPONENT_FORM = re.compile(r"^[-+]?([0-9]+\.?[0-9]*|\.[0-9]+)[eE][-+]?[0-9]+$")
-
-
-def _number(value, where):
-    if isinstance(value, bool):
-        raise ConfigError(f"{where}: expected a number, got a boolean ({value!r})")
-    if isinstance(value, str):
-        # PyYAML (YAML 1.1) reads exponent forms such as 1e-10 or 1.0e10 as strings: those alone are
-        # read as numbers; any other string ("0.01" in quotes, "abc") is refused
-        if not _EXPONENT_FORM.match(value.strip()):
-            raise ConfigError(f"{where}: expected a number, got the string {value!r} (write it without "
-                              "quotes)")
-        value = float(value)
-    if not isinstance(value, (int, float)):
-        raise ConfigError(f"{where}: expected a number, got {_type_name(value)} ({value!r})")
-    if not math.isfinite(value):
-        raise ConfigError(f"{where}: must be finite, got {value!r}")
-    return float(value)
-
-
-def as_float(value, where):
-    return _number(value, where)
-
-
-def as_int(value, where):
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"{where}: expected an integer, got {_type_name(value)} ({value!r})")
-    return int(value)
-
-
-def as_str(value, where):
-    if not isinstance(value, str):
-        raise ConfigError(f"{where}: expected a string, got {_type_name(value)} ({value!r})")
-    return value
-
-
-def as_reuse(value, where):
-    """``learner.reuse``: all, none, auto, ``window N`` or an integer N (normalized to a string)."""
-    return parse_reuse(value, where)
-
-
-def as_bool(value, where):
-    if not isinstance(value, bool):
-        raise ConfigError(f"{where}: expected true or false, got {_type_name(value)} ({value!r})")
-    return value
-
-
-def _short(value, limit: int = 120) -> str:
-    """repr of a config value, cut so that a message stays one readable line."""
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + "..."
-
-
-def _has_bool(value) -> bool:
-    if isinstance(value, (list, tuple)):
-        return any(_has_bool(v) for v in value)
-    return isinstance(value, bool)
-
-
-def _strings(value) -> list[str]:
-    if isinstance(value, (list, tuple)):
-        return [s for v in value for s in _strings(v)]
-    return [value] if isinstance(value, str) else []
-
-
-def _array(value, where) -> np.ndarray:
-    if _has_bool(value):            # numpy would read true as 1.0
-        raise ConfigError(f"{where}: expected numbers, got a boolean in {_short(value)}")
-    quoted = [t for t in _strings(value) if not _EXPONENT_FORM.match(t.strip())]
-    if quoted:                      # numpy would read "0.01" as 0.01 (see _number)
-        raise ConfigError(f"{where}: expected numbers, got the string {quoted[0]!r} in {_short(value)} "
-                          "(write it without quotes)")
-    try:
-        arr = np.array(value, dtype=float)
-    except (ValueError, TypeError):
-        raise ConfigError(f"{where}: expected numbers in nested lists of equal length, got "
-                          f"{_short(value)}") from None
-    if arr.dtype == object or not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{where}: expected finite numbers, got {_short(value)}")
-    return arr
-
-
-def _one_or_batch(value, where, ndim: int, what: str):
-    """An array of ``ndim`` dimensions, or a list of them (one per episode), none of them empty."""
-    arr = _array(value, where)
-    if arr.ndim not in (ndim, ndim + 1) or 0 in arr.shape:
-        raise ConfigError(f"{where}: expected {what}, got an array of shape {arr.shape}")
-    return arr.tolist()
-
-
-def as_matrix_or_batch(value, where):
-    """A matrix ``[[...]]`` or a list of matrices (one per episode)."""
-    return _one_or_batch(value, where, 2, "a matrix [[...], ...] or a list of matrices")
-
-
-def as_vector_or_batch(value, where):
-    """A vector ``[...]`` or a list of vectors (one per episode)."""
-    return _one_or_batch(value, where, 1, "a vector [...] or a list of vectors")
-
-
-def as_weight(value, where):
-    """A positive scalar (times identity) or a symmetric positive definite matrix."""
-    arr = _array(value, where)
-    if arr.ndim == 0:
-        if arr <= 0:
-            raise ConfigError(f"{where}: must be positive definite, got {float(arr)!r}")
-        return float(arr)
-    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
-        raise ConfigError(f"{where}: expected a scalar or a square matrix, got shape {arr.shape}")
-    if not np.allclose(arr, arr.T, rtol=1e-12, atol=1e-14):
-        raise ConfigError(f"{where}: must be symmetric")
-    eig = np.linalg.eigvalsh(arr)
-    if eig.min() <= 0:
-        raise ConfigError(f"{where}: must be positive definite (smallest eigenvalue {eig.min():.3g})")
-    return arr.tolist()
-
-
-def as_number_or_matrix(value, where):
-    """A number, a matrix, or a list of matrices."""
-    if isinstance(value, (int, float, str)) and not isinstance(value, bool):
-        return _number(value, where)
-    return as_matrix_or_batch(value, where)
-
-
-def _one_or_list(check, value, where):
-    """``check(value, where)``, or a non-empty list of such values, each checked (one episode per
-    value)."""
-    if isinstance(value, list):
-        if not value:
-            raise ConfigError(f"{where}: the list is empty")
-        return [check(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    return check(value, where)
-
-
-def as_number_or_list(value, where):
-    """A number or a list of numbers (one episode per value)."""
-    return _one_or_list(_number, value, where)
-
-
-def as_mapping(value, where):
-    if not isinstance(value, dict) or not value:
-        raise ConfigError(f"{where}: expected a non-empty mapping of keys, got {_type_name(value)} "
-                          f"({value!r})")
-    return dict(value)
-
-
-def as_sizes(value, where):
-    """A non-empty list of positive integers (hidden layer sizes)."""
-    if not isinstance(value, list) or not value:
-        raise ConfigError(f"{where}: expected a non-empty list of layer sizes such as [64, 64], got "
-                          f"{_type_name(value)} ({value!r})")
-    for i, v in enumerate(value):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(f"{where}[{i}]: expected a positive integer, got {v!r}")
-    return list(value)
-
-
-def as_kwargs(value, where):
-    """Keyword arguments: a mapping with string keys (may be empty)."""
-    if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
-        raise ConfigError(f"{where}: expected a mapping of keyword arguments such as {{Ro: 50.0}}, got "
-                          f"{_type_name(value)} ({_short(value)})")
-    return dict(value)
-
-
-def as_kwargs_or_list(value, where):
-    """Keyword arguments, or a non-empty list of them (one per env)."""
-    return _one_or_list(as_kwargs, value, where)
-
-
-def optional(checker):
-    def check(value, where):
-        return None if value is None else checker(value, where)
-    return check
-
-
-@dataclass
-class Field:
-    check: Callable[[Any, str], Any]
-    default: Any = REQUIRED
-    doc: str = ""
-    choices: tuple | None = None
-    bounds: tuple | None = None          # (low, high, low_open, high_open)
-
-
-@dataclass
-class Section:
-    fields: dict[str, Any]
-    doc: str = ""
-    kinds: dict[str, dict[str, Field]] = field(default_factory=dict)   # keyed by `kind`
-
-
-PLANT_X0 = Field(optional(as_vector_or_batch), None, "initial plant state x[0] (zeros if omitted)")
-POS = (0.0, math.inf, True, True)
-# Plants without a model, seen only through reset() / step(u) (torch_msql.system.protocol).
-BLACK_BOX_KINDS = {
-    "gymnasium": {
-        "env": Field(as_str, doc="'module:Class' (or a factory, which may return a VectorEnv) or a registered "
-                     "Gymnasium id; observation = y, action = u, reward ignored"),
-        "kwargs": Field(as_kwargs_or_list, {}, "keyword arguments of the env, or a list of them (one env each)"),
-        "num_envs": Field(optional(as_int), None, "envs stepped together, one episode each (null: the length "
-                          "of a kwargs list, else 1)", bounds=(1, math.inf, False, True)),
-    },
-    "python": {
-        "target": Field(as_str, doc="'module:factory' returning a batched plant with batch, ninputs, noutputs, "
-                        "reset() -> y (batch, p), step(u (batch, m)) -> y or (y, u_applied), optional "
-                        "save()/restore(s)"),
-        "kwargs": Field(as_kwargs, {}, "keyword arguments of the factory"),
-    },
-}
-
 SCHEMA = Section(doc="top level", fields={
     "name": Field(as_str, "run", "run name; the run folder is runs/<name>-<time>"),
     "seed": Field(as_int, 0, "seed of every random draw (probing noise)"),
@@ -261,32 +42,8 @@ SCHEMA = Section(doc="top level", fields={
                      bounds=(0, 1024, False, False)),
     "plant": Section(doc="the unknown plant", fields={
         "kind": Field(as_str, "state_space", "how the plant is given (gymnasium, python: a plant without "
-                      "a model, seen through reset/step)",
-                      choices=("state_space", "continuous", "ups_inverter", "gymnasium", "python")),
-    }, kinds={
-        "state_space": {
-            "A": Field(as_matrix_or_batch, doc="discrete A (n, n), or a list of them"),
-            "B": Field(as_matrix_or_batch, doc="discrete B (n, m), or a list of them"),
-            "C": Field(as_matrix_or_batch, doc="C (p, n), or a list of them"),
-            "x0": PLANT_X0,
-        },
-        "continuous": {
-            "Ac": Field(as_matrix_or_batch, doc="continuous A (n, n), or a list"),
-            "Bc": Field(as_matrix_or_batch, doc="continuous B (n, m), or a list"),
-            "C": Field(as_matrix_or_batch, doc="C (p, n), or a list"),
-            "T": Field(as_float, doc="sampling period in seconds (zero-order hold)", bounds=POS),
-            "x0": PLANT_X0,
-        },
-        "ups_inverter": {
-            "Lf": Field(as_number_or_list, 3.56e-3, "filter inductance, H", bounds=POS),
-            "Cf": Field(as_number_or_list, 9.92e-6, "filter capacitance, F", bounds=POS),
-            "r": Field(as_number_or_list, 0.4, "inductor resistance, ohm", bounds=(0.0, math.inf, False, True)),
-            "Ro": Field(as_number_or_list, 50.0, "load resistance, ohm", bounds=POS),
-            "T": Field(as_number_or_list, 1e-4, "sampling period, s", bounds=POS),
-            "x0": PLANT_X0,
-        },
-        **BLACK_BOX_KINDS,
-    }),
+                      "a model, seen through reset/step)", choices=tuple(PLANT_KINDS)),
+    }, kinds={name: kind.fields for name, kind in PLANT_KINDS.items()}),
     "reference": Section(doc="the reference generator (exosystem)", fields={
         "kind": Field(as_str, "sinusoid", "how the reference is given", choices=("exosystem", "sinusoid")),
     }, kinds={
@@ -441,9 +198,9 @@ SCHEMA = Section(doc="top level", fields={
 _VALIDATION = Section(doc="the truth for a plant without a model (plant.kind gymnasium or python): H*, K*, the "
                       "errors and the closed-loop radius come from it", fields={
     "kind": Field(as_str, "none", "none: no truth (H_star, K_star null); else a model as in plant.kind",
-                  choices=("none", "state_space", "continuous", "ups_inverter")),
-}, kinds={"none": {}, **{kind: {k: f for k, f in fields.items() if k != "x0"}
-                         for kind, fields in SCHEMA.fields["plant"].kinds.items() if kind not in BLACK_BOX_KINDS}})
+                  choices=("none", *model_kinds())),
+}, kinds={"none": {}, **{kind: {k: f for k, f in PLANT_KINDS[kind].fields.items() if k != "x0"}
+                         for kind in model_kinds()}})
 SCHEMA.fields = {k: v for key, section in SCHEMA.fields.items()
                  for k, v in ((key, section), *((("validation", _VALIDATION),) if key == "plant" else ()))}
 

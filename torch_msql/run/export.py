@@ -35,6 +35,7 @@ import yaml
 from ..errors import ConfigError
 from ..system.control_io import controller_matrices, controller_to_control
 from .exits import _Parser, run_main
+from .plant_kinds import sampling_period
 from .rundir import atomic_write_bytes
 
 __all__ = ["RunController", "load_run_controller", "controller_from_result", "main"]
@@ -65,18 +66,11 @@ def _read(run_dir: Path, name: str, parse):
         raise ConfigError(f"--run-dir {str(run_dir)!r}: {name} cannot be read ({exc})".replace("\n", " ")) from None
 
 
-def _entry(value, episode: int):
-    """A config value that may be a list with one entry per episode (or one, shared)."""
-    if isinstance(value, list):
-        return value[episode] if len(value) > 1 else value[0]
-    return value
-
-
 def _period(config: dict, episode: int) -> float | None:
     for section in ("plant", "validation"):
-        cfg = config.get(section) or {}
-        if cfg.get("kind") in ("ups_inverter", "continuous"):
-            return float(_entry(cfg["T"], episode))
+        T = sampling_period(config.get(section) or {}, episode)
+        if T is not None:
+            return T
     ref = config.get("reference") or {}
     return float(ref["T"]) if ref.get("kind") == "sinusoid" and ref.get("T") is not None else None
 

@@ -49,7 +49,8 @@ from ..learning.value_iteration import MultistepQLearner
 from ..system.servo import InternalModel, carry_servo, no_reference
 from ..system.problem import TrackingProblem
 from ..system.validation import mismatch_text, prediction_residual
-from .build import DTYPES, _build_plant, build_problem, initial_guess, learner_settings, resolve_device
+from .plant_kinds import build_plant, model_kinds
+from .build import DTYPES, build_problem, initial_guess, learner_settings, resolve_device
 from .config import apply_overrides, parse_override
 from .datafile import DataError, Recording, load_recording
 from .exits import command_parser, run_main
@@ -69,7 +70,6 @@ FIT_METHODS = {"value_iteration": MultistepQLearner, "policy_iteration": PolicyI
 # about 1e-6; a reference that no linear F generates (noise, a hand-edited log) leaves order one.
 EXOSYSTEM_RTOL = 1e-5
 # plant kinds that carry a model (the validation truth); others (a simulator of the user's) none
-MODEL_KINDS = ("state_space", "continuous", "ups_inverter")
 
 
 def _given(raw: dict, *keys) -> bool:
@@ -99,7 +99,7 @@ def resolve_fit_config(raw: dict, overrides: list[str] | None = None) -> tuple[d
                              overrides if explicit_beta else ["learner.beta=0", *overrides])
     for section in stand_in:
         config[section] = None
-    if given["plant"] and config["plant"]["kind"] in MODEL_KINDS and config["validation"]["kind"] != "none":
+    if given["plant"] and config["plant"]["kind"] in model_kinds() and config["validation"]["kind"] != "none":
         raise ConfigError(f"validation: only for a log of a plant without a model (no plant, or plant.kind "
                           f"gymnasium or python); a {config['plant']['kind']} plant is its own truth: remove "
                           "validation")
@@ -160,7 +160,7 @@ def _check_exosystem(res_w: torch.Tensor, res_r: torch.Tensor, rec: Recording, w
 def truth_model(config: dict, given: dict) -> tuple[dict | None, str | None]:
     """The model section the run is validated against and where it is from: ``plant`` when it
     has a model, else ``validation`` unless its kind is none; ``(None, None)`` without a model."""
-    if given["plant"] and config["plant"]["kind"] in MODEL_KINDS:
+    if given["plant"] and config["plant"]["kind"] in model_kinds():
         return config["plant"], "plant"
     if config["validation"]["kind"] != "none":
         return config["validation"], "validation"
@@ -174,7 +174,7 @@ def _validation(config: dict, given: dict, exo, batch: int, rows: int, sizes: tu
     model, source = truth_model(config, given)
     if model is None:
         return None, None
-    plant, _ = _build_plant(model, dict(dtype=DTYPES[config["dtype"]], device=device), prefix=f"{source}.")
+    plant, _ = build_plant(model, dict(dtype=DTYPES[config["dtype"]], device=device), prefix=f"{source}.")
     if (plant.ninputs, plant.noutputs) != sizes[:2]:     # before the reference is checked against it
         raise ConfigError(f"{source}: the validation model has m = {plant.ninputs}, p = {plant.noutputs} "
                           f"but the log has m = {sizes[0]}, p = {sizes[1]} (columns u, y)")

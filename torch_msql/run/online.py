@@ -36,7 +36,8 @@ from pathlib import Path
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from .build import BLACK_BOX_KINDS, build_learner, build_probing, build_problem
+from .build import build_learner, build_probing, build_problem
+from .plant_kinds import black_box_kinds, sampling_period
 from .config import resolve_config
 from .result import cost_fields, internal_model_fields, tracking_fields
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
@@ -91,7 +92,7 @@ class _Detector:
 
 def _check(config: dict) -> None:
     oc, lc = config["online"], config["learner"]
-    if config["plant"]["kind"] in BLACK_BOX_KINDS:
+    if config["plant"]["kind"] in black_box_kinds():
         raise ConfigError(f"plant.kind: the online mode changes a plant given by its parameters "
                           f"(online.plant_after); a {config['plant']['kind']} plant has none to change")
     if lc["exploration"]["schedule"] != "bursts":
@@ -198,7 +199,8 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
         phases.append((mode, mode_start, learner.k))
     wall = time.perf_counter() - start
 
-    T = config["plant"].get("T") if config["plant"]["kind"] != "state_space" else config["reference"].get("T")
+    T = sampling_period(config["plant"])              # the plant kind's period, else the sinusoid's
+    T = T if T is not None else config["reference"].get("T")
     T = T if isinstance(T, float) else None
     at = oc["step_at"]
     detected = [e for e in events if e["event"] == "detected" and e["sample"] >= at]

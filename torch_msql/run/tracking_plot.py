@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 
 from ..system.tracking import plot_steps, tracking_trajectory
+from .plant_kinds import PLANT_KINDS
 
 __all__ = ["write_tracking_figure", "FIGURE"]
 
@@ -30,7 +31,7 @@ def _period(problem) -> float | None:
 def write_tracking_figure(run_dir: Path, config: dict, model, K: torch.Tensor, K_star: torch.Tensor | None,
                           tensorboard: bool, model_kind: str | None = None) -> Path | None:
     """Draw episode 0's loop under ``K`` (and ``K_star``) on the problem ``model`` (None: no model,
-    nothing drawn); ``model_kind``: the config kind of the model (ups_inverter: volts); returns
+    nothing drawn); ``model_kind``: the config kind of the model (its output unit, :mod:`.plant_kinds`); returns
     the PNG's path."""
     if model is None or not torch.isfinite(K[0]).all():
         return None
@@ -46,7 +47,7 @@ def write_tracking_figure(run_dir: Path, config: dict, model, K: torch.Tensor, K
     T = _period(model)
     t = torch.arange(steps, dtype=torch.float64) * (T if T else 1.0)
     title = f"{config['name']}: tracking of r by y ({config['cost'].get('formulation', 'lqt')}, episode 0)"
-    unit = "V" if model_kind == "ups_inverter" else ""
+    unit = PLANT_KINDS[model_kind].unit if model_kind in PLANT_KINDS else ""
     fig = figures.run_tracking_figure(t, r[0], ys, unit=unit, time_unit="s" if T else "samples", title=title)
     path = figures.save(fig, Path(run_dir) / FIGURE, dpi=DPI)
     if tensorboard:
