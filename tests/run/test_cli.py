@@ -80,12 +80,12 @@ def test_shipped_configs_resolve():
         build_problem(load_config(path))
 
 
-def test_readme_config_reference_is_current(monkeypatch):
-    """The README's table is generated from the schema: regenerate with python -m torch_msql.run.config.
+def test_docs_config_reference_is_current(monkeypatch):
+    """docs/reference/config.md's table is generated from the schema: regenerate with python -m torch_msql.run.config.
     (The tests turn logging.figures off by default, conftest.py; the table shows the real default.)"""
     from torch_msql.run.config import SCHEMA, reference_markdown
     monkeypatch.setattr(SCHEMA.fields["logging"].fields["figures"], "default", True)
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "reference" / "config.md").read_text()
     block = readme.split("<!-- config-reference:start -->\n")[1].split("\n<!-- config-reference:end -->")[0]
     assert block == reference_markdown()
 

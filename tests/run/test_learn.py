@@ -26,11 +26,15 @@ CONFIG = {"name": "learn", "plant": {"kind": "state_space", "A": A, "B": B, "C":
           "cost": {"Q": 1.0, "R": 0.1, "gamma": 0.9}, "logging": {"tensorboard": False}}
 
 
-def _readme_script() -> str:
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+def _readme_script(page: str = "README.md") -> str:
+    text = (ROOT / page).read_text(encoding="utf-8")
     block = re.search(r"<!-- learn-example:start -->\n```python\n(.*?)```\n<!-- learn-example:end -->", text, re.S)
-    assert block, "README.md lost its learn-example block"
+    assert block, f"{page} lost its learn-example block"
     return block.group(1)
+
+
+def test_the_docs_show_the_readme_script_as_it_is():
+    assert _readme_script("docs/index.md") == _readme_script("docs/guide/python-api.md") == _readme_script()
 
 
 def _scipy_gain(gamma: float, window: int):

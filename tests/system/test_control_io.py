@@ -244,12 +244,12 @@ def test_missing_control_is_one_line(monkeypatch):
     assert str(info.value) == INSTALL_HINT and 'pip install -e ".[control]"' in str(info.value)
 
 
-def test_readme_snippet_runs(capsys):
-    """The README's python-control example runs and its two tracking RMS agree."""
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+def test_docs_snippet_runs(capsys):
+    """The user guide's python-control example runs and its two tracking RMS agree."""
+    readme = (Path(__file__).resolve().parents[2] / "docs" / "guide" / "python-api.md").read_text()
     section = readme.split("\n## python-control\n", 1)[1]
     code = section.split("```python\n", 1)[1].split("```", 1)[0]
-    exec(compile(code, "README.md (python-control)", "exec"), {})
+    exec(compile(code, "docs/guide/python-api.md (python-control)", "exec"), {})
     first, second = capsys.readouterr().out.splitlines()[:2]
     rms_control, rms_own = map(float, first.split())
     assert abs(rms_control - rms_own) <= 1e-9 * rms_own and "phase margin" in second
