@@ -42,11 +42,33 @@ DEFAULT_LR = {"lbfgs": 1.0, "adam": 0.01}
 
 @dataclass
 class BPTTSettings:
-    """``optimizer``: lbfgs | adam; ``lr``: None for 1.0 (lbfgs) or 0.01 (adam); ``horizon``:
-    rollout length, 0 for the T with gamma^T <= 1e-12; ``windows``: initial windows per episode;
-    ``state_scale``/``input_scale``: their spread relative to the reference amplitude;
-    ``evaluations_per_step``: lbfgs's ``max_iter``; ``tol``: relative K change that counts as
-    converged; ``max_iterations``: optimizer steps; ``seed``: of the initial windows."""
+    """Settings of :class:`BPTTLearner` (the config's ``learner.bptt`` section).
+
+    Attributes
+    ----------
+    optimizer : str
+        ``lbfgs`` or ``adam``.
+    lr : float or None
+        The learning rate; None for 1.0 (lbfgs) or 0.01 (adam).
+    horizon : int
+        The rollout length; 0 for the T with gamma^T <= 1e-12.
+    windows : int
+        Initial windows per episode.
+    state_scale : float
+        The initial states' spread relative to the reference amplitude.
+    input_scale : float
+        The initial windows' inputs' spread relative to the reference amplitude.
+    evaluations_per_step : int
+        lbfgs's ``max_iter``: rollouts per optimizer step at most.
+    tol : float
+        Relative K change that counts as converged.
+    max_iterations : int
+        Optimizer steps at most.
+    seed : int
+        Of the initial windows.
+    rank_rtol : float or None
+        Override of the rank cut-off of the initial windows (None: what the dtype resolves).
+    """
 
     optimizer: str = "lbfgs"
     lr: float | None = None
@@ -62,9 +84,27 @@ class BPTTSettings:
 
 
 class BPTTLearner(IterativeLearner):
-    """Gradient descent on ``K (batch, m, nzp)`` through the simulator; the learner protocol of
-    :class:`.learner.MultistepQLearner` (step, done, H, K, converged, failed, iterations,
-    transitions, status, state_dict)."""
+    """Gradient descent on ``K (batch, m, nzp)`` through the simulator.
+
+    The learner protocol of :class:`~torch_msql.learning.value_iteration.MultistepQLearner`
+    (step, done, H, K, converged, failed, iterations, transitions, status, state_dict). It knows
+    the model: an upper reference, not a competitor on data. ``H (batch, l, l)`` is NaN (there
+    is no Q-kernel).
+
+    Parameters
+    ----------
+    problem : TrackingProblem
+        The plant (with a model), reference, weights, discount and window, ``batch`` episodes.
+    settings : BPTTSettings
+        The optimizer and its rollouts.
+    K0 : torch.Tensor, optional
+        ``(batch, m, nzp)`` or ``(m, nzp)``: the initial gain (zeros when omitted).
+
+    Raises
+    ------
+    ValueError
+        ``settings.optimizer`` is not lbfgs or adam.
+    """
 
     name = "bptt"
     has_kernel = False                         # H and dH are NaN: see the module docstring
@@ -112,7 +152,18 @@ class BPTTLearner(IterativeLearner):
 
     # -- protocol -----------------------------------------------------------------------------
     def objective(self, K: torch.Tensor) -> torch.Tensor:
-        """Normalized controllable cost per episode ``(batch,)``, differentiable in ``K``."""
+        """Normalized controllable cost per episode, differentiable in ``K``.
+
+        Parameters
+        ----------
+        K : torch.Tensor
+            ``(batch, m, nzp)``: the gains.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch,)``: ``(J(K) - c) / (J(K^0) - c)`` over the initial windows.
+        """
         J = discounted_cost(self.problem, K, self.horizon, self.windows)
         return (J - self.fixed) / self.scale
 
@@ -133,7 +184,14 @@ class BPTTLearner(IterativeLearner):
         return closure
 
     def step(self) -> IterationInfo:
-        """One optimizer step (lbfgs: up to ``evaluations_per_step`` rollouts)."""
+        """One optimizer step (lbfgs: up to ``evaluations_per_step`` rollouts).
+
+        Returns
+        -------
+        IterationInfo
+            ``N_j`` the rollout horizon; per episode ``(batch,)``: ``dH`` NaN, ``rank`` and
+            ``cond`` of the initial windows, ``active``.
+        """
         active = self.active.clone()
         before = self.param.detach().clone()
         self._evals_this_step = 0
@@ -155,7 +213,13 @@ class BPTTLearner(IterativeLearner):
         return self.last
 
     def status_details(self) -> list[dict]:
-        """Per episode: the status, a one-line message and the numbers behind it."""
+        """Per episode: the status, a one-line message and the numbers behind it.
+
+        Returns
+        -------
+        list of dict
+            ``batch`` records: ``status``, ``message``, ``iteration``, ``dK``, ``evaluations``.
+        """
         out = []
         for b, status in enumerate(self.status()):
             dK = float(self.dK[b]) if self.dK is not None else math.nan
@@ -175,14 +239,26 @@ class BPTTLearner(IterativeLearner):
         return out
 
     def result_extras(self) -> dict:
-        """result.json's ``bptt`` entry: what it took (gradient evaluations, plant steps)."""
+        """result.json's ``bptt`` entry: what it took (gradient evaluations, plant steps).
+
+        Returns
+        -------
+        dict
+            ``{"bptt": {...}}``.
+        """
         return {"bptt": {"optimizer": self.settings.optimizer, "optimizer_steps": self.iteration,
                          "evaluations": self.evaluations, "plant_steps": self.transitions.tolist(),
                          "horizon": self.horizon, "windows": self.settings.windows,
                          "loss": [float(v) for v in self.loss.tolist()]}}
 
     def status(self) -> list[str]:
-        """Per episode: ok, non_finite, rank_deficient (windows) or not_converged."""
+        """Each episode's status.
+
+        Returns
+        -------
+        list of Status
+            ``batch`` entries: ok, non_finite, rank_deficient (windows) or not_converged.
+        """
         return resolve(self.problem.batch, {Status.NON_FINITE: self.failed, Status.NOT_CONVERGED: ~self.converged,
                                             Status.RANK_DEFICIENT: (self.window_rank < self.problem.nzp)
                                             & ~self.converged.cpu()})

@@ -281,9 +281,31 @@ def _quiet_and_contained(threads: int = 0):
 
 
 class CriticLearner(IterativeLearner):
-    """Actor-critic value iteration on the kernel learner's data stream; the learner protocol of
-    :class:`.learner.MultistepQLearner` (step, done, H, K, converged, failed, iterations,
-    transitions, status, state_dict). ``truth`` (optional) is used for logging only."""
+    """Actor-critic value iteration on the kernel learner's data stream.
+
+    The learner protocol of :class:`~torch_msql.learning.value_iteration.MultistepQLearner`
+    (step, done, H, K, converged, failed, iterations, transitions, status, state_dict). Needs
+    Lightning (imported when ``torch_msql.CriticLearner`` is first asked for).
+
+    Parameters
+    ----------
+    problem : TrackingProblem
+        The plant, reference, weights, discount and window, ``batch`` episodes.
+    settings : CriticSettings
+        The networks, their training and the data (the config's ``learner.critic`` section);
+        ``samples=None`` is filled in with the default.
+    probing : Probing
+        The probing signal ``(batch, m)`` per step.
+    K0 : torch.Tensor, optional
+        ``(batch, m, nzp)`` or ``(m, nzp)``: the linear actor's initial gain (zeros when omitted).
+    truth : GroundTruth, optional
+        H*, K* (``K (batch, m, nzp)``), used for logging only, never for learning.
+
+    Raises
+    ------
+    ConfigError
+        ``K0`` given with an MLP actor (``linear_actor`` false).
+    """
 
     name = "critic"
 
@@ -325,7 +347,15 @@ class CriticLearner(IterativeLearner):
 
     # -- logging ------------------------------------------------------------------------------
     def attach_run_dir(self, run_dir: str | Path, tensorboard: bool = True) -> None:
-        """Log through Lightning's TensorBoardLogger into ``run_dir/lightning``."""
+        """Log through Lightning's TensorBoardLogger into ``run_dir/lightning``.
+
+        Parameters
+        ----------
+        run_dir : str or Path
+            The run folder.
+        tensorboard : bool
+            Log at all (False: no logger).
+        """
         if tensorboard:
             from lightning.pytorch.loggers import TensorBoardLogger
 
@@ -344,7 +374,15 @@ class CriticLearner(IterativeLearner):
             self.tb_logger.log_metrics(metrics, step=self.iteration)
 
     def evaluation_windows(self):
-        """Fixed consistent windows (seed + 1) and horizon for ``iteration/cost_ratio``."""
+        """Fixed consistent windows (seed + 1) and horizon for ``iteration/cost_ratio``.
+
+        Returns
+        -------
+        state : LoopState
+            16 windows per episode, ``x (batch, 16, n)``, ``w (batch, 16, q)``.
+        horizon : int
+            The steps of the discounted cost.
+        """
         if self._eval is None:
             self._eval = (excited_windows(self.problem, 16, seed=self.settings.seed + 1),
                           cost_horizon(self.problem.gamma))
@@ -352,7 +390,18 @@ class CriticLearner(IterativeLearner):
 
     # -- one iteration ------------------------------------------------------------------------
     def targets(self, data: Transitions) -> torch.Tensor:
-        """``Y (batch, rows)`` of eq. 28 with the frozen previous critic and actor."""
+        """The targets of eq. 28 with the frozen previous critic and actor.
+
+        Parameters
+        ----------
+        data : Transitions
+            Rows: ``cost (batch, rows)``, ``zp_end (batch, rows, nzp)``, ``discount (batch,)``.
+
+        Returns
+        -------
+        torch.Tensor
+            ``Y (batch, rows)``.
+        """
         Y = data.cost.clone()
         if self.prev is not None:
             with torch.no_grad():
@@ -378,9 +427,22 @@ class CriticLearner(IterativeLearner):
                          check_val_every_n_epoch=max(1, s.epochs // 4))
 
     def fit(self, z: torch.Tensor, Y: torch.Tensor) -> dict:
-        """One ``Trainer.fit`` on rows ``z (batch, rows, l)``, targets ``Y (batch, rows)``; returns
-        the per-episode critic losses ``(batch,)`` on the training rows before it
-        (``train_before``) and on the training and validation rows after it."""
+        """One ``Trainer.fit`` of critic and actor on rows and their targets.
+
+        Parameters
+        ----------
+        z : torch.Tensor
+            ``(batch, rows, l)``: the rows.
+        Y : torch.Tensor
+            ``(batch, rows)``: their targets.
+
+        Returns
+        -------
+        dict
+            The per-episode critic losses ``(batch,)`` on the training rows before it
+            (``train_before``) and on the training and validation rows after it (``train``,
+            ``val``).
+        """
         train_rows, val_rows, gen = self._split(z.shape[1], z.device)
         parts = {"train": (z[:, train_rows], Y[:, train_rows]), "val": (z[:, val_rows], Y[:, val_rows])}
         with torch.no_grad():
@@ -407,7 +469,14 @@ class CriticLearner(IterativeLearner):
         return prev.requires_grad_(False).eval()
 
     def step(self) -> IterationInfo:
-        """Collect under the current gain, build the targets, fit critic and actor, update."""
+        """Collect under the current gain, build the targets, fit critic and actor, update.
+
+        Returns
+        -------
+        IterationInfo
+            ``N_j`` and, per episode ``(batch,)``, ``dH``, ``rank``, ``cond`` (of the rows) and
+            ``active``.
+        """
         s = self.settings
         N_j = step_size(s.beta, self.iteration)
         active = self.active.clone()
@@ -461,7 +530,13 @@ class CriticLearner(IterativeLearner):
         return metrics
 
     def status_details(self) -> list[dict]:
-        """Per episode: the status, a one-line message and the numbers behind it."""
+        """Per episode: the status, a one-line message and the numbers behind it.
+
+        Returns
+        -------
+        list of dict
+            ``batch`` records: ``status``, ``message``, ``iteration``, ``dK``.
+        """
         s, out = self.settings, []
         for b, status in enumerate(self.status()):
             dK = float(self.dK[b]) if self.dK is not None else math.nan
@@ -485,16 +560,27 @@ class CriticLearner(IterativeLearner):
         return out
 
     def result_extras(self) -> dict:
-        """result.json's ``critic`` entry: per iteration, the critic's scaled squared error
-        ``(batch,)`` on its training rows before the fit and on its training and validation rows
-        after it."""
+        """result.json's ``critic`` entry.
+
+        Returns
+        -------
+        dict
+            ``{"critic": {...}}``: per iteration, the critic's scaled squared error ``(batch,)`` on
+            its training rows before the fit and on its training and validation rows after it.
+        """
         return {"critic": {"losses": self.losses, "optimizer_updates": self.module.updates,
                            "H": "1/2 Hessian of Q_theta at z = 0"}}
 
     # -- status -------------------------------------------------------------------------------
     def status(self) -> list[str]:
-        """Per episode: ok, diverged (see ``divergence_limit``), non_finite, rank_deficient (rows
-        span fewer than l directions) or not_converged."""
+        """Each episode's status.
+
+        Returns
+        -------
+        list of Status
+            ``batch`` entries: ok, diverged (see ``divergence_limit``), non_finite, rank_deficient
+            (rows span fewer than l directions) or not_converged.
+        """
         rank = self.last.rank if self.last is not None else torch.full_like(self.iterations, self.problem.nz)
         lost = (rank < self.problem.nz).cpu() & ~self.converged.cpu()
         return resolve(self.problem.batch, {Status.DIVERGED: self.diverged, Status.NON_FINITE: self.failed,

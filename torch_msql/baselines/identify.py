@@ -95,6 +95,34 @@ class IdentifyLearner(MultistepQLearner):
     """ARX identification + certainty-equivalent LQT design, with the learners' protocol.
 
     ``IterationInfo.rank`` and ``cond`` are those of the ARX regression (full rank: N(m+p)).
+
+    Parameters
+    ----------
+    *args
+        Those of :class:`MultistepQLearner`, by position: ``problem``, ``settings``, ``probing``,
+        ``H0``, ``K0``, ``signal_scale``.
+    **kwargs
+        The same by name.
+
+    Other Parameters
+    ----------------
+    problem : TrackingProblem
+        The plant, reference, weights, discount and window, ``batch`` episodes.
+    settings : LearnerSettings
+        The learner's settings.
+    probing : Probing or None
+        The probing signal ``(batch, m)`` per step; None for rows read from a recorded log.
+    H0 : torch.Tensor, optional
+        ``(batch, l, l)`` or ``(l, l)``: the initial kernel (zeros when omitted).
+    K0 : torch.Tensor, optional
+        ``(batch, m, nzp)`` or ``(m, nzp)``: the initial gain (zeros when omitted).
+    signal_scale : torch.Tensor, optional
+        ``(batch,)``: the signals' size the divergence test measures against.
+
+    Raises
+    ------
+    ConfigError
+        As :class:`MultistepQLearner`.
     """
 
     name = "identify"
@@ -107,9 +135,31 @@ class IdentifyLearner(MultistepQLearner):
         self.arx_full = None                # (batch,) the ARX regression had full rank
 
     def horizon(self) -> int:
+        """One step per row.
+
+        Returns
+        -------
+        int
+            1.
+        """
         return 1
 
     def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
+        """Identify the ARX model from all rows so far, then the certainty-equivalent kernel.
+
+        Parameters
+        ----------
+        data : Transitions
+            This iteration's rows, added to the earlier ones.
+
+        Returns
+        -------
+        H : torch.Tensor
+            ``(batch, l, l)``: the kernel of the identified model's LQT design.
+        res : LstsqResult
+            The ARX regression's ``theta (batch, p N(m+p))``, ``rank (batch,)``, ``cond (batch,)``
+            and ``finite (batch,)`` (False also where the design failed).
+        """
         X, Y = arx_data(self.problem, data)
         if self.regressors is not None:
             X, Y = torch.cat([self.regressors, X], 1), torch.cat([self.outputs, Y], 1)
@@ -132,8 +182,16 @@ class IdentifyLearner(MultistepQLearner):
         return H, summary
 
     def status(self) -> list[str]:
-        """As the other learners; ``rank_deficient`` where the ARX regression lost rank (the
-        inputs were not exciting enough to identify the plant)."""
+        """Each episode's status, as the other learners'.
+
+        ``rank_deficient`` where the ARX regression lost rank (the inputs were not exciting
+        enough to identify the plant).
+
+        Returns
+        -------
+        list of Status
+            ``batch`` entries.
+        """
         out = super().status()
         if self.arx_full is None:
             return out

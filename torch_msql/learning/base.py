@@ -28,14 +28,42 @@ def max_abs_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def step_size(beta: float, j: int) -> int:
-    """N_j = 1 + floor(beta sqrt(j)) (eq. 30)."""
+    """N_j = 1 + floor(beta sqrt(j)) (eq. 30).
+
+    Parameters
+    ----------
+    beta : float
+        The step-size rule's factor (0: one-step value iteration).
+    j : int
+        The iteration index.
+
+    Returns
+    -------
+    int
+        N_j, the steps of each row's target.
+    """
     return 1 + int(math.floor(beta * math.sqrt(j) + 1e-12))
 
 
 @dataclass
 class IterationInfo:
-    """What one iteration did: ``N_j`` and, per episode ``(batch,)``: ``dH`` = max|H^(j+1) - H^j|,
-    ``rank`` and ``cond`` of the scaled features, and ``active`` (still learning before it)."""
+    """What one iteration did: ``N_j`` and, per episode ``(batch,)``, dH, rank, cond and active.
+
+    Attributes
+    ----------
+    iteration : int
+        The iterations run, this one included.
+    N_j : int
+        The steps of each row's target (eq. 30); BPTT: the rollout horizon.
+    dH : torch.Tensor
+        ``(batch,)``: max|H^(j+1) - H^j| (NaN where the episode was not updated).
+    rank : torch.Tensor
+        ``(batch,)``: the rank of the scaled features.
+    cond : torch.Tensor
+        ``(batch,)``: the condition number of the scaled features.
+    active : torch.Tensor
+        ``(batch,)`` bool: still learning before this iteration.
+    """
 
     iteration: int
     N_j: int

@@ -90,6 +90,34 @@ class HybridLearner(MultistepQLearner):
     step the last iteration took, VI or PI), ``switched_at`` (the first iteration that took a
     policy-iteration step, 0: none yet) and ``fallbacks`` (policy-iteration steps whose
     successor failed the test, so value iteration took over again).
+
+    Parameters
+    ----------
+    *args
+        Those of :class:`MultistepQLearner`, by position: ``problem``, ``settings``, ``probing``,
+        ``H0``, ``K0``, ``signal_scale``.
+    **kwargs
+        The same by name.
+
+    Other Parameters
+    ----------------
+    problem : TrackingProblem
+        The plant, reference, weights, discount and window, ``batch`` episodes.
+    settings : LearnerSettings
+        The learner's settings.
+    probing : Probing or None
+        The probing signal ``(batch, m)`` per step; None for rows read from a recorded log.
+    H0 : torch.Tensor, optional
+        ``(batch, l, l)`` or ``(l, l)``: the initial kernel (zeros when omitted).
+    K0 : torch.Tensor, optional
+        ``(batch, m, nzp)`` or ``(m, nzp)``: the initial gain (zeros when omitted).
+    signal_scale : torch.Tensor, optional
+        ``(batch,)``: the signals' size the divergence test measures against.
+
+    Raises
+    ------
+    ConfigError
+        As :class:`MultistepQLearner`.
     """
 
     name = "hybrid"
@@ -105,6 +133,13 @@ class HybridLearner(MultistepQLearner):
 
     # -- one iteration ------------------------------------------------------------------------
     def horizon(self) -> int:
+        """N_j of value iteration (eq. 30) while an active episode is in it, else 1.
+
+        Returns
+        -------
+        int
+            The steps of each row of the next iteration.
+        """
         in_vi = self.active.cpu() & (self.phase == VI)
         return step_size(self.settings.beta, self.iteration) if bool(in_vi.any()) else 1
 
@@ -114,8 +149,22 @@ class HybridLearner(MultistepQLearner):
         return super().targets(data)
 
     def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
-        """Evaluate K^j and take the value-iteration update, both from ``data``; per episode the
-        evaluated kernel where it passes the admissibility test, else the update."""
+        """Evaluate K^j and take the value-iteration update, both from ``data``.
+
+        Per episode the evaluated kernel where it passes the admissibility test, else the update.
+
+        Parameters
+        ----------
+        data : Transitions
+            The rows, ``z (batch, rows, l)`` and the pieces of their targets.
+
+        Returns
+        -------
+        H : torch.Tensor
+            ``(batch, l, l)``: the new kernel.
+        res : LstsqResult
+            The chosen solve's diagnostics, per episode.
+        """
         self._evaluating = True
         try:
             H_eval, res_eval = super().solve(data)
@@ -141,6 +190,14 @@ class HybridLearner(MultistepQLearner):
         return _pick(ok, H_eval, H_vi), res
 
     def step(self) -> HybridIterationInfo:
+        """One iteration, value iteration's or policy iteration's per episode.
+
+        Returns
+        -------
+        HybridIterationInfo
+            :class:`IterationInfo`'s fields and, per episode ``(batch,)``, ``phase`` (the step
+            taken), ``admissible`` and ``margin`` (the admissibility test's).
+        """
         active = self.active.cpu().clone()
         info = super().step()
         ok, margin = (t.cpu() for t in self._test)
@@ -155,8 +212,16 @@ class HybridLearner(MultistepQLearner):
         return self.last
 
     def relearn(self, mask: torch.Tensor) -> None:
-        """As the base class; the masked episodes also start over in value iteration (their
-        last phase and switch point belong to the plant before the change)."""
+        """Learn again in some episodes; they also start over in value iteration.
+
+        As the base class; their last phase and switch point belong to the plant before the
+        change.
+
+        Parameters
+        ----------
+        mask : torch.Tensor
+            ``(batch,)`` bool: the episodes to learn again.
+        """
         super().relearn(mask)
         mask = mask.cpu()
         self.phase = torch.where(mask, torch.full_like(self.phase, VI), self.phase)
@@ -165,8 +230,14 @@ class HybridLearner(MultistepQLearner):
 
     # -- reporting ----------------------------------------------------------------------------
     def status_details(self) -> list[dict]:
-        """Value iteration's, plus per episode ``phase`` (of the last step), ``switched_at`` and
-        ``fallbacks``, and a note on both in the message."""
+        """Value iteration's, plus the phase, the switch and the fallbacks per episode.
+
+        Returns
+        -------
+        list of dict
+            ``batch`` records: value iteration's, plus ``phase`` (of the last step),
+            ``switched_at`` and ``fallbacks``, and a note on both in the message.
+        """
         out = super().status_details()
         for b, d in enumerate(out):
             j0, falls = int(self.switched_at[b]), int(self.fallbacks[b])

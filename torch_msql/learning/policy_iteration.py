@@ -74,7 +74,37 @@ class PolicyIterationLearner(MultistepQLearner):
     ``state_dict``...); ``learner.beta`` is ignored (every row is one step). A gain whose
     evaluated kernel fails the admissibility test is backed off towards the last admissible
     one (:meth:`judge`, :meth:`hold`); episodes whose initial gain fails it are frozen with
-    their previous H and K and reported ``not_admissible``.
+    their previous H and K and reported ``not_admissible``. ``K0`` has to stabilize every episode
+    (checked from the model by :func:`check_stabilizing` when built through the config or
+    :func:`torch_msql.learn`).
+
+    Parameters
+    ----------
+    *args
+        Those of :class:`MultistepQLearner`, by position: ``problem``, ``settings``, ``probing``,
+        ``H0``, ``K0``, ``signal_scale``.
+    **kwargs
+        The same by name.
+
+    Other Parameters
+    ----------------
+    problem : TrackingProblem
+        The plant, reference, weights, discount and window, ``batch`` episodes.
+    settings : LearnerSettings
+        The learner's settings.
+    probing : Probing or None
+        The probing signal ``(batch, m)`` per step; None for rows read from a recorded log.
+    H0 : torch.Tensor, optional
+        ``(batch, l, l)`` or ``(l, l)``: the initial kernel (zeros when omitted).
+    K0 : torch.Tensor, optional
+        ``(batch, m, nzp)`` or ``(m, nzp)``: the initial gain (zeros when omitted).
+    signal_scale : torch.Tensor, optional
+        ``(batch,)``: the signals' size the divergence test measures against.
+
+    Raises
+    ------
+    ConfigError
+        As :class:`MultistepQLearner`.
     """
 
     name = "policy_iteration"
@@ -85,20 +115,57 @@ class PolicyIterationLearner(MultistepQLearner):
 
     @property
     def active(self) -> torch.Tensor:
+        """``(batch,)`` bool: episodes still learning (not converged, failed or not admissible)."""
         return super().active & ~self.inadmissible
 
     def horizon(self) -> int:
+        """One step per row.
+
+        Returns
+        -------
+        int
+            1.
+        """
         return 1
 
     def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
-        """``Phi = zbar[k] - gamma zbar[k+1] (batch, rows, f)`` and ``Y = U[k] (batch, rows)``."""
+        """The policy-evaluation system of the running gain K^j.
+
+        Parameters
+        ----------
+        data : Transitions
+            One-step rows: ``z (batch, rows, l)``, ``cost (batch, rows)``,
+            ``zp_end (batch, rows, nzp)``, ``discount (batch,)``.
+
+        Returns
+        -------
+        Phi : torch.Tensor
+            ``(batch, rows, f)``: ``zbar[k] - gamma zbar[k+1]``.
+        Y : torch.Tensor
+            ``(batch, rows)``: ``U[k]``.
+        """
         u_next = -batched_matvec(self.K, data.zp_end)
         z_next = torch.cat([data.zp_end, u_next], -1)
         Phi = quadratic_features(data.z) - data.discount.reshape(-1, 1, 1) * quadratic_features(z_next)
         return Phi, data.cost
 
     def solve(self, data: Transitions, invariants=None) -> tuple[torch.Tensor, LstsqResult]:
-        """The evaluated kernel of the running gain, and the admissibility test on it."""
+        """The evaluated kernel of the running gain, and the admissibility test on it.
+
+        Parameters
+        ----------
+        data : Transitions
+            One-step rows, ``z (batch, rows, l)`` and the pieces of their targets.
+        invariants : Invariants, optional
+            Those of ``data.z`` if already computed.
+
+        Returns
+        -------
+        H : torch.Tensor
+            ``(batch, l, l)``: the evaluated kernel.
+        res : LstsqResult
+            The solve's diagnostics, per episode.
+        """
         H, res = super().solve(data, invariants)
         Phi, Y = self.targets(data)
         self._test = admissible_kernel(H, res, self.null, self.problem.plant.ninputs,

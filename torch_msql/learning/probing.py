@@ -32,15 +32,42 @@ def relative_scale(scale: float, exo) -> torch.Tensor:
 
 
 class Probing:
-    """``signal``: ``paper`` (eq. 47: ``7 sin k + 5 cos 2k + 9 sin 8k + 2 cos 6k``, times
-    ``scale``; the paper's own scale is 0.001), ``gaussian`` (``scale`` times N(0, 1), seeded), or
-    ``none``. Input channel c > 0 of ``paper`` runs at time ``k (1 + 0.37 c)`` so that channels
-    are not copies of each other (the paper's plant has one input).
+    """A probing (exploration) signal added to the policy's action while learning.
 
-    ``scale``: a number, ``(batch,)`` one per episode (:func:`relative_scale` makes it a
-    fraction of each episode's reference size), or ``(batch, m)`` one per episode and input (the
-    inputs' natural sizes, ``learner.exploration.input_scale``). ``episodes (batch,)``: the
-    global indices of the episodes (default 0 ... batch - 1), which key the draws."""
+    Calling it with the global step index k gives the probing ``(batch, m)`` of that step
+    (:meth:`grid`: many steps at once). The ``gaussian`` draws are keyed per episode: episode i's
+    probing at step k depends only on (seed, i, k).
+
+    Parameters
+    ----------
+    signal : str
+        ``paper`` (eq. 47: ``7 sin k + 5 cos 2k + 9 sin 8k + 2 cos 6k``, times ``scale``; the
+        paper's own scale is 0.001), ``gaussian`` (``scale`` times N(0, 1), seeded), or ``none``.
+        Input channel c > 0 of ``paper`` runs at time ``k (1 + 0.37 c)`` so that channels are not
+        copies of each other (the paper's plant has one input).
+    scale : float or torch.Tensor or array_like
+        A number, ``(batch,)`` one per episode (:func:`relative_scale` makes it a fraction of each
+        episode's reference size), or ``(batch, m)`` one per episode and input (the inputs'
+        natural sizes, ``learner.exploration.input_scale``).
+    batch : int
+        The number of episodes.
+    ninputs : int
+        m, the plant's input dimension.
+    seed : int
+        Seeds the ``gaussian`` draws.
+    dtype : torch.dtype
+        Of the probing (default float64; a learner needs its problem's dtype).
+    device : torch.device or str, optional
+        Of the probing (the draws are made on the CPU, so identical on every device).
+    episodes : torch.Tensor, optional
+        ``(batch,)``: the global indices of the episodes (default 0 ... batch - 1), which key the
+        draws.
+
+    Raises
+    ------
+    ValueError
+        ``signal`` is not one of ``paper``, ``gaussian``, ``none``.
+    """
 
     def __init__(self, signal: str, scale, batch: int, ninputs: int, *, seed: int,
                  dtype=torch.float64, device=None, episodes: torch.Tensor | None = None):
@@ -61,8 +88,18 @@ class Probing:
         return self.grid(torch.tensor(k))
 
     def grid(self, steps: torch.Tensor) -> torch.Tensor:
-        """Probing at the steps ``steps`` (int64, any shape S) at once: ``(batch, *S, m)``, the
-        numbers :meth:`__call__` gives at each of them."""
+        """Probing at the steps ``steps`` at once: the numbers :meth:`__call__` gives at each.
+
+        Parameters
+        ----------
+        steps : torch.Tensor
+            Global step indices (int64), any shape ``S``.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch, *S, m)``.
+        """
         steps = torch.as_tensor(steps, dtype=torch.int64).cpu()
         shape = (self.batch, *steps.shape, self.ninputs)
         if self.signal == "none" or not bool(self.scale.any()):
@@ -76,16 +113,44 @@ class Probing:
         return (scale * value).to(self.device)
 
     def select(self, idx: torch.Tensor) -> "Probing":
-        """The probing of episodes ``idx (k,)`` of this batch: the same draws (keyed by their
-        global indices), made for those episodes alone."""
+        """The probing of some episodes of this batch, made for those episodes alone.
+
+        Parameters
+        ----------
+        idx : torch.Tensor
+            ``(k,)``: indices of episodes in this batch.
+
+        Returns
+        -------
+        Probing
+            Of batch k, with the same draws (keyed by their global indices).
+        """
         idx = idx.cpu()
         return Probing(self.signal, self.scale[idx], len(idx), self.ninputs, seed=self.seed, dtype=self.dtype,
                        device=self.device, episodes=self.episodes[idx])
 
     def state_dict(self) -> dict:
-        """The draws are a function of (seed, episode, k): the learner's k is the whole state."""
+        """The draws are a function of (seed, episode, k): the learner's k is the whole state.
+
+        Returns
+        -------
+        dict
+            ``{"seed": seed}``.
+        """
         return {"seed": self.seed}
 
     def load_state_dict(self, state: dict) -> None:
+        """Check a checkpoint's probing against this one (there is nothing else to restore).
+
+        Parameters
+        ----------
+        state : dict
+            What :meth:`state_dict` returned.
+
+        Raises
+        ------
+        ValueError
+            The checkpoint is of another seed.
+        """
         if state.get("seed", self.seed) != self.seed:
             raise ValueError(f"probing checkpoint of seed {state['seed']}, not {self.seed}")

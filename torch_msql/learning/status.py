@@ -38,8 +38,36 @@ __all__ = ["Status", "STATUSES", "PRECEDENCE", "MESSAGES", "resolve", "worst", "
 
 
 class Status(enum.StrEnum):
-    """One episode's outcome; str-valued (``Status.OK == "ok"``, written as ``"ok"`` in JSON),
-    declared in precedence order, the most severe first."""
+    """One episode's outcome; str-valued (``Status.OK == "ok"``, written as ``"ok"`` in JSON).
+
+    Declared in precedence order, the most severe first: where several apply to one episode,
+    the first one wins (:func:`resolve`).
+
+    Attributes
+    ----------
+    GUARD_TRIPPED : str
+        The guard of one physical trajectory stopped the episode (learner.guard).
+    NOT_ADMISSIBLE : str
+        Policy iteration evaluated a policy that is not stabilizing.
+    DIVERGED : str
+        The behaviour signals outgrew divergence_limit times their initial size, or the learned
+        gain does not stabilize the noise-free evaluation rollout.
+    NON_FINITE : str
+        NaN or Inf in the data or the solution.
+    RANK_DEFICIENT : str
+        The data do not determine K (no or too little excitation).
+    PRECISION_LIMITED : str
+        The working precision (float32) cannot resolve the problem; float64 can.
+    ILL_CONDITIONED : str
+        The determined part of the features is worse conditioned than cond_limit.
+    HELD_GAIN : str
+        The last update was not adopted (the data showed a gain unsafe) and the episode did not
+        converge.
+    NOT_CONVERGED : str
+        The stopping rule did not fire within max_iterations.
+    OK : str
+        Converged.
+    """
 
     GUARD_TRIPPED = "guard_tripped"
     NOT_ADMISSIBLE = "not_admissible"

@@ -69,7 +69,55 @@ UNRESOLVED = 0.1
 
 @dataclass
 class LearnerSettings:
-    """Settings of the iterative learners (see the README's config reference)."""
+    """Settings of the iterative learners (see the README's config reference).
+
+    The fields are the config's ``learner`` keys of the same names (``schedule``, ``lead`` and
+    ``segment``: of ``learner.exploration``).
+
+    Attributes
+    ----------
+    beta : float
+        The step-size rule ``N_j = 1 + floor(beta sqrt(j))`` (eq. 30); 0: one-step value iteration.
+    samples : int or None
+        Least-squares rows per iteration per episode. None: the paper's 30 where they determine
+        the unknowns, else the unknowns plus 10 (``features.default_samples``, filled in by the
+        learner).
+    max_iterations : int
+        The iteration limit.
+    tol : float
+        Stop an episode when ``max|H^(j+1) - H^j| <= tol max|H^(j+1)|`` (on the part of H the
+        data determine; never below what the dtype can reach).
+    schedule : str
+        Where probing enters: ``window_start``, ``every_step`` or ``bursts``
+        (:mod:`.rollouts`).
+    rank_rtol : float or None
+        None: lost rank from precision (eps max(rows, f) s_max of the scaled features); a number
+        overrides it with rank_rtol s_max.
+    cond_limit : float
+        Condition number of the scaled features above which an episode is flagged
+        ``ill_conditioned``.
+    divergence_limit : float
+        An episode whose measured signals exceed divergence_limit times their size after the
+        warm-up is flagged diverged and frozen (instead of running on to Inf).
+    restart : bool
+        window_start only: start each iteration's behaviour trajectory afresh from x0 and w0,
+        and cut it into pieces of ``segment`` rows restarted from x0. The rows are rollouts of
+        their own anyway; restarting keeps an intermediate destabilizing policy from compounding
+        over iterations (SPEC section 6) and a decaying reference from dying out.
+    lead : int or None
+        bursts only: probed steps before each window's first action (None: N, the window).
+    segment : int or None
+        window_start with restart only: rows per behaviour trajectory, restarted from x0 between
+        (None: automatic, see :meth:`MultistepQLearner.segment`; 0: one trajectory per iteration).
+    estimator : str
+        ``lstsq``: least squares on the rows; ``iv``: instrumental variables (:mod:`.instruments`),
+        consistent under measurement noise.
+    reuse : str
+        One-step value iteration only (beta 0, :mod:`.kept_rows`): keep the rows of every
+        collection (``all``), of the last N (``window N``) or none (``none``); with kept rows each
+        collection is followed by sweeps to the fixed point on them. ``auto``: all where that is
+        exact, none elsewhere.
+    """
 
     beta: float = 4.0
     # None: the paper's 30 where they determine the unknowns, else the unknowns plus 10
@@ -105,8 +153,53 @@ class LearnerSettings:
 
 
 class MultistepQLearner(IterativeLearner):
-    """Value iteration on the Q-kernel from input/output data. Holds its whole state, so a run
-    can be stepped, inspected, saved (:meth:`state_dict`) and resumed."""
+    """Value iteration on the Q-kernel from input/output data (eq. 28-33), batched over episodes.
+
+    Holds its whole state, so a run can be stepped, inspected, saved (:meth:`state_dict`) and
+    resumed. ``l = nzp + m`` is the length of ``z = [zp; u]``.
+
+    Parameters
+    ----------
+    problem : TrackingProblem
+        The plant, reference, weights, discount and window, ``batch`` episodes.
+    settings : LearnerSettings
+        The learner's settings; ``samples=None`` is filled in with the default.
+    probing : Probing or None
+        The probing signal ``(batch, m)`` per step, in the problem's dtype; None for rows read
+        from a recorded log (:mod:`torch_msql.run.fit`): nothing to simulate.
+    H0 : torch.Tensor, optional
+        ``(batch, l, l)`` or ``(l, l)``: the initial kernel H^0 (zeros when omitted).
+    K0 : torch.Tensor, optional
+        ``(batch, m, nzp)`` or ``(m, nzp)``: the initial gain K^0 (zeros when omitted).
+    signal_scale : torch.Tensor, optional
+        ``(batch,)``: the signals' size the divergence test measures against (default the
+        problem's ``signal_scale``, else max|zp| after the warm-up).
+
+    Attributes
+    ----------
+    H : torch.Tensor
+        ``(batch, l, l)``: the current kernel.
+    K : torch.Tensor
+        ``(batch, m, nzp)``: the current gain, ``u = -K zp``.
+    iteration : int
+        Iterations run.
+    converged : torch.Tensor
+        ``(batch,)`` bool: the episodes that met the stopping rule (frozen from then on).
+    failed : torch.Tensor
+        ``(batch,)`` bool: the episodes stopped by non-finite data or a solution that is not.
+    iterations : torch.Tensor
+        ``(batch,)`` long: the iterations each episode was active.
+    transitions : torch.Tensor
+        ``(batch,)`` long: the plant steps each episode used while active.
+    last : IterationInfo or None
+        What the last :meth:`step` did.
+
+    Raises
+    ------
+    ConfigError
+        ``settings.samples`` too few for the unknowns of H, ``settings.reuse`` not possible with
+        these settings, or a probing of another dtype than the problem's.
+    """
 
     name = "value_iteration"
 
@@ -159,30 +252,79 @@ class MultistepQLearner(IterativeLearner):
 
     # -- one iteration ------------------------------------------------------------------------
     def horizon(self) -> int:
+        """N_j of the next iteration (eq. 30).
+
+        Returns
+        -------
+        int
+            ``1 + floor(beta sqrt(j))``.
+        """
         return step_size(self.settings.beta, self.iteration)
 
     def segment(self) -> int | None:
-        """Rows per behaviour trajectory (None: all rows from one)."""
+        """Rows per behaviour trajectory (None: all rows from one).
+
+        Returns
+        -------
+        int or None
+            ``settings.segment``, or the automatic one, under window_start with restart; else None.
+        """
         st = self.settings
         if st.schedule != "window_start" or not st.restart or st.segment == 0:
             return None
         return st.segment if st.segment is not None else default_segment(self.problem)
 
     def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
-        """``Phi (batch, rows, f)`` and ``Y (batch, rows)`` of eq. 31-33."""
+        """The least-squares system of eq. 31-33 for the current H and K.
+
+        Parameters
+        ----------
+        data : Transitions
+            The rows: ``z (batch, rows, l)``, ``cost (batch, rows)``, ``zp_end (batch, rows, nzp)``,
+            ``discount (batch,)``.
+
+        Returns
+        -------
+        Phi : torch.Tensor
+            ``(batch, rows, f)``, ``f = l(l+1)/2``: the quadratic features of z.
+        Y : torch.Tensor
+            ``(batch, rows)``: the targets.
+        """
         u_end = -batched_matvec(self.K, data.zp_end)
         z_end = torch.cat([data.zp_end, u_end], -1)
         Y = data.cost + data.discount.unsqueeze(-1) * quadratic_form(self.H, z_end)
         return quadratic_features(data.z), Y
 
     def tolerance(self) -> float:
-        """The stopping tolerance: ``tol``, but never below ``TOL_EPS`` times the dtype's eps
-        (float32: about 1.2e-4; float64's floor 2.2e-13 is below every sensible tol)."""
+        """The stopping tolerance: ``tol``, but never below ``TOL_EPS`` times the dtype's eps.
+
+        float32: about 1.2e-4; float64's floor 2.2e-13 is below every sensible tol.
+
+        Returns
+        -------
+        float
+            The relative tolerance on H.
+        """
         return max(self.settings.tol, TOL_EPS * torch.finfo(self.H.dtype).eps)
 
     def solve(self, data: Transitions, invariants: Invariants | None = None) -> tuple[torch.Tensor, LstsqResult]:
-        """The new kernel ``(batch, l, l)`` from one batched least squares. ``invariants``: those
-        of ``data.z`` if already computed (they depend on the rows' z alone, not the targets)."""
+        """The new kernel from one batched least squares.
+
+        Parameters
+        ----------
+        data : Transitions
+            The rows, ``z (batch, rows, l)`` and the pieces of their targets.
+        invariants : Invariants, optional
+            Those of ``data.z`` if already computed (they depend on the rows' z alone, not the
+            targets).
+
+        Returns
+        -------
+        H : torch.Tensor
+            ``(batch, l, l)``: the new kernel.
+        res : LstsqResult
+            The solve's ``theta (batch, f)``, ``rank (batch,)``, ``cond (batch,)``, ``finite (batch,)``, ...
+        """
         if self.fixed_rows is not None and data is self.fixed_rows[0]:
             if self.fixed_rows[1] is None:          # factored at the first iteration that uses them
                 self.fixed_rows = (data, KeptRows.fixed(data, self.problem.plant.ninputs), *self.fixed_rows[2:])
@@ -203,10 +345,17 @@ class MultistepQLearner(IterativeLearner):
         return theta_to_kernel(res.theta, self.problem.nz), res
 
     def fix_rows(self, data: Transitions) -> None:
-        """``data``: one-step rows that every :meth:`learn` call will be given (a recorded log,
-        :mod:`torch_msql.run.fit`). Their features are fixed and only the targets change, so
-        they are factored once (:mod:`.kept_rows`) and each iteration costs ``Q'Y`` and a solve
-        of the small triangular system instead of a least squares on every row."""
+        """Factor once the one-step rows that every :meth:`learn` call will be given.
+
+        Their features are fixed and only the targets change, so they are factored once
+        (:mod:`.kept_rows`) and each iteration costs ``Q'Y`` and a solve of the small triangular
+        system instead of a least squares on every row.
+
+        Parameters
+        ----------
+        data : Transitions
+            One-step rows (a recorded log, :mod:`torch_msql.run.fit`), ``z (batch, rows, l)``.
+        """
         if type(self).targets is MultistepQLearner.targets and type(self).solve is MultistepQLearner.solve \
                 and self.settings.estimator == "lstsq" \
                 and int(data.z.shape[1]) > 0 and bool((data.discount == self.problem.gamma).all()):
@@ -319,7 +468,13 @@ class MultistepQLearner(IterativeLearner):
         return torch.nan_to_num(rel, nan=0.0).amax(-1)
 
     def step(self) -> IterationInfo:
-        """Collect data under the current gain, then :meth:`learn` from them."""
+        """One iteration: collect data under the current gain, then :meth:`learn` from them.
+
+        Returns
+        -------
+        IterationInfo
+            ``N_j`` and, per episode ``(batch,)``, ``dH``, ``rank``, ``cond`` and ``active``.
+        """
         N_j = self.horizon()
         if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
             self.restart_behaviour()
@@ -351,10 +506,29 @@ class MultistepQLearner(IterativeLearner):
 
     def learn(self, data: Transitions, N_j: int, solved: tuple | None = None,
               idx: torch.Tensor | None = None) -> IterationInfo:
-        """Solve from ``data`` (rows of ``N_j`` steps) and update the still-active episodes: the
-        iteration's work after collection, also fed rows read from a log (torch_msql.run.fit).
-        ``solved``: ``(H_new, res, z)`` already solved on the active episodes ``idx`` alone and
-        scattered back to the whole batch (:meth:`step`)."""
+        """Solve from ``data`` and update the still-active episodes.
+
+        The iteration's work after collection, also fed rows read from a log
+        (torch_msql.run.fit).
+
+        Parameters
+        ----------
+        data : Transitions
+            Rows of ``N_j`` steps: ``z (batch, rows, l)``, ``cost (batch, rows)``,
+            ``zp_end (batch, rows, nzp)``, ``discount (batch,)``.
+        N_j : int
+            The steps of each row.
+        solved : tuple, optional
+            ``(H_new (batch, l, l), res, z (batch, rows, l))`` already solved on the active
+            episodes ``idx`` alone and scattered back to the whole batch (:meth:`step`).
+        idx : torch.Tensor, optional
+            ``(k,)``: the episodes ``solved`` was solved on.
+
+        Returns
+        -------
+        IterationInfo
+            ``N_j`` and, per episode ``(batch,)``, ``dH``, ``rank``, ``cond`` and ``active``.
+        """
         active = self.active.clone()
         ran = (self.H.clone(), self.K.clone())         # the kernel and gain the data ran under
         H_new, res, z = solved if solved is not None else (*self.solve(data), self.monitored(data))
@@ -522,9 +696,23 @@ class MultistepQLearner(IterativeLearner):
         return eps * res.cond.to(sol.dtype) * sol.amax(-1) / gain.clamp_min(torch.finfo(sol.dtype).tiny)
 
     def gain_sensitivity(self, H: torch.Tensor, Kmax: torch.Tensor) -> torch.Tensor:
-        """``(batch,)`` bound on max|dK| per unit max|dH|: from dK = Huu^-1 (dH_u,zp - dHuu K),
-        ``||Huu^-1||_inf (1 + m max|K|)``. K has settled to what the tolerance on H implies when
-        max|dK| <= tol max|H| times this."""
+        """Bound on max|dK| per unit max|dH|.
+
+        From dK = Huu^-1 (dH_u,zp - dHuu K): ``||Huu^-1||_inf (1 + m max|K|)``. K has settled to
+        what the tolerance on H implies when max|dK| <= tol max|H| times this.
+
+        Parameters
+        ----------
+        H : torch.Tensor
+            ``(batch, l, l)``: a kernel.
+        Kmax : torch.Tensor
+            ``(batch,)``: max|K| of its gain.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch,)`` (NaN where Huu is singular).
+        """
         m = self.problem.plant.ninputs
         inv, info = torch.linalg.inv_ex(H[:, -m:, -m:])
         norm = torch.linalg.matrix_norm(inv, ord=float("inf"))
@@ -533,7 +721,20 @@ class MultistepQLearner(IterativeLearner):
 
     @staticmethod
     def determined(dH: torch.Tensor, undetermined: torch.Tensor) -> torch.Tensor:
-        """``dH (batch, l, l)`` without its component along ``undetermined (batch, f, e)``."""
+        """``dH`` without its component along the undetermined directions.
+
+        Parameters
+        ----------
+        dH : torch.Tensor
+            ``(batch, l, l)``: a change of the kernel.
+        undetermined : torch.Tensor
+            ``(batch, f, e)``: directions in the feature coordinates.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch, l, l)``.
+        """
         if not bool((undetermined != 0).any()):
             return dH
         theta = project_out(kernel_to_theta(dH), undetermined)
@@ -546,13 +747,25 @@ class MultistepQLearner(IterativeLearner):
         return {Status.HELD_GAIN: self.safety.last & ~self.converged.cpu()}
 
     def status(self) -> list[str]:
-        """Per episode: ok, not_converged, held_gain, rank_deficient, ill_conditioned, diverged or
-        non_finite (see :mod:`torch_msql.status`)."""
+        """Each episode's status (see :mod:`torch_msql.learning.status`).
+
+        Returns
+        -------
+        list of Status
+            ``batch`` entries: ok, not_converged, held_gain, rank_deficient, ill_conditioned,
+            diverged or non_finite.
+        """
         return self.monitor.status(self.converged, self.settings.cond_limit, self.status_flags())
 
     def status_details(self) -> list[dict]:
-        """Per episode: the status, a one-line message and the numbers behind it (rank,
-        condition number, last dH, signal growth, undetermined directions)."""
+        """Per episode: the status, a one-line message and the numbers behind it.
+
+        Returns
+        -------
+        list of dict
+            ``batch`` records with ``status``, ``message`` and the numbers (rank, condition
+            number, last dH, signal growth, undetermined directions, ``held``).
+        """
         st = self.settings
         details = self.monitor.details(self.converged, tol=self.tolerance(), cond_limit=st.cond_limit,
                                        max_iterations=st.max_iterations,
@@ -578,13 +791,29 @@ class MultistepQLearner(IterativeLearner):
 
     # -- persistence --------------------------------------------------------------------------
     def relearn(self, mask: torch.Tensor) -> None:
-        """As :meth:`IterativeLearner.relearn`; the kept rows of those episodes are of the plant
-        before the change, so they are dropped."""
+        """Learn again from the current H and K in some episodes (online mode, after a plant change).
+
+        As :meth:`IterativeLearner.relearn`; the kept rows of those episodes are of the plant
+        before the change, so they are dropped.
+
+        Parameters
+        ----------
+        mask : torch.Tensor
+            ``(batch,)`` bool: the episodes to learn again.
+        """
         super().relearn(mask)
         if self.kept_rows is not None:
             self.kept_rows.clear(mask)
 
     def state_dict(self) -> dict:
+        """The learner's whole state, for a checkpoint (tensors and plain values only).
+
+        Returns
+        -------
+        dict
+            H, K, the progress counters, the behaviour state, the monitor's and the safety's
+            state (and the kept rows, where kept).
+        """
         sd = {"H": self.H, **self.progress_state(), **self.behaviour_state(),
               "monitor": self.monitor.state_dict(), "safety": self.safety.state_dict()}
         if self.kept_rows is not None:
@@ -592,6 +821,13 @@ class MultistepQLearner(IterativeLearner):
         return sd
 
     def load_state_dict(self, sd: dict) -> None:
+        """Restore what :meth:`state_dict` returned.
+
+        Parameters
+        ----------
+        sd : dict
+            A :meth:`state_dict` of a learner of the same problem and settings.
+        """
         self.H = sd["H"]
         self.load_progress(sd)
         self.load_behaviour(sd)

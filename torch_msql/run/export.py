@@ -146,10 +146,31 @@ def warning_line(c: RunController) -> str | None:
 
 
 def controller_from_result(run_dir: str | Path, episode: int = 0):
-    """The learned controller of episode ``episode`` of the run in ``run_dir`` as a discrete
-    ``control.StateSpace`` (inputs ``y[i]``, ``w[i]``; output ``u[i]``; state the window; ``dt``
-    the run's sampling period, ``True`` where it has none). Needs python-control (the extra
-    ``control``; else one :class:`MsqlInputError` line)."""
+    """The learned controller of episode ``episode`` of the run in ``run_dir``.
+
+    A discrete ``control.StateSpace`` (inputs ``y[i]``, ``w[i]``; output ``u[i]``; state the
+    window; ``dt`` the run's sampling period, ``True`` where it has none). Needs python-control
+    (the extra ``control``; else one :class:`MsqlInputError` line).
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The folder of a finished run (config.yaml, result.json).
+    episode : int
+        Which episode's gain (negative counts from the end).
+
+    Returns
+    -------
+    control.StateSpace
+        The controller ``u = -K zp``: p + q inputs, m outputs.
+
+    Raises
+    ------
+    ConfigError
+        The folder, its files, its K or the episode do not fit (one line).
+    MsqlInputError
+        python-control is not installed.
+    """
     c = load_run_controller(run_dir, episode)
     return controller_to_control(c.K, c.window, c.noutputs, c.nexo, dt=c.dt, internal_model=c.internal_model)
 

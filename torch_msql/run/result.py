@@ -249,7 +249,15 @@ def result_fields(config: dict, problem, truth, learner, history: list, run_stat
 
 # -- the typed view ----------------------------------------------------------------------------
 class Truth(NamedTuple):
-    """The model-based optimum the learned gain is measured against, per episode."""
+    """The model-based optimum the learned gain is measured against, per episode.
+
+    Attributes
+    ----------
+    H : numpy.ndarray
+        ``(batch, l, l)``, l = nzp + m: H*.
+    K : numpy.ndarray
+        ``(batch, m, nzp)``: K*.
+    """
 
     H: np.ndarray             # (batch, l, l), l = nzp + m
     K: np.ndarray             # (batch, m, nzp)
@@ -280,7 +288,21 @@ class Result:
     ``(batch, l, l)``, :attr:`status` a list of :class:`~torch_msql.learning.status.Status`,
     :attr:`truth` the optimum measured against (or None: no model), :attr:`history` one record
     per iteration. :meth:`controller` gives an episode's learned controller (inputs y and w,
-    output u), :meth:`to_json` the fields as written to result.json.
+    output u), :meth:`to_json` the fields as written to result.json. Returned by
+    :func:`torch_msql.learn`, or read from a run folder by :meth:`load`.
+
+    Parameters
+    ----------
+    fields : dict
+        result.json's fields (NaN and Inf as None).
+    controller : _Controller, optional
+        The sizes the exported controller needs beyond K (the window N, p, q, the period, the
+        servo internal model); None for a loaded run, which reads them from its folder.
+
+    Attributes
+    ----------
+    fields : dict
+        result.json's fields.
     """
 
     def __init__(self, fields: dict, controller: _Controller | None = None):
@@ -289,7 +311,23 @@ class Result:
 
     @classmethod
     def load(cls, run_dir: str | Path) -> "Result":
-        """The result of a finished run folder (its result.json; its controller from config.yaml)."""
+        """The result of a finished run folder (its result.json; its controller from config.yaml).
+
+        Parameters
+        ----------
+        run_dir : str or Path
+            The folder of a ``train`` or ``fit`` run.
+
+        Returns
+        -------
+        Result
+            Its fields; :meth:`controller` reads the controller's sizes from the folder.
+
+        Raises
+        ------
+        MsqlInputError
+            The folder holds no result.json.
+        """
         run_dir = Path(run_dir)
         path = run_dir / "result.json"
         if not path.is_file():
@@ -356,19 +394,63 @@ class Result:
         return self.fields["history"]
 
     def to_json(self) -> dict:
-        """The fields as result.json holds them (a copy: NaN and Inf are null)."""
+        """The fields as result.json holds them (a copy: NaN and Inf are null).
+
+        Returns
+        -------
+        dict
+            A deep copy of :attr:`fields`.
+        """
         return copy.deepcopy(self.fields)
 
     def controller_matrices(self, episode: int = 0) -> ControllerMatrices:
-        """Episode ``episode``'s learned controller as numpy matrices (no python-control needed):
-        ``s[k+1] = A s + B [y; w]``, ``u = C s + D [y; w]``."""
+        """Episode ``episode``'s learned controller as numpy matrices (no python-control needed).
+
+        ``s[k+1] = A s + B [y; w]``, ``u = C s + D [y; w]``.
+
+        Parameters
+        ----------
+        episode : int
+            The episode's index (negative counts from the end).
+
+        Returns
+        -------
+        ControllerMatrices
+            ``A``, ``B``, ``C``, ``D`` and the signal names (``inputs``, ``outputs``, ``states``).
+
+        Raises
+        ------
+        MsqlInputError
+            ``episode`` out of range, or its K holds NaN or Inf (a loaded run: the
+            :class:`~torch_msql.errors.ConfigError` of its folder's reading).
+        """
         K, c = self._gain(episode)
         return controller_matrices(K, c.window, c.noutputs, c.nexo, internal_model=c.internal_model)
 
     def controller(self, episode: int = 0, dt: float | None = None):
-        """Episode ``episode``'s learned controller as a discrete ``control.StateSpace`` (inputs
-        ``y[i]``, ``w[i]``; output ``u[i]``); ``dt``: its sampling period (default the run's, if
-        known). Needs python-control (``pip install -e ".[control]"``)."""
+        """Episode ``episode``'s learned controller as a discrete ``control.StateSpace``.
+
+        Inputs ``y[i]``, ``w[i]``; output ``u[i]``; state the window. Needs python-control
+        (``pip install -e ".[control]"``).
+
+        Parameters
+        ----------
+        episode : int
+            The episode's index (negative counts from the end).
+        dt : float, optional
+            Its sampling period (default the run's, if known; else ``True``, unspecified).
+
+        Returns
+        -------
+        control.StateSpace
+            The controller: p + q inputs, m outputs.
+
+        Raises
+        ------
+        MsqlInputError
+            python-control is not installed, ``episode`` is out of range, or its K holds NaN or Inf
+            (a loaded run: the :class:`~torch_msql.errors.ConfigError` of its folder's reading).
+        """
         K, c = self._gain(episode)
         return controller_to_control(K, c.window, c.noutputs, c.nexo, dt=dt if dt is not None else c.dt,
                                      internal_model=c.internal_model)

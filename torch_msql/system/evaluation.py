@@ -42,7 +42,28 @@ def warm_start(problem: TrackingProblem, state: LoopState | None = None) -> Loop
 
 def rollout(problem: TrackingProblem, K: torch.Tensor, steps: int,
             state: LoopState | None = None) -> Rollout:
-    """``steps`` steps of ``u = -K zp`` (``K (batch, m, nzp)``), no probing."""
+    """``steps`` steps of ``u = -K zp`` (``K (batch, m, nzp)``), no probing.
+
+    Plain torch code through :class:`TrackingProblem`, hence differentiable in ``K``.
+
+    Parameters
+    ----------
+    problem : TrackingProblem
+        The closed loop's plant, reference and cost, ``batch`` episodes.
+    K : torch.Tensor
+        ``(batch, m, nzp)``: the gains.
+    steps : int
+        T, the number of steps.
+    state : LoopState, optional
+        The state to start from (default: N steps of zero input from x0, so that the window
+        holds a true history).
+
+    Returns
+    -------
+    Rollout
+        ``y (batch, T, p)``, ``r (batch, T, p)``, ``e = y - r (batch, T, p)``, ``u (batch, T, m)``
+        (the input applied: a saturating plant's, not the command) and ``U (batch, T)``.
+    """
     state = warm_start(problem) if state is None else state
     ys, rs, es, us, Us = [], [], [], [], []
     for _ in range(steps):
@@ -54,7 +75,20 @@ def rollout(problem: TrackingProblem, K: torch.Tensor, steps: int,
 
 
 def tracking_rms(e: torch.Tensor, tail: float = 0.5) -> torch.Tensor:
-    """RMS of ``e (batch, T, p)`` over the last ``tail`` fraction of the samples -> ``(batch,)``."""
+    """RMS of ``e (batch, T, p)`` over the last ``tail`` fraction of the samples -> ``(batch,)``.
+
+    Parameters
+    ----------
+    e : torch.Tensor
+        ``(batch, T, p)``: the tracking error, for example :func:`rollout`'s ``e``.
+    tail : float
+        The fraction of the T samples, at the end, to average over (at least the last sample).
+
+    Returns
+    -------
+    torch.Tensor
+        ``(batch,)``: ``sqrt(mean_k |e[k]|^2)`` over the tail.
+    """
     return e[:, _tail_start(e.shape[1], tail):].pow(2).sum(-1).mean(-1).sqrt()
 
 
@@ -115,7 +149,27 @@ def evaluation_rms(problem: TrackingProblem, K: torch.Tensor, steps: int, tail: 
 
 def discounted_cost(problem: TrackingProblem, K: torch.Tensor, horizon: int,
                     state: LoopState | None = None) -> torch.Tensor:
-    """``sum_{k<horizon} gamma^k U[k]`` under ``u = -K zp`` from ``state`` -> ``(batch,)``."""
+    """``sum_{k<horizon} gamma^k U[k]`` under ``u = -K zp`` from ``state`` -> ``(batch,)``.
+
+    Differentiable in ``K``. With a ``state`` of several windows per episode ``(batch, S, ...)``
+    their costs are summed.
+
+    Parameters
+    ----------
+    problem : TrackingProblem
+        The closed loop's plant, reference, weights and discount gamma ``(batch,)``.
+    K : torch.Tensor
+        ``(batch, m, nzp)``: the gains.
+    horizon : int
+        The number of steps summed.
+    state : LoopState, optional
+        The state to start from (default: N steps of zero input from x0).
+
+    Returns
+    -------
+    torch.Tensor
+        ``(batch,)``: the discounted cost.
+    """
     state = warm_start(problem) if state is None else state
     total = torch.zeros(problem.batch, dtype=state.x.dtype, device=state.x.device)
     discount = torch.ones_like(total)

@@ -17,9 +17,29 @@ __all__ = ["Exosystem"]
 
 
 class Exosystem(nn.Module):
-    """A batch of autonomous linear reference generators. ``F (batch, q, q)`` or ``(q, q)``,
-    ``w0 (batch, q)`` or ``(q,)``, ``Cr (batch, p, q)`` or ``(p, q)``: tensors or array-likes,
-    converted to one dtype as :class:`~.plant.LinearPlant`'s matrices are."""
+    """A batch of autonomous linear reference generators ``w[k+1] = F w[k]``, ``r[k] = Cr w[k]``.
+
+    The arguments are tensors or array-likes, converted to one dtype as
+    :class:`~.plant.LinearPlant`'s matrices are. An argument without the batch dimension (or with
+    a batch of one) is shared by every episode; the batch is the largest of the three.
+
+    Parameters
+    ----------
+    F : torch.Tensor or array_like
+        ``(batch, q, q)`` or ``(q, q)``: the generator's state transition.
+    w0 : torch.Tensor or array_like
+        ``(batch, q)`` or ``(q,)``: the initial reference state.
+    Cr : torch.Tensor or array_like
+        ``(batch, p, q)`` or ``(p, q)``: the reference output map, ``r = Cr w``.
+
+    Raises
+    ------
+    ValueError
+        The shapes do not fit (q differs between ``F``, ``w0`` and ``Cr``).
+    ConfigError
+        A matrix is not numeric, or of a dtype the method does not compute in (float16,
+        bfloat16, complex).
+    """
 
     def __init__(self, F: torch.Tensor, w0: torch.Tensor, Cr: torch.Tensor):
         super().__init__()
@@ -42,7 +62,32 @@ class Exosystem(nn.Module):
         """``r(t) = amplitude sin(2 pi f t + phase)`` sampled every ``T`` seconds.
 
         ``F = expm([[0, w], [-w, 0]] T)`` (a rotation), ``w0 = amplitude [sin phase, cos phase]``,
-        ``Cr = [1, 0]``. Any argument may be a list (one episode per value).
+        ``Cr = [1, 0]``. Any argument may be a list (one episode per value); scalars are shared.
+
+        Parameters
+        ----------
+        freq_hz : float or array_like
+            Scalar or ``(batch,)``: the frequency f in Hz.
+        amplitude : float or array_like
+            Scalar or ``(batch,)``: the amplitude of r.
+        phase : float or array_like
+            Scalar or ``(batch,)``: the phase at t = 0, in radians.
+        T : float or array_like
+            Scalar or ``(batch,)``: the sampling period in seconds.
+        dtype : torch.dtype
+            Of the matrices (default float64).
+        device : torch.device or str, optional
+            Of the matrices (default the CPU).
+
+        Returns
+        -------
+        Exosystem
+            q = 2, p = 1: ``F (batch, 2, 2)``, ``w0 (batch, 2)``, ``Cr (batch, 1, 2)``.
+
+        Raises
+        ------
+        ConfigError
+            An argument is not numeric.
         """
         args = [_as_batch(v, dtype, device, name)
                 for v, name in zip((freq_hz, amplitude, phase, T), ("freq_hz", "amplitude", "phase", "T"))]
@@ -56,16 +101,40 @@ class Exosystem(nn.Module):
 
     @property
     def batch(self) -> int:
+        """The number of episodes."""
         return self.F.shape[0]
 
     @property
     def nstates(self) -> int:
+        """q, the dimension of the reference state w."""
         return self.F.shape[-1]
 
     def reference(self, w: torch.Tensor) -> torch.Tensor:
-        """``w (batch, *S, q)`` -> ``r (batch, *S, p)``."""
+        """The reference output ``r = Cr w``.
+
+        Parameters
+        ----------
+        w : torch.Tensor
+            ``(batch, *S, q)``: reference states (``*S``: any extra parallel dimensions).
+
+        Returns
+        -------
+        torch.Tensor
+            ``r (batch, *S, p)``.
+        """
         return batched_matvec(self.Cr, w)
 
     def forward(self, w: torch.Tensor) -> torch.Tensor:
-        """``w (batch, *S, q)`` -> ``w_next (batch, *S, q)``."""
+        """One step of the generator, ``w_next = F w``.
+
+        Parameters
+        ----------
+        w : torch.Tensor
+            ``(batch, *S, q)``: reference states.
+
+        Returns
+        -------
+        torch.Tensor
+            ``w_next (batch, *S, q)``.
+        """
         return batched_matvec(self.F, w)

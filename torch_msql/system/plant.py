@@ -95,16 +95,37 @@ def ups_inverter_continuous(Lf, Cf, r, Ro, dtype=torch.float64, device=None):
 
 
 class LinearPlant(nn.Module):
-    """A batch of discrete LTI plants. Differentiable in the state, the input and the matrices.
+    """A batch of discrete LTI plants ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k]``.
 
-    The matrices may be tensors or array-likes (NumPy arrays, nested lists: float64). They are
-    converted to one dtype, the widest of theirs (float32 with float64: float64); float16,
-    bfloat16 and complex are refused.
+    Differentiable in the state, the input and the matrices. The matrices may be tensors or
+    array-likes (NumPy arrays, nested lists: float64). They are converted to one dtype, the
+    widest of theirs (float32 with float64: float64); float16, bfloat16 and complex are refused.
+    A matrix without the batch dimension (or with a batch of one) is shared by every episode;
+    the batch is the largest of the three.
 
-    Args:
-        A: ``(batch, n, n)`` or ``(n, n)`` (shared by a batch of one).
-        B: ``(batch, n, m)`` or ``(n, m)``.
-        C: ``(batch, p, n)`` or ``(p, n)``.
+    Parameters
+    ----------
+    A : torch.Tensor or array_like
+        ``(batch, n, n)`` or ``(n, n)`` (shared by a batch of one).
+    B : torch.Tensor or array_like
+        ``(batch, n, m)`` or ``(n, m)``.
+    C : torch.Tensor or array_like
+        ``(batch, p, n)`` or ``(p, n)``.
+
+    Attributes
+    ----------
+    sampling_period : float or tuple of float or None
+        Seconds, where known (:meth:`from_continuous`, :meth:`ups_inverter`, :meth:`from_control`):
+        one float, or a tuple with one per episode when the episodes' periods differ; None for
+        plain matrices.
+
+    Raises
+    ------
+    ValueError
+        The shapes do not fit (n differs between ``A``, ``B`` and ``C``).
+    ConfigError
+        A matrix is not numeric, or of a dtype the method does not compute in (float16,
+        bfloat16, complex).
     """
 
     def __init__(self, A: torch.Tensor, B: torch.Tensor, C: torch.Tensor):
@@ -124,9 +145,35 @@ class LinearPlant(nn.Module):
 
     @classmethod
     def from_continuous(cls, Ac, Bc, C, T) -> "LinearPlant":
-        """Discretize ``(Ac, Bc)`` by zero-order hold with sampling period ``T`` (seconds; scalar or
-        one per episode), kept as :attr:`sampling_period`. Tensors or array-likes (NumPy, lists),
-        converted to one dtype as :class:`LinearPlant` does."""
+        """Discretize ``(Ac, Bc)`` by zero-order hold with sampling period ``T``.
+
+        ``T`` (seconds; scalar or one per episode) is kept as :attr:`sampling_period`. Tensors or
+        array-likes (NumPy, lists), converted to one dtype as :class:`LinearPlant` does.
+
+        Parameters
+        ----------
+        Ac : torch.Tensor or array_like
+            ``(batch, n, n)`` or ``(n, n)``: the continuous state matrix.
+        Bc : torch.Tensor or array_like
+            ``(batch, n, m)`` or ``(n, m)``: the continuous input matrix.
+        C : torch.Tensor or array_like
+            ``(batch, p, n)`` or ``(p, n)``: the output matrix (the same in discrete time).
+        T : float or torch.Tensor or array_like
+            Scalar or ``(batch,)``: the sampling period in seconds (it does not widen the dtype).
+
+        Returns
+        -------
+        LinearPlant
+            ``A (batch, n, n)``, ``B (batch, n, m)``, ``C (batch, p, n)``, with its
+            :attr:`sampling_period`.
+
+        Raises
+        ------
+        ValueError
+            The shapes do not fit.
+        ConfigError
+            A matrix or ``T`` is not numeric, or of an unsupported dtype.
+        """
         Ac, Bc, C = as_floating(("Ac", "Bc", "C"), Ac, Bc, C)
         (T,) = as_floating(("T",), T, dtype=Ac.dtype)         # a float T does not widen the plant
         Ac, Bc = (M if M.dim() == 3 else M.unsqueeze(0) for M in (Ac, Bc))
@@ -141,33 +188,93 @@ class LinearPlant(nn.Module):
     @classmethod
     def ups_inverter(cls, Lf=3.56e-3, Cf=9.92e-6, r=0.4, Ro=50.0, T=1e-4,
                      dtype=torch.float64, device=None) -> "LinearPlant":
-        """The paper's inverter; any parameter may be a list (one episode per value)."""
+        """The paper's single-phase UPS inverter (states v_o, i_L; output v_o), discretized.
+
+        Any parameter may be a list (one episode per value); scalars are shared by the episodes.
+        The continuous model is discretized by zero-order hold (:meth:`from_continuous`).
+
+        Parameters
+        ----------
+        Lf : float or array_like
+            Scalar or ``(batch,)``: the filter inductance in H.
+        Cf : float or array_like
+            Scalar or ``(batch,)``: the filter capacitance in F.
+        r : float or array_like
+            Scalar or ``(batch,)``: the inductor's series resistance in ohm.
+        Ro : float or array_like
+            Scalar or ``(batch,)``: the load resistance in ohm.
+        T : float or array_like
+            Scalar or ``(batch,)``: the sampling period in seconds.
+        dtype : torch.dtype
+            Of the matrices (default float64).
+        device : torch.device or str, optional
+            Of the matrices (default the CPU).
+
+        Returns
+        -------
+        LinearPlant
+            n = 2, m = 1, p = 1: ``A (batch, 2, 2)``, ``B (batch, 2, 1)``, ``C (batch, 1, 2)``,
+            with its :attr:`sampling_period`.
+
+        Raises
+        ------
+        ConfigError
+            A parameter is not numeric.
+        """
         Ac, Bc, C = ups_inverter_continuous(Lf, Cf, r, Ro, dtype=dtype, device=device)
         T = torch.broadcast_to(_as_batch(T, dtype, device, "T"), (Ac.shape[0],))
         return cls.from_continuous(Ac, Bc, C, T)
 
     @property
     def batch(self) -> int:
+        """The number of episodes."""
         return self.A.shape[0]
 
     @property
     def nstates(self) -> int:
+        """n, the state dimension."""
         return self.A.shape[-1]
 
     @property
     def ninputs(self) -> int:
+        """m, the input dimension."""
         return self.B.shape[-1]
 
     @property
     def noutputs(self) -> int:
+        """p, the output dimension."""
         return self.C.shape[-2]
 
     def output(self, x: torch.Tensor) -> torch.Tensor:
-        """``x (batch, *S, n)`` -> ``y (batch, *S, p)``."""
+        """The measured output ``y = C x``.
+
+        Parameters
+        ----------
+        x : torch.Tensor
+            ``(batch, *S, n)``: states (``*S``: any extra parallel dimensions).
+
+        Returns
+        -------
+        torch.Tensor
+            ``y (batch, *S, p)``.
+        """
         return batched_matvec(self.C, x)
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """One step: ``x (batch, *S, n)``, ``u (batch, *S, m)`` -> ``x_next (batch, *S, n)``."""
+        """One step, ``x_next = A x + B u``.
+
+        Parameters
+        ----------
+        x : torch.Tensor
+            ``(batch, *S, n)``: states.
+        u : torch.Tensor
+            ``(batch, *S, m)``: inputs.
+
+        Returns
+        -------
+        torch.Tensor
+            ``x_next (batch, *S, n)``.
+        """
         return batched_matvec(self.A, x) + batched_matvec(self.B, u)
 
     # -- python-control (optional extra ``control``; see system/plant_control.py) ------------------
@@ -176,20 +283,82 @@ class LinearPlant(nn.Module):
     sampling_period: float | tuple[float, ...] | None = None
 
     def period(self, episode: int = 0) -> float | None:
-        """The sampling period of episode ``episode`` (None when not known)."""
+        """The sampling period of episode ``episode`` (None when not known).
+
+        Parameters
+        ----------
+        episode : int
+            The episode's index in the batch.
+
+        Returns
+        -------
+        float or None
+            Seconds, or None when not known.
+        """
         T = self.sampling_period
         return T[episode] if isinstance(T, tuple) else T
 
     @classmethod
     def from_control(cls, systems, T: float | None = None, dtype=torch.float64, device=None) -> "LinearPlant":
-        """One episode per ``control.StateSpace`` (one or a list; same n, m, p; D = 0). A continuous
-        system needs ``T`` and is discretized by zero-order hold; differing periods are refused."""
+        """One episode per ``control.StateSpace`` (one or a list; same n, m, p; D = 0).
+
+        A discrete system is taken as it is; a continuous one (dt = 0) needs ``T`` and is
+        discretized by zero-order hold; differing periods are refused. Needs python-control
+        (the extra ``control``).
+
+        Parameters
+        ----------
+        systems : control.StateSpace or sequence of control.StateSpace
+            One system per episode, all with the same n, m, p and with D = 0.
+        T : float, optional
+            The sampling period in seconds for continuous systems; where given with discrete
+            ones it must agree with their dt.
+        dtype : torch.dtype
+            Of the matrices (default float64).
+        device : torch.device or str, optional
+            Of the matrices (default the CPU).
+
+        Returns
+        -------
+        LinearPlant
+            ``A (batch, n, n)``, ``B (batch, n, m)``, ``C (batch, p, n)`` with batch the number of
+            systems; :attr:`sampling_period` the common period (None where none is known).
+
+        Raises
+        ------
+        MsqlInputError
+            python-control is not installed; a system is not a ``StateSpace``, has D != 0, NaN or
+            Inf, other sizes than the first or no timebase; the periods disagree; a continuous
+            system without ``T``.
+        """
         A, B, C, period = matrices_from_control(systems, T, dtype=dtype, device=device)
         plant = cls(A, B, C)
         plant.sampling_period = period
         return plant
 
     def to_control(self, episode: int = 0, dt: float | None = None):
-        """Episode ``episode`` as a discrete ``control.StateSpace`` with ``dt`` (default the
-        ``sampling_period``, ``True`` when unknown)."""
+        """Episode ``episode`` as a discrete ``control.StateSpace`` (D = 0).
+
+        Signals ``u[i]``, ``y[i]``, ``x[i]``. Needs python-control (the extra ``control``).
+
+        Parameters
+        ----------
+        episode : int
+            The episode's index in the batch (negative counts from the end).
+        dt : float, optional
+            The sampling period; default the episode's :attr:`sampling_period`, ``True``
+            (discrete, period unspecified) when that is unknown.
+
+        Returns
+        -------
+        control.StateSpace
+            The episode's ``(A (n, n), B (n, m), C (p, n), D = 0)``.
+
+        Raises
+        ------
+        MsqlInputError
+            python-control is not installed.
+        IndexError
+            ``episode`` is out of range.
+        """
         return plant_to_control(self, episode, dt)

@@ -25,8 +25,21 @@ __all__ = ["LoopState", "TrackingProblem", "WindowSizes", "StepHook", "stack_sta
 
 
 class LoopState(NamedTuple):
-    """The simulator's state at step k: ``x (batch, *S, n)``, ``w (batch, *S, q)`` and the window
-    of the last N samples. Only ``window`` and ``w`` are visible to a learner."""
+    """The simulator's state at step k: the plant's state, the reference's and the window.
+
+    Only ``window`` and ``w`` are visible to a learner.
+
+    Attributes
+    ----------
+    x : torch.Tensor
+        ``(batch, *S, n)``: the plant's state (a black-box plant's: its last measured
+        ``y (batch, p)``).
+    w : torch.Tensor
+        ``(batch, *S, q)``: the exosystem's state.
+    window : Window
+        The last N samples, ``ubar (batch, *S, N, m)``, ``ybar (batch, *S, N, p)``,
+        ``wbar (batch, *S, N, q)``.
+    """
 
     x: torch.Tensor
     w: torch.Tensor
@@ -97,28 +110,56 @@ def _one_dtype(plant, exo):
 class TrackingProblem(WindowSizes, nn.Module):
     """Plant + exosystem + windowed reconstruction + cost.
 
-    Args:
-        plant: batch of plants (batch, ...).
-        exo: batch of exosystems with the same batch size.
-        Q: ``(batch, p, p)`` tracking-error weight. R: ``(batch, m, m)`` input weight.
-        gamma: ``(batch,)`` discount in (0, 1].
-        window: N, the length of the input/output window; None: the plant's observability index
-            (at least 2), as ``learner.window: null`` in a config. A plant without a model needs it.
-        x0: ``(batch, n)`` initial plant state (zeros when omitted).
-        batch: the number of episodes (default: the larger of the plant's and the reference's);
-            every argument above gives that many or one, shared.
-        check: test the method's assumptions on a plant with a model (observability, a window
-            at least the observability index, sqrt(gamma) F stable, stabilizability;
-            :func:`~.assumptions.check_assumptions`): a one-line :class:`~torch_msql.errors.MsqlInputError`,
-            the command line's. False only for a part of a problem that passed them.
-
     The problem computes in one dtype: the plant's and the reference's, the wider of the two
     where they differ (a float32 plant with a float64 reference: float64), or a black-box plant's
-    own; the reference, the weights and ``x0`` are converted to it.
+    own; the reference, the weights and ``x0`` are converted to it. Every argument below gives
+    ``batch`` episodes or one, shared.
 
-    ``step_hooks``: the :data:`StepHook` s between the caller and the plant, innermost first,
-    added and removed by :meth:`step_hook`; the one added last runs first (it sees the caller's
-    ``u``) unless it asked to be innermost.
+    Parameters
+    ----------
+    plant : LinearPlant or BlackBoxPlant
+        Batch of plants ``(batch, ...)``: ``A (batch, n, n)``, ``B (batch, n, m)``,
+        ``C (batch, p, n)``, or a plant seen only through reset/step.
+    exo : Exosystem
+        Batch of exosystems with the same batch size (or one): ``F (batch, q, q)``,
+        ``w0 (batch, q)``, ``Cr (batch, p, q)``.
+    Q : float or torch.Tensor or array_like
+        ``(batch, p, p)`` tracking-error weight; a scalar means that scalar times the identity,
+        a ``(p, p)`` matrix is shared.
+    R : float or torch.Tensor or array_like
+        ``(batch, m, m)`` input weight; a scalar means that scalar times the identity.
+    gamma : float or torch.Tensor or array_like
+        ``(batch,)`` (or a scalar, shared) discount in (0, 1].
+    window : int, optional
+        N, the length of the input/output window; None: the plant's observability index
+        (at least 2), as ``learner.window: null`` in a config. A plant without a model needs it.
+    x0 : torch.Tensor or array_like, optional
+        ``(batch, n)`` or ``(n,)`` initial plant state (zeros when omitted).
+    batch : int, optional
+        The number of episodes (default: the larger of the plant's and the reference's).
+    check : bool
+        Test the method's assumptions on a plant with a model (observability, a window
+        at least the observability index, sqrt(gamma) F stable, stabilizability;
+        :func:`~.assumptions.check_assumptions`): a one-line :class:`~torch_msql.errors.MsqlInputError`,
+        the command line's. False only for a part of a problem that passed them.
+
+    Attributes
+    ----------
+    step_hooks : list of StepHook
+        The :data:`StepHook` s between the caller and the plant, innermost first, added and
+        removed by :meth:`step_hook`; the one added last runs first (it sees the caller's
+        ``u``) unless it asked to be innermost.
+
+    Raises
+    ------
+    ValueError
+        The plant's and the reference's batches differ (neither is one nor ``batch``), or a
+        black-box plant's batch is not ``batch``.
+    MsqlInputError
+        With ``check``: a :class:`~torch_msql.errors.PlantError` (unobservable (A, C),
+        sqrt(gamma) F not stable, not stabilizable) or a :class:`~torch_msql.errors.ConfigError`
+        (a window shorter than the observability index); ``window=None`` for a plant without a
+        model.
     """
 
     def __init__(self, plant: LinearPlant, exo: Exosystem, Q, R, gamma, window: int | None = None, x0=None,
@@ -163,29 +204,70 @@ class TrackingProblem(WindowSizes, nn.Module):
     # -- sizes ---------------------------------------------------------------------------------
     @property
     def batch(self) -> int:
+        """The number of episodes."""
         return self.plant.batch
 
     def reference_amplitude(self) -> torch.Tensor:
-        """``(batch,)`` |w0|, the reference's size that scales the cost's initial windows; under the
-        servo formulation (no reference state) that of the reference it came from."""
+        """|w0|, the reference's size that scales the cost's initial windows.
+
+        Under the servo formulation (no reference state) that of the reference it came from.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch,)``.
+        """
         exo = self.servo.exo if self.servo is not None else self.exo
         return exo.w0.norm(dim=-1).expand(self.batch)
 
     # -- simulation ----------------------------------------------------------------------------
     def initial_state(self) -> LoopState:
-        """x0, w0 and an empty window. The window is valid only after N steps (see ``warm_up``).
-        A black-box plant is reset: its x is the first measured y."""
+        """x0, w0 and an empty window.
+
+        The window is valid only after N steps (see ``warm_up``). A black-box plant is reset:
+        its x is the first measured y.
+
+        Returns
+        -------
+        LoopState
+            ``x (batch, n)``, ``w (batch, q)`` and an all-zero window ``ubar (batch, N, m)``,
+            ``ybar (batch, N, p)``, ``wbar (batch, N, q)``.
+        """
         dtype, device = self.x0.dtype, self.x0.device
         x0 = self.plant.start() if is_black_box(self.plant) else self.x0.clone()
         return LoopState(x0, self.exo.w0.clone(),
                          self.recon.empty(self.batch, dtype=dtype, device=device))
 
     def zp(self, state: LoopState) -> torch.Tensor:
-        """``(batch, *S, mN + pN + q)``."""
+        """The window vector ``zp = [ubar; ybar; w[k-N]]`` of ``state``.
+
+        Parameters
+        ----------
+        state : LoopState
+            The loop's state, its window ``(batch, *S, N, ...)``.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch, *S, mN + pN + q)``.
+        """
         return self.recon(state.window)
 
     def policy(self, K: torch.Tensor, state: LoopState) -> torch.Tensor:
-        """``u = -K zp`` with ``K (batch, m, nzp)`` -> ``(batch, *S, m)``."""
+        """The output-feedback policy ``u = -K zp``.
+
+        Parameters
+        ----------
+        K : torch.Tensor
+            ``(batch, m, nzp)``: the gains.
+        state : LoopState
+            The loop's state, its window ``(batch, *S, N, ...)``.
+
+        Returns
+        -------
+        torch.Tensor
+            ``u (batch, *S, m)``.
+        """
         return -batched_matvec(K, self.zp(state))
 
     # Measurement noise and process disturbance of the learner's data (a .noise.Noise, set by
@@ -201,9 +283,27 @@ class TrackingProblem(WindowSizes, nn.Module):
     signal_scale = None
 
     def step(self, state: LoopState, u: torch.Tensor, noisy: bool = False):
-        """Apply ``u (batch, *S, m)``. Returns the next state, ``U (batch, *S)`` and the tracking
-        error ``e = y - r (batch, *S, p)`` of this step (with ``noisy``: the measured y, and the
-        disturbed next state, when :attr:`noise` is set), through the :attr:`step_hooks`."""
+        """Apply ``u`` for one step of the closed loop, through the :attr:`step_hooks`.
+
+        Parameters
+        ----------
+        state : LoopState
+            The loop's state at step k: ``x (batch, *S, n)``, ``w (batch, *S, q)``, its window.
+        u : torch.Tensor
+            ``(batch, *S, m)``: the input.
+        noisy : bool
+            Measure y with the measurement noise, and disturb the next state, when :attr:`noise`
+            is set (the learner's data; evaluation stays clean).
+
+        Returns
+        -------
+        next_state : LoopState
+            The state at step k + 1 (its window holds the input the plant applied).
+        U : torch.Tensor
+            ``(batch, *S)``: the utility ``e'Qe + u'Ru`` of this step.
+        e : torch.Tensor
+            ``(batch, *S, p)``: the tracking error ``e = y - r`` of this step.
+        """
         if not self.step_hooks:
             return self.plant_step(state, u, noisy)
         return self._through(len(self.step_hooks), state, u, noisy)
@@ -217,9 +317,24 @@ class TrackingProblem(WindowSizes, nn.Module):
 
     @contextlib.contextmanager
     def step_hook(self, hook: StepHook, innermost: bool = False):
-        """``with problem.step_hook(hook):`` the step runs through ``hook`` meanwhile; hooks may
-        leave in any order. ``innermost``: next to the plant, below the hooks there are (for a
-        hook that stands for the plant, such as the load step, so that the others see its steps)."""
+        """``with problem.step_hook(hook):`` the step runs through ``hook`` meanwhile.
+
+        Hooks may leave in any order.
+
+        Parameters
+        ----------
+        hook : StepHook
+            ``hook(state, u, noisy, step) -> (next state, U, e)``, where ``step(state, u, noisy)``
+            runs the rest of the chain.
+        innermost : bool
+            Next to the plant, below the hooks there are (for a hook that stands for the plant,
+            such as the load step, so that the others see its steps).
+
+        Yields
+        ------
+        StepHook
+            ``hook`` itself.
+        """
         self.step_hooks.insert(0 if innermost else len(self.step_hooks), hook)
         try:
             yield hook
@@ -228,9 +343,29 @@ class TrackingProblem(WindowSizes, nn.Module):
             del self.step_hooks[last]
 
     def plant_step(self, state: LoopState, u: torch.Tensor, noisy: bool = False):
-        """:meth:`step` without the hooks: this problem's plant, cost and window update. The window
-        and ``U`` hold the input the plant applied (a black-box plant may report one other than
-        ``u``, :mod:`.protocol`); :func:`applied_input` reads it off the next state."""
+        """:meth:`step` without the hooks: this problem's plant, cost and window update.
+
+        The window and ``U`` hold the input the plant applied (a black-box plant may report one
+        other than ``u``, :mod:`.protocol`); :func:`applied_input` reads it off the next state.
+
+        Parameters
+        ----------
+        state : LoopState
+            The loop's state at step k: ``x (batch, *S, n)``, ``w (batch, *S, q)``, its window.
+        u : torch.Tensor
+            ``(batch, *S, m)``: the input.
+        noisy : bool
+            As in :meth:`step`.
+
+        Returns
+        -------
+        next_state : LoopState
+            The state at step k + 1.
+        U : torch.Tensor
+            ``(batch, *S)``: the utility ``e'Qe + u'Ru``.
+        e : torch.Tensor
+            ``(batch, *S, p)``: the tracking error ``y - r``.
+        """
         noisy = noisy and self.noise is not None
         y = self.plant.output(state.x)
         if noisy:
@@ -256,6 +391,23 @@ class TrackingProblem(WindowSizes, nn.Module):
 
     # -- ground truth --------------------------------------------------------------------------
     def ground_truth(self) -> GroundTruth:
+        """H*, K* of this problem from its plant's model (:func:`~torch_msql.system.riccati.ground_truth`).
+
+        Used only to measure a learner, never by it.
+
+        Returns
+        -------
+        GroundTruth
+            ``P (batch, n+q, n+q)``, ``H (batch, l, l)``, ``K (batch, m, nzp)``, ... with
+            ``l = nzp + m``.
+
+        Raises
+        ------
+        PlantError
+            The plant is a black box (no model, hence no H*, K*).
+        RiccatiError
+            The discounted augmented ARE has no stabilizing solution for an episode.
+        """
         if is_black_box(self.plant):
             raise PlantError("plant: a plant seen only through reset/step has no model, hence no H*, K*; "
                              "give validation: {kind: state_space, A, B, C} to compare with one")

@@ -40,15 +40,53 @@ __all__ = ["Plant", "BlackBoxPlant", "LinearSimulator", "is_black_box", "can_bra
 
 @runtime_checkable
 class Plant(Protocol):
-    """The batched plant protocol (see the module docstring); ``save``/``restore`` are optional."""
+    """The batched plant protocol (see the module docstring); ``save``/``restore`` are optional.
+
+    A plant is anything with these attributes and methods (and ``dtype``, ``device``); wrap it
+    in :class:`BlackBoxPlant` to drive it from a :class:`~torch_msql.system.problem.TrackingProblem`.
+    ``save() -> s`` and ``restore(s)``, where offered, copy the plant's whole state, so that rows
+    of the window_start schedule can branch off the behaviour.
+
+    Attributes
+    ----------
+    batch : int
+        The number of episodes (trajectories run side by side).
+    ninputs : int
+        m, the input dimension.
+    noutputs : int
+        p, the output dimension.
+    """
 
     batch: int
     ninputs: int
     noutputs: int
 
-    def reset(self) -> torch.Tensor: ...
+    def reset(self) -> torch.Tensor:
+        """Start a fresh episode in every batch element.
 
-    def step(self, u: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]: ...
+        Returns
+        -------
+        torch.Tensor
+            ``y (batch, p)``: the first measured output of each episode.
+        """
+        ...
+
+    def step(self, u: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """Apply ``u`` and return the next measured output.
+
+        Parameters
+        ----------
+        u : torch.Tensor
+            ``(batch, m)``: the input of each episode.
+
+        Returns
+        -------
+        torch.Tensor or tuple of torch.Tensor
+            ``y (batch, p)``, or ``(y (batch, p), u_applied (batch, m))`` with the input the
+            plant actually received (saturated, rate-limited, quantized); plain y means it
+            received ``u``.
+        """
+        ...
 
 
 def can_branch(plant: Any) -> bool:
@@ -64,14 +102,22 @@ def is_black_box(plant: Any) -> bool:
 class BlackBoxPlant(nn.Module):
     """The :class:`LinearPlant` interface (``output``, ``forward``, sizes) over a protocol plant.
 
-    Args:
-        plant: an object with the protocol.
-        dtype, device: of the learner's tensors (the plant's outputs are converted to them).
-        name: the config key the plant came from, for messages (``plant``).
-
     Every output's shape is checked: ``(batch, p)``, and an applied input's ``(batch, m)``, else
     :class:`PlantError`. A non-finite output is passed on: the learner's monitor flags that
-    episode (diverged) and freezes it, as it does for the project's own simulator.
+    episode (diverged) and freezes it, as it does for the project's own simulator. The loop's
+    ``x`` is the last measured ``y (batch, p)``.
+
+    Parameters
+    ----------
+    plant : Plant
+        An object with the protocol (``batch``, ``ninputs``, ``noutputs``, ``reset()``,
+        ``step(u)``; optionally ``save()``, ``restore(s)``).
+    dtype : torch.dtype
+        Of the learner's tensors (the plant's outputs are converted to it; default float64).
+    device : torch.device or str, optional
+        Of the learner's tensors (default the CPU).
+    name : str
+        The config key the plant came from, for messages (``plant``).
     """
 
     def __init__(self, plant: Any, dtype: torch.dtype = torch.float64, device=None, name: str = "plant"):
@@ -83,14 +129,17 @@ class BlackBoxPlant(nn.Module):
 
     @property
     def batch(self) -> int:
+        """The number of episodes."""
         return self._batch
 
     @property
     def ninputs(self) -> int:
+        """m, the input dimension."""
         return self._m
 
     @property
     def noutputs(self) -> int:
+        """p, the output dimension."""
         return self._p
 
     @property
@@ -106,17 +155,66 @@ class BlackBoxPlant(nn.Module):
         return y
 
     def reset(self) -> torch.Tensor:
-        """``y (batch, p)`` of a fresh episode."""
+        """Reset the plant: a fresh episode.
+
+        Returns
+        -------
+        torch.Tensor
+            ``y (batch, p)``: the first measured output.
+
+        Raises
+        ------
+        PlantError
+            The plant returned another shape than ``(batch, p)``.
+        """
         self.steps = 0
         return self._measured(self.inner.reset(), "reset()")
 
     def step(self, u: torch.Tensor) -> torch.Tensor:
-        """``u (batch, m)`` -> ``y (batch, p)``."""
+        """Apply ``u``; the next measured output.
+
+        Parameters
+        ----------
+        u : torch.Tensor
+            ``(batch, m)``.
+
+        Returns
+        -------
+        torch.Tensor
+            ``y (batch, p)``.
+
+        Raises
+        ------
+        ValueError
+            ``u`` is not ``(batch, m)``.
+        PlantError
+            The plant returned a wrong shape.
+        """
         return self.step_applied(u)[0]
 
     def step_applied(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``u (batch, m)`` -> ``(y (batch, p), u_applied (batch, m))``: the input the plant reports
-        having received, or ``u`` itself when it reports none."""
+        """Apply ``u``; the next measured output and the input the plant received.
+
+        Parameters
+        ----------
+        u : torch.Tensor
+            ``(batch, m)``.
+
+        Returns
+        -------
+        y : torch.Tensor
+            ``(batch, p)``: the next measured output.
+        u_applied : torch.Tensor
+            ``(batch, m)``: the input the plant reports having received, or ``u`` itself when it
+            reports none.
+
+        Raises
+        ------
+        ValueError
+            ``u`` is not ``(batch, m)`` (a black-box plant steps one trajectory per episode).
+        PlantError
+            The plant returned a tuple of other than two, or a wrong shape of y or u_applied.
+        """
         if tuple(u.shape) != (self._batch, self._m):
             raise ValueError(f"{self.name}: a black-box plant steps one trajectory per episode: u must be "
                              f"({self._batch}, {self._m}), got {tuple(u.shape)}")
@@ -136,38 +234,104 @@ class BlackBoxPlant(nn.Module):
         return y, applied
 
     def save(self):
+        """The wrapped plant's ``save()``: its whole state.
+
+        Returns
+        -------
+        object
+            Whatever the plant's ``save()`` returns, for :meth:`restore`.
+        """
         return self.inner.save()
 
     def restore(self, s) -> None:
+        """The wrapped plant's ``restore(s)``.
+
+        Parameters
+        ----------
+        s : object
+            What :meth:`save` returned.
+        """
         self.inner.restore(s)
 
     @property
     def branchable(self) -> bool:
+        """Whether the wrapped plant offers ``save()`` and ``restore(s)``."""
         return can_branch(self.inner)
 
     # -- the LinearPlant interface used by TrackingProblem ----------------------------------------
     def start(self) -> torch.Tensor:
-        """The loop's initial ``x``: the output of :meth:`reset`."""
+        """The loop's initial ``x``: the output of :meth:`reset`.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch, p)``.
+        """
         return self.reset()
 
     def output(self, x: torch.Tensor) -> torch.Tensor:
-        """The measured y is the loop's x."""
+        """The measured y is the loop's x.
+
+        Parameters
+        ----------
+        x : torch.Tensor
+            ``(batch, p)``: the loop's state, the last measured output.
+
+        Returns
+        -------
+        torch.Tensor
+            ``x`` itself, ``y (batch, p)``.
+        """
         return x
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The next measured output; ``x`` (the last one) is the plant's own business."""
+        """The next measured output; ``x`` (the last one) is the plant's own business.
+
+        Parameters
+        ----------
+        x : torch.Tensor
+            ``(batch, p)``: the last measured output (unused).
+        u : torch.Tensor
+            ``(batch, m)``: the input.
+
+        Returns
+        -------
+        torch.Tensor
+            ``x_next = y (batch, p)``.
+        """
         return self.step(u)
 
     def advance(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`forward` and the input actually applied: ``(x_next (batch, p), u_applied (batch, m))``."""
+        """:meth:`forward` and the input actually applied.
+
+        Parameters
+        ----------
+        x : torch.Tensor
+            ``(batch, p)``: the last measured output (unused).
+        u : torch.Tensor
+            ``(batch, m)``: the input.
+
+        Returns
+        -------
+        x_next : torch.Tensor
+            ``(batch, p)``: the next measured output.
+        u_applied : torch.Tensor
+            ``(batch, m)``: the input the plant received.
+        """
         return self.step_applied(u)
 
 
 class LinearSimulator:
     """:class:`LinearPlant` as a protocol plant: it keeps the state ``x (batch, n)`` itself.
 
-    ``x0 (batch, n)`` or ``(n,)``: the state :meth:`reset` returns to (zeros if omitted).
     ``save``/``restore`` copy ``x``, so every schedule works on it.
+
+    Parameters
+    ----------
+    plant : LinearPlant
+        ``A (batch, n, n)``, ``B (batch, n, m)``, ``C (batch, p, n)``.
+    x0 : torch.Tensor or array_like, optional
+        ``(batch, n)`` or ``(n,)``: the state :meth:`reset` returns to (zeros if omitted).
     """
 
     def __init__(self, plant: LinearPlant, x0: torch.Tensor | None = None):
@@ -179,17 +343,50 @@ class LinearSimulator:
         self.batch, self.ninputs, self.noutputs = plant.batch, plant.ninputs, plant.noutputs
 
     def reset(self) -> torch.Tensor:
+        """``x`` back to ``x0``; its output.
+
+        Returns
+        -------
+        torch.Tensor
+            ``y (batch, p)``.
+        """
         self.x = self.x0.clone()
         return self.plant.output(self.x)
 
     def step(self, u: torch.Tensor) -> torch.Tensor:
+        """One step of the plant from its state ``x``.
+
+        Parameters
+        ----------
+        u : torch.Tensor
+            ``(batch, m)``.
+
+        Returns
+        -------
+        torch.Tensor
+            ``y (batch, p)`` of the next state.
+        """
         self.x = self.plant(self.x, u)
         return self.plant.output(self.x)
 
     def save(self) -> torch.Tensor:
+        """A copy of the state.
+
+        Returns
+        -------
+        torch.Tensor
+            ``x (batch, n)``.
+        """
         return self.x.clone()
 
     def restore(self, s: torch.Tensor) -> None:
+        """Set the state to a copy of ``s``.
+
+        Parameters
+        ----------
+        s : torch.Tensor
+            ``x (batch, n)``, as :meth:`save` returned it.
+        """
         self.x = s.clone()
 
 

@@ -17,8 +17,17 @@ __all__ = ["Window", "WindowedReconstruction", "reconstruction_matrices", "obser
 
 
 class Window(NamedTuple):
-    """The last N samples, newest first. ``ubar (batch, *S, N, m)``, ``ybar (batch, *S, N, p)``,
-    ``wbar (batch, *S, N, q)`` (``wbar[..., -1, :]`` is w[k-N])."""
+    """The last N samples, newest first.
+
+    Attributes
+    ----------
+    ubar : torch.Tensor
+        ``(batch, *S, N, m)``: ``u[k-1], ..., u[k-N]``.
+    ybar : torch.Tensor
+        ``(batch, *S, N, p)``: ``y[k-1], ..., y[k-N]``.
+    wbar : torch.Tensor
+        ``(batch, *S, N, q)``: the reference states (``wbar[..., -1, :]`` is w[k-N]).
+    """
 
     ubar: torch.Tensor
     ybar: torch.Tensor
@@ -30,6 +39,17 @@ class WindowedReconstruction(nn.Module):
 
     Stateless: the window is a :class:`Window` value passed in and returned, so the same module
     serves one trajectory, a batch of rollouts and autograd through time alike.
+
+    Parameters
+    ----------
+    window : int
+        N, the number of past samples kept.
+    ninputs : int
+        m, the plant's input dimension.
+    noutputs : int
+        p, the plant's output dimension.
+    nexo : int
+        q, the exosystem's state dimension.
     """
 
     def __init__(self, window: int, ninputs: int, noutputs: int, nexo: int):
@@ -42,7 +62,22 @@ class WindowedReconstruction(nn.Module):
         return (self.ninputs + self.noutputs) * self.window + self.nexo
 
     def empty(self, *shape: int, dtype=torch.float64, device=None) -> Window:
-        """An all-zero window for leading dimensions ``shape``."""
+        """An all-zero window for leading dimensions ``shape``.
+
+        Parameters
+        ----------
+        *shape : int
+            The leading dimensions, for example ``(batch,)`` or ``(batch, S)``.
+        dtype : torch.dtype
+            Of the window (default float64).
+        device : torch.device or str, optional
+            Of the window (default the CPU).
+
+        Returns
+        -------
+        Window
+            ``ubar (*shape, N, m)``, ``ybar (*shape, N, p)``, ``wbar (*shape, N, q)``, zeros.
+        """
         N = self.window
         return Window(
             torch.zeros(*shape, N, self.ninputs, dtype=dtype, device=device),
@@ -52,13 +87,41 @@ class WindowedReconstruction(nn.Module):
 
     @staticmethod
     def push(window: Window, u: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> Window:
-        """Shift in the samples of step k (``u (..., m)``, ``y (..., p)``, ``w (..., q)``)."""
+        """Shift in the samples of step k; the oldest ones drop out.
+
+        Parameters
+        ----------
+        window : Window
+            ``ubar (..., N, m)``, ``ybar (..., N, p)``, ``wbar (..., N, q)``.
+        u : torch.Tensor
+            ``(..., m)``: the input of step k.
+        y : torch.Tensor
+            ``(..., p)``: the output of step k.
+        w : torch.Tensor
+            ``(..., q)``: the reference state of step k.
+
+        Returns
+        -------
+        Window
+            The same shapes, the new samples first.
+        """
         return Window(*(torch.cat([new.unsqueeze(-2), old[..., :-1, :]], dim=-2)
                         for new, old in zip((u, y, w), window)))
 
     @staticmethod
     def forward(window: Window) -> torch.Tensor:
-        """``zp (..., mN + pN + q)`` from a window."""
+        """``zp = [ubar; ybar; w[k-N]]`` from a window.
+
+        Parameters
+        ----------
+        window : Window
+            ``ubar (..., N, m)``, ``ybar (..., N, p)``, ``wbar (..., N, q)``.
+
+        Returns
+        -------
+        torch.Tensor
+            ``zp (..., mN + pN + q)``.
+        """
         return torch.cat([window.ubar.flatten(-2), window.ybar.flatten(-2), window.wbar[..., -1, :]], -1)
 
 
@@ -73,8 +136,21 @@ def _powers(A: torch.Tensor, count: int) -> list[torch.Tensor]:
 def observability_index(A: torch.Tensor, C: torch.Tensor, rtol: float = 1e-10) -> torch.Tensor:
     """Smallest N with rank [C; CA; ...; CA^(N-1)] = n, per episode; 0 where (A, C) is unobservable.
 
-    ``A (batch, n, n)``, ``C (batch, p, n)`` -> ``(batch,)`` integer tensor. Rank is judged on the
-    row-normalized stacked matrix relative to its largest singular value.
+    Rank is judged on the row-normalized stacked matrix relative to its largest singular value.
+
+    Parameters
+    ----------
+    A : torch.Tensor
+        ``(batch, n, n)``.
+    C : torch.Tensor
+        ``(batch, p, n)``.
+    rtol : float
+        Singular values above ``rtol`` times the largest count towards the rank.
+
+    Returns
+    -------
+    torch.Tensor
+        ``(batch,)`` integer (int64) tensor.
     """
     batch, n, _ = A.shape
     index = torch.zeros(batch, dtype=torch.long)
@@ -94,6 +170,29 @@ def reconstruction_matrices(A, B, C, F, window: int):
     """``Mu (batch, n+q, mN)``, ``My (batch, n+q, pN)``, ``Mr (batch, n+q, q)`` of Lemma 1.
 
     ``X[k] = Mu ubar + My ybar + Mr w[k-N]``; exact when N is at least the observability index.
+    Uses the model: ground-truth side only.
+
+    Parameters
+    ----------
+    A : torch.Tensor
+        ``(batch, n, n)``.
+    B : torch.Tensor
+        ``(batch, n, m)``.
+    C : torch.Tensor
+        ``(batch, p, n)``.
+    F : torch.Tensor
+        ``(batch, q, q)``: the exosystem's state transition.
+    window : int
+        N, the window length.
+
+    Returns
+    -------
+    Mu : torch.Tensor
+        ``(batch, n+q, mN)``.
+    My : torch.Tensor
+        ``(batch, n+q, pN)``.
+    Mr : torch.Tensor
+        ``(batch, n+q, q)``.
     """
     batch, n, m = B.shape
     p, q, N = C.shape[-2], F.shape[-1], window

@@ -21,8 +21,28 @@ __all__ = ["GroundTruth", "augmented_system", "solve_discounted_are", "sda_dare"
 
 @dataclass
 class GroundTruth:
-    """``P (batch, n+q, n+q)``, ``Ht (batch, n+q+m, n+q+m)``, ``K_X (batch, m, n+q)``,
-    ``M (batch, n+q, l-m)``, ``H (batch, l, l)``, ``K (batch, m, l-m)``, ``residual (batch,)``."""
+    """The model-based optimum of a batch of tracking problems (:func:`ground_truth`).
+
+    ``X = [x; w]`` is the augmented state (dimension n + q), ``l = nzp + m`` the length of
+    ``z = [zp; u]``.
+
+    Attributes
+    ----------
+    P : torch.Tensor
+        ``(batch, n+q, n+q)``: the stabilizing solution of the discounted augmented ARE.
+    Ht : torch.Tensor
+        ``(batch, n+q+m, n+q+m)``: the Q-kernel in the augmented state and the input.
+    K_X : torch.Tensor
+        ``(batch, m, n+q)``: the optimal state feedback ``u = -K_X X``.
+    M : torch.Tensor
+        ``(batch, n+q, l-m)``: ``[Mu, My, Mr]`` of Lemma 1, ``X = M zp``.
+    H : torch.Tensor
+        ``(batch, l, l)``: H*, the output-feedback Q-kernel in the SPEC's z order.
+    K : torch.Tensor
+        ``(batch, m, l-m)``: K*, the optimal output-feedback gain ``u = -K zp``.
+    residual : torch.Tensor
+        ``(batch,)``: the ARE's relative residual at ``P``.
+    """
 
     P: torch.Tensor
     Ht: torch.Tensor
@@ -161,7 +181,41 @@ def _solve_scipy(Tm, B1, Pi, R, gamma, episodes: list[int], residual_tol: float)
 
 
 def ground_truth(A, B, C, F, Cr, Q, R, gamma, window: int) -> GroundTruth:
-    """H*, K* of the output-feedback Q-function in the SPEC's z order (eq. 17, 22)."""
+    """H*, K* of the output-feedback Q-function in the SPEC's z order (eq. 17, 22).
+
+    Uses the model: only to measure the learner, never by it.
+
+    Parameters
+    ----------
+    A : torch.Tensor
+        ``(batch, n, n)``.
+    B : torch.Tensor
+        ``(batch, n, m)``.
+    C : torch.Tensor
+        ``(batch, p, n)``.
+    F : torch.Tensor
+        ``(batch, q, q)``: the exosystem's state transition.
+    Cr : torch.Tensor
+        ``(batch, p, q)``: the reference output map.
+    Q : torch.Tensor
+        ``(batch, p, p)``: the tracking-error weight.
+    R : torch.Tensor
+        ``(batch, m, m)``: the input weight.
+    gamma : float or torch.Tensor
+        Scalar or ``(batch,)``: the discount.
+    window : int
+        N, the window length.
+
+    Returns
+    -------
+    GroundTruth
+        ``P``, ``Ht``, ``K_X``, ``M``, ``H (batch, l, l)``, ``K (batch, m, nzp)``, ``residual (batch,)``.
+
+    Raises
+    ------
+    RiccatiError
+        An episode's discounted ARE has no stabilizing solution (or its residual is too large).
+    """
     gamma = torch.as_tensor(gamma, dtype=A.dtype, device=A.device).reshape(-1).expand(A.shape[0])
     Tm, B1, _, Pi = augmented_system(A, B, C, F, Cr, Q)
     P, residual = solve_discounted_are(Tm, B1, Pi, R, gamma)
