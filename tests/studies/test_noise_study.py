@@ -58,4 +58,10 @@ def test_noise_study_on_a_given_config(tmp_path):
     for name in ("noise_excess", "noise_rows", "noise_error_rows"):
         assert (out / "figures" / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
         assert (out / "figures" / f"{name}.pdf").read_bytes()[:5] == b"%PDF-"
-    assert noise_study.main(argv) == 0                      # its own earlier outputs are replaced
+    # its own earlier outputs are replaced (by a smaller study: the replacement is what is tested)
+    small = ["--out", str(out), "--config", str(path), "--levels", "0", "--rows", "100", "--replicas", "1",
+             "--methods", "identify", "--max-iterations", "3", "--error-rows", "300"]
+    assert noise_study.main(small) == 0
+    again = json.loads((out / "noise.json").read_text())
+    assert [r["method"] for r in again["by_level"]] == ["identify"]
+    assert "torch-msql noise-study " + " ".join(small) in (out / "noise.md").read_text()
