@@ -112,10 +112,11 @@ def counts(root: Path) -> dict:
                         keys = {k.value for k in sub.keys if isinstance(k, ast.Constant)}
                         if {"status", "K", "history"} <= keys:
                             builders.append(f"{name}.{node.name}")
-            if isinstance(node, ast.Call):
+            if isinstance(node, ast.Call):       # status.resolve(...), or resolve imported from it
                 f = node.func
-                called = f.id if isinstance(f, ast.Name) else getattr(f, "attr", "")
-                if called == "resolve":
+                if (isinstance(f, ast.Name) and f.id == "resolve") or (
+                        isinstance(f, ast.Attribute) and f.attr == "resolve" and isinstance(f.value, ast.Name)
+                        and f.value.id in ("status", "Status")):
                     deciders.append(f"{name}:{node.lineno}")
     sizes = sorted((len(p.read_text(encoding="utf-8").splitlines()), n) for n, (p, _) in trees.items())
     return {"modules": len(trees), "import_cycles": cycles(graph), "vi_subclasses": sorted(subclasses),

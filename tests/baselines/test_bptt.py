@@ -21,6 +21,7 @@ def _run(learner):
     return learner
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("optimizer, steps", [("lbfgs", 50), ("adam", 600)])
 def test_bptt_gain_converges_to_k_star(paper_problem, optimizer, steps):
     truth = tm.ground_truth(*(getattr(paper_problem.plant, k) for k in "ABC"), paper_problem.exo.F,
@@ -31,6 +32,7 @@ def test_bptt_gain_converges_to_k_star(paper_problem, optimizer, steps):
     assert torch.isnan(learner.H).all()                   # no Q-kernel: written as null
 
 
+@pytest.mark.slow
 def test_bptt_batch_of_random_plants_converges_per_episode():
     plants = random_plants(3, 2, 1, 1, 0.9, seed=5)
     problem = tm.TrackingProblem(plants, sinusoid_reference(1), 1.0, 0.3, 0.5, 2)

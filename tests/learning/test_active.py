@@ -54,6 +54,7 @@ def _same(a, b, subsets, cond_rtol=1e-9):
     assert bool(((gap <= 1e-12 * b.monitor.Hmax) | (a.monitor.dH.isnan() & b.monitor.dH.isnan())).all())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("noise", [False, True], ids=["clean", "noisy"])
 def test_active_only_equals_all_episodes_on_the_sweep(noise, monkeypatch):
     ref, _ = _learn(_sweep(noise), False, monkeypatch)
@@ -62,6 +63,7 @@ def test_active_only_equals_all_episodes_on_the_sweep(noise, monkeypatch):
     assert len(set(got.iterations.tolist())) > 1      # they did finish at different iterations
 
 
+@pytest.mark.slow
 def test_active_only_equals_all_episodes_on_random_mimo_plants(monkeypatch):
     def problem():
         return tm.TrackingProblem(random_plants(6, 3, 2, 2, 0.9, seed=11), sinusoid_reference(2), 1.0, 0.1,

@@ -139,6 +139,7 @@ def test_default_beta_reaches_K_star():
     assert error < 1e-6
 
 
+@pytest.mark.slow
 def test_following_the_advice_through_the_config(tmp_path):
     """The user's path: a state_space config at beta 0 ends held_gain, its message names
     `learner.method: hybrid`, and the same config with that key set reaches K* within 1e-6."""

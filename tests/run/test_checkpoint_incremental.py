@@ -152,6 +152,7 @@ def test_constant_tensors_are_saved_as_one_element_and_load_back_the_same(tmp_pa
     assert loaded["a"].sum() == 1.0
 
 
+@pytest.mark.slow
 def test_resume_from_compacted_checkpoints_equals_the_uninterrupted_run(tmp_path):
     """16 episodes of the inverter with noise: a run stopped after iteration 2 and resumed ends
     with the uninterrupted run's result.json and history. The monitor's undetermined directions

@@ -88,6 +88,7 @@ def test_python_factory_learned_by_bursts(tmp_path):
     assert _relative_K_error(result, seeds).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_window_start_with_save_restore_learns_the_truth(tmp_path):
     seeds = [12, 13]
     result = _run(_config(_python(seeds), seeds, schedule="window_start"), tmp_path)
@@ -278,6 +279,7 @@ def test_num_envs_contradicting_a_kwargs_list_is_refused():
         build_problem(apply_overrides(_config(_gym([1, 2]), [1, 2]), ["plant.num_envs=3"]))
 
 
+@pytest.mark.slow
 def test_measurement_noise_reaches_the_learner_but_not_the_evaluation(tmp_path):
     """noise.measurement acts on the measured y of a black-box plant as on a model plant: the
     learned gain moves off the noise-free one; the (noise-free) evaluation still runs."""

@@ -152,6 +152,7 @@ def test_sigterm_subprocess_leaves_interrupted_run(tmp_path):
     assert _read(tmp_path / "here")["K"] == stopped["K"]
 
 
+@pytest.mark.slow
 def test_internal_error_marks_failed_and_resume_completes(tmp_path, capsys, monkeypatch, uninterrupted):
     import torch_msql.learning.value_iteration as learner_module
     real_step = learner_module.MultistepQLearner.step
@@ -175,6 +176,7 @@ def test_internal_error_marks_failed_and_resume_completes(tmp_path, capsys, monk
     assert _strip(_read(run_dir)) == _strip(uninterrupted)
 
 
+@pytest.mark.slow
 def test_same_seed_bit_identical_result(tmp_path, uninterrupted):
     """Reproducibility: the same config and seed, run again, give the same result.json."""
     train.run_experiment(resolve_config(RAW), tmp_path / "again", echo=False)
@@ -245,6 +247,7 @@ def test_resume_refuses_unsafe_or_broken_checkpoint(tmp_path, capsys, kind):
     assert not marker.exists()
 
 
+@pytest.mark.slow
 def test_interrupt_inside_an_iteration_keeps_the_last_completed(tmp_path, capsys, monkeypatch, uninterrupted):
     """A KeyboardInterrupt in the middle of iteration 3 (after its data were collected): the run
     folder holds iteration 2, exactly, and resumes to the uninterrupted result."""

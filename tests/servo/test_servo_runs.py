@@ -254,6 +254,7 @@ def test_fit_learns_the_servo_controller_from_a_log(method, tmp_path):
     assert (run_dir / "tracking.png").is_file() == (method == "identify")
 
 
+@pytest.mark.slow
 def test_train_draws_the_tracking_figure(tmp_path):
     """tracking.png and .pdf in the run folder (y and r of the learned K and K*; fit: in the fit test), and the image in
     TensorBoard's events."""

@@ -8,6 +8,7 @@ a pure function of K; K* (riccati.py) for the errors.
 import copy
 import statistics
 
+import pytest
 import torch
 
 import torch_msql.learning.rollouts as rollouts
@@ -116,6 +117,7 @@ def test_noisy_episodes_are_flagged_and_the_clean_one_unharmed():
     assert torch.isfinite(learner.H).all() and torch.isfinite(learner.K).all()
 
 
+@pytest.mark.slow
 def test_K_error_grows_with_noise():
     """Seeded runs of the study itself: the median K error increases with the noise level."""
     rows = noise_study.sweep(noise_study.plant_config("unstable"), "unstable", "value_iteration (lstsq)",
