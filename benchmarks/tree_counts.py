@@ -23,8 +23,10 @@ def module_name(path: Path, root: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def imports(tree: ast.AST, name: str, is_package: bool) -> set[str]:
-    """The package modules ``name`` imports (relative imports resolved)."""
+def imports(tree: ast.AST, name: str, is_package: bool, modules: set[str]) -> set[str]:
+    """The package modules ``name`` imports (relative imports resolved; function-level ones too):
+    ``from X import n`` is an edge to the module ``X.n`` where that is a module, else to ``X``
+    (a module, or a package's ``__init__``, which must have run far enough to hold ``n``)."""
     out = set()
     package = name if is_package else name.rpartition(".")[0]
     for node in ast.walk(tree):
@@ -36,8 +38,8 @@ def imports(tree: ast.AST, name: str, is_package: bool) -> set[str]:
                 base = base.rpartition(".")[0]
             target = node.module or ""
             target = f"{base}.{target}".strip(".") if node.level else target
-            out.add(target)
-            out.update(f"{target}.{a.name}" for a in node.names)
+            for a in node.names:
+                out.add(f"{target}.{a.name}" if f"{target}.{a.name}" in modules else target)
     return out
 
 
@@ -78,18 +80,8 @@ def counts(root: Path) -> dict:
     files = sorted(root.rglob("*.py"))
     trees = {module_name(f, root): (f, ast.parse(f.read_text(encoding="utf-8"))) for f in files}
     names = set(trees)
-    graph = {}
-    for name, (path, tree) in trees.items():
-        # an import of a package's submodule goes to the submodule; of a name, to its module
-        deps = {d for d in imports(tree, name, path.name == "__init__.py") if d in names and d != name}
-        # importing a package runs its __init__, which is an edge only to that package itself
-        graph[name] = deps
-    # a package's own __init__ importing its submodules is not a cycle with them
-    for name in graph:
-        if trees[name][0].name == "__init__.py":
-            graph[name] = {d for d in graph[name] if not d.startswith(name + ".")}
-    for name in graph:
-        graph[name] = {d for d in graph[name] if not name.startswith(d + ".")}
+    graph = {name: {d for d in imports(tree, name, path.name == "__init__.py", names) if d in names and d != name}
+             for name, (path, tree) in trees.items()}
     subclasses, builders, deciders, functions = [], [], [], []
     family = {"MultistepQLearner"}
     changed = True

@@ -26,3 +26,14 @@ def test_the_cycle_finder_finds_a_cycle(tmp_path):
     (pkg / "b.py").write_text("def g():\n    from . import a\n    return a\n")
     (pkg / "c.py").write_text("import pkg.a\n")
     assert _tree_counts().counts(pkg)["import_cycles"] == [["pkg.a", "pkg.b"]]
+
+
+def test_the_cycle_finder_sees_a_cycle_through_a_package_init(tmp_path):
+    """``pkg/__init__`` imports ``pkg.a``, which takes a name from ``pkg`` itself (the
+    "partially initialized module" error): a cycle; a submodule taken from its package is not."""
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("from .a import f\nVALUE = 1\n")
+    (pkg / "a.py").write_text("from . import VALUE\n\ndef f():\n    return VALUE\n")
+    (pkg / "b.py").write_text("from . import a\n")
+    assert _tree_counts().counts(pkg)["import_cycles"] == [["pkg", "pkg.a"]]

@@ -96,14 +96,14 @@ def test_admissibility_test_passes_a_stabilizing_gain_on_noisy_data_and_fails_a_
 @pytest.mark.parametrize("method", ["value_iteration", "hybrid", "policy_iteration"])
 def test_noise_1e3_at_gamma09_never_diverges_and_policy_iteration_is_admissible(method):
     """The issue's must-show: the paper's plant at gamma 0.9 with measurement noise 1e-3 of the
-    reference, six episodes with their own draws (batched in one run: each episode's probing and
-    noise are keyed by its index, so they are six independent realizations, as two seeds of
-    three episodes were): no episode diverged (nor not_admissible, nor non_finite). Policy
+    reference, six episodes of seed 0 in one run (each episode's probing and noise are keyed by its
+    index: six independent realizations, the first three those of the former seed-0 run of three,
+    in a third of the time of two runs): no episode diverged (nor not_admissible, nor non_finite). Policy
     iteration (whose gains the admissibility test certifies) also ends on gains that stabilize
     the loop (model-side check) and cost little. Value iteration's and the hybrid's do not
     always: their value-iteration phase holds gains that only stayed within the growth bound,
-    which cannot certify (measured: the hybrid, seed 1, episode 0 ended held_gain at excess cost
-    0.34)."""
+    which cannot certify (measured on the former runs of two seeds of three episodes: the hybrid's
+    seed 1, episode 0 ended held_gain at excess cost 0.34)."""
     problem, learner = _learn(_gamma09(method, 1e-3, episodes=6))
     status = learner.status()
     assert not {"diverged", "not_admissible", "non_finite"} & set(status), status

@@ -64,7 +64,7 @@ def test_the_readme_script_reaches_k_star_and_its_controller_acts_as_k_star_on_t
     K_X, K_star, Tm, B1 = _scipy_gain(0.9, window)
     rel = np.abs(result.K[0] - K_star).max() / np.abs(K_star).max()
     assert result.status == [tm.Status.OK] and rel < 1e-6, (result.status, rel)
-    assert result.K_error[0] == pytest.approx(rel, rel=1e-6, abs=1e-15)   # its own truth agrees
+    assert result.K_rel_error[0] == pytest.approx(rel, rel=1e-6, abs=1e-15)   # its own truth agrees
     assert "ok" in capsys.readouterr().out.lower()
 
     Ac, Bc, Cc = (np.asarray(M) for M in (controller.A, controller.B, controller.C))
@@ -130,10 +130,58 @@ def test_the_window_and_dtype_mistakes_of_a_script_give_the_configs_messages():
     # float32 matrices with the float64 reference compute in float64 and learn K*
     plant = tm.LinearPlant(torch.tensor(A), torch.tensor(B), torch.tensor(C))
     result = tm.learn(tm.TrackingProblem(plant, tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1, 0.9))
-    assert result.status == [tm.Status.OK] and result.K_error[0] < 1e-6
+    assert result.status == [tm.Status.OK] and result.K_rel_error[0] < 1e-6
 
 
 def test_a_plant_without_a_model_needs_its_window():
     sim = tm.BlackBoxPlant(tm.LinearSimulator(tm.LinearPlant(A, B, C)))
     with pytest.raises(MsqlInputError, match="window: a plant without a model needs the window given"):
         tm.TrackingProblem(sim, tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1, 0.9)
+
+
+class _NoSave:
+    """A plant of one's own with reset() and step() only (no save()/restore() to branch from)."""
+
+    def __init__(self):
+        self.inner = tm.LinearSimulator(tm.LinearPlant(A, B, C))
+        self.batch, self.ninputs, self.noutputs = 1, 1, 1
+
+    def reset(self):
+        return self.inner.reset()
+
+    def step(self, u):
+        return self.inner.step(u)
+
+
+def _black_box_problem():
+    return tm.TrackingProblem(tm.BlackBoxPlant(_NoSave()), tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1,
+                              0.9, window=2)
+
+
+def test_what_train_refuses_before_running_learn_refuses_too():
+    """The config's refusals that need the whole config (a method the servo formulation or a
+    plant without a model cannot use, a schedule that needs save()/restore()) in the same words."""
+    from torch_msql.system.servo import servo_problem
+    servo = servo_problem(tm.LinearPlant(A, B, C), tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1, 0.9, 4)
+    with pytest.raises(ConfigError, match="cost.formulation: servo is learned by value_iteration"):
+        tm.learn(servo, "bptt")
+    with pytest.raises(ConfigError, match="learner.method: bptt needs a plant it can simulate.*a plant without a "
+                                          "model runs one trajectory"):
+        tm.learn(_black_box_problem(), "bptt")
+    with pytest.raises(ConfigError, match="learner.exploration.schedule: window_start branches every row"):
+        tm.learn(_black_box_problem())
+
+
+def test_a_plant_without_a_model_learns_with_no_truth_and_says_so():
+    result = tm.learn(_black_box_problem(), schedule="bursts", max_iterations=3, samples=40)
+    assert result.truth is None and result.K_rel_error is None and result.fields["truth"] is None
+    assert result.fields["K_star"] is None and result.K.shape == (1, 1, 6)
+
+
+def test_the_controller_of_a_sampled_plant_has_its_period():
+    plant = tm.LinearPlant.ups_inverter(Ro=[40.0, 60.0])
+    problem = tm.TrackingProblem(plant, tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4), 0.1, 1e-3, 0.5, window=2)
+    result = tm.learn(problem, max_iterations=3)
+    assert result.controller(1).dt == pytest.approx(1e-4)
+    with pytest.raises(MsqlInputError, match="neither its problem"):
+        tm.Result(result.fields).controller()

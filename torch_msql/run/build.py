@@ -87,17 +87,25 @@ def build_noise(config: dict, batch: int, like) -> Noise | None:
 
 def _check_black_box(config: dict, plant: BlackBoxPlant) -> None:
     """What a plant seen only through reset/step cannot do, refused before anything runs."""
-    kind, lc = config["plant"]["kind"], config["learner"]
-    if lc["method"] in ("critic", "bptt"):
-        raise ConfigError(f"learner.method: {lc['method']} needs a plant it can simulate in parallel rows "
-                          f"(critic) or differentiate (bptt); a {kind} plant runs one trajectory per episode: "
+    lc = config["learner"]
+    check_black_box_learning(plant, f"{config['plant']['kind']} plant", lc["method"], lc["exploration"]["schedule"],
+                             config["noise"]["process"])
+
+
+def check_black_box_learning(plant: BlackBoxPlant, what: str, method: str, schedule: str, process_noise) -> None:
+    """``method`` under ``schedule`` on a plant seen only through reset/step (``what``: how the
+    messages name it), with ``process_noise`` (a level or a list): one :class:`ConfigError` line
+    for what it cannot do (the command line's and :func:`~.learn.learn`'s)."""
+    if method in ("critic", "bptt"):
+        raise ConfigError(f"learner.method: {method} needs a plant it can simulate in parallel rows "
+                          f"(critic) or differentiate (bptt); a {what} runs one trajectory per episode: "
                           "use value_iteration, policy_iteration, hybrid or identify")
-    if lc["exploration"]["schedule"] == "window_start" and not plant.branchable:
+    if schedule == "window_start" and not plant.branchable:
         raise ConfigError(f"learner.exploration.schedule: window_start branches every row off the behaviour "
-                          f"trajectory, which needs the plant's save() and restore(); this {kind} plant has "
+                          f"trajectory, which needs the plant's save() and restore(); this {what} has "
                           "none: use bursts (one trajectory, guarded) or every_step with learner.beta: 0")
-    if any(v != 0 for v in np.atleast_1d(config["noise"]["process"])):
-        raise ConfigError(f"noise.process: the learner cannot disturb the state of a {kind} plant (it sees "
+    if any(v != 0 for v in np.atleast_1d(process_noise)):
+        raise ConfigError(f"noise.process: the learner cannot disturb the state of a {what} (it sees "
                           "only y); put the disturbance into the plant itself and set noise.process: 0")
 
 
@@ -205,7 +213,11 @@ def _default_window(plant, exo: Exosystem, servo: bool) -> int:
 
 def _check_servo_config(config: dict, plant) -> None:
     """What the servo formulation cannot do (yet), refused before anything runs."""
-    method = config["learner"]["method"]
+    check_servo_method(config["learner"]["method"])
+
+
+def check_servo_method(method: str) -> None:
+    """The learners of the servo formulation; another one is one :class:`ConfigError` line."""
     if method in ("critic", "bptt"):
         raise ConfigError(f"cost.formulation: servo is learned by value_iteration, policy_iteration, hybrid or "
                           f"identify; learner.method {method} supports only cost.formulation: lqt")

@@ -4,15 +4,15 @@
     >>> problem = tm.TrackingProblem(tm.LinearPlant.ups_inverter(), tm.Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4),
     ...                              Q=0.1, R=1e-3, gamma=0.009)
     >>> result = tm.learn(problem, beta=4)
-    >>> result.status, result.K_error               # doctest: +SKIP
+    >>> result.status, result.K_rel_error           # doctest: +SKIP
 
 The settings are the keys of a config's ``learner`` section and of ``learner.exploration``, by
 their names (``beta=0``, ``samples=200``, ``scale=0.1``, ``schedule="bursts"``), or a whole nested
 section (``guard={...}``, ``critic={...}``, ``bptt={...}``). They are checked by the config's own
 schema, so a wrong name, type or value is the same one-line :class:`~torch_msql.errors.ConfigError`
 the command line prints, and every default is the config's. The learner is built by the same
-registry as ``train`` (:data:`.build.LEARNERS`): the same excitation, stabilizing-gain and
-samples checks, the same threads default; the result is built by the same function as
+registry as ``train`` (:data:`.build.LEARNERS`): the same excitation, stabilizing-gain, samples,
+memory, servo and plant-without-a-model checks, the same threads default; the result is built by the same function as
 result.json (:func:`.result.result_fields`), so ``learn(problem).fields`` and a ``train`` run's
 result.json of the same problem and settings agree key by key (timings aside).
 """
@@ -28,8 +28,9 @@ from ..errors import ConfigError
 from ..learning.features import check_samples, default_samples
 from ..system.problem import TrackingProblem
 from ..system.protocol import is_black_box
-from .build import LEARNERS, build_ground_truth, build_learner
+from .build import LEARNERS, build_ground_truth, build_learner, check_black_box_learning, check_servo_method
 from .config import SCHEMA, Section, _resolve_section
+from .limits import check_data_size
 from .result import IterationCost, Result, controller_sizes, history_record, result_fields
 
 __all__ = ["learn"]
@@ -92,7 +93,7 @@ def learn(problem: TrackingProblem, method: str = "value_iteration", *, seed: in
     -------
     Result
         ``.K (batch, m, nzp)``, ``.H (batch, l, l)``, ``.status``, ``.truth`` (H*, K* of the model,
-        None without one), ``.K_error`` (relative), ``.excess_cost``, ``.history``,
+        None without one), ``.K_rel_error`` (relative), ``.excess_cost``, ``.history``,
         ``.controller()``, ``.to_json()``.
 
     Raises
@@ -113,10 +114,18 @@ def learn(problem: TrackingProblem, method: str = "value_iteration", *, seed: in
     if learner_cfg["samples"] is None:            # the config's null: enough rows for H's unknowns
         learner_cfg["samples"] = default_samples(problem.nz)
     check_samples(learner_cfg["samples"], problem.nz)
+    if problem.servo is not None:
+        check_servo_method(method)
+    if is_black_box(problem.plant):
+        noise = getattr(problem, "noise", None)
+        process = noise.process.tolist() if noise is not None else 0.0
+        check_black_box_learning(problem.plant, "plant without a model", method,
+                                 learner_cfg["exploration"]["schedule"], process)
     config = {"name": name, "seed": seed, "learner": learner_cfg,
               "evaluation": _resolve_section(SCHEMA.fields["evaluation"], {}, "evaluation."),
               "cost": {"formulation": "servo" if problem.servo is not None else "lqt"},
               "validation": {"kind": "none"}}
+    check_data_size(config, problem)
     torch.manual_seed(seed)
     learner = build_learner(config, problem, probing)
     truth = build_ground_truth(problem)
@@ -126,7 +135,7 @@ def learn(problem: TrackingProblem, method: str = "value_iteration", *, seed: in
     while not learner.done:
         info = learner.step()
         history.append(history_record(info, learner, truth, cost))
-    source = "validation" if is_black_box(problem.plant) else "plant"      # where H*, K* come from
+    source = None if truth is None else "validation" if is_black_box(problem.plant) else "plant"   # H*, K*: from
     fields = result_fields(config, problem, truth, learner, history, "completed", time.perf_counter() - start,
                            evaluate, cost, source=source)
     return Result(fields, controller_sizes(problem))

@@ -37,7 +37,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from .build import build_learner, build_probing, build_problem
-from .plant_kinds import black_box_kinds, sampling_period
+from .plant_kinds import black_box_kinds, config_period
 from .config import resolve_config
 from .result import cost_fields, internal_model_fields, tracking_fields
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
@@ -199,9 +199,7 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
         phases.append((mode, mode_start, learner.k))
     wall = time.perf_counter() - start
 
-    T = sampling_period(config["plant"])              # the plant kind's period, else the sinusoid's
-    T = T if T is not None else config["reference"].get("T")
-    T = T if isinstance(T, float) else None
+    T = config_period(config)                        # the plant kind's period, else the sinusoid's
     at = oc["step_at"]
     detected = [e for e in events if e["event"] == "detected" and e["sample"] >= at]
     false_alarms = [e for e in events if e["event"] == "detected" and e["sample"] < at]

@@ -1,7 +1,8 @@
 """The plant kinds of a config's ``plant.kind`` (and ``validation.kind``): one registry, like the learners'.
 
 Each kind declares its config keys, how it is built and what the rest of the tool needs to know
-of it, in one place::
+of it, in one place: a new kind is one more call at the end of this module (the schema reads the
+registry when :mod:`.config` is imported, so a call from outside after that is not seen)::
 
     register_plant_kind("my_kind", PlantKind(
         fields={"a": Field(as_float, 1.0, "a parameter")},
@@ -28,7 +29,7 @@ from .fields import (POS, Field, as_float, as_int, as_kwargs, as_kwargs_or_list,
                      as_number_or_list, as_str, as_vector_or_batch, optional)
 
 __all__ = ["PlantKind", "PLANT_KINDS", "register_plant_kind", "build_plant", "model_kinds", "black_box_kinds",
-           "sampling_period"]
+           "sampling_period", "config_period"]
 
 PLANT_X0 = Field(optional(as_vector_or_batch), None, "initial plant state x[0] (zeros if omitted)")
 
@@ -89,6 +90,17 @@ def sampling_period(cfg: dict, episode: int = 0) -> float | None:
     """The sampling period of episode ``episode`` of a plant or validation section (None: none)."""
     kind = PLANT_KINDS.get(cfg.get("kind"))
     return None if kind is None else kind.period(cfg, episode)
+
+
+def config_period(config: dict) -> float | None:
+    """The one sampling period of a config, in seconds: its plant kind's (None where the episodes
+    are given a list of them), else the sinusoid reference's ``T``, else None."""
+    plant = config["plant"]
+    if isinstance(plant.get("T"), list):
+        return None
+    T = sampling_period(plant)
+    T = T if T is not None else (config.get("reference") or {}).get("T")
+    return float(T) if isinstance(T, (int, float)) else None
 
 
 def _period_T(cfg: dict, episode: int) -> float:

@@ -235,7 +235,7 @@ def result_fields(config: dict, problem, truth, learner, history: list, run_stat
         # Spectral radius of the undiscounted closed loop: a discounted optimum need not be
         # below 1 (the cost only asks sqrt(gamma) radius < 1), so it is reported, not assumed.
         "closed_loop_radius": {"learned": radius, "optimal": radius_star},
-        "truth": source if source is not None or truth is None else truth_source(config, truth),
+        "truth": None if truth is None else source or truth_source(config, truth),
         "history": history,
         "evaluation": evaluation,
         "formulation": config["cost"].get("formulation", "lqt"),
@@ -270,15 +270,8 @@ class _Controller(NamedTuple):
     window: int
     noutputs: int
     nexo: int
-    dt: float | None
+    dt: float | tuple | None          # the plant's sampling period: one, or one per episode
     internal_model: tuple | None
-
-
-def _array(value) -> np.ndarray:
-    """A JSON list (None for NaN or Inf) as a float array; None stays None."""
-    if value is None:
-        return None
-    return np.array(value, dtype=np.float64)
 
 
 class Result:
@@ -308,6 +301,7 @@ class Result:
     def __init__(self, fields: dict, controller: _Controller | None = None):
         self.fields = fields
         self._controller = controller
+        self._run_dir = None              # Result.load: the run folder the controller is read from
 
     @classmethod
     def load(cls, run_dir: str | Path) -> "Result":
@@ -332,7 +326,13 @@ class Result:
         path = run_dir / "result.json"
         if not path.is_file():
             raise MsqlInputError(f"{str(run_dir)!r} holds no result.json (give the folder of a train or fit run)")
-        result = cls(json.loads(path.read_text(encoding="utf-8")))
+        fields = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(fields, dict) or fields.get("K") is None:
+            chunked = isinstance(fields, dict) and fields.get("tables")
+            raise MsqlInputError(f"{str(run_dir)!r}: result.json holds no learned K" + (
+                " (a run in chunks keeps it in arrays.npz: load the chunk's folder, shards/rank_R/chunk_J)"
+                if chunked else f" (run_state {fields.get('run_state') if isinstance(fields, dict) else None!r})"))
+        result = cls(fields)
         result._run_dir = run_dir
         return result
 
@@ -375,7 +375,7 @@ class Result:
         return Truth(_nan_array(self.fields["H_star"]), _nan_array(self.fields["K_star"]))
 
     @property
-    def K_error(self) -> np.ndarray | None:
+    def K_rel_error(self) -> np.ndarray | None:
         """max|K - K*| / max|K*| per episode ``(batch,)`` (relative), or None without a truth."""
         truth = self.truth
         if truth is None:
@@ -457,6 +457,9 @@ class Result:
 
     def _gain(self, episode: int) -> tuple[torch.Tensor, _Controller]:
         if self._controller is None:            # a loaded run: the export's reading of its folder
+            if self._run_dir is None:
+                raise MsqlInputError("controller: this Result has neither its problem (tm.learn gives it) nor a run "
+                                     "folder (tm.Result.load(run_dir)); the window and sizes are unknown")
             from .export import load_run_controller
             rc = load_run_controller(self._run_dir, episode)
             return rc.K, _Controller(rc.window, rc.noutputs, rc.nexo, rc.dt, rc.internal_model)
@@ -473,7 +476,8 @@ class Result:
         if c.internal_model is not None:
             a, Cr = c.internal_model
             im = (a[episode % a.shape[0]], Cr[episode % Cr.shape[0]])
-        return K[episode], c._replace(internal_model=im)
+        dt = c.dt[episode] if isinstance(c.dt, tuple) else c.dt
+        return K[episode], c._replace(internal_model=im, dt=dt)
 
 
 def _nan_array(value) -> np.ndarray:
@@ -483,9 +487,9 @@ def _nan_array(value) -> np.ndarray:
 
 def controller_sizes(problem) -> _Controller:
     """The controller's sizes for a problem's learned gain (:class:`Result`'s ``controller``)."""
-    im = None
+    dt = getattr(problem.plant, "sampling_period", None)         # None: the plant has none
     if problem.servo is not None:
         im = (problem.servo.model.a.detach().cpu().numpy(),
               problem.servo.exo.Cr.expand(problem.batch, -1, -1).detach().cpu().numpy())
-        return _Controller(problem.window, problem.servo.exo.Cr.shape[-2], problem.servo.exo.Cr.shape[-1], None, im)
-    return _Controller(problem.window, problem.plant.noutputs, problem.exo.F.shape[-1], None, None)
+        return _Controller(problem.window, problem.servo.exo.Cr.shape[-2], problem.servo.exo.Cr.shape[-1], dt, im)
+    return _Controller(problem.window, problem.plant.noutputs, problem.exo.F.shape[-1], dt, None)

@@ -15,6 +15,7 @@ import torch
 
 from ...run.build import build_problem, initial_guess
 from ...run.config import apply_overrides
+from ...run.plant_kinds import PLANT_KINDS, config_period
 from ...run.experiment import run_experiment
 
 __all__ = ["Budget", "QUICK", "PAPER", "PAPER_SETTING", "Context", "Figure", "Run", "Runner", "Section",
@@ -183,13 +184,13 @@ def paper_mismatch(config: dict) -> str | None:
 
 def period(config: dict) -> float | None:
     """The sampling period in seconds, or None when the config gives none."""
-    T = config["plant"].get("T") if config["plant"]["kind"] != "state_space" else config["reference"].get("T")
-    return float(T) if isinstance(T, (int, float)) else None
+    return config_period(config)
 
 
 def unit(config: dict) -> str:
     """The unit of the outputs and inputs: volts for the inverter, none given otherwise."""
-    return "V" if config["plant"]["kind"] == "ups_inverter" else ""
+    kind = PLANT_KINDS.get(config["plant"]["kind"])
+    return kind.unit if kind is not None else ""
 
 
 def fmt(v, spec: str = "{:.2e}") -> str:
