@@ -81,25 +81,10 @@ class PolicyIterationLearner(MultistepQLearner):
     Parameters
     ----------
     *args
-        Those of :class:`MultistepQLearner`, by position: ``problem``, ``settings``, ``probing``,
-        ``H0``, ``K0``, ``signal_scale``.
+        Those of :class:`MultistepQLearner` (its docstring gives their types and shapes), by
+        position: ``problem``, ``settings``, ``probing``, ``H0``, ``K0``, ``signal_scale``.
     **kwargs
         The same by name.
-
-    Other Parameters
-    ----------------
-    problem : TrackingProblem
-        The plant, reference, weights, discount and window, ``batch`` episodes.
-    settings : LearnerSettings
-        The learner's settings.
-    probing : Probing or None
-        The probing signal ``(batch, m)`` per step; None for rows read from a recorded log.
-    H0 : torch.Tensor, optional
-        ``(batch, l, l)`` or ``(l, l)``: the initial kernel (zeros when omitted).
-    K0 : torch.Tensor, optional
-        ``(batch, m, nzp)`` or ``(m, nzp)``: the initial gain (zeros when omitted).
-    signal_scale : torch.Tensor, optional
-        ``(batch,)``: the signals' size the divergence test measures against.
 
     Raises
     ------
