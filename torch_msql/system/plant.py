@@ -60,8 +60,7 @@ def batched_matvec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``M (batch, r, c)`` times ``v (batch, *S, c)`` -> ``(batch, *S, r)``, episode by episode."""
     batch, *extra, c = v.shape
     # math.prod, not -1: with c = 0 (no exosystem state, the servo formulation) -1 is ambiguous
-    # v M^T as one bmm: the product einsum makes of it (the same bits), without its 30 us of parsing a call
-    out = torch.matmul(v.reshape(batch, math.prod(extra), c), M.transpose(-1, -2))
+    out = torch.einsum("brc,bsc->bsr", M, v.reshape(batch, math.prod(extra), c))
     return out.reshape(batch, *extra, M.shape[-2])
 
 
