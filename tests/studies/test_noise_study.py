@@ -59,7 +59,7 @@ def test_noise_study_on_a_given_config(tmp_path):
         assert (out / "figures" / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
         assert (out / "figures" / f"{name}.pdf").read_bytes()[:5] == b"%PDF-"
     # its own earlier outputs are replaced (by a smaller study: the replacement is what is tested)
-    small = ["--out", str(out), "--config", str(path), "--levels", "0", "--rows", "100", "--replicas", "1",
+    small = ["--out", str(out), "--config", str(path), "--levels", "1e-3", "--rows", "100", "--replicas", "1",
              "--methods", "identify", "--max-iterations", "3", "--error-rows", "300"]
     assert noise_study.main(small) == 0
     again = json.loads((out / "noise.json").read_text())
