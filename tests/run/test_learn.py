@@ -116,8 +116,11 @@ def test_settings_are_checked_as_the_config_checks_them():
     with pytest.raises(ConfigError, match="learner.samples: 5 rows cannot determine the 28 unknowns") as learn_error:
         tm.learn(problem, samples=5)
     assert str(learn_error.value) == str(config_error.value)
-    with pytest.raises(ConfigError, match="method 'value_iter' is not one of .*did you mean 'value_iteration'"):
+    with pytest.raises(ConfigError) as config_error:
+        resolve_config(apply_overrides(CONFIG, {"learner.method": "value_iter"}))
+    with pytest.raises(ConfigError, match="did you mean 'value_iteration'") as learn_error:
         tm.learn(problem, method="value_iter")
+    assert str(learn_error.value) == str(config_error.value)
 
 
 def test_the_window_and_dtype_mistakes_of_a_script_give_the_configs_messages():

@@ -19,7 +19,6 @@ result.json of the same problem and settings agree key by key (timings aside).
 
 from __future__ import annotations
 
-import difflib
 import time
 
 import torch
@@ -28,8 +27,9 @@ from ..errors import ConfigError
 from ..learning.features import check_samples, default_samples
 from ..system.problem import TrackingProblem
 from ..system.protocol import is_black_box
-from .build import LEARNERS, build_ground_truth, build_learner, check_black_box_learning, check_servo_method
-from .config import SCHEMA, Section, _resolve_section
+from .build import build_ground_truth, build_learner, check_black_box_learning, check_servo_method
+from .config import SCHEMA, Section, _resolve_section, _unknown_key
+from .fields import as_int
 from .limits import check_data_size
 from .result import IterationCost, Result, controller_sizes, history_record, result_fields
 
@@ -44,10 +44,8 @@ def _learner_section(method: str, window: int, settings: dict) -> dict:
     """The ``learner`` config section of ``settings`` (by key name), checked and with its defaults."""
     raw: dict = {"method": method, "window": window, "exploration": {}}
     for key, value in settings.items():
-        if key in _SECTIONS:
-            if not isinstance(value, dict):
-                raise ConfigError(f"learner.{key}: expected a mapping of keys, got {type(value).__name__}")
-            raw[key] = {**raw.get(key, {}), **value}
+        if key in _SECTIONS:          # a whole section; one that is not a mapping the schema refuses
+            raw[key] = {**raw.get(key, {}), **value} if isinstance(value, dict) else value
         elif key in ("method", "window"):
             raise ConfigError(f"learn: {key} is given by the {'method argument' if key == 'method' else 'problem'}; "
                               f"drop {key}=")
@@ -55,11 +53,9 @@ def _learner_section(method: str, window: int, settings: dict) -> dict:
             raw[key] = value
         elif key in _EXPLORATION.fields:
             raw["exploration"][key] = value
-        else:
-            names = [k for k in (*_LEARNER.fields, *_EXPLORATION.fields) if k not in ("method", "window")]
-            close = difflib.get_close_matches(key, names, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else f"; the settings are {', '.join(names)}"
-            raise ConfigError(f"learn: {key!r} is not a setting of the learner or its exploration{hint}")
+        else:                         # the schema's own unknown-key message, over both sections
+            _unknown_key(key, [k for k in (*_LEARNER.fields, *_EXPLORATION.fields) if k not in ("method", "window")],
+                         "learn: ")
     return _resolve_section(_LEARNER, raw, "learner.")
 
 
@@ -104,12 +100,7 @@ def learn(problem: TrackingProblem, method: str = "value_iteration", *, seed: in
     """
     if not isinstance(problem, TrackingProblem):
         raise ConfigError(f"learn: problem must be a TrackingProblem, got {type(problem).__name__}")
-    if method not in LEARNERS:
-        close = difflib.get_close_matches(str(method), LEARNERS, n=1)
-        raise ConfigError(f"learn: method {method!r} is not one of {', '.join(LEARNERS)}"
-                          + (f"; did you mean {close[0]!r}?" if close else ""))
-    if not isinstance(seed, int) or isinstance(seed, bool):
-        raise ConfigError(f"learn: seed must be an integer, got {seed!r}")
+    seed = as_int(seed, "seed")                   # the config's own check of its seed
     learner_cfg = _learner_section(method, problem.window, settings)
     if learner_cfg["samples"] is None:            # the config's null: enough rows for H's unknowns
         learner_cfg["samples"] = default_samples(problem.nz)

@@ -126,15 +126,19 @@ def error_initial_state(A, C, F, Cr, a, x0: torch.Tensor, w0: torch.Tensor):
     return torch.cat([xi] + errors[::-1], -1), w
 
 
-def _rank_deficient(M: np.ndarray, rows: int) -> bool:
+def _rank_deficient(M: np.ndarray, rows: int) -> np.ndarray:
+    """Per matrix of ``M (..., r, c)``: rank below ``rows`` (one batched SVD, each matrix as alone)."""
+    if M.shape[-1] < rows or M.shape[-2] < rows:
+        return np.ones(M.shape[:-2], dtype=bool)
     s = np.linalg.svd(M, compute_uv=False)
-    return s.shape[0] < rows or s[-1] <= ZERO_RTOL * max(s[0], 1e-300)
+    return s[..., -1] <= ZERO_RTOL * np.maximum(s[..., 0], 1e-300)
 
 
 def check_servo(A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, F: torch.Tensor) -> None:
     """The error system's assumptions, each refused with one :class:`PlantError` line naming the cause:
     no more tracked outputs than inputs (p <= m), no plant zero at an eigenvalue of F (there the
-    error system cannot be stabilized), and (C, A) detectable (no unobservable mode of modulus >= 1)."""
+    error system cannot be stabilized), and (C, A) detectable (no unobservable mode of modulus >= 1).
+    All episodes and modes at once; the first episode that fails is named."""
     An, Bn, Cn, Fn = (t.detach().cpu().numpy().astype(float) for t in (A, B, C, F))
     batch, n, m = Bn.shape
     p = Cn.shape[-2]
@@ -143,19 +147,29 @@ def check_servo(A: torch.Tensor, B: torch.Tensor, C: torch.Tensor, F: torch.Tens
                          f"has p = {p} outputs and m = {m} inputs; track at most {m} outputs (reference.Cr and "
                          f"plant.C with {m} rows, leaving outputs {', '.join(f'y{i + 1}' for i in range(m, p))} "
                          "untracked), or use cost.formulation: lqt")
-    for b in range(batch):
-        for lam in np.linalg.eigvals(Fn[b]):
-            rosenbrock = np.block([[An[b] - lam * np.eye(n), Bn[b]], [Cn[b], np.zeros((p, m))]])
-            if _rank_deficient(rosenbrock, n + p):
-                raise PlantError(f"plant: has a transmission zero at lambda = {lam:.6g}, an eigenvalue of the "
-                                 f"reference's F (episode {b}): the output cannot follow that mode, and the servo "
-                                 "error system cannot be stabilized; change the reference or the plant's outputs, "
-                                 "or use cost.formulation: lqt")
-        for lam in np.linalg.eigvals(An[b]):
-            if abs(lam) >= 1 - 1e-12 and _rank_deficient(np.vstack([An[b] - lam * np.eye(n), Cn[b]]), n):
-                raise PlantError(f"plant: (C, A) is not detectable (episode {b}): the mode lambda = {lam:.6g} "
-                                 f"(|lambda| = {abs(lam):.4g} >= 1) does not show in y, so no output feedback "
-                                 "can stabilize it; add an output that sees it")
+    eig_F, eig_A = np.linalg.eigvals(Fn), np.linalg.eigvals(An)      # (batch, q), (batch, n)
+    shifted = lambda lam: An[:, None] - lam[..., None, None] * np.eye(n)  # noqa: E731  (batch, k, n, n)
+    q = eig_F.shape[-1]
+    rosenbrock = np.zeros((batch, q, n + p, n + m), dtype=complex)        # [A - lam I, B; C, 0]
+    rosenbrock[..., :n, :n], rosenbrock[..., :n, n:], rosenbrock[..., n:, :n] = shifted(eig_F), Bn[:, None], Cn[:, None]
+    zero = _rank_deficient(rosenbrock, n + p)                              # (batch, q)
+    hidden = (np.abs(eig_A) >= 1 - 1e-12) & _rank_deficient(
+        np.concatenate([shifted(eig_A), np.broadcast_to(Cn[:, None], (batch, n, p, n))], -2), n)   # (batch, n)
+    bad = np.nonzero(zero.any(-1) | hidden.any(-1))[0]
+    if not len(bad):
+        return
+    b = int(bad[0])
+    own = lambda row: row.real if not np.iscomplex(row).any() else row  # noqa: E731  (eigvals of one matrix)
+    if zero[b].any():
+        lam = own(eig_F[b])[np.argmax(zero[b])]
+        raise PlantError(f"plant: has a transmission zero at lambda = {lam:.6g}, an eigenvalue of the "
+                         f"reference's F (episode {b}): the output cannot follow that mode, and the servo "
+                         "error system cannot be stabilized; change the reference or the plant's outputs, "
+                         "or use cost.formulation: lqt")
+    lam = own(eig_A[b])[np.argmax(hidden[b])]
+    raise PlantError(f"plant: (C, A) is not detectable (episode {b}): the mode lambda = {lam:.6g} "
+                     f"(|lambda| = {abs(lam):.4g} >= 1) does not show in y, so no output feedback "
+                     "can stabilize it; add an output that sees it")
 
 
 def servo_controller(K: torch.Tensor, window: int, a: torch.Tensor, Cr: torch.Tensor):

@@ -49,14 +49,16 @@ def _average_steps(F: torch.Tensor) -> int:
 
 def _episode_average_steps(F: torch.Tensor) -> torch.Tensor:
     """:func:`_average_steps` of each episode alone ``(batch,)``, so that an episode's ratio does not
-    depend on the others in its batch (a shard equals the whole sweep bit for bit)."""
-    counts = []
-    for Fb in F:
-        angles = torch.linalg.eigvals(Fb).angle().abs() if Fb.shape[-1] else torch.zeros(1)
-        slow = angles[angles > 1e-12]
-        period = 2 * math.pi / float(slow.min()) if len(slow) else 1.0
-        counts.append(int(min(MAX_AVERAGE, max(MIN_AVERAGE, round(100 * period)))))  # whole periods
-    return torch.tensor(counts, dtype=torch.long)
+    depend on the others in its batch (a shard equals the whole sweep bit for bit): one batched
+    ``eigvals`` (LAPACK's geev on each matrix, as alone), then the slowest angle per episode."""
+    batch = F.shape[0]
+    if F.shape[-1]:
+        angles = torch.linalg.eigvals(F).angle().abs().double().cpu()                # (batch, q)
+        slowest = torch.where(angles > 1e-12, angles, math.inf).amin(-1)
+        period = torch.where(torch.isfinite(slowest), 2 * math.pi / slowest, 1.0)
+    else:                                         # no reference state: one sample's "period"
+        period = torch.ones(batch, dtype=torch.float64)
+    return torch.round(100 * period).clamp(MIN_AVERAGE, MAX_AVERAGE).long()          # whole periods
 
 
 def _power_times(G: torch.Tensor, X: torch.Tensor, exponents: torch.Tensor) -> torch.Tensor:
