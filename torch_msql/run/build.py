@@ -30,7 +30,7 @@ from ..system.exosystem import Exosystem
 from ..system.noise import Noise
 from ..system.problem import TrackingProblem, weight_matrix
 from ..system.protocol import BlackBoxPlant, is_black_box, model_problem
-from ..system.reconstruction import observability_index
+from ..system.reconstruction import default_window
 from ..system.riccati import GroundTruth
 from ..system.servo import black_box_servo_problem, check_servo, error_system, minimal_polynomial, servo_problem
 
@@ -207,8 +207,7 @@ def _default_window(plant, exo: Exosystem, servo: bool) -> int:
         A, B, C = (M.expand(batch, -1, -1) for M in (A, B, C))
         check_servo(A, B, C, exo.F.expand(batch, -1, -1))
         A, _, C = error_system(A, B, C, minimal_polynomial(exo.F.expand(batch, -1, -1)))
-    index = observability_index(A, C)
-    return max(2, int(index.max()))
+    return default_window(A, C)
 
 
 def _check_servo_config(config: dict, plant) -> None:

@@ -17,7 +17,7 @@ from .assumptions import check_assumptions
 from .exosystem import Exosystem
 from .plant import LinearPlant, batched_matvec, common_dtype
 from .protocol import is_black_box
-from .reconstruction import Window, WindowedReconstruction, observability_index
+from .reconstruction import Window, WindowedReconstruction, default_window
 from .riccati import GroundTruth, ground_truth
 
 __all__ = ["LoopState", "TrackingProblem", "WindowSizes", "StepHook", "stack_states", "weight_matrix",
@@ -416,10 +416,8 @@ class TrackingProblem(WindowSizes, nn.Module):
 
 
 def _default_window(plant) -> int:
-    """``window=None``: the observability index of a plant with a model, at least 2 (0 where it is
-    unobservable: then the window check names that)."""
+    """``window=None``: :func:`~.reconstruction.default_window` of a plant with a model."""
     if is_black_box(plant):
         raise MsqlInputError("window: a plant without a model needs the window given (at least its observability "
                              "index: the number of samples that determine its state)")
-    index = int(observability_index(plant.A, plant.C).max())
-    return max(2, index) if index else plant.nstates
+    return default_window(plant.A, plant.C)

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-__all__ = ["Window", "WindowedReconstruction", "reconstruction_matrices", "observability_index"]
+__all__ = ["Window", "WindowedReconstruction", "reconstruction_matrices", "observability_index", "default_window"]
 
 
 class Window(NamedTuple):
@@ -164,6 +164,12 @@ def observability_index(A: torch.Tensor, C: torch.Tensor, rtol: float = 1e-10) -
         index = torch.where((index == 0) & (rank == n), torch.full_like(index, k), index)
         CAk = CAk @ A
     return index
+
+
+def default_window(A: torch.Tensor, C: torch.Tensor) -> int:
+    """The window a problem takes when none is given: the largest observability index of the
+    episodes' ``(A, C)``, at least 2 (an unobservable pair is refused by the assumptions' check)."""
+    return max(2, int(observability_index(A, C).max()))
 
 
 def reconstruction_matrices(A, B, C, F, window: int):
