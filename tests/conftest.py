@@ -61,3 +61,22 @@ def _no_run_figures():
     default, field.default = field.default, False
     yield
     field.default = default
+
+
+def scipy_window_gain(plant: tm.LinearPlant, exo: tm.Exosystem, q: float, r: float, gamma: float, window: int):
+    """K* of episode 0 by scipy's DARE on the augmented state X = [x; w] (SPEC section 2: independent
+    of the project's Riccati code), for tracking-error weight ``q`` and input weight ``r`` (single
+    input): ``K_X (1, n + q)``, its window form ``K_X M`` (Lemma 1, SPEC section 3), and the
+    augmented ``Tm``, ``B1``."""
+    import numpy as np
+    import scipy.linalg
+    from torch_msql.system.reconstruction import reconstruction_matrices
+    a, b, c = (M[0].numpy() for M in (plant.A, plant.B, plant.C))
+    F, Cr = exo.F[0].numpy(), exo.Cr[0].numpy()
+    Tm, B1 = scipy.linalg.block_diag(a, F), np.vstack([b, np.zeros((F.shape[0], b.shape[1]))])
+    C1 = np.hstack([c, -Cr])
+    Q, R = q * C1.T @ C1, np.array([[r]])
+    P = scipy.linalg.solve_discrete_are(gamma ** 0.5 * Tm, gamma ** 0.5 * B1, Q, R)
+    K_X = np.linalg.solve(R + gamma * B1.T @ P @ B1, gamma * B1.T @ P @ Tm)
+    M = torch.cat(reconstruction_matrices(plant.A, plant.B, plant.C, exo.F, window), -1)[0].numpy()
+    return K_X, K_X @ M, Tm, B1

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import scipy.linalg
 import torch
 
 import torch_msql as tm
@@ -17,7 +16,8 @@ from torch_msql.run.build import build_problem
 from torch_msql.run.config import apply_overrides, resolve_config
 from torch_msql.run.experiment import run_experiment
 from torch_msql.run.result import TIMING_FIELDS
-from torch_msql.system.reconstruction import reconstruction_matrices
+
+from conftest import scipy_window_gain
 
 ROOT = Path(__file__).resolve().parents[2]
 A, B, C = [[1.1, 0.3], [-0.2, 0.8]], [[0.0], [1.0]], [[1.0, 0.0]]
@@ -38,18 +38,9 @@ def test_the_docs_show_the_readme_script_as_it_is():
 
 
 def _scipy_gain(gamma: float, window: int):
-    """K* by scipy's DARE on the augmented state X = [x; w] (SPEC section 2: independent of the
-    project's Riccati code), ``K_X (m, n + q)``, and its window form ``K_X M`` (Lemma 1)."""
-    plant, exo = tm.LinearPlant(A, B, C), tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0)
-    F, Cr = exo.F[0].numpy(), exo.Cr[0].numpy()
-    a, b, c = (np.array(M, dtype=float) for M in (A, B, C))
-    Tm, B1 = scipy.linalg.block_diag(a, F), np.vstack([b, np.zeros((2, 1))])
-    C1 = np.hstack([c, -Cr])
-    Q, R = 1.0 * C1.T @ C1, np.array([[0.1]])
-    P = scipy.linalg.solve_discrete_are(gamma ** 0.5 * Tm, gamma ** 0.5 * B1, Q, R)
-    K_X = np.linalg.solve(R + gamma * B1.T @ P @ B1, gamma * B1.T @ P @ Tm)
-    M = torch.cat(reconstruction_matrices(plant.A, plant.B, plant.C, exo.F, window), -1)[0].numpy()
-    return K_X, K_X @ M, Tm, B1
+    """K* of the README's plant by scipy (:func:`conftest.scipy_window_gain`)."""
+    return scipy_window_gain(tm.LinearPlant(A, B, C), tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1, gamma,
+                             window)
 
 
 def test_the_readme_script_reaches_k_star_and_its_controller_acts_as_k_star_on_the_plant(capsys):

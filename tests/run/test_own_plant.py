@@ -21,6 +21,7 @@ from torch_msql.system.exosystem import Exosystem
 gym = pytest.importorskip("gymnasium")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "system"))
 from hidden_plants import matrices  # noqa: E402
+from conftest import scipy_window_gain  # noqa: E402
 
 GAMMA, T = 0.2, 1e-3
 
@@ -202,21 +203,10 @@ def test_the_worked_example_builds(monkeypatch):
 
 
 def _inverter_K_star(gamma: float, window: int) -> np.ndarray:
-    """K* of the linear inverter inside the limits, by scipy's DARE on the augmented system of
-    SPEC section 2 (independent of the run and of the project's Riccati code), mapped to the
-    window's zp by Lemma 1 (SPEC section 3)."""
-    import scipy.linalg
-    from torch_msql.system.reconstruction import reconstruction_matrices
-    plant, exo = LinearPlant.ups_inverter(), Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4)
-    A, B, C = (M[0].numpy() for M in (plant.A, plant.B, plant.C))
-    F, Cr = exo.F[0].numpy(), exo.Cr[0].numpy()
-    Tm, B1 = scipy.linalg.block_diag(A, F), np.vstack([B, np.zeros((2, 1))])
-    C1 = np.hstack([C, -Cr])
-    Q, R = 0.1 * C1.T @ C1, np.array([[0.001]])
-    P = scipy.linalg.solve_discrete_are(gamma ** 0.5 * Tm, gamma ** 0.5 * B1, Q, R)
-    K_X = np.linalg.solve(R + gamma * B1.T @ P @ B1, gamma * B1.T @ P @ Tm)
-    M = torch.cat(reconstruction_matrices(plant.A, plant.B, plant.C, exo.F, window), -1)[0].numpy()
-    return K_X @ M
+    """K* of the linear inverter inside the limits, by scipy's DARE (:func:`conftest.scipy_window_gain`:
+    independent of the run and of the project's Riccati code), in the window's zp."""
+    return scipy_window_gain(LinearPlant.ups_inverter(), Exosystem.sinusoid(50.0, 1.0, 0.0, 1e-4), 0.1, 0.001, gamma,
+                             window)[1]
 
 
 @pytest.mark.parametrize("learner", [
