@@ -16,6 +16,7 @@ from torch_msql.run.build import build_problem
 from torch_msql.run.config import apply_overrides, resolve_config
 from torch_msql.run.experiment import run_experiment
 from torch_msql.run.result import TIMING_FIELDS
+from torch_msql.system.tracking import LQT_TRACKS
 
 from conftest import scipy_window_gain
 
@@ -46,7 +47,8 @@ def _scipy_gain(gamma: float, window: int):
 def test_the_readme_script_reaches_k_star_and_its_controller_acts_as_k_star_on_the_plant(capsys):
     """The README block, run as written: status ok, K within 1e-6 (relative) of scipy's K*; then
     the exported controller, closed around the true plant in plain numpy, gives u[k] = -K*_X X[k]
-    once its window holds the trajectory (Lemma 1), to within ||K - K*|| ||s[k]|| and rounding."""
+    once its window holds the trajectory (Lemma 1), to within ||K - K*|| ||s[k]|| and rounding,
+    and its y follows r."""
     namespace: dict = {}
     exec(compile(_readme_script(), "README.md", "exec"), namespace)
     result, controller = namespace["result"], namespace["controller"]
@@ -62,9 +64,12 @@ def test_the_readme_script_reaches_k_star_and_its_controller_acts_as_k_star_on_t
     dK = np.linalg.norm(result.K[0] - K_star, 2)
     X, s = np.zeros(4), np.zeros(Ac.shape[0])
     X[2:] = [0.0, 1.0]                        # w0 of the unit sinusoid: r = sin
-    worst = 0.0
+    Cr = tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0).Cr[0].numpy()
+    worst, errors, refs = 0.0, [], []
     for k in range(200):
         y, w = (np.hstack([np.array(C, dtype=float), np.zeros((1, 2))]) @ X), X[2:]
+        if k >= 100:                           # five periods of r after the transient
+            errors.append(y - Cr @ w), refs.append(Cr @ w)
         u = Cc @ s                             # D = 0: u[k] from the window of past samples
         s = Ac @ s + Bc @ np.concatenate([y, w])
         if k >= window:                        # the window now holds the trajectory
@@ -72,6 +77,9 @@ def test_the_readme_script_reaches_k_star_and_its_controller_acts_as_k_star_on_t
             worst = max(worst, float(np.abs(u + K_X @ X).max() / bound))
         X = Tm @ X + B1 @ u
     assert worst <= 1.0, worst
+    # and y follows r: the steady-state RMS(e)/RMS(r) below the project's "tracks" bound (LQT_TRACKS)
+    ratio = float(np.sqrt(np.mean(np.square(errors)) / np.mean(np.square(refs))))
+    assert ratio < LQT_TRACKS, ratio
 
 
 def test_learn_gives_the_fields_train_writes_key_by_key(tmp_path):
