@@ -23,11 +23,13 @@ from .errors import ConfigError, MsqlInputError, NumericalError, PlantError, Ric
 from .system.evaluation import discounted_cost, rollout, tracking_rms
 from .system.exosystem import Exosystem
 from .baselines.identify import IdentifyLearner
-from .learning.value_iteration import IterationInfo, LearnerSettings, MultistepQLearner, step_size
+from .learning.base import step_size
+from .learning.value_iteration import IterationInfo, LearnerSettings, MultistepQLearner
 from .system.plant import LinearPlant, zero_order_hold
 from .learning.hybrid import HybridLearner
 from .learning.policy_iteration import PolicyIterationLearner
 from .learning.probing import Probing
+from .learning.rules import UpdateRule
 from .system.problem import LoopState, TrackingProblem
 from .system.protocol import BlackBoxPlant, LinearSimulator, Plant
 from .system.reconstruction import Window, WindowedReconstruction, observability_index, reconstruction_matrices
@@ -44,7 +46,7 @@ __all__ = [
     "Plant", "BlackBoxPlant", "LinearSimulator", "controller_from_result",
     "Window", "WindowedReconstruction", "observability_index", "reconstruction_matrices",
     "GroundTruth", "ground_truth", "Probing",
-    "LearnerSettings", "IterationInfo", "MultistepQLearner", "step_size",
+    "LearnerSettings", "IterationInfo", "MultistepQLearner", "UpdateRule", "step_size",
     "PolicyIterationLearner", "HybridLearner", "Status", "IdentifyLearner", "BPTTLearner", "BPTTSettings",
     "CriticLearner",
     "rollout", "tracking_rms", "discounted_cost",

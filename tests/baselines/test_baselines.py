@@ -68,7 +68,7 @@ def test_identified_arx_is_the_window_map_of_lemma_1():
     Mu, My, _ = reconstruction_matrices(p.A, p.B, p.C, problem.exo.F, 2)
     n = p.nstates
     exact = p.C @ torch.cat([Mu[:, :n], My[:, :n]], -1)
-    torch.testing.assert_close(learner.Theta, exact, rtol=0, atol=1e-10)
+    torch.testing.assert_close(learner.rule.Theta, exact, rtol=0, atol=1e-10)
     H, ok = certainty_equivalent_kernel(problem, exact)
     assert ok.all()
     assert max_abs(H, problem.ground_truth().H).max() < 1e-10
@@ -149,6 +149,6 @@ def test_dispatch_by_method_name():
     config = resolve_config({"plant": {"kind": "ups_inverter"}, "learner": {"method": "identify"},
                              "logging": {"tensorboard": False}})
     problem = build_problem(config)
-    assert isinstance(build_learner(config, problem), IdentifyLearner)
+    assert build_learner(config, problem).name == "identify"
     config["learner"]["method"] = "policy_iteration"
-    assert isinstance(build_learner(config, problem), PolicyIterationLearner)
+    assert build_learner(config, problem).name == "policy_iteration"

@@ -8,7 +8,7 @@ from conftest import max_abs
 from torch_msql.run.build import build_learner, build_problem
 from torch_msql.run.config import resolve_config
 from torch_msql.errors import ConfigError
-from torch_msql.learning.guard import guarded, output_bound
+from torch_msql.learning.guard import output_bound
 from torch_msql.learning.policy_iteration import closed_loop_radius
 from torch_msql.learning.rollouts import collect
 from torch_msql.system.trace import Trace
@@ -36,7 +36,7 @@ def test_bursts_rows_are_exact_at_the_fixed_point(paper_problem):
 def test_bursts_converge_on_the_paper_experiment(lead):
     problem = _paper(0.009)
     truth = problem.ground_truth()
-    learner = guarded(tm.MultistepQLearner)(
+    learner = tm.MultistepQLearner(
         problem, tm.LearnerSettings(samples=30, schedule="bursts", lead=lead, max_iterations=12),
         tm.Probing("gaussian", 0.009, 1, 1, seed=0), guard_bound=output_bound(problem, None, 10.0))
     with Trace(problem) as trace:
@@ -44,7 +44,7 @@ def test_bursts_converge_on_the_paper_experiment(lead):
             learner.step()
     assert learner.status() == ["ok"]
     assert max_abs(learner.H, truth.H).max() < 1e-9
-    assert not learner.guard_tripped.any()
+    assert not learner.guard.tripped.any()
     # one trajectory, never reset: every step of it was recorded and none jumped back to x0
     assert len(trace) == int(learner.transitions[0]) - problem.window
     assert problem.step_hooks == []                       # the guard is gone after each step
@@ -66,7 +66,7 @@ def test_guard_trips_where_an_intermediate_policy_destabilizes():
     bound = output_bound(problem, None, 10.0)
     assert bound.tolist() == pytest.approx([10.0] * 5)           # 10 x the 1 V amplitude
 
-    learner = guarded(tm.MultistepQLearner)(problem, settings, tm.Probing("gaussian", 0.05, 5, 1, seed=0),
+    learner = tm.MultistepQLearner(problem, settings, tm.Probing("gaussian", 0.05, 5, 1, seed=0),
                                             guard_bound=bound)
     ran = []                                       # (gain, active) of every iteration
     with Trace(problem) as trace:
@@ -75,17 +75,17 @@ def test_guard_trips_where_an_intermediate_policy_destabilizes():
             learner.step()
         for _ in range(300):                       # the fallback gains run on
             learner.state, _, _ = problem.step(learner.state, problem.policy(learner.K, learner.state))
-    tripped = learner.guard_tripped
+    tripped = learner.guard.tripped
     assert tripped.any()
     unstable_ran = torch.stack([(closed_loop_radius(problem, K) > 1) & a for K, a in ran]).any(0)
     assert torch.equal(tripped, unstable_ran)
-    caught = torch.nan_to_num(learner.K_tripped)
+    caught = torch.nan_to_num(learner.guard.K_tripped)
     assert (closed_loop_radius(problem, caught)[tripped] > 1).all()
-    assert (closed_loop_radius(problem, learner.K_safe) < 1).all()
-    assert torch.equal(learner.K[tripped], learner.K_safe[tripped])
+    assert (closed_loop_radius(problem, learner.guard.K_safe) < 1).all()
+    assert torch.equal(learner.K[tripped], learner.guard.K_safe[tripped])
     assert [s == "guard_tripped" for s in learner.status()] == tripped.tolist()
     y = trace.arrays()["y"].abs()
-    assert (learner.guard_peak[tripped] > 10.0).all() and float(y.max()) < 100.0
+    assert (learner.guard.peak[tripped] > 10.0).all() and float(y.max()) < 100.0
     assert float(y[:, -50:].max()) < 2.0           # back near the reference under K_safe
     extras = learner.result_extras()["guard"]
     assert extras["tripped"] == tripped.tolist()
@@ -134,4 +134,4 @@ def test_guard_needs_a_bound_when_the_reference_is_zero():
     with pytest.raises(ConfigError, match=r"learner\.guard\.max_output"):
         build_learner(config, build_problem(config))
     config["learner"]["guard"]["max_output"] = 5.0
-    assert float(build_learner(config, build_problem(config)).guard_bound) == 5.0
+    assert float(build_learner(config, build_problem(config)).guard.bound) == 5.0

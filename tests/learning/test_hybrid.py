@@ -99,7 +99,7 @@ def test_open_loop_unstable_start_is_value_iteration_first(make):
     first = phase.index(PI)
     assert first >= 1 and all(r >= 1 for r in radius[:first]) and radius[first] < 1
     assert all(p == PI for p in phase[first:])
-    assert int(learner.switched_at) == first + 1 and int(learner.fallbacks) == 0
+    assert int(learner.rule.switched_at) == first + 1 and int(learner.rule.fallbacks) == 0
 
 
 def test_each_episode_switches_on_its_own_and_never_on_a_destabilizing_gain():
@@ -121,8 +121,8 @@ def test_each_episode_switches_on_its_own_and_never_on_a_destabilizing_gain():
     held_back = (radius >= 1) & ~accepted
     nonzero_gains_held = held_back[:, 2:].sum(-1)          # K^0 = K^1 = 0: the later ones count
     assert int(nonzero_gains_held.max()) >= 3
-    assert len(set(learner.switched_at.tolist())) >= 3                 # each on its own
-    assert bool((learner.switched_at > 0).all())
+    assert len(set(learner.rule.switched_at.tolist())) >= 3                 # each on its own
+    assert bool((learner.rule.switched_at > 0).all())
     assert float(_relative(learner.K, truth.K).max()) <= 1e-6
 
 
@@ -157,15 +157,15 @@ def test_accepted_step_is_policy_evaluation_and_a_failed_one_value_iteration():
     pi = tm.PolicyIterationLearner(problem, _settings(problem), _probing(problem))
     hybrid.step(), pi.step()
     torch.testing.assert_close(hybrid.H, pi.H, rtol=0, atol=0)
-    assert hybrid.phase.tolist() == [PI]
+    assert hybrid.rule.phase.tolist() == [PI]
 
     problem = unstable2(0.99)
     hybrid = HybridLearner(problem, _settings(problem), _probing(problem))
-    hybrid.phase[:] = PI
+    hybrid.rule.phase[:] = PI
     vi = tm.MultistepQLearner(problem, _settings(problem), _probing(problem))
     hybrid.step(), vi.step()
     torch.testing.assert_close(hybrid.H, vi.H, rtol=0, atol=0)
-    assert hybrid.phase.tolist() == [VI] and hybrid.fallbacks.tolist() == [1]
+    assert hybrid.rule.phase.tolist() == [VI] and hybrid.rule.fallbacks.tolist() == [1]
 
 
 def test_state_dict_round_trip_continues_identically():
@@ -181,8 +181,8 @@ def test_state_dict_round_trip_continues_identically():
     for _ in range(3):
         resumed.step()
     torch.testing.assert_close(resumed.H, straight.H, rtol=0, atol=0)
-    assert resumed.switched_at.tolist() == straight.switched_at.tolist()
-    assert resumed.phase.tolist() == straight.phase.tolist()
+    assert resumed.rule.switched_at.tolist() == straight.rule.switched_at.tolist()
+    assert resumed.rule.phase.tolist() == straight.rule.phase.tolist()
 
 
 def test_config_run_records_the_phase(tmp_path):
@@ -211,10 +211,11 @@ def test_relearn_starts_the_masked_episodes_over_in_value_iteration():
     own. Truth: the learner's contract (relearn resets iteration and convergence)."""
     problem = tm.TrackingProblem(random_plants(2, 3, 1, 1, 1.1, seed=7), sinusoid_reference(1), 1.0, 0.1, 0.9, 3)
     learner = _run(HybridLearner, problem)
-    assert (learner.switched_at > 0).all() and (learner.phase == PI).all()
-    before = (learner.phase.clone(), learner.switched_at.clone())
+    assert (learner.rule.switched_at > 0).all() and (learner.rule.phase == PI).all()
+    before = (learner.rule.phase.clone(), learner.rule.switched_at.clone())
     learner.relearn(torch.tensor([True, False]))
-    assert int(learner.phase[0]) == VI and int(learner.switched_at[0]) == 0 and int(learner.fallbacks[0]) == 0
-    assert int(learner.phase[1]) == int(before[0][1]) and int(learner.switched_at[1]) == int(before[1][1])
+    rule = learner.rule
+    assert int(rule.phase[0]) == VI and int(rule.switched_at[0]) == 0 and int(rule.fallbacks[0]) == 0
+    assert int(learner.rule.phase[1]) == int(before[0][1]) and int(learner.rule.switched_at[1]) == int(before[1][1])
     assert learner.iteration == 0 and not bool(learner.converged[0]) and bool(learner.converged[1])
     assert learner.horizon() == tm.step_size(learner.settings.beta, 0)

@@ -13,7 +13,7 @@ from torch_msql.learning.features import kernel_to_theta
 from torch_msql.learning.identifiability import exact_invariants, exosystem_invariants
 from torch_msql.learning.lstsq import rank_cutoff, solve_bellman_lstsq
 from torch_msql.learning.monitor import EpisodeMonitor
-from torch_msql.learning.status import Status
+from torch_msql.learning.status import Status, resolve
 
 DT = torch.float64
 
@@ -161,8 +161,8 @@ def test_diverged_advice_names_what_works():
     monitor = EpisodeMonitor(2, 10, torch.ones(2, dtype=DT), 1e6, labels)
     monitor.fault[:] = 2                                 # DIVERGED
     monitor.iteration = torch.tensor([3, 1])
-    later, first = monitor.details(torch.zeros(2, dtype=torch.bool), tol=1e-10, cond_limit=1e12,
-                                   max_iterations=50)
+    statuses = resolve(2, monitor.flags(torch.zeros(2, dtype=torch.bool), cond_limit=1e12))
+    later, first = monitor.details(statuses, tol=1e-10, cond_limit=1e12, max_iterations=50)
     assert later["status"] == first["status"] == Status.DIVERGED
     for key in ("learner.initial_kernel", "learner.method: hybrid", "learner.method: policy_iteration",
                 "stabilizing learner.initial_gain"):

@@ -76,20 +76,20 @@ def test_admissibility_test_passes_a_stabilizing_gain_on_noisy_data_and_fails_a_
     problem = build_problem(config)
     learner = build_learner(config, problem)
     learner.step()
-    assert int(learner._test[0].sum()) >= 4, learner._test
+    assert int(learner.rule.test[0].sum()) >= 4, learner.rule.test
     bad = torch.full((problem.batch, 1, problem.nzp), 0.0, dtype=DT)
     bad[..., 2] = -1.5                                                   # feedback of y[k-1]
     radius = closed_loop_radius(problem, bad)
     assert bool((radius * 0.9 ** 0.5 > 1.0).all()), radius
     other = PolicyIterationLearner(problem, learner.settings, learner.probing, K0=bad)
     other.step()
-    assert not bool(other._test[0].any()), other._test
+    assert not bool(other.rule.test[0].any()), other.rule.test
     # exact data: K0 = 0 passes as well
     exact = _gamma09("policy_iteration", 0.0, samples=200, iterations=1, episodes=1)
     problem0 = build_problem(exact)
     pi0 = build_learner(exact, problem0)
     pi0.step()
-    assert bool(pi0._test[0].all())
+    assert bool(pi0.rule.test[0].all())
 
 
 @pytest.mark.slow
@@ -192,7 +192,7 @@ def test_a_destabilizing_policy_iteration_gain_is_backed_off_towards_the_admissi
     assert bool(learner.safety.known.all())
     learner.K = K_bad.clone()
     learner.step()
-    assert not bool(learner._test[0].any())
+    assert not bool(learner.rule.test[0].any())
     assert torch.allclose(learner.K, K_safe + 0.5 * (K_bad - K_safe), rtol=0, atol=1e-15)
     assert torch.equal(learner.H, H_safe)
     assert learner.status() == [Status.HELD_GAIN]

@@ -18,7 +18,8 @@ from torch_msql.run.config import resolve_config
 from torch_msql.learning.features import num_features
 from torch_msql.learning.identifiability import describe_direction, z_labels
 from torch_msql.learning.status import MESSAGES, STATUSES, Status, message, resolve, worst
-from torch_msql.learning.verdicts import flag_unstable_evaluation
+from torch_msql.learning.base import IterativeLearner
+from torch_msql.learning.verdicts import add_verdict_notes, evaluation_verdicts
 
 PAPER = {
     "name": "status",
@@ -202,10 +203,29 @@ def test_statuses_are_known_and_summary_lists_flagged(tmp_path):
     assert "episode 0: not_converged: not converged in 2 iterations" in text
 
 
+class _Flagged(IterativeLearner):
+    """A learner whose own flags are given: the verdicts' effect on its status, alone."""
+
+    def __init__(self, converged):
+        self.converged = torch.tensor(converged)
+        self.failed = torch.zeros_like(self.converged)
+
+    def status_flags(self):
+        return {Status.NOT_CONVERGED: ~self.converged}
+
+    step = state_dict = load_state_dict = None
+
+
+def _judged(learner, *args, **kwargs):
+    failed, notes = evaluation_verdicts(*args, **kwargs)
+    details = learner.status_details(verdict=failed)
+    for d in details:
+        d["message"] = "converged" if d["status"] == "ok" else "x"
+    return add_verdict_notes(details, failed, notes, learner.status())
+
+
 def test_unstable_evaluation_is_never_ok():
-    details = [{"status": "ok", "message": "converged"}, {"status": "not_converged", "message": "x"},
-               {"status": "ok", "message": "converged"}]
-    out = flag_unstable_evaluation(copy.deepcopy(details), [None, math.inf, 0.5], 1e6)
+    out = _judged(_Flagged([True, False, True]), [None, math.inf, 0.5], 1e6)
     assert [d["status"] for d in out] == ["diverged", "not_converged", "ok"]
     assert "does not stabilize" in out[0]["message"] and "does not stabilize" in out[1]["message"]
 
@@ -213,11 +233,8 @@ def test_unstable_evaluation_is_never_ok():
 def test_unstable_closed_loop_is_never_ok_but_an_unstable_optimum_is_not_blamed():
     """Radius >= 1 where K*'s is below 1 demotes an ok episode (a slowly growing loop passes the
     RMS limit over a short rollout); an evaluation that K* blows up too keeps its status."""
-    details = [{"status": "ok", "message": "converged"}, {"status": "ok", "message": "converged"},
-               {"status": "ok", "message": "converged"}]
-    out = flag_unstable_evaluation(copy.deepcopy(details), [0.5, math.inf, 0.5], 1e6,
-                                   tracking_rms_star=[0.5, 1e80, 0.5], radius=[1.02, 1.1, 0.9],
-                                   radius_star=[0.95, 1.1, 0.9])
+    out = _judged(_Flagged([True, True, True]), [0.5, math.inf, 0.5], 1e6,
+                  tracking_rms_star=[0.5, 1e80, 0.5], radius=[1.02, 1.1, 0.9], radius_star=[0.95, 1.1, 0.9])
     assert [d["status"] for d in out] == ["diverged", "ok", "ok"]
     assert "spectral radius 1.02" in out[0]["message"]
     assert "grows under K* as well" in out[1]["message"]
@@ -293,10 +310,10 @@ def test_every_status_a_learner_can_emit_is_in_the_enum():
     assert seen_members and seen_members <= set(Status.__members__)
     assert seen_literals <= set(STATUSES), seen_literals - set(STATUSES)
     # and the ones the learners emit by themselves, exercised
-    from torch_msql.learning.policy_iteration import PolicyIterationLearner
-    from torch_msql.learning.guard import GuardedLearner
-    assert "Status.NOT_ADMISSIBLE" in Path(__import__("inspect").getsourcefile(PolicyIterationLearner)).read_text()
-    assert "Status.GUARD_TRIPPED" in Path(__import__("inspect").getsourcefile(GuardedLearner)).read_text()
+    from torch_msql.learning.policy_iteration import PolicyIteration
+    from torch_msql.learning.guard import Guard
+    assert "Status.NOT_ADMISSIBLE" in Path(__import__("inspect").getsourcefile(PolicyIteration)).read_text()
+    assert "Status.GUARD_TRIPPED" in Path(__import__("inspect").getsourcefile(Guard)).read_text()
 
 
 @pytest.mark.parametrize("method", ["bptt", "critic"])

@@ -423,14 +423,14 @@ def test_instrumental_variables_refused_on_a_log(tmp_path, capsys, recorded):
 def test_value_iteration_on_a_log_never_holds_an_update(tmp_path, capsys, monkeypatch, recorded):
     """The same rows come back every iteration, so a held update would be held for good: the
     safety hold (and its refusal of a kernel whose H_uu is not positive definite) is off there."""
-    from torch_msql.learning.value_iteration import MultistepQLearner
+    from torch_msql.learning.rules import ValueIteration
     data = write_csv(tmp_path / "log.csv", recorded[0])
-    seen, original = [], MultistepQLearner.judge
+    seen, original = [], ValueIteration.judge
 
-    def judge(self, *args):
-        seen.append(self.restarts)
-        return original(self, *args)
+    def judge(self, learner, *args):
+        seen.append(learner.restarts)
+        return original(self, learner, *args)
 
-    monkeypatch.setattr(MultistepQLearner, "judge", judge)
+    monkeypatch.setattr(ValueIteration, "judge", judge)
     code, _ = run_fit(capsys, write_config(tmp_path), data, tmp_path / "run")
     assert code == 0 and seen and not any(seen)

@@ -109,14 +109,14 @@ def test_second_signal_inside_a_library_that_swallows_keyboardinterrupt(tmp_path
     import torch_msql.learning.value_iteration as vi
     real_solve = vi.MultistepQLearner.solve
 
-    def solve(self, data):
+    def solve(self, data, *args, **kwargs):
         if self.iteration == 2:
             try:                      # what Lightning does around a fit
                 os.kill(os.getpid(), signal.SIGINT)
                 os.kill(os.getpid(), signal.SIGINT)
             except KeyboardInterrupt:
                 sys.exit(1)
-        return real_solve(self, data)
+        return real_solve(self, data, *args, **kwargs)
     monkeypatch.setattr(vi.MultistepQLearner, "solve", solve)
     run_dir = tmp_path / "run"
     rc, err = _main(["--config", str(_cfg(tmp_path)), "--run-dir", str(run_dir)], capsys)

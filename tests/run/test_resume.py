@@ -254,11 +254,11 @@ def test_interrupt_inside_an_iteration_keeps_the_last_completed(tmp_path, capsys
     import torch_msql.learning.value_iteration as learner_module
     real_solve = learner_module.MultistepQLearner.solve
 
-    def solve(self, data):
+    def solve(self, data, *args, **kwargs):
         if self.iteration == 2:
             self.H = self.H * 0.0 + float("nan")       # a half-done update must not survive
             raise KeyboardInterrupt
-        return real_solve(self, data)
+        return real_solve(self, data, *args, **kwargs)
 
     monkeypatch.setattr(learner_module.MultistepQLearner, "solve", solve)
     run_dir = tmp_path / "run"

@@ -79,10 +79,12 @@ def test_not_converged_names_max_iterations_and_more_iterations_reach_k_star(nam
 
 @pytest.mark.slow
 def test_quarter_car_names_the_probing_scale_and_a_larger_one_reaches_k_star():
-    """Forces of kN, travel in cm: ok, but a weakly excited direction leaves K about 2e-6 off, and
-    the message names learner.exploration.scale; at 0.5 (ten times the default) K is within 1e-6
-    (measured 5e-8)."""
-    learner, error = _learn("quarter_car")
-    assert error > 1e-6 and "learner.exploration.scale" in learner.status_details()[0]["message"]
+    """Forces of kN, travel in cm: ok, but a weakly excited direction may leave K off by more than
+    1e-6, which the message says, naming learner.exploration.scale (the error itself is rounding
+    along that direction: measured 2e-6 on one machine, 4e-7 on another); at 0.5 (ten times the
+    default) K is within 1e-6 (measured 5e-8)."""
+    learner, _ = _learn("quarter_car")
+    message = learner.status_details()[0]["message"]
+    assert "weakly excited" in message and "learner.exploration.scale" in message, message
     learner, error = _learn("quarter_car", **{"learner.exploration.scale": 0.5})
     assert learner.status() == ["ok"] and error < 1e-6, error

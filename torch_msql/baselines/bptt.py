@@ -32,7 +32,7 @@ from ..system.evaluation import cost_horizon, excited_windows
 from ..system.problem import LoopState, TrackingProblem
 from ..system.reconstruction import Window
 from ..learning.lstsq import rank_cutoff
-from ..learning.status import Status, message, resolve
+from ..learning.status import Status, message
 
 __all__ = ["BPTTSettings", "BPTTLearner", "OPTIMIZERS"]
 
@@ -212,8 +212,9 @@ class BPTTLearner(IterativeLearner):
         self.last = IterationInfo(self.iteration, self.horizon, nan, self.window_rank, self.window_cond, active)
         return self.last
 
-    def status_details(self) -> list[dict]:
-        """Per episode: the status, a one-line message and the numbers behind it.
+    def status_details(self, verdict: torch.Tensor | None = None) -> list[dict]:
+        """Per episode: the status (:meth:`status`, with ``verdict``), a one-line message and the
+        numbers behind it.
 
         Returns
         -------
@@ -221,7 +222,7 @@ class BPTTLearner(IterativeLearner):
             ``batch`` records: ``status``, ``message``, ``iteration``, ``dK``, ``evaluations``.
         """
         out = []
-        for b, status in enumerate(self.status()):
+        for b, status in enumerate(self.status(verdict)):
             dK = float(self.dK[b]) if self.dK is not None else math.nan
             j = int(self.iterations[b])
             msg = {Status.OK: dict(detail=f"the last step changed K by {dK:.2e} <= tol max|K|"),
@@ -232,7 +233,7 @@ class BPTTLearner(IterativeLearner):
                                                       f"{self.problem.nzp} directions, so K* is not the unique "
                                                       "minimizer"),
                    Status.NON_FINITE: dict(detail="the rollout cost or K",
-                                           advice="a destabilizing step?")}[status]
+                                           advice="a destabilizing step?")}.get(status, {})
             msg = message(status, **{"iteration": j, "detail": "", "advice": "", **msg})
             out.append({"status": status, "message": msg, "iteration": int(self.iterations[b]), "dK": dK,
                         "evaluations": self.evaluations})
@@ -251,17 +252,16 @@ class BPTTLearner(IterativeLearner):
                          "horizon": self.horizon, "windows": self.settings.windows,
                          "loss": [float(v) for v in self.loss.tolist()]}}
 
-    def status(self) -> list[str]:
-        """Each episode's status.
+    def status_flags(self) -> dict:
+        """What applies to each episode: non_finite, rank_deficient (windows) or not_converged.
 
         Returns
         -------
-        list of Status
-            ``batch`` entries: ok, non_finite, rank_deficient (windows) or not_converged.
+        dict
+            Status -> ``(batch,)`` bool.
         """
-        return resolve(self.problem.batch, {Status.NON_FINITE: self.failed, Status.NOT_CONVERGED: ~self.converged,
-                                            Status.RANK_DEFICIENT: (self.window_rank < self.problem.nzp)
-                                            & ~self.converged.cpu()})
+        return {Status.NON_FINITE: self.failed, Status.NOT_CONVERGED: ~self.converged,
+                Status.RANK_DEFICIENT: (self.window_rank < self.problem.nzp) & ~self.converged.cpu()}
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:

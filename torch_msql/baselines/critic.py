@@ -58,7 +58,7 @@ from ..system.evaluation import cost_horizon, cost_ratio, excited_windows
 from ..system.problem import TrackingProblem
 from ..learning.probing import Probing
 from ..learning.lstsq import rank_cutoff
-from ..learning.status import Status, message, resolve
+from ..learning.status import Status, message
 from ..system.riccati import GroundTruth
 from ..learning.rollouts import Transitions, collect, warm_up
 
@@ -529,8 +529,9 @@ class CriticLearner(IterativeLearner):
             metrics["iteration/cost_ratio"] = float(ratio.nan_to_num(math.inf).max())
         return metrics
 
-    def status_details(self) -> list[dict]:
-        """Per episode: the status, a one-line message and the numbers behind it.
+    def status_details(self, verdict: torch.Tensor | None = None) -> list[dict]:
+        """Per episode: the status (:meth:`status`, with ``verdict``), a one-line message and the
+        numbers behind it.
 
         Returns
         -------
@@ -538,7 +539,7 @@ class CriticLearner(IterativeLearner):
             ``batch`` records: ``status``, ``message``, ``iteration``, ``dK``.
         """
         s, out = self.settings, []
-        for b, status in enumerate(self.status()):
+        for b, status in enumerate(self.status(verdict)):
             dK = float(self.dK[b]) if self.dK is not None else math.nan
             j = int(self.iterations[b])
             msg = {Status.OK: dict(detail=f"the gain changed by {dK:.2e} <= gain_tol max|K| in the last "
@@ -572,19 +573,19 @@ class CriticLearner(IterativeLearner):
                            "H": "1/2 Hessian of Q_theta at z = 0"}}
 
     # -- status -------------------------------------------------------------------------------
-    def status(self) -> list[str]:
-        """Each episode's status.
+    def status_flags(self) -> dict:
+        """What applies to each episode: diverged (see ``divergence_limit``), non_finite,
+        rank_deficient (rows span fewer than l directions) or not_converged.
 
         Returns
         -------
-        list of Status
-            ``batch`` entries: ok, diverged (see ``divergence_limit``), non_finite, rank_deficient
-            (rows span fewer than l directions) or not_converged.
+        dict
+            Status -> ``(batch,)`` bool.
         """
         rank = self.last.rank if self.last is not None else torch.full_like(self.iterations, self.problem.nz)
         lost = (rank < self.problem.nz).cpu() & ~self.converged.cpu()
-        return resolve(self.problem.batch, {Status.DIVERGED: self.diverged, Status.NON_FINITE: self.failed,
-                                            Status.RANK_DEFICIENT: lost, Status.NOT_CONVERGED: ~self.converged})
+        return {Status.DIVERGED: self.diverged, Status.NON_FINITE: self.failed,
+                Status.RANK_DEFICIENT: lost, Status.NOT_CONVERGED: ~self.converged}
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:

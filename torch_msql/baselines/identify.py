@@ -24,14 +24,16 @@ from __future__ import annotations
 import torch
 
 from ..errors import RiccatiError
-from ..learning.value_iteration import MultistepQLearner
 from ..learning.lstsq import LstsqResult, solve_bellman_lstsq
+from ..learning.probing import Probing
+from ..learning.rollouts import Transitions
+from ..learning.rules import UpdateRule
+from ..learning.status import Status, any_flag
+from ..learning.value_iteration import LearnerSettings, MultistepQLearner
 from ..system.problem import TrackingProblem
 from ..system.riccati import solve_discounted_are
-from ..learning.rollouts import Transitions
-from ..learning.status import Status, worst
 
-__all__ = ["IdentifyLearner", "arx_data", "window_model", "certainty_equivalent_kernel"]
+__all__ = ["Identify", "IdentifyLearner", "arx_data", "window_model", "certainty_equivalent_kernel"]
 
 
 def arx_data(problem: TrackingProblem, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,61 +93,40 @@ def certainty_equivalent_kernel(problem: TrackingProblem, Theta: torch.Tensor):
     return 0.5 * (H + H.transpose(-1, -2)), ok
 
 
-class IdentifyLearner(MultistepQLearner):
-    """ARX identification + certainty-equivalent LQT design, with the learners' protocol.
+class Identify(UpdateRule):
+    """ARX identification + certainty-equivalent LQT design, as a rule of the driver (so it keeps
+    the learners' protocol, safety and monitor). ``IterationInfo.rank`` and ``cond`` are those of
+    the ARX regression (full rank: N(m+p)).
 
-    ``IterationInfo.rank`` and ``cond`` are those of the ARX regression (full rank: N(m+p)).
-
-    Parameters
+    Attributes
     ----------
-    *args
-        Those of :class:`MultistepQLearner` (its docstring gives their types and shapes), by
-        position: ``problem``, ``settings``, ``probing``, ``H0``, ``K0``, ``signal_scale``.
-    **kwargs
-        The same by name.
-
-    Raises
-    ------
-    ConfigError
-        As :class:`MultistepQLearner`.
+    regressors : torch.Tensor or None
+        ``(batch, rows, N(m+p))``: all rows so far.
+    outputs : torch.Tensor or None
+        ``(batch, rows, p)``.
+    Theta : torch.Tensor or None
+        ``(batch, p, N(m+p))``: the last identified model.
+    arx_full : torch.Tensor or None
+        ``(batch,)`` bool: the ARX regression had full rank.
     """
 
     name = "identify"
+    plain = False
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.regressors = None              # all rows so far: (batch, rows, N(m+p))
-        self.outputs = None                 # (batch, rows, p)
-        self.Theta = None                   # the last identified model (batch, p, N(m+p))
-        self.arx_full = None                # (batch,) the ARX regression had full rank
+    def __init__(self):
+        self.regressors = self.outputs = self.Theta = self.arx_full = None
 
-    def horizon(self) -> int:
-        """One step per row.
-
-        Returns
-        -------
-        int
-            1.
-        """
+    def horizon(self, learner) -> int:
+        """One step per row."""
         return 1
 
-    def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
-        """Identify the ARX model from all rows so far, then the certainty-equivalent kernel.
-
-        Parameters
-        ----------
-        data : Transitions
-            This iteration's rows, added to the earlier ones.
-
-        Returns
-        -------
-        H : torch.Tensor
-            ``(batch, l, l)``: the kernel of the identified model's LQT design.
-        res : LstsqResult
-            The ARX regression's ``theta (batch, p N(m+p))``, ``rank (batch,)``, ``cond (batch,)``
-            and ``finite (batch,)`` (False also where the design failed).
-        """
-        X, Y = arx_data(self.problem, data)
+    def solve(self, learner, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
+        """Identify the ARX model from all rows so far (this iteration's added), then the
+        certainty-equivalent kernel ``(batch, l, l)``; the diagnostics are the ARX regression's
+        ``theta (batch, p N(m+p))``, ``rank (batch,)``, ``cond (batch,)`` and ``finite (batch,)``
+        (False also where the design failed)."""
+        problem = learner.problem
+        X, Y = arx_data(problem, data)
         if self.regressors is not None:
             X, Y = torch.cat([self.regressors, X], 1), torch.cat([self.outputs, Y], 1)
         self.regressors, self.outputs = X, Y
@@ -154,38 +135,54 @@ class IdentifyLearner(MultistepQLearner):
         # One scalar least squares per (episode, output): fold the outputs into the batch.
         Xf = X.unsqueeze(1).expand(batch, p, rows, d).reshape(batch * p, rows, d)
         Yf = Y.transpose(1, 2).reshape(batch * p, rows)
-        res = solve_bellman_lstsq(Xf, Yf, rank_rtol=self.settings.rank_rtol)
+        res = solve_bellman_lstsq(Xf, Yf, rank_rtol=learner.settings.rank_rtol)
         self.Theta = res.theta.reshape(batch, p, d)
         full = (res.rank.reshape(batch, p) == d).all(-1)
         finite = res.finite.reshape(batch, p).all(-1)
-        H, ok = certainty_equivalent_kernel(self.problem, torch.where(
+        H, ok = certainty_equivalent_kernel(problem, torch.where(
             finite.reshape(-1, 1, 1), self.Theta, torch.zeros_like(self.Theta)))
-        self.null = None
+        learner.null = None
         self.arx_full = full
         summary = LstsqResult(theta=self.Theta.flatten(1), rank=res.rank.reshape(batch, p).amin(-1),
                               cond=res.cond.reshape(batch, p).amax(-1), finite=finite & ok)
         return H, summary
 
-    def status(self) -> list[str]:
-        """Each episode's status, as the other learners'.
-
-        ``rank_deficient`` where the ARX regression lost rank (the inputs were not exciting
-        enough to identify the plant).
-
-        Returns
-        -------
-        list of Status
-            ``batch`` entries.
-        """
-        out = super().status()
+    def status_flags(self, learner, flags: dict) -> dict:
+        """``rank_deficient`` where the ARX regression lost rank (the inputs were not exciting
+        enough to identify the plant) and the episode is not ok otherwise."""
         if self.arx_full is None:
-            return out
-        return [worst(s, Status.RANK_DEFICIENT) if not bool(self.arx_full[b]) and s != Status.OK else s
-                for b, s in enumerate(out)]
+            return {}
+        batch = self.arx_full.shape[0]
+        return {Status.RANK_DEFICIENT: ~self.arx_full.cpu() & any_flag(batch, flags)}
 
     def state_dict(self) -> dict:
-        return {**super().state_dict(), "regressors": self.regressors, "outputs": self.outputs}
+        return {"regressors": self.regressors, "outputs": self.outputs}
 
     def load_state_dict(self, sd: dict) -> None:
-        super().load_state_dict(sd)
         self.regressors, self.outputs = sd.get("regressors"), sd.get("outputs")
+
+
+def IdentifyLearner(problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
+                    **kwargs) -> MultistepQLearner:
+    """The driver with the :class:`Identify` rule: identify-then-design with the learners'
+    protocol.
+
+    Parameters
+    ----------
+    problem, settings, probing
+        As :class:`~torch_msql.learning.value_iteration.MultistepQLearner`'s (its docstring gives
+        their types and shapes).
+    **kwargs
+        Its ``H0``, ``K0``, ``signal_scale`` and ``guard_bound``.
+
+    Returns
+    -------
+    MultistepQLearner
+        ``rule`` a fresh :class:`Identify`.
+
+    Raises
+    ------
+    ConfigError
+        As :class:`~torch_msql.learning.value_iteration.MultistepQLearner`.
+    """
+    return MultistepQLearner(problem, settings, probing, rule=Identify(), **kwargs)

@@ -13,6 +13,7 @@ import torch
 from ..system.problem import LoopState
 from ..system.reconstruction import Window
 from .rollouts import restart
+from .status import Status, any_flag, merge_flags, resolve
 
 __all__ = ["IterationInfo", "IterativeLearner", "step_size", "max_abs", "max_abs_error"]
 
@@ -80,8 +81,9 @@ class IterativeLearner(abc.ABC):
     A subclass sets ``problem``, ``settings`` (with ``max_iterations``), ``H (batch, l, l)``
     (NaN where it has none), ``K (batch, m, nzp)``, ``iteration`` (int), and the per-episode
     ``converged``, ``failed`` (bool, ``(batch,)``), ``iterations``, ``transitions`` (long,
-    ``(batch,)``, plant steps used while active); it implements :meth:`step`, :meth:`status`,
-    :meth:`state_dict` and :meth:`load_state_dict`. The rest has defaults to override.
+    ``(batch,)``, plant steps used while active); it implements :meth:`step`,
+    :meth:`status_flags`, :meth:`state_dict` and :meth:`load_state_dict`. The rest has defaults
+    to override. The final status is decided here alone (:meth:`status`), from the flags.
     """
 
     # An EpisodeMonitor (learning.monitor) where the learner keeps one: its signal scale bounds
@@ -110,8 +112,30 @@ class IterativeLearner(abc.ABC):
         """One iteration for all still-active episodes."""
 
     @abc.abstractmethod
-    def status(self) -> list[str]:
-        """One of :data:`torch_msql.learning.status.STATUSES` per episode."""
+    def status_flags(self) -> dict:
+        """What applies to each episode: status -> ``(batch,)`` bool (none set: ok)."""
+
+    def status(self, verdict: torch.Tensor | None = None) -> list[Status]:
+        """Each episode's status: the most severe of its flags (:func:`.status.resolve`), ok where
+        none is set.
+
+        Parameters
+        ----------
+        verdict : torch.Tensor, optional
+            ``(batch,)`` bool: the learned gain failed its evaluation (:mod:`.verdicts`); an
+            episode the learner found ok is then diverged (one with a status of its own keeps it).
+
+        Returns
+        -------
+        list of Status
+            ``batch`` entries.
+        """
+        flags = self.status_flags()
+        batch = self.converged.shape[0]
+        if verdict is not None:
+            verdict = torch.as_tensor(verdict, dtype=torch.bool).cpu() & ~any_flag(batch, flags)
+            flags = merge_flags(flags, {Status.DIVERGED: verdict})
+        return resolve(batch, flags)
 
     @abc.abstractmethod
     def state_dict(self) -> dict:
@@ -121,9 +145,10 @@ class IterativeLearner(abc.ABC):
     def load_state_dict(self, sd: dict) -> None:
         """Restore what :meth:`state_dict` returned."""
 
-    def status_details(self) -> list[dict]:
-        """Per episode: the status, a one-line message and the numbers behind it."""
-        return [{"status": s, "message": ""} for s in self.status()]
+    def status_details(self, verdict: torch.Tensor | None = None) -> list[dict]:
+        """Per episode: the status (:meth:`status`, with ``verdict``), a one-line message and the
+        numbers behind it."""
+        return [{"status": s, "message": ""} for s in self.status(verdict)]
 
     def result_extras(self) -> dict:
         """Entries of the learner's own for result.json (none by default)."""

@@ -29,7 +29,7 @@ from ..system.problem import TrackingProblem
 from .status import Status, message
 from .probing import reference_size
 
-__all__ = ["GuardSettings", "output_bound", "GuardedLearner", "guarded"]
+__all__ = ["GuardSettings", "output_bound", "Guard"]
 
 
 @dataclass
@@ -58,116 +58,123 @@ def output_bound(problem: TrackingProblem, max_output: float | None, factor: flo
     return factor * size
 
 
-class GuardedLearner:
-    """Mixin for any learner class: ``guarded(MultistepQLearner)(..., guard_bound=...)``.
+class Guard:
+    """The guard of one physical trajectory, a part of the driver
+    (``MultistepQLearner(..., guard_bound=...)``, any rule).
 
-    Adds per episode ``guard_tripped (batch,)`` bool, ``guard_iteration`` (the iteration in
-    which it tripped, 0: never), ``guard_peak`` (largest |y| seen while learning), ``K_safe``
-    and ``K_tripped`` (the gain that was running when it tripped; NaN: never); tripped
-    episodes are inactive and reported ``guard_tripped``.
+    Parameters
+    ----------
+    problem : TrackingProblem
+        The problem whose plant it watches.
+    bound : torch.Tensor
+        ``(batch,)`` or a scalar: the bound on ``max|y|`` (:func:`output_bound`).
+    K : torch.Tensor
+        ``(batch, m, nzp)``: the initial gain, the first safe one.
+
+    Attributes
+    ----------
+    bound : torch.Tensor
+        ``(batch,)``: the bound.
+    tripped : torch.Tensor
+        ``(batch,)`` bool: the episodes it stopped (inactive, reported ``guard_tripped``).
+    iteration : torch.Tensor
+        ``(batch,)`` long: the iteration in which it tripped (0: never).
+    peak : torch.Tensor
+        ``(batch,)`` float64: the largest |y| seen while learning.
+    K_safe : torch.Tensor
+        ``(batch, m, nzp)``: the last gain that ran a whole iteration within the bound.
+    K_tripped : torch.Tensor
+        ``(batch, m, nzp)``: the gain that was running when it tripped (NaN: never).
     """
 
-    def __init__(self, *args, guard_bound: torch.Tensor, **kwargs):
-        super().__init__(*args, **kwargs)
-        batch = self.problem.batch
-        self.guard_bound = guard_bound.to(self.K.dtype).reshape(-1).expand(batch).clone()
-        self.guard_tripped = torch.zeros(batch, dtype=torch.bool, device=self.K.device)
-        self.guard_iteration = torch.zeros(batch, dtype=torch.long)
-        self.guard_peak = torch.zeros(batch, dtype=torch.float64)
-        self.K_safe = self.K.clone()
-        self.K_tripped = torch.full_like(self.K, math.nan)   # the gain running when it tripped
-
-    @property
-    def active(self) -> torch.Tensor:
-        return super().active & ~self.guard_tripped
+    def __init__(self, problem: TrackingProblem, bound: torch.Tensor, K: torch.Tensor):
+        batch = problem.batch
+        self.problem = problem
+        self.bound = bound.to(K.dtype).reshape(-1).expand(batch).clone()
+        self.tripped = torch.zeros(batch, dtype=torch.bool, device=K.device)
+        self.iteration = torch.zeros(batch, dtype=torch.long)
+        self.peak = torch.zeros(batch, dtype=torch.float64)
+        self.K_safe = K.clone()
+        self.K_tripped = torch.full_like(K, math.nan)   # the gain running when it tripped
 
     def _watch(self, state, u, noisy, step):
-        """The guard as a step hook of ``problem``: the safe gain's input for tripped episodes,
+        """The guard as a step hook of the problem: the safe gain's input for tripped episodes,
         and a trip once the measured output exceeds the bound."""
-        if bool(self.guard_tripped.any()):
+        if bool(self.tripped.any()):
             safe = self.problem.policy(self.K_safe, state)
-            u = torch.where(self.guard_tripped.reshape(-1, *([1] * (u.dim() - 1))), safe, u)
+            u = torch.where(self.tripped.reshape(-1, *([1] * (u.dim() - 1))), safe, u)
         out = step(state, u, noisy)
         y = out[0].window.ybar[..., 0, :]                         # the output measured now
         size = max_abs(y.detach())             # NaN stays NaN in the peak: the status says non_finite
-        self.guard_peak = torch.maximum(self.guard_peak, size.cpu().double())
-        self.guard_tripped = self.guard_tripped | ~(size <= self.guard_bound)
+        self.peak = torch.maximum(self.peak, size.cpu().double())
+        self.tripped = self.tripped | ~(size <= self.bound)
         return out
 
-    def step(self) -> IterationInfo:
-        H, K_ran, converged = self.H.clone(), self.K.clone(), self.converged.clone()
-        active, tripped = self.active.clone(), self.guard_tripped.clone()
+    def run(self, learner, iterate) -> IterationInfo:
+        """``iterate()`` (one iteration of ``learner``) under the guard's watch; then the episodes
+        it tripped in are frozen with the H they had before and ``K = K_safe``."""
+        H, K_ran, converged = learner.H.clone(), learner.K.clone(), learner.converged.clone()
+        active, tripped = learner.active.clone(), self.tripped.clone()
         with self.problem.step_hook(self._watch):
-            info = super().step()
-        new = self.guard_tripped & ~tripped
-        survived = active & ~self.guard_tripped
+            info = iterate()
+        new = self.tripped & ~tripped
+        survived = active & ~self.tripped
         self.K_safe = torch.where(survived.reshape(-1, 1, 1), K_ran, self.K_safe)
         if bool(new.any()):
-            self.H = torch.where(new.reshape(-1, 1, 1), H, self.H)
-            self.converged = torch.where(new, converged, self.converged)
-            self.guard_iteration[new.cpu()] = info.iteration
+            learner.H = torch.where(new.reshape(-1, 1, 1), H, learner.H)
+            learner.converged = torch.where(new, converged, learner.converged)
+            self.iteration[new.cpu()] = info.iteration
             self.K_tripped = torch.where(new.reshape(-1, 1, 1), K_ran, self.K_tripped)
-        self.K = torch.where(self.guard_tripped.reshape(-1, 1, 1), self.K_safe, self.K)
+        learner.K = torch.where(self.tripped.reshape(-1, 1, 1), self.K_safe, learner.K)
         return info
 
-    def _tripped_status(self, b: int) -> Status:
-        """A trip on a NaN or Inf output is non_finite (the plant gave it), else guard_tripped."""
-        return Status.GUARD_TRIPPED if math.isfinite(float(self.guard_peak[b])) else Status.NON_FINITE
+    def _finite_peak(self) -> torch.Tensor:
+        return torch.isfinite(self.peak)
 
-    def status(self) -> list[str]:
-        out = super().status()
-        return [self._tripped_status(b) if bool(self.guard_tripped[b]) else s for b, s in enumerate(out)]
+    def status_flags(self) -> dict:
+        """guard_tripped where it tripped; non_finite where it tripped on a NaN or Inf output
+        (the plant gave it)."""
+        tripped = self.tripped.cpu()
+        return {Status.GUARD_TRIPPED: tripped & self._finite_peak(),
+                Status.NON_FINITE: tripped & ~self._finite_peak()}
 
-    def status_details(self) -> list[dict]:
-        out = super().status_details()
-        for b, d in enumerate(out):
-            if bool(self.guard_tripped[b]) and self._tripped_status(b) == Status.NON_FINITE:
-                j = int(self.guard_iteration[b])
-                d["status"] = Status.NON_FINITE
+    def describe(self, details: list[dict]) -> None:
+        """The messages of the episodes it stopped, in ``details`` (in place)."""
+        for b, d in enumerate(details):
+            if not bool(self.tripped[b]):
+                continue
+            j = int(self.iteration[b])
+            if d["status"] == Status.NON_FINITE and not math.isfinite(float(self.peak[b])):
                 d["message"] = message(
                     Status.NON_FINITE, iteration=j,
                     detail=f"the measured output y (under the policy of iteration {j - 1})",
                     advice="learning stopped and K fell back to the last gain that ran a whole iteration; "
                            "check the plant's step() for the source of the NaN or Inf")
-            elif bool(self.guard_tripped[b]):
-                j = int(self.guard_iteration[b])
-                d["status"] = Status.GUARD_TRIPPED
+            elif d["status"] == Status.GUARD_TRIPPED:
                 d["message"] = message(
                     Status.GUARD_TRIPPED, iteration=j,
-                    detail=f"|y| reached {float(self.guard_peak[b]):.3g} > bound {float(self.guard_bound[b]):.3g} "
+                    detail=f"|y| reached {float(self.peak[b]):.3g} > bound {float(self.bound[b]):.3g} "
                            f"(learner.guard) under the policy of iteration {j - 1}; learning stopped and K "
                            "fell back to the last gain that ran a whole iteration within the bound",
                     advice="Use a smaller learner.beta, or a stabilizing learner.initial_gain")
-        return out
 
-    def result_extras(self) -> dict:
-        """The guard's report for result.json."""
-        return {"guard": {
-            "bound": json_floats(self.guard_bound), "tripped": self.guard_tripped.cpu().tolist(),
-            "tripped_at_iteration": self.guard_iteration.tolist(),
-            "peak_output": json_floats(self.guard_peak), "K_safe": json_floats(self.K_safe),
-            "K_tripped": json_floats(self.K_tripped),
-        }}
+    def report(self) -> dict:
+        """result.json's ``guard`` entry."""
+        return {"bound": json_floats(self.bound), "tripped": self.tripped.cpu().tolist(),
+                "tripped_at_iteration": self.iteration.tolist(),
+                "peak_output": json_floats(self.peak), "K_safe": json_floats(self.K_safe),
+                "K_tripped": json_floats(self.K_tripped)}
+
+    # the checkpoint keys of the guard's state (those of format 3)
+    _KEYS = {"guard_tripped": "tripped", "guard_iteration": "iteration", "guard_peak": "peak",
+             "guard_bound": "bound", "K_safe": "K_safe", "K_tripped": "K_tripped"}
 
     def state_dict(self) -> dict:
-        return {**super().state_dict(), "guard_tripped": self.guard_tripped,
-                "guard_iteration": self.guard_iteration, "guard_peak": self.guard_peak,
-                "guard_bound": self.guard_bound, "K_safe": self.K_safe, "K_tripped": self.K_tripped}
+        """Its state, under the checkpoint's keys."""
+        return {key: getattr(self, attr) for key, attr in self._KEYS.items()}
 
     def load_state_dict(self, sd: dict) -> None:
-        super().load_state_dict(sd)
-        for key in ("guard_tripped", "guard_iteration", "guard_peak", "guard_bound", "K_safe",
-                    "K_tripped"):
+        """Restore what :meth:`state_dict` returned (keys a checkpoint lacks stay)."""
+        for key, attr in self._KEYS.items():
             if key in sd:
-                setattr(self, key, sd[key])
-
-
-_GUARDED: dict[type, type] = {}
-
-
-def guarded(cls: type) -> type:
-    """``cls`` with the guard mixed in (one class per learner class)."""
-    if cls not in _GUARDED:
-        _GUARDED[cls] = type(f"Guarded{cls.__name__}", (GuardedLearner, cls),
-                             {"__doc__": f"{cls.__name__} on one physical trajectory, guarded."})
-    return _GUARDED[cls]
+                setattr(self, attr, sd[key])

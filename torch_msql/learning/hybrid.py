@@ -35,15 +35,18 @@ from dataclasses import dataclass
 
 import torch
 
+from ..system.problem import TrackingProblem
 from .base import IterationInfo, step_size
 from .identifiability import NullSpace
 from .lstsq import LstsqResult
-from .policy_iteration import PolicyIterationLearner
+from .policy_iteration import policy_iteration_targets
+from .probing import Probing
 from .rollouts import Transitions
+from .rules import UpdateRule, value_iteration_targets
 from .safety import admissible_kernel, eigenvalue_error
-from .value_iteration import MultistepQLearner
+from .value_iteration import LearnerSettings, MultistepQLearner
 
-__all__ = ["PHASES", "HybridIterationInfo", "HybridLearner", "admissible_kernel"]
+__all__ = ["PHASES", "HybridIterationInfo", "Hybrid", "HybridLearner", "admissible_kernel"]
 
 VI, PI = 0, 1
 PHASES = ("value_iteration", "policy_iteration")   # indexed by the phase codes VI, PI
@@ -83,148 +86,90 @@ def _full_null(res: LstsqResult, f: int) -> NullSpace:
                      torch.ones(batch, dtype=torch.bool, device=device))
 
 
-class HybridLearner(MultistepQLearner):
-    """Value iteration, then policy iteration once the data show the gain is admissible.
+class Hybrid(UpdateRule):
+    """Value iteration, then policy iteration once the data show the gain is admissible: a rule
+    of the driver.
 
-    Same protocol as :class:`MultistepQLearner`. Adds per episode: ``phase (batch,)`` (the
-    step the last iteration took, VI or PI), ``switched_at`` (the first iteration that took a
-    policy-iteration step, 0: none yet) and ``fallbacks`` (policy-iteration steps whose
-    successor failed the test, so value iteration took over again).
-
-    Parameters
+    Attributes
     ----------
-    *args
-        Those of :class:`MultistepQLearner` (its docstring gives their types and shapes), by
-        position: ``problem``, ``settings``, ``probing``, ``H0``, ``K0``, ``signal_scale``.
-    **kwargs
-        The same by name.
-
-    Raises
-    ------
-    ConfigError
-        As :class:`MultistepQLearner`.
+    phase : torch.Tensor
+        ``(batch,)`` long: the step the last iteration took, VI or PI.
+    switched_at : torch.Tensor
+        ``(batch,)`` long: the first iteration that took a policy-iteration step (0: none yet).
+    fallbacks : torch.Tensor
+        ``(batch,)`` long: policy-iteration steps whose successor failed the test, so value
+        iteration took over again.
+    test : tuple or None
+        ``(admissible (batch,), margin (batch,))`` of the last solve's evaluation.
     """
 
     name = "hybrid"
+    plain = False
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        batch = self.problem.batch
+    def __init__(self):
+        self.phase = self.switched_at = self.fallbacks = None
+        self.test = None
+
+    def bind(self, learner) -> None:
+        batch = learner.problem.batch
         self.phase = torch.full((batch,), VI, dtype=torch.long)
         self.switched_at = torch.zeros(batch, dtype=torch.long)
         self.fallbacks = torch.zeros(batch, dtype=torch.long)
-        self._evaluating = False
-        self._test = None                                  # (admissible, margin) of the last solve
 
-    # -- one iteration ------------------------------------------------------------------------
-    def horizon(self) -> int:
-        """N_j of value iteration (eq. 30) while an active episode is in it, else 1.
+    def horizon(self, learner) -> int:
+        """N_j of value iteration (eq. 30) while an active episode is in it, else 1."""
+        in_vi = learner.active.cpu() & (self.phase == VI)
+        return step_size(learner.settings.beta, learner.iteration) if bool(in_vi.any()) else 1
 
-        Returns
-        -------
-        int
-            The steps of each row of the next iteration.
-        """
-        in_vi = self.active.cpu() & (self.phase == VI)
-        return step_size(self.settings.beta, self.iteration) if bool(in_vi.any()) else 1
-
-    def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
-        if self._evaluating:                               # policy evaluation of K^j
-            return PolicyIterationLearner.targets(self, data)
-        return super().targets(data)
-
-    def solve(self, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
-        """Evaluate K^j and take the value-iteration update, both from ``data``.
-
-        Per episode the evaluated kernel where it passes the admissibility test, else the update.
-
-        Parameters
-        ----------
-        data : Transitions
-            The rows, ``z (batch, rows, l)`` and the pieces of their targets.
-
-        Returns
-        -------
-        H : torch.Tensor
-            ``(batch, l, l)``: the new kernel.
-        res : LstsqResult
-            The chosen solve's diagnostics, per episode.
-        """
-        self._evaluating = True
-        try:
-            H_eval, res_eval = super().solve(data)
-            null_eval = self.null
-            se = eigenvalue_error(*self.targets(data), H_eval, res_eval.rank)   # the evaluation's rows
-        finally:
-            self._evaluating = False
-        H_vi, res_vi = super().solve(data, self.invariants)     # the same rows: the same invariants
-        null_vi = self.null
-        ok, margin = admissible_kernel(H_eval, res_eval, null_eval, self.problem.plant.ninputs, se)
-        self._test = (ok, margin)
+    def solve(self, learner, data: Transitions) -> tuple[torch.Tensor, LstsqResult]:
+        """Evaluate K^j and take the value-iteration update, both from ``data``; per episode the
+        evaluated kernel ``(batch, l, l)`` where it passes the admissibility test, else the update,
+        and the chosen solve's diagnostics."""
+        H_eval, res_eval = learner.solve(data, targets=policy_iteration_targets)
+        null_eval = learner.null
+        se = eigenvalue_error(*policy_iteration_targets(learner, data), H_eval, res_eval.rank)  # the evaluation's rows
+        H_vi, res_vi = learner.solve(data, learner.invariants, targets=value_iteration_targets)  # the same invariants
+        null_vi = learner.null
+        ok, margin = admissible_kernel(H_eval, res_eval, null_eval, learner.problem.plant.ninputs, se)
+        self.test = (ok, margin)
         null = None
         if null_eval is not None or null_vi is not None:
             f = res_vi.theta.shape[-1]
             a = null_eval if null_eval is not None else _full_null(res_eval, f)
             b = null_vi if null_vi is not None else _full_null(res_vi, f)
             null = NullSpace(*(_pick(ok, x, y) for x, y in zip(a, b)))
-        self.null = null
-        # the invariants come from the rows' z alone, the same for both solves (self.invariants)
+        learner.null = null
+        # the invariants come from the rows' z alone, the same for both solves (learner.invariants)
         res = LstsqResult(*(None if x is None and y is None else _pick(ok, x, y)
                             for x, y in zip(res_eval._replace(null=None), res_vi._replace(null=None))))
         res = res._replace(null=null)
         return _pick(ok, H_eval, H_vi), res
 
-    def step(self) -> HybridIterationInfo:
-        """One iteration, value iteration's or policy iteration's per episode.
-
-        Returns
-        -------
-        HybridIterationInfo
-            :class:`IterationInfo`'s fields and, per episode ``(batch,)``, ``phase`` (the step
-            taken), ``admissible`` and ``margin`` (the admissibility test's).
-        """
-        active = self.active.cpu().clone()
-        info = super().step()
-        ok, margin = (t.cpu() for t in self._test)
-        ok = ok & ~self.failed.cpu()            # no policy-iteration step on data that diverged
+    def finish(self, learner, active: torch.Tensor, info: IterationInfo) -> HybridIterationInfo:
+        """The iteration's record with, per episode, the step taken (``phase``) and the test's
+        ``admissible`` and ``margin``; the phases, switch points and fallbacks move on."""
+        ok, margin = (t.cpu() for t in self.test)
+        ok = ok & ~learner.failed.cpu()            # no policy-iteration step on data that diverged
         took = torch.where(ok, PI, VI)
         self.fallbacks += (active & (self.phase == PI) & ~ok).long()
         first = active & ok & (self.switched_at == 0)
-        self.switched_at = torch.where(first, torch.full_like(self.switched_at, self.iteration),
+        self.switched_at = torch.where(first, torch.full_like(self.switched_at, learner.iteration),
                                        self.switched_at)
         self.phase = torch.where(active, took, self.phase)
-        self.last = HybridIterationInfo(**vars(info), phase=took, admissible=ok, margin=margin)
-        return self.last
+        return HybridIterationInfo(**vars(info), phase=took, admissible=ok, margin=margin)
 
-    def relearn(self, mask: torch.Tensor) -> None:
-        """Learn again in some episodes; they also start over in value iteration.
-
-        As the base class; their last phase and switch point belong to the plant before the
-        change.
-
-        Parameters
-        ----------
-        mask : torch.Tensor
-            ``(batch,)`` bool: the episodes to learn again.
-        """
-        super().relearn(mask)
+    def relearn(self, learner, mask: torch.Tensor) -> None:
+        """The episodes ``mask`` start over in value iteration: their last phase and switch point
+        belong to the plant before the change."""
         mask = mask.cpu()
         self.phase = torch.where(mask, torch.full_like(self.phase, VI), self.phase)
         self.switched_at = torch.where(mask, torch.zeros_like(self.switched_at), self.switched_at)
         self.fallbacks = torch.where(mask, torch.zeros_like(self.fallbacks), self.fallbacks)
 
-    # -- reporting ----------------------------------------------------------------------------
-    def status_details(self) -> list[dict]:
-        """Value iteration's, plus the phase, the switch and the fallbacks per episode.
-
-        Returns
-        -------
-        list of dict
-            ``batch`` records: value iteration's, plus ``phase`` (of the last step),
-            ``switched_at`` and ``fallbacks``, and a note on both in the message.
-        """
-        out = super().status_details()
-        for b, d in enumerate(out):
+    def describe(self, learner, details: list[dict]) -> None:
+        """Adds ``phase`` (of the last step), ``switched_at`` and ``fallbacks`` to each record, and
+        a note on both in the message."""
+        for b, d in enumerate(details):
             j0, falls = int(self.switched_at[b]), int(self.fallbacks[b])
             if j0:
                 note = (f"value iteration for {j0 - 1} iteration(s), then policy iteration from "
@@ -235,14 +180,35 @@ class HybridLearner(MultistepQLearner):
                 note += f"; {falls} fallback(s) to value iteration"
             d.update(phase=PHASES[int(self.phase[b])], switched_at=j0, fallbacks=falls)
             d["message"] += "; " + note
-        return out
 
-    # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {**super().state_dict(), "phase": self.phase, "switched_at": self.switched_at,
-                "fallbacks": self.fallbacks}
+        return {"phase": self.phase, "switched_at": self.switched_at, "fallbacks": self.fallbacks}
 
     def load_state_dict(self, sd: dict) -> None:
-        super().load_state_dict(sd)
         for key in ("phase", "switched_at", "fallbacks"):
             setattr(self, key, sd[key])
+
+
+def HybridLearner(problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
+                  **kwargs) -> MultistepQLearner:
+    """The driver with the :class:`Hybrid` rule: value iteration, then policy iteration once the
+    data show the gain is admissible.
+
+    Parameters
+    ----------
+    problem, settings, probing
+        As :class:`MultistepQLearner`'s (its docstring gives their types and shapes).
+    **kwargs
+        Its ``H0``, ``K0``, ``signal_scale`` and ``guard_bound``.
+
+    Returns
+    -------
+    MultistepQLearner
+        ``rule`` a fresh :class:`Hybrid`; its ``step`` returns :class:`HybridIterationInfo`.
+
+    Raises
+    ------
+    ConfigError
+        As :class:`MultistepQLearner`.
+    """
+    return MultistepQLearner(problem, settings, probing, rule=Hybrid(), **kwargs)

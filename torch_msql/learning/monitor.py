@@ -12,7 +12,7 @@ from ..formatting import fmt_number
 from .features import kernel_to_theta, theta_to_kernel
 from .identifiability import Invariants, describe_direction, nonzero_columns, project_out
 from .lstsq import MAX_WEAK
-from .status import Status, message, resolve
+from .status import Status, message
 
 __all__ = ["EpisodeMonitor", "DIVERGED_ADVICE", "FIRST_DIVERGED_ADVICE", "MAX_DIRECTIONS",
            "NONE", "NON_FINITE", "DIVERGED", "NO_GAIN", "UNRESOLVED"]
@@ -211,30 +211,30 @@ class EpisodeMonitor:
         where the learner does not say)."""
         return torch.where(torch.isfinite(self.gain_res), self.gain_res, self.eps * self.cond)
 
-    def status(self, converged: torch.Tensor, cond_limit: float, flags: dict | None = None) -> list[Status]:
-        """Per episode, by :func:`resolve`; ``flags``: the learner's own (status -> ``(batch,)``
-        bool, e.g. not_admissible, held_gain), resolved with the monitor's in one precedence."""
+    def flags(self, converged: torch.Tensor, cond_limit: float) -> dict:
+        """What the record shows per episode: status -> ``(batch,)`` bool (non_finite, diverged,
+        rank_deficient, precision_limited, ill_conditioned, not_converged), for the learner to
+        resolve with its own."""
         conv = converged.cpu()
         short = (self.resolution() > RESOLUTION_LIMIT) & (self.eps > torch.finfo(torch.float64).eps)
-        return resolve(self.fault.shape[0], {
-            **{s: torch.as_tensor(f).cpu() for s, f in (flags or {}).items()},
+        return {
             Status.NON_FINITE: self.fault == NON_FINITE,
             Status.DIVERGED: self.fault == DIVERGED,
             Status.RANK_DEFICIENT: (self.fault == NO_GAIN) | ~self.gain_determined,
             Status.PRECISION_LIMITED: short | (self.fault == UNRESOLVED),
             Status.ILL_CONDITIONED: self.cond > cond_limit,
             Status.NOT_CONVERGED: ~conv,
-        })
+        }
 
-    def details(self, converged: torch.Tensor, *, tol: float, cond_limit: float,
-                max_iterations: int, noise: bool = False, flags: dict | None = None) -> list[dict]:
-        """Per episode: status, message and the numbers behind them (JSON-ready). ``tol``: the
-        tolerance the stopping rule used; ``noise``: the data carry measurement noise or a
-        process disturbance (only then is it named as a cause); ``flags``: the learner's own
-        (:meth:`status`; the learner writes the messages of those statuses)."""
+    def details(self, statuses: list[Status], *, tol: float, cond_limit: float,
+                max_iterations: int, noise: bool = False) -> list[dict]:
+        """Per episode: the message of its status (``statuses``: the learner's, one per episode)
+        and the numbers behind them (JSON-ready). ``tol``: the tolerance the stopping rule used;
+        ``noise``: the data carry measurement noise or a process disturbance (only then is it
+        named as a cause). The learner writes the messages of its own statuses."""
         out = []
         directions, weak_texts = self.directions, self.weak
-        for b, status in enumerate(self.status(converged, cond_limit, flags)):
+        for b, status in enumerate(statuses):
             j = int(self.iteration[b])
             rank, f = int(self.rank[b]), self.nfeatures
             cond, dH, Hmax, dK, Kmax, growth = (float(t[b]) for t in (

@@ -32,13 +32,15 @@ from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .features import quadratic_features
 from .lstsq import LstsqResult
+from .probing import Probing
 from .rollouts import Transitions
+from .rules import Adoption, UpdateRule
 from .safety import ADMISSIBLE_RTOL, MAX_BACKTRACKS, admissible_kernel, eigenvalue_error
 from .status import Status, message
-from .value_iteration import MultistepQLearner
+from .value_iteration import LearnerSettings, MultistepQLearner
 
-__all__ = ["PolicyIterationLearner", "closed_loop_matrix", "closed_loop_radius",
-           "check_stabilizing", "ADMISSIBLE_RTOL"]
+__all__ = ["PolicyIteration", "PolicyIterationLearner", "policy_iteration_targets", "closed_loop_matrix",
+           "closed_loop_radius", "check_stabilizing", "ADMISSIBLE_RTOL"]
 
 
 def check_stabilizing(problem: TrackingProblem, K: torch.Tensor, key: str = "learner.initial_gain"):
@@ -67,142 +69,147 @@ def check_stabilizing(problem: TrackingProblem, K: torch.Tensor, key: str = "lea
             f"{key}, or use learner.method: value_iteration, which needs none")
 
 
-class PolicyIterationLearner(MultistepQLearner):
-    """Algorithm 1 (policy iteration on the Q-kernel), one-step data, batched over episodes.
-
-    Same protocol as :class:`MultistepQLearner` (``step``, ``done``, ``H``, ``K``, ``status``,
-    ``state_dict``...); ``learner.beta`` is ignored (every row is one step). A gain whose
-    evaluated kernel fails the admissibility test is backed off towards the last admissible
-    one (:meth:`judge`, :meth:`hold`); episodes whose initial gain fails it are frozen with
-    their previous H and K and reported ``not_admissible``. ``K0`` has to stabilize every episode
-    (checked from the model by :func:`check_stabilizing` when built through the config or
-    :func:`torch_msql.learn`).
+def policy_iteration_targets(learner, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
+    """The policy-evaluation system of the learner's running gain K^j.
 
     Parameters
     ----------
-    *args
-        Those of :class:`MultistepQLearner` (its docstring gives their types and shapes), by
-        position: ``problem``, ``settings``, ``probing``, ``H0``, ``K0``, ``signal_scale``.
+    learner : MultistepQLearner
+        Its ``K (batch, m, nzp)`` is the policy evaluated.
+    data : Transitions
+        Rows: ``z (batch, rows, l)``, ``cost (batch, rows)``, ``zp_end (batch, rows, nzp)``,
+        ``discount (batch,)``.
+
+    Returns
+    -------
+    Phi : torch.Tensor
+        ``(batch, rows, f)``: ``zbar[k] - gamma zbar[k+1]``.
+    Y : torch.Tensor
+        ``(batch, rows)``: ``U[k]``.
+    """
+    u_next = -batched_matvec(learner.K, data.zp_end)
+    z_next = torch.cat([data.zp_end, u_next], -1)
+    Phi = quadratic_features(data.z) - data.discount.reshape(-1, 1, 1) * quadratic_features(z_next)
+    return Phi, data.cost
+
+
+class PolicyIteration(UpdateRule):
+    """Algorithm 1 (policy iteration on the Q-kernel) as a rule of the driver: one-step rows
+    (``learner.beta`` is ignored), the evaluated kernel as the update, and the admissibility test
+    on it deciding adoption. A gain whose evaluated kernel fails the test is backed off towards
+    the last admissible one (:meth:`judge`, :meth:`hold`); episodes whose initial gain fails it
+    are frozen with their previous H and K and reported ``not_admissible``.
+
+    Attributes
+    ----------
+    inadmissible : torch.Tensor
+        ``(batch,)`` bool: the episodes whose initial gain failed the test (stopped).
+    test : tuple or None
+        ``(admissible (batch,), margin (batch,))`` of the last solve.
+    """
+
+    name = "policy_iteration"
+    plain = False
+
+    def __init__(self):
+        self.inadmissible = None
+        self.test = None
+
+    def bind(self, learner) -> None:
+        self.inadmissible = torch.zeros_like(learner.converged)
+
+    def horizon(self, learner) -> int:
+        """One step per row."""
+        return 1
+
+    def targets(self, learner, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`policy_iteration_targets`."""
+        return policy_iteration_targets(learner, data)
+
+    def excluded(self, learner) -> torch.Tensor | None:
+        return self.inadmissible
+
+    def solve(self, learner, data: Transitions, invariants=None) -> tuple[torch.Tensor, LstsqResult]:
+        """The evaluated kernel of the running gain ``(batch, l, l)``, its solve's diagnostics,
+        and the admissibility test on it (:attr:`test`)."""
+        H, res = learner.solve(data, invariants, targets=self.targets)
+        Phi, Y = self.targets(learner, data)
+        self.test = admissible_kernel(H, res, learner.null, learner.problem.plant.ninputs,
+                                      eigenvalue_error(Phi, Y, H, res.rank))
+        return H, res
+
+    def judge(self, learner, active, ran, grown, H_new, res, size, loop) -> Adoption:
+        """The running gain is unsafe where its loop grows (``learner.grew``) or its evaluation
+        fails the test: with an admissible gain before it, the update is held (:meth:`hold`); the
+        initial gain failing the test is not admissible. A gain that passes is safe, its
+        evaluation beside it."""
+        safety = learner.safety
+        ok = self.test[0].to(active.device)
+        known = safety.known
+        grew, growth = learner.grew(active, size, loop)
+        failed = active & ~grew & ~ok
+        back = active & (grew & learner.restarts | failed) & known
+        # K^0 itself: nothing to go back to; it is evaluated again on fresh data (noise can fail
+        # one test), and not admissible once it failed MAX_BACKTRACKS + 1 times in a row
+        first = failed & ~known
+        retry = first & (safety.streak.to(first.device) < MAX_BACKTRACKS)
+        self.inadmissible |= first & ~retry
+        safety.keep(active & ~grew & ok, H_new, ran[1])
+        margin = self.test[1]
+        reasons = {b: growth[b] if bool(grew[b]) else
+                   f"the evaluated kernel of the running gain is indefinite (lambda_min / lambda_max "
+                   f"{float(margin[b]):.3g}, beyond its statistical margin), so that gain is not admissible"
+                   for b in torch.nonzero((back | retry).cpu()).flatten().tolist()}
+        fraction = safety.held(active, back | retry, learner.iteration + 1, reasons)
+        return Adoption(back | first, grown & ~back, back, fraction)
+
+    def hold(self, learner, adoption: Adoption) -> None:
+        """Back off in K, halfway towards the last admissible gain; H is that gain's evaluation."""
+        if bool(adoption.back.any()):
+            back = adoption.back.reshape(-1, 1, 1)
+            learner.K = learner.safety.back_off(adoption.back, learner.K, learner.safety.K, adoption.fraction)
+            learner.H = torch.where(back, learner.safety.H, learner.H)
+
+    def status_flags(self, learner, flags: dict) -> dict:
+        return {Status.NOT_ADMISSIBLE: self.inadmissible.cpu()}
+
+    def describe(self, learner, details: list[dict]) -> None:
+        for d in details:
+            if d["status"] == Status.NOT_ADMISSIBLE:
+                d["message"] = message(Status.NOT_ADMISSIBLE, detail="the initial gain's evaluation fails "
+                                       "the test, H and K are those before it",
+                                       advice="Give a stabilizing learner.initial_gain")
+
+    def state_dict(self) -> dict:
+        return {"inadmissible": self.inadmissible}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.inadmissible = sd.get("inadmissible", torch.zeros_like(self.inadmissible))
+
+
+def PolicyIterationLearner(problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
+                           **kwargs) -> MultistepQLearner:
+    """The driver with the :class:`PolicyIteration` rule: Algorithm 1, one-step data, batched
+    over episodes.
+
+    ``K0`` has to stabilize every episode (checked from the model by :func:`check_stabilizing`
+    when built through the config or :func:`torch_msql.learn`).
+
+    Parameters
+    ----------
+    problem, settings, probing
+        As :class:`MultistepQLearner`'s (its docstring gives their types and shapes).
     **kwargs
-        The same by name.
+        Its ``H0``, ``K0``, ``signal_scale`` and ``guard_bound``.
+
+    Returns
+    -------
+    MultistepQLearner
+        ``rule`` a fresh :class:`PolicyIteration`.
 
     Raises
     ------
     ConfigError
         As :class:`MultistepQLearner`.
     """
-
-    name = "policy_iteration"
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.inadmissible = torch.zeros_like(self.converged)
-
-    @property
-    def active(self) -> torch.Tensor:
-        """``(batch,)`` bool: episodes still learning (not converged, failed or not admissible)."""
-        return super().active & ~self.inadmissible
-
-    def horizon(self) -> int:
-        """One step per row.
-
-        Returns
-        -------
-        int
-            1.
-        """
-        return 1
-
-    def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
-        """The policy-evaluation system of the running gain K^j.
-
-        Parameters
-        ----------
-        data : Transitions
-            One-step rows: ``z (batch, rows, l)``, ``cost (batch, rows)``,
-            ``zp_end (batch, rows, nzp)``, ``discount (batch,)``.
-
-        Returns
-        -------
-        Phi : torch.Tensor
-            ``(batch, rows, f)``: ``zbar[k] - gamma zbar[k+1]``.
-        Y : torch.Tensor
-            ``(batch, rows)``: ``U[k]``.
-        """
-        u_next = -batched_matvec(self.K, data.zp_end)
-        z_next = torch.cat([data.zp_end, u_next], -1)
-        Phi = quadratic_features(data.z) - data.discount.reshape(-1, 1, 1) * quadratic_features(z_next)
-        return Phi, data.cost
-
-    def solve(self, data: Transitions, invariants=None) -> tuple[torch.Tensor, LstsqResult]:
-        """The evaluated kernel of the running gain, and the admissibility test on it.
-
-        Parameters
-        ----------
-        data : Transitions
-            One-step rows, ``z (batch, rows, l)`` and the pieces of their targets.
-        invariants : Invariants, optional
-            Those of ``data.z`` if already computed.
-
-        Returns
-        -------
-        H : torch.Tensor
-            ``(batch, l, l)``: the evaluated kernel.
-        res : LstsqResult
-            The solve's diagnostics, per episode.
-        """
-        H, res = super().solve(data, invariants)
-        Phi, Y = self.targets(data)
-        self._test = admissible_kernel(H, res, self.null, self.problem.plant.ninputs,
-                                       eigenvalue_error(Phi, Y, H, res.rank))
-        return H, res
-
-    def judge(self, active, ran, grown, H_new, res, size) -> tuple[torch.Tensor, torch.Tensor]:
-        """The running gain is unsafe where its loop grows (:meth:`grew`) or its evaluation fails
-        the test: with an admissible gain before it, the update is held (:meth:`hold`); the initial
-        gain failing the test is not admissible. A gain that passes is safe, its evaluation beside it."""
-        ok = self._test[0].to(active.device)
-        known = self.safety.known
-        grew, growth = self.grew(active, size, self._loop)
-        failed = active & ~grew & ~ok
-        back = active & (grew & self.restarts | failed) & known
-        # K^0 itself: nothing to go back to; it is evaluated again on fresh data (noise can fail
-        # one test), and not admissible once it failed MAX_BACKTRACKS + 1 times in a row
-        first = failed & ~known
-        retry = first & (self.safety.streak.to(first.device) < MAX_BACKTRACKS)
-        self.inadmissible |= first & ~retry
-        self.safety.keep(active & ~grew & ok, H_new, ran[1])
-        margin = self._test[1]
-        reasons = {b: growth[b] if bool(grew[b]) else
-                   f"the evaluated kernel of the running gain is indefinite (lambda_min / lambda_max "
-                   f"{float(margin[b]):.3g}, beyond its statistical margin), so that gain is not admissible"
-                   for b in torch.nonzero((back | retry).cpu()).flatten().tolist()}
-        self._fraction = self.safety.held(active, back | retry, self.iteration + 1, reasons)
-        self._back = back
-        return back | first, grown & ~back
-
-    def hold(self, held: torch.Tensor) -> None:
-        """Back off in K, halfway towards the last admissible gain; H is that gain's evaluation."""
-        if bool(self._back.any()):
-            back = self._back.reshape(-1, 1, 1)
-            self.K = self.safety.back_off(self._back, self.K, self.safety.K, self._fraction)
-            self.H = torch.where(back, self.safety.H, self.H)
-
-    def status_flags(self) -> dict:
-        return {**super().status_flags(), Status.NOT_ADMISSIBLE: self.inadmissible.cpu()}
-
-    def status_details(self) -> list[dict]:
-        out = super().status_details()
-        for d in out:
-            if d["status"] == Status.NOT_ADMISSIBLE:
-                d["message"] = message(Status.NOT_ADMISSIBLE, detail="the initial gain's evaluation fails "
-                                       "the test, H and K are those before it",
-                                       advice="Give a stabilizing learner.initial_gain")
-        return out
-
-    def state_dict(self) -> dict:
-        return {**super().state_dict(), "inadmissible": self.inadmissible}
-
-    def load_state_dict(self, sd: dict) -> None:
-        super().load_state_dict(sd)
-        self.inadmissible = sd.get("inadmissible", torch.zeros_like(self.converged))
+    return MultistepQLearner(problem, settings, probing, rule=PolicyIteration(), **kwargs)

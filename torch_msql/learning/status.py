@@ -2,7 +2,9 @@
 
 Every learner reports one :class:`Status` per episode. The values are declared in their fixed
 precedence, the most severe first: when several apply to one episode (a divergence that also
-left NaN behind), the first one wins (:func:`resolve`). Each value has one message template
+left NaN behind), the first one wins (:func:`resolve`). A learner only flags what applies
+(``status_flags``: status -> ``(batch,)`` bool, its parts' merged by :func:`merge_flags`); the
+one decision is :meth:`torch_msql.learning.base.IterativeLearner.status`. Each value has one message template
 (:data:`MESSAGES`, filled by :func:`message`); a learner supplies only the numbers and the
 learner-specific detail and advice.
 
@@ -34,7 +36,7 @@ import enum
 
 import torch
 
-__all__ = ["Status", "STATUSES", "PRECEDENCE", "MESSAGES", "resolve", "worst", "message"]
+__all__ = ["Status", "STATUSES", "PRECEDENCE", "MESSAGES", "resolve", "merge_flags", "any_flag", "worst", "message"]
 
 
 class Status(enum.StrEnum):
@@ -117,6 +119,24 @@ def resolve(batch: int, flags: dict) -> list[Status]:
         flag = flags[status]
         for b in torch.nonzero(torch.as_tensor(flag).cpu().reshape(-1)).flatten().tolist():
             out[b] = status
+    return out
+
+
+def merge_flags(*parts: dict) -> dict:
+    """The union of several ``{status: (batch,) bool}``, or-ed where two name the same status."""
+    out: dict = {}
+    for part in parts:
+        for status, flag in part.items():
+            flag = torch.as_tensor(flag).cpu()
+            out[status] = out[status] | flag if status in out else flag
+    return out
+
+
+def any_flag(batch: int, flags: dict) -> torch.Tensor:
+    """``(batch,)`` bool: episodes with some status flagged (resolved to other than ok)."""
+    out = torch.zeros(batch, dtype=torch.bool)
+    for flag in flags.values():
+        out = out | torch.as_tensor(flag).cpu().reshape(-1)
     return out
 
 

@@ -29,8 +29,7 @@ import torch
 
 from ..errors import ConfigError
 from ..threads import default_threads
-from .features import (check_samples, default_samples, greedy_gain, kernel_to_theta, num_features, quadratic_features,
-                       quadratic_form, theta_to_kernel)
+from .features import check_samples, default_samples, greedy_gain, kernel_to_theta, num_features, theta_to_kernel
 from .identifiability import (Invariants, exact_invariants, exosystem_invariants, gain_features, nonzero_columns,
                              project_out, z_labels)
 from .instruments import instrumental_system, instruments
@@ -39,16 +38,17 @@ from .active import ActiveSubset, scatter_result
 from .kept_rows import KeptRows, check_reuse, reuse_window, target_kernel
 from .lstsq import MAX_WEAK, LstsqResult, equilibrated_constraints, rank_cutoff, solve_bellman_lstsq, weakest_of
 from ..system.fused import fusable
-from ..system.plant import batched_matvec
 from ..system.problem import TrackingProblem
 from .probing import Probing
 from .rollouts import Transitions, _segment_lengths, collect, default_segment, warm_up
-from .safety import (MAX_BACKTRACKS, NOT_PD_REASON, SafeGain, growth_reason, hold_limit, loop_growth,
-                     loop_growth_reason, loop_radius, positive_definite)
+from .safety import (MAX_BACKTRACKS, SafeGain, growth_reason, hold_limit, loop_growth, loop_growth_reason,
+                     loop_radius)
 from .monitor import DIVERGED_ADVICE, EpisodeMonitor
-from .status import Status, message
+from .guard import Guard
+from .rules import UpdateRule, ValueIteration
+from .status import Status, merge_flags, message
 
-from .base import IterationInfo, IterativeLearner, max_abs, step_size
+from .base import IterationInfo, IterativeLearner, max_abs
 
 __all__ = ["LearnerSettings", "MultistepQLearner", "TOL_EPS"]
 
@@ -153,10 +153,17 @@ class LearnerSettings:
 
 
 class MultistepQLearner(IterativeLearner):
-    """Value iteration on the Q-kernel from input/output data (eq. 28-33), batched over episodes.
+    """The iteration driver of the Q-kernel learners, batched over episodes; by default value
+    iteration from input/output data (eq. 28-33).
 
-    Holds its whole state, so a run can be stepped, inspected, saved (:meth:`state_dict`) and
-    resumed. ``l = nzp + m`` is the length of ``z = [zp; u]``.
+    One iteration, the same for every rule: collect rows under the current gain, solve them
+    (``rule.solve``), adopt or hold the update (``rule.judge``, the safety of :mod:`.safety`),
+    apply the stopping rule, record it in the monitor; the guard of one physical trajectory
+    (``guard_bound``, :mod:`.guard`) watches the plant while it runs. Policy iteration, the hybrid
+    and identify-then-design are other rules (:mod:`.rules`): :func:`~.policy_iteration.PolicyIterationLearner`
+    and the like build this class with theirs. The final status is decided here, once
+    (:meth:`status`). Holds its whole state, so a run can be stepped, inspected, saved
+    (:meth:`state_dict`) and resumed. ``l = nzp + m`` is the length of ``z = [zp; u]``.
 
     Parameters
     ----------
@@ -174,9 +181,19 @@ class MultistepQLearner(IterativeLearner):
     signal_scale : torch.Tensor, optional
         ``(batch,)``: the signals' size the divergence test measures against (default the
         problem's ``signal_scale``, else max|zp| after the warm-up).
+    rule : UpdateRule, optional
+        What one iteration solves and adopts (default :class:`.rules.ValueIteration`); one
+        instance per learner (it holds per-episode state).
+    guard_bound : torch.Tensor, optional
+        ``(batch,)`` or a scalar: run under the guard of one physical trajectory
+        (:class:`.guard.Guard`, the ``bursts`` schedule) with this bound on ``max|y|``.
 
     Attributes
     ----------
+    rule : UpdateRule
+        The update rule.
+    guard : Guard or None
+        The guard, where ``guard_bound`` was given.
     H : torch.Tensor
         ``(batch, l, l)``: the current kernel.
     K : torch.Tensor
@@ -201,11 +218,11 @@ class MultistepQLearner(IterativeLearner):
         these settings, or a probing of another dtype than the problem's.
     """
 
-    name = "value_iteration"
-
     def __init__(self, problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
                  H0: torch.Tensor | None = None, K0: torch.Tensor | None = None,
-                 signal_scale: torch.Tensor | None = None):
+                 signal_scale: torch.Tensor | None = None, rule: UpdateRule | None = None,
+                 guard_bound: torch.Tensor | None = None):
+        self.rule = rule if rule is not None else ValueIteration()
         if settings.samples is None:
             settings = dataclasses.replace(settings, samples=default_samples(problem.nz))
         self.problem, self.settings, self.probing = problem, settings, probing
@@ -244,11 +261,33 @@ class MultistepQLearner(IterativeLearner):
                                       z_labels(r.ninputs, r.noutputs, r.nexo, r.window), dtype=like["dtype"],
                                       columns=getattr(problem, "growth_columns", None))
         self.safety = SafeGain(self.H, self.K)          # the last safe kernel and gain (.safety)
-        plain = type(self) is MultistepQLearner
-        self.reuse = check_reuse(settings.reuse, settings.beta, plain, settings.estimator, type(self).__name__)
+        self.guard = None if guard_bound is None else Guard(problem, guard_bound, self.K)
+        what = self.rule.name + (", guarded" if self.guard is not None else "")
+        self.reuse = check_reuse(settings.reuse, settings.beta, self.plain, settings.estimator, what)
         self.kept_rows = None if self.reuse == "none" or probing is None else \
             KeptRows(reuse_window(self.reuse), problem.gamma.to(**like), m)
         self.fixed_rows = None                          # (data, KeptRows[, max|z|]) of a log (fix_rows)
+        self.rule.bind(self)
+
+    @property
+    def name(self) -> str:
+        """The config's ``learner.method`` of the rule."""
+        return self.rule.name
+
+    @property
+    def plain(self) -> bool:
+        """Plain value iteration: its own targets and solve, one collection per step (no guard)."""
+        return self.rule.plain and self.guard is None
+
+    @property
+    def active(self) -> torch.Tensor:
+        """``(batch,)``: episodes still learning (not converged or failed, and not stopped by the
+        rule or the guard)."""
+        active = super().active
+        excluded = self.rule.excluded(self)
+        if excluded is not None:
+            active = active & ~excluded
+        return active if self.guard is None else active & ~self.guard.tripped
 
     # -- one iteration ------------------------------------------------------------------------
     def horizon(self) -> int:
@@ -257,9 +296,9 @@ class MultistepQLearner(IterativeLearner):
         Returns
         -------
         int
-            ``1 + floor(beta sqrt(j))``.
+            ``1 + floor(beta sqrt(j))`` under value iteration; the rule's (:mod:`.rules`).
         """
-        return step_size(self.settings.beta, self.iteration)
+        return self.rule.horizon(self)
 
     def segment(self) -> int | None:
         """Rows per behaviour trajectory (None: all rows from one).
@@ -275,7 +314,7 @@ class MultistepQLearner(IterativeLearner):
         return st.segment if st.segment is not None else default_segment(self.problem)
 
     def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
-        """The least-squares system of eq. 31-33 for the current H and K.
+        """The rule's least-squares system for the current H and K (value iteration: eq. 31-33).
 
         Parameters
         ----------
@@ -290,10 +329,7 @@ class MultistepQLearner(IterativeLearner):
         Y : torch.Tensor
             ``(batch, rows)``: the targets.
         """
-        u_end = -batched_matvec(self.K, data.zp_end)
-        z_end = torch.cat([data.zp_end, u_end], -1)
-        Y = data.cost + data.discount.unsqueeze(-1) * quadratic_form(self.H, z_end)
-        return quadratic_features(data.z), Y
+        return self.rule.targets(self, data)
 
     def tolerance(self) -> float:
         """The stopping tolerance: ``tol``, but never below ``TOL_EPS`` times the dtype's eps.
@@ -307,7 +343,8 @@ class MultistepQLearner(IterativeLearner):
         """
         return max(self.settings.tol, TOL_EPS * torch.finfo(self.H.dtype).eps)
 
-    def solve(self, data: Transitions, invariants: Invariants | None = None) -> tuple[torch.Tensor, LstsqResult]:
+    def solve(self, data: Transitions, invariants: Invariants | None = None,
+              targets=None) -> tuple[torch.Tensor, LstsqResult]:
         """The new kernel from one batched least squares.
 
         Parameters
@@ -317,6 +354,9 @@ class MultistepQLearner(IterativeLearner):
         invariants : Invariants, optional
             Those of ``data.z`` if already computed (they depend on the rows' z alone, not the
             targets).
+        targets : callable, optional
+            ``targets(learner, data) -> (Phi (batch, rows, f), Y (batch, rows))``: the system to
+            solve (default the rule's).
 
         Returns
         -------
@@ -329,7 +369,7 @@ class MultistepQLearner(IterativeLearner):
             if self.fixed_rows[1] is None:          # factored at the first iteration that uses them
                 self.fixed_rows = (data, KeptRows.fixed(data, self.problem.plant.ninputs), *self.fixed_rows[2:])
             return self.solve_kept(self.fixed_rows[1], self.H, self.K)
-        Phi, Y = self.targets(data)
+        Phi, Y = (targets or self.rule.targets)(self, data)
         m = self.problem.plant.ninputs
         if self.settings.estimator == "iv":        # the behaviour's gain K is still self.K here
             r = self.problem.recon
@@ -356,8 +396,7 @@ class MultistepQLearner(IterativeLearner):
         data : Transitions
             One-step rows (a recorded log, :mod:`torch_msql.run.fit`), ``z (batch, rows, l)``.
         """
-        if type(self).targets is MultistepQLearner.targets and type(self).solve is MultistepQLearner.solve \
-                and self.settings.estimator == "lstsq" \
+        if self.rule.plain and self.settings.estimator == "lstsq" \
                 and int(data.z.shape[1]) > 0 and bool((data.discount == self.problem.gamma).all()):
             self.fixed_rows = (data, None)
 
@@ -468,13 +507,25 @@ class MultistepQLearner(IterativeLearner):
         return torch.nan_to_num(rel, nan=0.0).amax(-1)
 
     def step(self) -> IterationInfo:
-        """One iteration: collect data under the current gain, then :meth:`learn` from them.
+        """One iteration: collect data under the current gain, then :meth:`learn` from them
+        (under the guard's watch, where there is one).
 
         Returns
         -------
         IterationInfo
-            ``N_j`` and, per episode ``(batch,)``, ``dH``, ``rank``, ``cond`` and ``active``.
+            ``N_j`` and, per episode ``(batch,)``, ``dH``, ``rank``, ``cond`` and ``active``
+            (the rule may add fields: :meth:`.rules.UpdateRule.finish`).
         """
+        if self.guard is not None:
+            return self.guard.run(self, self._iterate)
+        return self._iterate()
+
+    def _iterate(self) -> IterationInfo:
+        active = self.active.cpu().clone()
+        self.last = self.rule.finish(self, active, self._collect_and_learn())
+        return self.last
+
+    def _collect_and_learn(self) -> IterationInfo:
         N_j = self.horizon()
         if self.settings.restart and self.settings.schedule == "window_start" and self.iteration > 0:
             self.restart_behaviour()
@@ -531,7 +582,7 @@ class MultistepQLearner(IterativeLearner):
         """
         active = self.active.clone()
         ran = (self.H.clone(), self.K.clone())         # the kernel and gain the data ran under
-        H_new, res, z = solved if solved is not None else (*self.solve(data), self.monitored(data))
+        H_new, res, z = solved if solved is not None else (*self.rule.solve(self, data), self.monitored(data))
         self.transitions += active.cpu().long() * data.steps
         grown = self.monitor.grown(z, active)          # behaviour beyond the divergence bound
         K_new = greedy_gain(H_new, self.problem.plant.ninputs)
@@ -543,8 +594,9 @@ class MultistepQLearner(IterativeLearner):
         unresolved = (resolution > UNRESOLVED) & (torch.finfo(H_new.dtype).eps > torch.finfo(torch.float64).eps)
         # A gain the data show to be unsafe is not adopted (.safety): held episodes back off
         # towards the last safe kernel instead of diverging; grown without one is a fault.
-        self._loop = self.running_loop(z, ran[1])
-        held, grown = self.judge(active, ran, grown, H_new, res, self.monitor.size(z))
+        adoption = self.rule.judge(self, active, ran, grown, H_new, res, self.monitor.size(z),
+                                   self.running_loop(z, ran[1]))
+        held, grown = adoption.held, adoption.grown
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
         dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
@@ -554,7 +606,7 @@ class MultistepQLearner(IterativeLearner):
         update = active & finite & ~held
         self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
-        self.hold(held)
+        self.rule.hold(self, adoption)
         if self.kept_rows is not None:
             # The rows of a gain shown unsafe are kept (the gain is not): a one-step row is exact
             # whatever gain ran it, and under measurement noise of a fixed size the grown signals
@@ -574,7 +626,7 @@ class MultistepQLearner(IterativeLearner):
             self._kept = None
         weak = self.weak_limit(res, H_new, K_new)
         # the data of a gain shown unsafe are discarded: not recorded either
-        self.monitor.record(self.iteration + 1, active & ~self._back, res, self.invariants, undetermined, dH, scale,
+        self.monitor.record(self.iteration + 1, active & ~adoption.back, res, self.invariants, undetermined, dH, scale,
                             dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol,
                             resolution, unresolved)
         self.iterations += active.cpu().long()
@@ -617,25 +669,6 @@ class MultistepQLearner(IterativeLearner):
                           if loop is not None and bool(loop[2][b]) else growth_reason(float(size[b]), limit))
         return unsafe.to(active.device), reasons
 
-    def judge(self, active, ran, grown, H_new, res, size) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(held, grown)`` per episode: the update is not adopted where the running gain's data
-        show it unsafe (:meth:`grew`) and a safe kernel is known, or where the new kernel's H_uu is
-        not positive definite; ``grown`` is what is left a fault (no safe kernel to go back to).
-        The gain that ran counts as safe where it was not unsafe. Holding needs restarted
-        behaviour (window_start with restart): on one trajectory the grown state stays, and the
-        guard (bursts) is what protects it."""
-        m = self.problem.plant.ninputs
-        unsafe, growth = self.grew(active, size, self._loop)
-        back = unsafe & self.safety.known & self.restarts
-        refused = active & ~unsafe & torch.isfinite(H_new).flatten(1).all(-1) & \
-            ~positive_definite(H_new[:, -m:, -m:]) & self.restarts
-        self.safety.keep(active & ~unsafe, *ran)
-        reasons = {b: growth[b] for b in torch.nonzero(back.cpu()).flatten().tolist()}
-        reasons.update({b: NOT_PD_REASON for b in torch.nonzero(refused.cpu()).flatten().tolist()})
-        self._fraction = self.safety.held(active, back | refused, self.iteration + 1, reasons)
-        self._back = back
-        return back | refused, grown & ~back
-
     @property
     def restarts(self) -> bool:
         """Each iteration's behaviour starts afresh from x0 (window_start with restart). Never on
@@ -643,19 +676,12 @@ class MultistepQLearner(IterativeLearner):
         the same rows, so an update held there would be held for good."""
         return self.settings.schedule == "window_start" and self.settings.restart and self.state is not None
 
-    def hold(self, held: torch.Tensor) -> None:
-        """The held episodes: where the running gain grew, H halfway back to the safe kernel
-        (K its greedy gain); a refused update leaves H and K as they ran."""
-        if bool(self._back.any()):
-            self.H, self.K = self.safety.kernel_back_off(self._back, self.H, self.K, self._fraction,
-                                                         self.problem.plant.ninputs)
-
     def lazy_weak(self) -> bool:
         """Plain value iteration finds the weak directions (an SVD with vectors) only for the
         episodes whose last iteration this is: they only describe the result (status details,
-        the weak limit on K), and most rows of a high-order plant have one. Subclasses, which
-        solve or step their own way, find them every iteration."""
-        return type(self).solve is MultistepQLearner.solve and type(self).step is MultistepQLearner.step
+        the weak limit on K), and most rows of a high-order plant have one. The other rules, and
+        the guard (which ends episodes after the solve), find them every iteration."""
+        return self.plain
 
     def weak_for(self, res: LstsqResult, mask: torch.Tensor, idx: torch.Tensor | None) -> LstsqResult:
         """``res`` with the weak directions of the episodes ``mask (batch,)`` from what the last
@@ -676,9 +702,7 @@ class MultistepQLearner(IterativeLearner):
         its own way), a linear plant without step hooks, a behaviour restarted every iteration."""
         st = self.settings
         if not active_mod.ENABLED or bool(active.all()) or not bool(active.any()) or self.kept_rows is not None \
-                or type(self).solve is not MultistepQLearner.solve \
-                or type(self).targets is not MultistepQLearner.targets \
-                or st.schedule != "window_start" or not st.restart or not fusable(self.problem):
+                or not self.rule.plain or st.schedule != "window_start" or not st.restart or not fusable(self.problem):
             return None
         return torch.nonzero(active).flatten()
 
@@ -742,23 +766,27 @@ class MultistepQLearner(IterativeLearner):
 
     # -- status -------------------------------------------------------------------------------
     def status_flags(self) -> dict:
-        """The learner's own statuses, resolved with the monitor's (held_gain: the last update
-        was not adopted and the episode did not converge)."""
-        return {Status.HELD_GAIN: self.safety.last & ~self.converged.cpu()}
-
-    def status(self) -> list[str]:
-        """Each episode's status (see :mod:`torch_msql.learning.status`).
+        """What applies to each episode (status -> ``(batch,)`` bool): the monitor's record, the
+        safety's held_gain (the last update was not adopted and the episode did not converge),
+        the rule's and the guard's; :meth:`status` resolves them once.
 
         Returns
         -------
-        list of Status
-            ``batch`` entries: ok, not_converged, held_gain, rank_deficient, ill_conditioned,
-            diverged or non_finite.
+        dict
+            Status -> ``(batch,)`` bool.
         """
-        return self.monitor.status(self.converged, self.settings.cond_limit, self.status_flags())
+        flags = merge_flags(self.monitor.flags(self.converged, self.settings.cond_limit),
+                            {Status.HELD_GAIN: self.safety.last & ~self.converged.cpu()})
+        flags = merge_flags(flags, self.rule.status_flags(self, flags))
+        return flags if self.guard is None else merge_flags(flags, self.guard.status_flags())
 
-    def status_details(self) -> list[dict]:
+    def status_details(self, verdict: torch.Tensor | None = None) -> list[dict]:
         """Per episode: the status, a one-line message and the numbers behind it.
+
+        Parameters
+        ----------
+        verdict : torch.Tensor, optional
+            ``(batch,)`` bool: the learned gain failed its evaluation (:meth:`status`).
 
         Returns
         -------
@@ -767,9 +795,8 @@ class MultistepQLearner(IterativeLearner):
             number, last dH, signal growth, undetermined directions, ``held``).
         """
         st = self.settings
-        details = self.monitor.details(self.converged, tol=self.tolerance(), cond_limit=st.cond_limit,
-                                       max_iterations=st.max_iterations,
-                                       noise=self.problem.noise is not None, flags=self.status_flags())
+        details = self.monitor.details(self.status(verdict), tol=self.tolerance(), cond_limit=st.cond_limit,
+                                       max_iterations=st.max_iterations, noise=self.problem.noise is not None)
         for b, d in enumerate(details):
             if d["status"] == Status.HELD_GAIN:
                 at_safe = int(self.safety.streak[b]) > MAX_BACKTRACKS
@@ -787,7 +814,20 @@ class MultistepQLearner(IterativeLearner):
                     d["message"] += ("; under the every_step schedule the multistep target is "
                                      "biased (probing inside the windows), so dH need not reach "
                                      "tol: use window_start or bursts")
+        self.rule.describe(self, details)
+        if self.guard is not None:
+            self.guard.describe(details)
         return details
+
+    def result_extras(self) -> dict:
+        """The guard's report for result.json, where there is a guard (:meth:`.guard.Guard.report`).
+
+        Returns
+        -------
+        dict
+            ``{"guard": {...}}`` or ``{}``.
+        """
+        return {} if self.guard is None else {"guard": self.guard.report()}
 
     # -- persistence --------------------------------------------------------------------------
     def relearn(self, mask: torch.Tensor) -> None:
@@ -804,6 +844,7 @@ class MultistepQLearner(IterativeLearner):
         super().relearn(mask)
         if self.kept_rows is not None:
             self.kept_rows.clear(mask)
+        self.rule.relearn(self, mask)
 
     def state_dict(self) -> dict:
         """The learner's whole state, for a checkpoint (tensors and plain values only).
@@ -818,6 +859,9 @@ class MultistepQLearner(IterativeLearner):
               "monitor": self.monitor.state_dict(), "safety": self.safety.state_dict()}
         if self.kept_rows is not None:
             sd["kept_rows"] = self.kept_rows.state_dict()
+        sd.update(self.rule.state_dict())
+        if self.guard is not None:
+            sd.update(self.guard.state_dict())
         return sd
 
     def load_state_dict(self, sd: dict) -> None:
@@ -837,3 +881,6 @@ class MultistepQLearner(IterativeLearner):
             self.safety.load_state_dict(sd["safety"])
         if self.kept_rows is not None and "kept_rows" in sd:
             self.kept_rows.load_state_dict(sd["kept_rows"])
+        self.rule.load_state_dict(sd)
+        if self.guard is not None:
+            self.guard.load_state_dict(sd)

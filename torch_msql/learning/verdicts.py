@@ -11,7 +11,7 @@ from ..formatting import fmt_number as _g
 from .probing import reference_size
 from .status import Status
 
-__all__ = ["evaluation_limits", "flag_unstable_evaluation", "DIVERGENCE_LIMIT"]
+__all__ = ["evaluation_limits", "evaluation_verdicts", "add_verdict_notes", "DIVERGENCE_LIMIT"]
 
 DIVERGENCE_LIMIT = 1e6                 # learners without their own learner.divergence_limit
 
@@ -33,16 +33,35 @@ def evaluation_limits(learner, problem) -> list[float]:
     return (limit * size).tolist()
 
 
-def flag_unstable_evaluation(details: list[dict], tracking_rms: list, limits, *, tracking_rms_star=None,
-                             radius=None, radius_star=None) -> list[dict]:
-    """An ``ok`` episode whose learned gain blows up the noise-free evaluation (tracking RMS not
-    finite or above its limit; ``limits``: one per episode or one for all), or whose closed loop
-    is unstable (spectral ``radius >= 1``) where K*'s is stable, becomes ``diverged``: NaN is
-    never reported as ok. Applies to every learner. Where K* itself blows up the rollout (a
-    discounted optimum need only make sqrt(gamma) radius < 1), the learned gain is not blamed:
-    the status stays and a note says so. ``tracking_rms_star``, ``radius``, ``radius_star``: per
-    episode, optional (None: not checked)."""
-    n = len(details)
+def evaluation_verdicts(tracking_rms: list, limits, *, tracking_rms_star=None, radius=None,
+                        radius_star=None) -> tuple[torch.Tensor, list]:
+    """The verdicts on the learned gains' evaluation, per episode.
+
+    A learned gain that blows up the noise-free evaluation (tracking RMS not finite or above its
+    limit; ``limits``: one per episode or one for all), or whose closed loop is unstable
+    (spectral ``radius >= 1``) where K*'s is stable, fails: its episode is never ``ok`` (the
+    learner's :meth:`~torch_msql.learning.base.IterativeLearner.status` makes an ok one
+    ``diverged``). Applies to every learner. Where K* itself blows up the rollout (a discounted
+    optimum need only make sqrt(gamma) radius < 1), the learned gain is not blamed: only a note
+    says so.
+
+    Parameters
+    ----------
+    tracking_rms : list
+        Per episode, the learned gain's evaluation RMS (None: not finite).
+    limits : float or list
+        The RMS above which it counts as blown up (:func:`evaluation_limits`).
+    tracking_rms_star, radius, radius_star : list, optional
+        Per episode: K*'s RMS, the learned and K*'s closed-loop spectral radii (None: not checked).
+
+    Returns
+    -------
+    failed : torch.Tensor
+        ``(batch,)`` bool: the learned gain failed its evaluation.
+    notes : list
+        Per episode the text for its message, or None.
+    """
+    n = len(tracking_rms)
     limits = list(limits) if isinstance(limits, (list, tuple)) else [limits] * n
     rms_star = tracking_rms_star if tracking_rms_star is not None else [None] * n
     rad = radius if radius is not None else [None] * n
@@ -51,28 +70,36 @@ def flag_unstable_evaluation(details: list[dict], tracking_rms: list, limits, *,
     def blown(v, limit):
         return v is None or not math.isfinite(v) or v > limit
 
-    for d, rms, limit, rs, r, r_star in zip(details, tracking_rms, limits, rms_star, rad, rad_star):
-        note = None
+    failed, notes = torch.zeros(n, dtype=torch.bool), [None] * n
+    for b, (rms, limit, rs, r, r_star) in enumerate(zip(tracking_rms, limits, rms_star, rad, rad_star)):
         if blown(rms, limit):
             if tracking_rms_star is not None and blown(rs, limit):
                 if r_star is not None and r_star < 1.0:     # K* is stable: the plant is at fault
-                    d["message"] += (f"; the noise-free evaluation fails under K* as well (tracking RMS "
-                                     f"{_g(rs)}) though K* stabilizes the model (spectral radius "
-                                     f"{_g(r_star)}): the plant itself gave NaN, Inf or growth there")
+                    notes[b] = (f"the noise-free evaluation fails under K* as well (tracking RMS "
+                                f"{_g(rs)}) though K* stabilizes the model (spectral radius "
+                                f"{_g(r_star)}): the plant itself gave NaN, Inf or growth there")
                 else:
-                    d["message"] += (f"; the noise-free evaluation grows under K* as well (tracking RMS "
-                                     f"{_g(rs)}): the discounted optimum does not stabilize this plant, "
-                                     "only sqrt(gamma) times its closed loop")
+                    notes[b] = (f"the noise-free evaluation grows under K* as well (tracking RMS "
+                                f"{_g(rs)}): the discounted optimum does not stabilize this plant, "
+                                "only sqrt(gamma) times its closed loop")
                 continue
-            note = (f"the learned K does not stabilize the noise-free evaluation rollout "
-                    f"(tracking RMS {_g(rms)})")
+            notes[b] = f"the learned K does not stabilize the noise-free evaluation rollout (tracking RMS {_g(rms)})"
+            failed[b] = True
         elif r is not None and r_star is not None and r >= 1.0 > r_star:
-            note = (f"the learned K leaves the closed loop unstable (spectral radius {_g(r)}, K*'s "
-                    f"{_g(r_star)})")
+            notes[b] = f"the learned K leaves the closed loop unstable (spectral radius {_g(r)}, K*'s {_g(r_star)})"
+            failed[b] = True
+    return failed, notes
+
+
+def add_verdict_notes(details: list[dict], failed: torch.Tensor, notes: list, learned: list) -> list[dict]:
+    """The verdicts' notes in the messages of ``details`` (in place; returned): where the verdict
+    decided the status (``learned[b]``, the learner's own status, was ok), the note is the
+    message; elsewhere it is added to it."""
+    for b, (d, note) in enumerate(zip(details, notes)):
         if note is None:
             continue
-        if d["status"] == Status.OK:
-            d["status"], d["message"] = Status.DIVERGED, note
+        if bool(failed[b]) and learned[b] == Status.OK:
+            d["message"] = note
         else:
             d["message"] += "; " + note
     return details

@@ -21,7 +21,7 @@ from .plant_kinds import build_plant
 from ..learning.base import IterativeLearner
 from ..learning.excitation import check_excitation
 from ..learning.features import check_samples, default_samples
-from ..learning.guard import GuardSettings, guarded
+from ..learning.guard import GuardSettings
 from ..learning.hybrid import HybridLearner
 from ..learning.policy_iteration import PolicyIterationLearner, check_stabilizing
 from ..learning.probing import Probing, relative_scale
@@ -360,13 +360,12 @@ def register(name: str, doc: str, build=None):
     return add if build is None else add(build)
 
 
-def kernel_learner(cls: type, config: dict, problem: TrackingProblem, probing: Probing | None = None):
-    """A learner of the value-iteration family, ``cls(problem, LearnerSettings, probing, H0=, K0=)``,
-    guarded (:mod:`..learning.guard`) under the ``bursts`` schedule."""
+def kernel_learner(cls, config: dict, problem: TrackingProblem, probing: Probing | None = None):
+    """A Q-kernel learner (the driver with a rule), ``cls(problem, LearnerSettings, probing, H0=,
+    K0=)``, guarded (:mod:`..learning.guard`) under the ``bursts`` schedule."""
     H0, K0 = initial_guess(config, problem)
     extra = {}
     if config["learner"]["exploration"]["schedule"] == "bursts":
-        cls = guarded(cls)
         extra["guard_bound"] = guard_settings(config).bound(problem)
     probing = probing if probing is not None else build_probing(config, problem)
     return cls(problem, learner_settings(config), probing, H0=H0, K0=K0, **extra)

@@ -39,7 +39,7 @@ from torch.utils.tensorboard import SummaryWriter
 from .build import build_learner, build_probing, build_problem
 from .plant_kinds import black_box_kinds, config_period
 from .config import resolve_config
-from .result import cost_fields, internal_model_fields, tracking_fields
+from .result import cost_fields, result_fields, tracking_fields
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .limits import check_data_size
 from ..errors import ConfigError
@@ -205,9 +205,11 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
     false_alarms = [e for e in events if e["event"] == "detected" and e["sample"] < at]
     relearned = [e for e in events if e["event"] in ("learned", "learning_stopped") and e["sample"] > at]
     recover = relearned[0]["sample"] if relearned and detected else None
-    result = {
-        "name": config["name"], "method": config["learner"]["method"],
-        "schedule": config["learner"]["exploration"]["schedule"], "episodes": before.batch,
+    # the one builder's fields, judged on the plant after the step (result.Result reads them), then
+    # what is online's own: the events, the phases, the detection and both optima
+    result = result_fields(config, after, truth_after, learner, history, "finished", wall, evaluate=False,
+                           source="plant")
+    result.update({
         "plant_after": oc["plant_after"], "step_at": at, "steps": oc["steps"],
         "sampling_period_s": T, "threshold": oc["threshold"], "detector_window": oc["window"],
         "events": events, "phases": [list(p) for p in phases],
@@ -217,20 +219,15 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
         "detection_delay_samples": detected[0]["sample"] - at if detected else None,
         "recovery_samples": recover - at if recover is not None else None,
         "recovery_s": (recover - at) * T if recover is not None and T else None,
-        "K": _floats(learner.K), "K_star_before": _floats(truth_before.K),
-        "K_star_after": _floats(truth_after.K),
+        "K_star_before": _floats(truth_before.K), "K_star_after": _floats(truth_after.K),
         "K_error_after": _floats(_max_abs(learner.K, truth_after.K)),
         "H_error_after": _floats(_max_abs(learner.H, truth_after.H)),
         # what the final gain costs on the plant after the step (null: infinite), and its stability there
         **{f"{key}_after": value for key, value in cost_fields(after, learner.K, truth_after, full=False).items()},
-        "status": learner.status(), "history": history,
         "detector_armed": armed.tolist(),
-        "formulation": config["cost"].get("formulation", "lqt"),
         "tracking_after": tracking_fields(after, learner.K, truth_after),
-        "internal_model": internal_model_fields(after),
-        **learner.result_extras(),
         "wall_time_s": wall,
-    }
+    })
     atomic_write_json(run_dir / "result.json", result)
     arrays = trace.arrays()
     T_run = arrays["e"].shape[1]

@@ -24,7 +24,7 @@ from ..errors import MsqlInputError
 from ..formatting import JsonRecord, json_floats as _floats
 from ..learning.base import max_abs_error as _max_abs
 from ..learning.status import Status
-from ..learning.verdicts import evaluation_limits, flag_unstable_evaluation
+from ..learning.verdicts import add_verdict_notes, evaluation_limits, evaluation_verdicts
 from ..system.control_io import ControllerMatrices, controller_matrices, controller_to_control
 from ..system.evaluation import closed_loop_radius, evaluation_rms
 from ..system.fused import subproblem
@@ -187,8 +187,7 @@ def result_fields(config: dict, problem, truth, learner, history: list, run_stat
     the config's); ``source``: where the truth comes from (default from the config).
     """
     ev = config["evaluation"]
-    details = learner.status_details()
-    evaluation = None
+    evaluation, failed, notes = None, None, None
     # the closed-loop radius needs a model: the plant's own, or validation's (else None)
     model = model_problem(problem) if problem is not None else None
     learned = cost.radius(learner.K) if cost is not None else None
@@ -208,9 +207,11 @@ def result_fields(config: dict, problem, truth, learner, history: list, run_stat
                       "tracking_rms_star": rms_star}
         # a learned gain that blows up the rollout or the loop is never ok, whichever learner
         # learned it; where K* blows it up too, the plant is to blame, not the learner
-        details = flag_unstable_evaluation(
-            details, rms, evaluation_limits(learner, problem), tracking_rms_star=rms_star,
-            radius=radius, radius_star=radius_star)
+        failed, notes = evaluation_verdicts(rms, evaluation_limits(learner, problem), tracking_rms_star=rms_star,
+                                            radius=radius, radius_star=radius_star)
+    details = learner.status_details(verdict=failed)
+    if notes is not None:
+        add_verdict_notes(details, failed, notes, learner.status())
     monitor = learner.monitor
     H_det = monitor.determined_error(learner.H, truth.H) if monitor is not None and truth is not None else None
     fields = {
