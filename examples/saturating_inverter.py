@@ -73,19 +73,16 @@ CONFIG = {
 
 def main(argv=None) -> int:
     sys.path.insert(0, str(HERE))                    # plant.env names this module
-    from torch_msql import figures
-    from torch_msql.run.build import build_problem
-    from torch_msql.run.config import apply_overrides
-    from torch_msql.run.experiment import run_experiment
-    from torch_msql.system.evaluation import rollout
     import matplotlib.pyplot as plt
     import torch
+
+    import torch_msql as tm
+    from torch_msql import figures
 
     args = _parser().parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    config = apply_overrides(CONFIG, args.overrides)
-    result = run_experiment(config, root=args.runs, echo=True)     # a fresh run folder
+    result = tm.run_config(CONFIG, root=args.runs, overrides=args.overrides, echo=True).fields   # a fresh run folder
 
     K = np.array(result["K"])[:, 0]                  # (episodes, nzp)
     K_star = np.array(result["K_star"])[:, 0]
@@ -99,11 +96,11 @@ def main(argv=None) -> int:
         print(f"K learned, v_dc = {v:g} V:", np.array2string(K[b], precision=5))
 
     # the last two periods of the noise-free evaluation on the saturating plant, tightest bus
-    problem = build_problem(config)
-    steps, b = config["evaluation"]["steps"], len(BUS) - 1
-    runs = {name: rollout(problem, torch.tensor(np.array(result[key]), dtype=torch.float64), steps)
+    problem = tm.problem_from_config(CONFIG, args.overrides)
+    steps, b = result["evaluation"]["steps"], len(BUS) - 1
+    runs = {name: tm.rollout(problem, torch.tensor(np.array(result[key]), dtype=torch.float64), steps)
             for name, key in (("learned K", "K"), ("K* of the linearization", "K_star"))}
-    T = config["plant"]["kwargs"][b].get("T", 1e-4)
+    T = CONFIG["plant"]["kwargs"][b].get("T", 1e-4)          # the env's period (its default)
     t = np.arange(steps) * T
     keep = t >= t[-1] - 0.04
     with plt.rc_context(figures.STYLE):

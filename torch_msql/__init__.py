@@ -36,11 +36,12 @@ from .system.reconstruction import Window, WindowedReconstruction, observability
 from .learning.status import Status
 from .system.riccati import GroundTruth, ground_truth
 from .run.export import controller_from_result
+from .run.configured import problem_from_config, run_config
 from .run.learn import learn
 from .run.result import Result
 
 __all__ = [
-    "learn", "Result",
+    "learn", "Result", "run_config", "problem_from_config",
     "ConfigError", "MsqlInputError", "NumericalError", "PlantError", "RiccatiError",
     "Exosystem", "LinearPlant", "zero_order_hold", "TrackingProblem", "LoopState",
     "Plant", "BlackBoxPlant", "LinearSimulator", "controller_from_result",

@@ -187,3 +187,32 @@ def test_the_controller_of_a_sampled_plant_has_its_period():
     assert result.controller(1).dt == pytest.approx(1e-4)
     with pytest.raises(MsqlInputError, match="neither its problem"):
         tm.Result(result.fields).controller()
+
+
+# -- tm.run_config and tm.problem_from_config: a config from Python, as the command line runs it --
+def test_run_config_is_the_train_command_from_python(tmp_path):
+    """The config's K* (scipy's DARE, independent of the run) is reached, the Result is the run
+    folder's (the same fields as result.json), and the overrides are the command line's --set."""
+    result = tm.run_config(CONFIG, tmp_path / "run", overrides=["learner.max_iterations=40"])
+    written = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert result.fields == written and written["status"] == ["ok"]
+    problem = tm.problem_from_config(CONFIG)
+    assert problem.batch == 1 and problem.window == 2      # (A, C) has observability index 2: C, CA
+    K_star = scipy_window_gain(tm.LinearPlant(A, B, C), tm.Exosystem.sinusoid(0.05, 1.0, 0.0, 1.0), 1.0, 0.1, 0.9,
+                               problem.window)[1]
+    assert np.abs(result.K - K_star).max() <= 1e-6 * np.abs(K_star).max()
+
+
+def test_run_config_refused_leaves_no_folder(tmp_path):
+    """A plant refused once the config resolves (window shorter than the observability index)
+    gets the config's one-line error, and the run folder it would have made is not left."""
+    with pytest.raises(MsqlInputError, match="learner.window"):
+        tm.run_config(CONFIG, root=tmp_path / "runs", overrides={"learner.window": 1})
+    assert not any((tmp_path / "runs").iterdir())
+
+
+def test_the_examples_use_the_public_api_only():
+    """examples/ imports torch_msql's public names (and its figures), never the run.* internals."""
+    for path in (ROOT / "examples").glob("*.py"):
+        text = path.read_text(encoding="utf-8")
+        assert not re.search(r"torch_msql\.(run|learning|system|baselines|studies)\b", text), path
