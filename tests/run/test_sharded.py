@@ -312,3 +312,66 @@ def test_chunked_table_keeps_columns_a_later_chunk_first_has(tmp_path):
     assert table["status_detail.held"] == [None, None, None, 4]
     assert table["iterations"] == [3.0, 3.0, 2.0, 3.5]
     assert table["episode"] == [0, 1, 2, 3]
+
+
+def _list_paths(value, n: int, path: str = "") -> tuple[set, set]:
+    """``(episode_paths, record_paths)``: the dotted paths of the lists of ``n`` entries in a
+    result (three episodes, two iterations: no other list of the results has three entries at
+    those paths), and, for the lists of per-iteration records, ``"list.field"`` of their fields
+    with ``n`` entries."""
+    from torch_msql.run.result import ITERATION_RECORDS
+    episodes, records = set(), set()
+    if isinstance(value, dict):
+        for key, item in value.items():
+            e, r = _list_paths(item, n, f"{path}.{key}" if path else key)
+            episodes |= e
+            records |= r
+    elif isinstance(value, list) and path in ITERATION_RECORDS:
+        for record in value:
+            records |= {f"{path}.{k}" for k, v in record.items() if isinstance(v, list) and len(v) == n}
+    elif isinstance(value, list) and len(value) == n:
+        episodes.add(path)
+    return episodes, records
+
+
+@pytest.mark.slow
+def test_the_declared_per_episode_fields_are_those_every_method_writes(tmp_path):
+    """What the shard merge concatenates (result.EPISODE_FIELDS and the records' fields) is exactly
+    what the runs write per episode, for every method, the guard, the servo formulation and a
+    Gymnasium plant with a validation model: nothing per episode is left undeclared (it would be
+    listed per piece), and nothing declared is of another length."""
+    from torch_msql.run.result import EPISODE_FIELDS, ITERATION_RECORDS
+    sys.path.insert(0, str(ROOT / "examples"))
+    import saturating_inverter
+    common = ["learner.max_iterations=2", "logging.tensorboard=false", "evaluation.steps=200"]
+    three = ["plant.Ro=[45.0, 50.0, 55.0]"]
+    runs = [("ro_sweep.yaml", three), ("paper_policy_iteration.yaml", three), ("hybrid_gamma099.yaml", three),
+            ("paper_identify.yaml", three), ("bptt.yaml", three), ("critic.yaml", three),
+            ("bursts.yaml", ["cost.gamma=[0.009, 0.5, 0.9]"]), ("servo.yaml", three),
+            (saturating_inverter.CONFIG, [])]
+    seen_episodes, seen_records = set(), set()
+    for i, (config, extra) in enumerate(runs):
+        config = load_config(ROOT / "configs" / config) if isinstance(config, str) else config
+        result = run_experiment(apply_overrides(config, common + extra), tmp_path / str(i), echo=False)
+        assert result["episodes"] == 3 and len(result["history"]) == 2
+        episodes, records = _list_paths(result, 3)
+        assert episodes <= EPISODE_FIELDS, (config.get("name"), episodes - EPISODE_FIELDS)
+        declared = {p for p in EPISODE_FIELDS if _present(result, p)}
+        assert declared <= episodes, (config.get("name"), declared - episodes)
+        for path in records:
+            head, field = path.rsplit(".", 1)
+            assert ITERATION_RECORDS[head] is None or field in ITERATION_RECORDS[head], path
+        seen_episodes |= episodes
+        seen_records |= records
+    assert seen_episodes == EPISODE_FIELDS      # every declared field is written by some run
+    assert {p.rsplit(".", 1)[1] for p in seen_records if p.startswith("history.")} == ITERATION_RECORDS["history"]
+
+
+def _present(result: dict, path: str) -> bool:
+    """The field at the dotted ``path`` exists and is not None."""
+    value = result
+    for part in path.split("."):
+        if not isinstance(value, dict) or value.get(part) is None:
+            return False
+        value = value[part]
+    return True

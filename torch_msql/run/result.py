@@ -32,7 +32,8 @@ from ..system.policy_cost import CostReport, LoopMaps, cost_report, initial_mome
 from ..system.protocol import model_problem
 from ..system.tracking import tracking_ratio
 
-__all__ = ["Result", "Truth", "result_fields", "history_record", "IterationCost", "cost_fields",
+__all__ = ["Result", "Truth", "result_fields", "merge_result_fields", "EPISODE_FIELDS",
+           "history_record", "IterationCost", "cost_fields",
            "tracking_fields", "internal_model_fields", "TIMING_FIELDS", "COST_INITIAL_STATE"]
 
 # result.json fields that measure time; everything else is bit-identical for the same config
@@ -246,6 +247,94 @@ def result_fields(config: dict, problem, truth, learner, history: list, run_stat
     }
     fields.update(learner.result_extras())
     return fields
+
+
+# -- which fields are per episode, and the merge of pieces ---------------------------------------
+# result.json's fields with one entry per episode, in episode order, as result_fields builds them
+# (dotted paths into its sections; a learner's own section under its name): a shard merge
+# concatenates exactly these. Every other field must agree across the pieces (else it is listed
+# per piece). tests/run/test_sharded.py checks the list against the results of every method.
+EPISODE_FIELDS = frozenset({
+    "H", "K", "H_star", "K_star", "H_error", "H_error_determined", "K_error", "excess_cost",
+    "closed_loop_stable", "converged", "status", "status_detail", "iterations", "transitions",
+    "riccati_residual", "policy_cost.cost", "policy_cost.cost_star", "policy_cost.finite",
+    "closed_loop_radius.learned", "closed_loop_radius.optimal",
+    "evaluation.tracking_rms", "evaluation.tracking_rms_star", "tracking.ratio", "tracking.ratio_star",
+    "internal_model.a", "internal_model.Cr",
+    "validation_check.residual", "validation_check.best_linear_residual", "validation_check.noise_bound",
+    "validation_check.mismatch",
+    "guard.bound", "guard.tripped", "guard.tripped_at_iteration", "guard.peak_output", "guard.K_safe",
+    "guard.K_tripped", "bptt.plant_steps", "bptt.loss",
+})
+# Lists of per-iteration records, and the fields of a record that are per episode (None: all of
+# its lists); a piece that stopped earlier gives None for its episodes in the later records.
+ITERATION_RECORDS = {
+    "history": frozenset({"dH", "H_error", "K_error", "excess_cost", "closed_loop_stable", "rank", "cond",
+                          "phase", "admissible", "admissibility_margin"}),
+    "critic.losses": None,
+}
+# Fields of the whole run that add up or take the largest over the pieces.
+_SUMMED, _LARGEST = {"episodes", "learn_time_s"}, {"iteration"}
+
+
+def _per_piece(values: list):
+    """One value where all pieces agree, else the list of the pieces' values."""
+    return values[0] if all(v == values[0] for v in values) else values
+
+
+def _merge_records(histories: list, sizes: list[int], fields: frozenset | None) -> list[dict]:
+    merged = []
+    for j in range(max((len(h) for h in histories), default=0)):
+        template = next(h[j] for h in histories if j < len(h))
+        per_episode = set(template) if fields is None else fields & set(template)
+        records = [h[j] if j < len(h) else {k: [None] * n if k in per_episode else v for k, v in template.items()}
+                   for h, n in zip(histories, sizes)]
+        merged.append({k: [x for r in records for x in r[k]] if k in per_episode and
+                       all(isinstance(r[k], list) for r in records) else _per_piece([r[k] for r in records])
+                       for k in template})
+    return merged
+
+
+def _merge_at(path: str, values: list, sizes: list[int]):
+    if path in ITERATION_RECORDS and all(isinstance(v, list) for v in values):
+        return _merge_records(values, sizes, ITERATION_RECORDS[path])
+    if path in EPISODE_FIELDS and all(isinstance(v, list) for v in values):
+        if [len(v) for v in values] != list(sizes):
+            raise MsqlInputError(f"result.json of the pieces: {path} has {[len(v) for v in values]} entries where "
+                                 f"the pieces have {list(sizes)} episodes")
+        return [x for v in values for x in v]
+    if all(isinstance(v, dict) for v in values) and len({tuple(v) for v in values}) == 1:
+        return {k: _merge_at(f"{path}.{k}" if path else k, [v[k] for v in values], sizes) for k in values[0]}
+    return _per_piece(values)
+
+
+def merge_result_fields(results: list[dict], sizes: list[int]) -> dict:
+    """result.json of a run from those of its pieces (shards, chunks), in global episode order.
+
+    Parameters
+    ----------
+    results : list of dict
+        Each piece's result.json fields, in episode order.
+    sizes : list of int
+        Each piece's episodes.
+
+    Returns
+    -------
+    dict
+        The fields of the whole run: the per-episode fields (:data:`EPISODE_FIELDS`, and those
+        of the per-iteration records) concatenated, ``episodes`` and ``learn_time_s`` summed,
+        ``iteration`` the largest, every other field kept where the pieces agree.
+    """
+    merged = {}
+    for key in results[0]:
+        values = [r.get(key) for r in results]
+        if key in _SUMMED:
+            merged[key] = sum(sizes) if key == "episodes" else sum(values)   # learn_time_s: CPU seconds
+        elif key in _LARGEST:
+            merged[key] = max(values)
+        else:
+            merged[key] = _merge_at(key, values, sizes)
+    return merged
 
 
 # -- the typed view ----------------------------------------------------------------------------

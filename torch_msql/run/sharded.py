@@ -48,6 +48,7 @@ from .checkpoint import CHECKPOINT
 from .episodes import check_cuttable, split_range
 from .exits import INTERRUPTS, Interrupted, signal_name
 from .experiment import RunInterrupted, run_experiment
+from .result import merge_result_fields
 from .scalars import ScalarLogger
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from .summary import format_summary
@@ -316,48 +317,10 @@ def _merge(config: dict, run_dir: Path, scale: ScaleOut, total: int, wall: float
     return result
 
 
-def _merge_value(values: list, sizes: list[int]):
-    """Per-episode lists (one entry per episode of each piece) concatenated, dicts merged by key,
-    anything else kept where all pieces agree and else listed per piece."""
-    if all(isinstance(v, list) and len(v) == n for v, n in zip(values, sizes)):
-        return [x for v in values for x in v]
-    if all(isinstance(v, dict) for v in values) and len({tuple(v) for v in values}) == 1:
-        return {k: _merge_value([v[k] for v in values], sizes) for k in values[0]}
-    if all(v == values[0] for v in values):
-        return values[0]
-    return values
-
-
-def _merge_history(histories: list[list[dict]], sizes: list[int]) -> list[dict]:
-    """Iteration j of the sweep: each piece's record j; a piece that had already stopped gives
-    None for its episodes (a single process would have carried them along, frozen)."""
-    merged = []
-    for j in range(max((len(h) for h in histories), default=0)):
-        present = [h[j] for h in histories if j < len(h)]
-        template = present[0]
-        records = [h[j] if j < len(h) else {k: ([None] * n if isinstance(v, list) else v)
-                                             for k, v in template.items()}
-                   for h, n in zip(histories, sizes)]
-        merged.append(_merge_value(records, sizes))
-    return merged
-
-
 def merge_results(results: list[dict], sizes: list[int]) -> dict:
-    """The result.json of the whole sweep from those of its pieces, in global episode order."""
-    merged = {}
-    for key in results[0]:
-        values = [r.get(key) for r in results]
-        if key == "history":
-            merged[key] = _merge_history(values, sizes)
-        elif key == "episodes":
-            merged[key] = sum(sizes)
-        elif key == "iteration":
-            merged[key] = max(values)
-        elif key == "learn_time_s":
-            merged[key] = sum(values)         # CPU seconds of learning, all pieces together
-        else:
-            merged[key] = _merge_value(values, sizes)
-    return merged
+    """The result.json of the whole sweep from those of its pieces, in global episode order
+    (:func:`.result.merge_result_fields`: the Result type says which fields are per episode)."""
+    return merge_result_fields(results, sizes)
 
 
 def _log_merged(run_dir: Path, config: dict, result: dict) -> None:
