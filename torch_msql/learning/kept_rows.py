@@ -34,9 +34,10 @@ import torch
 from ..errors import ConfigError
 from .features import kernel_to_theta, num_features, quadratic_features
 from .identifiability import Invariants, exact_invariants
+from .lstsq import equilibrated_constraints, rank_cutoff
 from .rollouts import Transitions
 
-__all__ = ["RowBlock", "KeptRows", "parse_reuse", "reuse_window", "check_reuse", "REUSE_CHOICES"]
+__all__ = ["RowBlock", "KeptRows", "parse_reuse", "reuse_window", "check_reuse", "sweep_map", "REUSE_CHOICES"]
 
 REUSE_CHOICES = "all, none, auto or window N (a positive integer N: the last N collections)"
 
@@ -218,3 +219,25 @@ def target_kernel(H: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     Hpp, Hpu, Huu = H[:, :-m, :-m], H[:, :-m, -m:], H[:, -m:, -m:]
     HpuK = Hpu @ K
     return Hpp - HpuK - HpuK.transpose(-1, -2) + K.transpose(-1, -2) @ Huu @ K
+
+
+def sweep_map(kept: KeptRows, constraints: torch.Tensor, rank_rtol: float | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(X (batch, f, f), cond (batch,))``: theta = X Q'Y solves the kept rows' least squares
+    (unscaled coordinates), from one SVD of the equilibrated factor with the invariants
+    ``constraints (batch, f, e)``; ``rank_rtol``: as ``LearnerSettings.rank_rtol``."""
+    R, rows = kept.rows.R[..., :kept.rows.R.shape[1]], kept.rows
+    f = R.shape[-1]
+    col_max = rows.col_max
+    finite = torch.isfinite(col_max).all(-1) & torch.isfinite(R).flatten(1).all(-1)
+    keep = finite.reshape(-1, 1, 1)
+    col_scale = torch.where(finite.unsqueeze(-1) & (col_max > 0), col_max, torch.ones_like(col_max))
+    M = torch.cat([R / col_scale.unsqueeze(1), equilibrated_constraints(constraints, col_scale)], 1)
+    M = torch.where(keep, M, torch.zeros_like(M))
+    U, s, Vh = torch.linalg.svd(M, full_matrices=False)
+    cut = rank_cutoff(s, rows.rows + constraints.shape[-1], f, rank_rtol)
+    kept_s = s > cut
+    inv = torch.where(kept_s, 1.0 / s.clamp_min(torch.finfo(s.dtype).tiny), torch.zeros_like(s))
+    X = (Vh.transpose(-1, -2) * inv.unsqueeze(-2)) @ U[:, :f].transpose(-1, -2) / col_scale.unsqueeze(-1)
+    X = torch.where(keep, X, torch.full_like(X, float("nan")))
+    low = torch.gather(s, -1, (kept_s.sum(-1) - 1).clamp_min(0).unsqueeze(-1))[..., 0]
+    return X, s[..., 0] / low.clamp_min(torch.finfo(s.dtype).tiny)

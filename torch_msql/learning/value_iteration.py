@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import dataclasses
-from dataclasses import dataclass
 
 import torch
 
@@ -35,8 +34,8 @@ from .identifiability import (Invariants, exact_invariants, exosystem_invariants
 from .instruments import instrumental_system, instruments
 from . import active as active_mod
 from .active import ActiveSubset, scatter_result
-from .kept_rows import KeptRows, check_reuse, reuse_window, target_kernel
-from .lstsq import MAX_WEAK, LstsqResult, equilibrated_constraints, rank_cutoff, solve_bellman_lstsq, weakest_of
+from .kept_rows import KeptRows, check_reuse, reuse_window, sweep_map, target_kernel
+from .lstsq import MAX_WEAK, LstsqResult, solve_bellman_lstsq, weakest_of
 from ..system.fused import fusable
 from ..system.problem import TrackingProblem
 from .probing import Probing
@@ -49,6 +48,7 @@ from .rules import UpdateRule, ValueIteration
 from .status import Status, merge_flags, message
 
 from .base import IterationInfo, IterativeLearner, max_abs
+from .settings import LearnerSettings
 
 __all__ = ["LearnerSettings", "MultistepQLearner", "TOL_EPS"]
 
@@ -65,91 +65,6 @@ SWEEP_TOL = 1e-2
 # Below float64, an iteration whose K is resolved only to worse than this (relative) is not used:
 # a gain that far off can destabilize the plant, and float64 resolves the same data.
 UNRESOLVED = 0.1
-
-
-@dataclass
-class LearnerSettings:
-    """Settings of the iterative learners (see the README's config reference).
-
-    The fields are the config's ``learner`` keys of the same names (``schedule``, ``lead`` and
-    ``segment``: of ``learner.exploration``).
-
-    Attributes
-    ----------
-    beta : float
-        The step-size rule ``N_j = 1 + floor(beta sqrt(j))`` (eq. 30); 0: one-step value iteration.
-    samples : int or None
-        Least-squares rows per iteration per episode. None: the paper's 30 where they determine
-        the unknowns, else the unknowns plus 10 (``features.default_samples``, filled in by the
-        learner).
-    max_iterations : int
-        The iteration limit.
-    tol : float
-        Stop an episode when ``max|H^(j+1) - H^j| <= tol max|H^(j+1)|`` (on the part of H the
-        data determine; never below what the dtype can reach).
-    schedule : str
-        Where probing enters: ``window_start``, ``every_step`` or ``bursts``
-        (:mod:`.rollouts`).
-    rank_rtol : float or None
-        None: lost rank from precision (eps max(rows, f) s_max of the scaled features); a number
-        overrides it with rank_rtol s_max.
-    cond_limit : float
-        Condition number of the scaled features above which an episode is flagged
-        ``ill_conditioned``.
-    divergence_limit : float
-        An episode whose measured signals exceed divergence_limit times their size after the
-        warm-up is flagged diverged and frozen (instead of running on to Inf).
-    restart : bool
-        window_start only: start each iteration's behaviour trajectory afresh from x0 and w0,
-        and cut it into pieces of ``segment`` rows restarted from x0. The rows are rollouts of
-        their own anyway; restarting keeps an intermediate destabilizing policy from compounding
-        over iterations (SPEC section 6) and a decaying reference from dying out.
-    lead : int or None
-        bursts only: probed steps before each window's first action (None: N, the window).
-    segment : int or None
-        window_start with restart only: rows per behaviour trajectory, restarted from x0 between
-        (None: automatic, see :meth:`MultistepQLearner.segment`; 0: one trajectory per iteration).
-    estimator : str
-        ``lstsq``: least squares on the rows; ``iv``: instrumental variables (:mod:`.instruments`),
-        consistent under measurement noise.
-    reuse : str
-        One-step value iteration only (beta 0, :mod:`.kept_rows`): keep the rows of every
-        collection (``all``), of the last N (``window N``) or none (``none``); with kept rows each
-        collection is followed by sweeps to the fixed point on them. ``auto``: all where that is
-        exact, none elsewhere.
-    """
-
-    beta: float = 4.0
-    # None: the paper's 30 where they determine the unknowns, else the unknowns plus 10
-    # (features.default_samples, filled in by the learner)
-    samples: int | None = None
-    max_iterations: int = 50
-    tol: float = 1e-10
-    schedule: str = "window_start"
-    # None: lost rank from precision (eps max(rows, f) s_max of the scaled features); a number
-    # overrides it with rank_rtol s_max.
-    rank_rtol: float | None = None
-    cond_limit: float = 1e12
-    # An episode whose measured signals exceed divergence_limit times their size after the
-    # warm-up is flagged diverged and frozen (instead of running on to Inf).
-    divergence_limit: float = 1e6
-    # window_start only: start each iteration's behaviour trajectory afresh from x0 and w0,
-    # and cut it into pieces of ``segment`` rows restarted from x0. The rows are rollouts of
-    # their own anyway; restarting keeps an intermediate destabilizing policy from compounding
-    # over iterations (SPEC section 6) and a decaying reference from dying out.
-    restart: bool = True
-    # bursts only: probed steps before each window's first action (None: N, the window).
-    lead: int | None = None
-    # window_start with restart only: rows per behaviour trajectory, restarted from x0 between
-    # (None: automatic, see MultistepQLearner.segment; 0: one trajectory per iteration).
-    segment: int | None = None
-    # lstsq: least squares on the rows; iv: instrumental variables (.instruments), consistent
-    # under measurement noise.
-    estimator: str = "lstsq"
-    # one-step value iteration only (beta 0, .kept_rows): keep the rows of every collection
-    # ("all"), of the last N ("window N") or none; with kept rows each collection is followed by
-    # sweeps to the fixed point on them. auto: all where that is exact, none elsewhere.
-    reuse: str = "none"
 
 
 class MultistepQLearner(IterativeLearner):
@@ -432,7 +347,7 @@ class MultistepQLearner(IterativeLearner):
         returned and its diagnostics are those of an ordinary solve at the last sweep's target."""
         kept, m, l = self.kept_rows, self.problem.plant.ninputs, self.problem.nz
         inv = kept.invariants(self.exo_invariants)
-        X, cond = self._sweep_map(kept, inv.basis)
+        X, cond = sweep_map(kept, inv.basis, self.settings.rank_rtol)
         tol = torch.clamp(torch.finfo(self.H.dtype).eps * cond, min=self.tolerance())
         # theta = X Q'Y = X c + gamma X P theta_p(G): the products with X once per collection
         f = X.shape[-1]
@@ -458,26 +373,6 @@ class MultistepQLearner(IterativeLearner):
             if not bool(sweeping.any()):
                 break
         return self.solve_kept(kept, H, K)
-
-    def _sweep_map(self, kept: KeptRows, constraints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(X (batch, f, f), cond (batch,))``: theta = X Q'Y solves the kept rows' least squares
-        (unscaled coordinates), from one SVD of the equilibrated factor with the invariants."""
-        R, rows = kept.rows.R[..., :kept.rows.R.shape[1]], kept.rows
-        f = R.shape[-1]
-        col_max = rows.col_max
-        finite = torch.isfinite(col_max).all(-1) & torch.isfinite(R).flatten(1).all(-1)
-        keep = finite.reshape(-1, 1, 1)
-        col_scale = torch.where(finite.unsqueeze(-1) & (col_max > 0), col_max, torch.ones_like(col_max))
-        M = torch.cat([R / col_scale.unsqueeze(1), equilibrated_constraints(constraints, col_scale)], 1)
-        M = torch.where(keep, M, torch.zeros_like(M))
-        U, s, Vh = torch.linalg.svd(M, full_matrices=False)
-        cut = rank_cutoff(s, rows.rows + constraints.shape[-1], f, self.settings.rank_rtol)
-        kept_s = s > cut
-        inv = torch.where(kept_s, 1.0 / s.clamp_min(torch.finfo(s.dtype).tiny), torch.zeros_like(s))
-        X = (Vh.transpose(-1, -2) * inv.unsqueeze(-2)) @ U[:, :f].transpose(-1, -2) / col_scale.unsqueeze(-1)
-        X = torch.where(keep, X, torch.full_like(X, float("nan")))
-        low = torch.gather(s, -1, (kept_s.sum(-1) - 1).clamp_min(0).unsqueeze(-1))[..., 0]
-        return X, s[..., 0] / low.clamp_min(torch.finfo(s.dtype).tiny)
 
     def undetermined(self, res: LstsqResult) -> torch.Tensor:
         """``(batch, f, e)``, e <= f: the exact invariants and the lost rank of the last solve
