@@ -229,21 +229,9 @@ class MultistepQLearner(IterativeLearner):
         return st.segment if st.segment is not None else default_segment(self.problem)
 
     def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
-        """The rule's least-squares system for the current H and K (value iteration: eq. 31-33).
-
-        Parameters
-        ----------
-        data : Transitions
-            The rows: ``z (batch, rows, l)``, ``cost (batch, rows)``, ``zp_end (batch, rows, nzp)``,
-            ``discount (batch,)``.
-
-        Returns
-        -------
-        Phi : torch.Tensor
-            ``(batch, rows, f)``, ``f = l(l+1)/2``: the quadratic features of z.
-        Y : torch.Tensor
-            ``(batch, rows)``: the targets.
-        """
+        """The rule's least-squares system ``(Phi (batch, rows, f), Y (batch, rows))`` of the rows
+        ``data`` for the current H and K (value iteration: eq. 31-33,
+        :func:`.rules.value_iteration_targets`)."""
         return self.rule.targets(self, data)
 
     def tolerance(self) -> float:
