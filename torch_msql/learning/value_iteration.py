@@ -229,9 +229,21 @@ class MultistepQLearner(IterativeLearner):
         return st.segment if st.segment is not None else default_segment(self.problem)
 
     def targets(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
-        """The rule's least-squares system ``(Phi (batch, rows, f), Y (batch, rows))`` of the rows
-        ``data`` for the current H and K (value iteration: eq. 31-33,
-        :func:`.rules.value_iteration_targets`)."""
+        """The rule's least-squares system for the current H and K (value iteration: eq. 31-33,
+        :func:`.rules.value_iteration_targets`).
+
+        Parameters
+        ----------
+        data : Transitions
+            The rows and the pieces of their targets, batch first.
+
+        Returns
+        -------
+        Phi : torch.Tensor
+            ``(batch, rows, f)``: the features the rule regresses on.
+        Y : torch.Tensor
+            ``(batch, rows)``: its targets.
+        """
         return self.rule.targets(self, data)
 
     def tolerance(self) -> float:
