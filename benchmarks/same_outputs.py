@@ -42,6 +42,10 @@ CASES = {
     "one_step_noise": ("configs/paper_gamma09.yaml", ["learner.beta=0", "noise.measurement=[0.001,0.001]",
                                                       "learner.samples=200", "learner.max_iterations=6"], None),
 }
+# and every other shipped config as it is
+CASES.update({path.stem: (f"configs/{path.name}", [], None) for path in sorted((ROOT / "configs").glob("*.yaml"))
+              if not any(case[0] == f"configs/{path.name}" and not case[1] and case[2] is None
+                         for case in CASES.values())})
 
 WORKER = """
 import sys, torch
