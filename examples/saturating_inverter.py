@@ -75,6 +75,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(HERE))                    # plant.env names this module
     import matplotlib.pyplot as plt
     import torch
+    import yaml
 
     import torch_msql as tm
     from torch_msql import figures
@@ -82,7 +83,9 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    result = tm.run_config(CONFIG, root=args.runs, overrides=args.overrides, echo=True).fields   # a fresh run folder
+    run = tm.run_config(CONFIG, root=args.runs, overrides=args.overrides, echo=True)   # a fresh run folder
+    result = run.fields
+    config = yaml.safe_load((run.run_dir / "config.yaml").read_text())   # the config as resolved, --set included
 
     K = np.array(result["K"])[:, 0]                  # (episodes, nzp)
     K_star = np.array(result["K_star"])[:, 0]
@@ -96,19 +99,19 @@ def main(argv=None) -> int:
         print(f"K learned, v_dc = {v:g} V:", np.array2string(K[b], precision=5))
 
     # the last two periods of the noise-free evaluation on the saturating plant, tightest bus
-    problem = tm.problem_from_config(CONFIG, args.overrides)
+    problem = tm.problem_from_config(config)
     steps, b = result["evaluation"]["steps"], len(BUS) - 1
     runs = {name: tm.rollout(problem, torch.tensor(np.array(result[key]), dtype=torch.float64), steps)
             for name, key in (("learned K", "K"), ("K* of the linearization", "K_star"))}
-    T = CONFIG["plant"]["kwargs"][b].get("T", 1e-4)          # the env's period (its default)
+    T = config["plant"]["kwargs"][b].get("T", 1e-4)          # the env's period (its default)
     t = np.arange(steps) * T
     keep = t >= t[-1] - 0.04
     with plt.rc_context(figures.STYLE):
         fig, (ax_y, ax_u) = plt.subplots(1, 2, figsize=figures.SIZE, constrained_layout=True)
         ax_y.plot(t[keep], runs["learned K"].r[b, keep, 0].numpy(), "k:", lw=1.2, label="reference r")
-        for (name, run), style in zip(runs.items(), ("C0-", "C3--")):
-            ax_y.plot(t[keep], run.y[b, keep, 0].numpy(), style, lw=1.0, label=name)
-            ax_u.plot(t[keep], run.u[b, keep, 0].numpy(), style, lw=1.0, label=name)    # as applied
+        for (name, trace), style in zip(runs.items(), ("C0-", "C3--")):
+            ax_y.plot(t[keep], trace.y[b, keep, 0].numpy(), style, lw=1.0, label=name)
+            ax_u.plot(t[keep], trace.u[b, keep, 0].numpy(), style, lw=1.0, label=name)    # as applied
         ax_u.axhline(BUS[b], color="0.5", lw=0.8), ax_u.axhline(-BUS[b], color="0.5", lw=0.8)
         ax_y.set(xlabel="time (s)", ylabel="v_o (V)", title=f"output, bus {BUS[b]:g} V")
         ax_u.set(xlabel="time (s)", ylabel="applied bridge voltage (V)", title="applied input (grey: bus)")

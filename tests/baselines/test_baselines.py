@@ -60,6 +60,24 @@ def test_identify_needs_two_iterations_and_policy_iteration_few():
     assert not vi.converged.any()
 
 
+def test_identify_rank_deficient_message_states_the_arx_rank_and_survives_a_checkpoint():
+    """Where the ARX regression lost rank, the status is rank_deficient and the message gives
+    that rank against the N(m+p) regressors (not H's directions); the flag is in the state."""
+    problem = _problem(batch=1, gamma=0.5)
+    learner = IdentifyLearner(problem, tm.LearnerSettings(samples=38, max_iterations=1),
+                              tm.Probing("gaussian", 0.5, 1, 1, seed=0))
+    learner.step()
+    learner.rule.arx_full = torch.tensor([False])          # as if the inputs had not excited it
+    learner.converged[:] = False
+    detail = learner.status_details()[0]
+    assert learner.status() == ["rank_deficient"] and detail["status"] == "rank_deficient"
+    assert "ARX regression" in detail["message"] and "of its 4 regressors" in detail["message"], detail["message"]
+    restored = IdentifyLearner(problem, tm.LearnerSettings(samples=38, max_iterations=1),
+                               tm.Probing("gaussian", 0.5, 1, 1, seed=0))
+    restored.load_state_dict(learner.state_dict())
+    assert restored.rule.arx_full.tolist() == [False]
+
+
 def test_identified_arx_is_the_window_map_of_lemma_1():
     """The ARX coefficients equal C [Mu, My] restricted to x (Lemma 1), computed from the model."""
     problem = _problem(gamma=0.5)

@@ -207,8 +207,12 @@ def test_run_config_refused_leaves_no_folder(tmp_path):
     """A plant refused once the config resolves (window shorter than the observability index)
     gets the config's one-line error, and the run folder it would have made is not left."""
     with pytest.raises(MsqlInputError, match="learner.window"):
+        tm.run_config(CONFIG, root=tmp_path / "new" / "runs", overrides={"learner.window": 1})
+    assert list(tmp_path.iterdir()) == []                 # not even the root it would have made
+    (tmp_path / "runs").mkdir()
+    with pytest.raises(MsqlInputError, match="learner.window"):
         tm.run_config(CONFIG, root=tmp_path / "runs", overrides={"learner.window": 1})
-    assert not any((tmp_path / "runs").iterdir())
+    assert (tmp_path / "runs").is_dir() and not any((tmp_path / "runs").iterdir())   # a root that was there stays
 
 
 def test_the_examples_use_the_public_api_only():

@@ -51,6 +51,9 @@ def test_load_step_is_detected_and_relearned_to_the_new_optimum(load_step):
     assert first is not None and first > result["excess_cost_after"][0]
     assert result["recovery_s"] == pytest.approx((result["recovered_at"] - result["step_at"]) * 1e-4)
     assert (run_dir / "online.png").is_file() and (run_dir / "result.json").is_file()
+    # the one builder's fields too, judged on the plant after the step, and a completed run
+    assert result["run_state"] == "completed" and result["K_star"] == result["K_star_after"]
+    assert 0 < result["learn_time_s"] < result["wall_time_s"]       # the learning phases' steps only
     s = result["_series"]
     before = s["stat"][0, result["events"][0]["sample"] + 20:result["step_at"]]
     assert before.max() < 1e-3 * result["threshold"]          # the detector's margin before the step

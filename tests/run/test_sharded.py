@@ -253,16 +253,18 @@ def test_merge_keeps_global_order_and_fills_stopped_shards():
     global order, the stopped shard's episodes None in iteration 2, scalars kept."""
     a = {"episodes": 2, "iteration": 1, "K": [[[1.0]], [[2.0]]], "status": ["ok", "ok"],
          "evaluation": {"steps": 10, "tracking_rms": [0.1, 0.2]}, "learn_time_s": 1.0,
-         "history": [{"iteration": 1, "N_j": 3, "dH": [0.5, 0.6]}]}
+         "history": [{"iteration": 1, "N_j": 3, "dH": [0.5, 0.6], "H_error": None}]}
     b = {"episodes": 1, "iteration": 2, "K": [[[3.0]]], "status": ["diverged"],
          "evaluation": {"steps": 10, "tracking_rms": [0.3]}, "learn_time_s": 2.0,
-         "history": [{"iteration": 1, "N_j": 3, "dH": [0.7]}, {"iteration": 2, "N_j": 4, "dH": [0.8]}]}
+         "history": [{"iteration": 1, "N_j": 3, "dH": [0.7], "H_error": None},
+                     {"iteration": 2, "N_j": 4, "dH": [0.8], "H_error": None}]}
     merged = sharded.merge_results([a, b], [2, 1])
     assert merged["K"] == [[[1.0]], [[2.0]], [[3.0]]] and merged["status"] == ["ok", "ok", "diverged"]
     assert merged["evaluation"] == {"steps": 10, "tracking_rms": [0.1, 0.2, 0.3]}
     assert merged["episodes"] == 3 and merged["iteration"] == 2 and merged["learn_time_s"] == 3.0
-    assert merged["history"] == [{"iteration": 1, "N_j": 3, "dH": [0.5, 0.6, 0.7]},
-                                 {"iteration": 2, "N_j": 4, "dH": [None, None, 0.8]}]
+    # H_error is None without a truth: it stays None, in the stopped shard's record too
+    assert merged["history"] == [{"iteration": 1, "N_j": 3, "dH": [0.5, 0.6, 0.7], "H_error": None},
+                                 {"iteration": 2, "N_j": 4, "dH": [None, None, 0.8], "H_error": None}]
 
 
 def test_merged_tensorboard_record_keeps_infinite_costs_and_skips_stopped_pieces():

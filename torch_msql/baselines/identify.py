@@ -28,7 +28,7 @@ from ..learning.lstsq import LstsqResult, solve_bellman_lstsq
 from ..learning.probing import Probing
 from ..learning.rollouts import Transitions
 from ..learning.rules import UpdateRule
-from ..learning.status import Status, any_flag
+from ..learning.status import Status, any_flag, message
 from ..learning.value_iteration import LearnerSettings, MultistepQLearner
 from ..system.problem import TrackingProblem
 from ..system.riccati import solve_discounted_are
@@ -155,15 +155,30 @@ class Identify(UpdateRule):
         batch = self.arx_full.shape[0]
         return {Status.RANK_DEFICIENT: ~self.arx_full.cpu() & any_flag(batch, flags)}
 
+    def describe(self, learner, details: list[dict]) -> None:
+        """The message of an episode whose ARX regression lost rank: that rank against the
+        regressors' N(m+p) (the monitor's would count H's directions)."""
+        if self.arx_full is None:
+            return
+        d_arx = self.regressors.shape[-1]
+        for b, d in enumerate(details):
+            if d["status"] == Status.RANK_DEFICIENT and not bool(self.arx_full[b]):
+                d["message"] = message(
+                    Status.RANK_DEFICIENT, iteration=d.get("iteration", learner.iteration),
+                    detail=f"the ARX regression of the plant has rank {d['rank']} of its {d_arx} regressors "
+                           "(the window's past inputs and outputs)",
+                    advice="Excite the plant (raise learner.exploration.scale, or a signal other than none)")
+
     def state_dict(self) -> dict:
-        return {"regressors": self.regressors, "outputs": self.outputs}
+        return {"regressors": self.regressors, "outputs": self.outputs, "arx_full": self.arx_full}
 
     def load_state_dict(self, sd: dict) -> None:
         self.regressors, self.outputs = sd.get("regressors"), sd.get("outputs")
+        self.arx_full = sd.get("arx_full")
 
 
 def IdentifyLearner(problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
-                    **kwargs) -> MultistepQLearner:
+                    *args, **kwargs) -> MultistepQLearner:
     """The driver with the :class:`Identify` rule: identify-then-design with the learners'
     protocol.
 
@@ -172,8 +187,8 @@ def IdentifyLearner(problem: TrackingProblem, settings: LearnerSettings, probing
     problem, settings, probing
         As :class:`~torch_msql.learning.value_iteration.MultistepQLearner`'s (its docstring gives
         their types and shapes).
-    **kwargs
-        Its ``H0``, ``K0``, ``signal_scale`` and ``guard_bound``.
+    *args, **kwargs
+        Its ``H0``, ``K0``, ``signal_scale`` (by position too) and ``guard_bound``.
 
     Returns
     -------
@@ -185,4 +200,4 @@ def IdentifyLearner(problem: TrackingProblem, settings: LearnerSettings, probing
     ConfigError
         As :class:`~torch_msql.learning.value_iteration.MultistepQLearner`.
     """
-    return MultistepQLearner(problem, settings, probing, rule=Identify(), **kwargs)
+    return MultistepQLearner(problem, settings, probing, *args, rule=Identify(), **kwargs)

@@ -177,7 +177,7 @@ class IterativeLearner(abc.ABC):
         self.iteration = int(self.iteration)
 
     # Learners that collect data from a behaviour trajectory (attributes problem, state, k,
-    # probing; value iteration and its subclasses, the critic) share the following.
+    # probing; the driver under every rule, the critic) share the following.
     def behaviour_state(self) -> dict:
         s = self.state
         return {"x": s.x, "w": s.w, "window": tuple(s.window), "k": self.k,

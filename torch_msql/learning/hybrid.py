@@ -190,7 +190,7 @@ class Hybrid(UpdateRule):
 
 
 def HybridLearner(problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
-                  **kwargs) -> MultistepQLearner:
+                  *args, **kwargs) -> MultistepQLearner:
     """The driver with the :class:`Hybrid` rule: value iteration, then policy iteration once the
     data show the gain is admissible.
 
@@ -198,8 +198,8 @@ def HybridLearner(problem: TrackingProblem, settings: LearnerSettings, probing: 
     ----------
     problem, settings, probing
         As :class:`MultistepQLearner`'s (its docstring gives their types and shapes).
-    **kwargs
-        Its ``H0``, ``K0``, ``signal_scale`` and ``guard_bound``.
+    *args, **kwargs
+        Its ``H0``, ``K0``, ``signal_scale`` (by position too) and ``guard_bound``.
 
     Returns
     -------
@@ -211,4 +211,4 @@ def HybridLearner(problem: TrackingProblem, settings: LearnerSettings, probing: 
     ConfigError
         As :class:`MultistepQLearner`.
     """
-    return MultistepQLearner(problem, settings, probing, rule=Hybrid(), **kwargs)
+    return MultistepQLearner(problem, settings, probing, *args, rule=Hybrid(), **kwargs)

@@ -69,8 +69,8 @@ def reuse_window(reuse: str) -> int | None:
 def check_reuse(reuse: str, beta: float, plain: bool, estimator: str = "lstsq", learner: str = "") -> str:
     """The resolved ``learner.reuse`` (``auto``: all for one-step value iteration by least
     squares, none otherwise), or a :class:`ConfigError` where keeping rows is not exact or not
-    implemented. ``plain``: the learner is value iteration itself (its subclasses solve their
-    own way)."""
+    implemented. ``plain``: the learner is plain value iteration (the other rules, and the
+    guard, solve their own way)."""
     reuse = parse_reuse(reuse)
     if reuse == "auto":
         return "all" if plain and beta == 0 and estimator == "lstsq" else "none"

@@ -188,7 +188,7 @@ class PolicyIteration(UpdateRule):
 
 
 def PolicyIterationLearner(problem: TrackingProblem, settings: LearnerSettings, probing: Probing | None,
-                           **kwargs) -> MultistepQLearner:
+                           *args, **kwargs) -> MultistepQLearner:
     """The driver with the :class:`PolicyIteration` rule: Algorithm 1, one-step data, batched
     over episodes.
 
@@ -199,8 +199,8 @@ def PolicyIterationLearner(problem: TrackingProblem, settings: LearnerSettings, 
     ----------
     problem, settings, probing
         As :class:`MultistepQLearner`'s (its docstring gives their types and shapes).
-    **kwargs
-        Its ``H0``, ``K0``, ``signal_scale`` and ``guard_bound``.
+    *args, **kwargs
+        Its ``H0``, ``K0``, ``signal_scale`` (by position too) and ``guard_bound``.
 
     Returns
     -------
@@ -212,4 +212,4 @@ def PolicyIterationLearner(problem: TrackingProblem, settings: LearnerSettings, 
     ConfigError
         As :class:`MultistepQLearner`.
     """
-    return MultistepQLearner(problem, settings, probing, rule=PolicyIteration(), **kwargs)
+    return MultistepQLearner(problem, settings, probing, *args, rule=PolicyIteration(), **kwargs)

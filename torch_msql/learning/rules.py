@@ -6,15 +6,19 @@ rule: collect rows under the current gain, solve them, adopt or hold the update,
 stopping rule, record it in the monitor. A rule is a small strategy object handed to the driver;
 it supplies only the parts that differ, each called with the driver it belongs to:
 
+    bind(learner)                     its per-episode state, once, for that driver
     horizon(learner)                  the steps of each row of the next iteration (N_j)
     targets(learner, data)            the least-squares system ``(Phi, Y)`` of the rows
     solve(learner, data)              the new kernel and the solve's diagnostics
+    excluded(learner)                 the episodes the rule has stopped (inactive)
     judge(learner, ...)               which updates are adopted (:class:`Adoption`)
     hold(learner, adoption)           what a held episode's H and K become
     finish(learner, active, info)     the iteration's record (a rule may add its own fields)
     status_flags(learner, flags)      the rule's own statuses, resolved with the driver's
+    describe(learner, details)        the messages of those statuses
+    relearn(learner, mask)            episodes that learn again (online mode)
 
-and its own state (``state_dict``), which the driver saves beside its own. :class:`ValueIteration`
+and its own state (``state_dict``, ``load_state_dict``), which the driver saves beside its own. :class:`ValueIteration`
 is eq. 28-33; :mod:`.policy_iteration`, :mod:`.hybrid` and :mod:`torch_msql.baselines.identify`
 hold the others. A rule reads the driver's public state (``H``, ``K``, ``problem``, ``safety``,
 ``null``) and never another rule's.

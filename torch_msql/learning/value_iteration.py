@@ -593,7 +593,7 @@ class MultistepQLearner(IterativeLearner):
 
     def active_only(self, active: torch.Tensor) -> torch.Tensor | None:
         """The active episodes' indices where the finished ones can leave the batch without
-        changing a result (:mod:`.active`), else None: plain value iteration (a subclass solves
+        changing a result (:mod:`.active`), else None: plain value iteration (another rule solves
         its own way), a linear plant without step hooks, a behaviour restarted every iteration."""
         st = self.settings
         if not active_mod.ENABLED or bool(active.all()) or not bool(active.any()) or self.kept_rows is not None \

@@ -55,13 +55,20 @@ def run_config(config: dict | str | Path, run_dir: str | Path | None = None, *, 
         A config, plant or setting that is refused (one line naming it; nothing written).
     """
     config = _resolved(config, overrides)
-    made = run_dir is None
-    run_dir = new_run_dir(config["name"], root) if made else Path(run_dir)
+    if run_dir is not None:
+        run_dir = Path(run_dir)
+        run_experiment(config, run_dir, root=root, echo=echo)
+        return Result.load(run_dir)
+    # the fresh folder is made here to know its name; the folders made for it (root and its
+    # missing parents) go again where the run is refused before it writes anything
+    made = [p for p in (Path(root), *Path(root).parents) if not p.exists()]
+    run_dir = new_run_dir(config["name"], root)
     try:
         run_experiment(config, run_dir, root=root, echo=echo)
     except BaseException:
-        if made and run_dir.is_dir() and not any(run_dir.iterdir()):
-            run_dir.rmdir()                  # refused before anything was written: leave no folder
+        for folder in (run_dir, *made):
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
         raise
     return Result.load(run_dir)
 

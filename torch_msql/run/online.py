@@ -148,6 +148,7 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
         learner = build_learner(config, before, probing=trace.tap(build_probing(config, before)))
         detector = _Detector(before.batch, oc["window"])
         mode, mode_start, relearn_count = "learn", 0, 0
+        learning = 0.0                                          # seconds in the learning phases' steps
         armed = torch.ones(before.batch, dtype=torch.bool)      # the detector watches these
         H, K = learner.H, learner.K
 
@@ -165,7 +166,9 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
         while learner.k < oc["steps"]:
             if mode == "learn":
                 K_ran = learner.K.clone()
+                began = time.perf_counter()
                 info = learner.step()
+                learning += time.perf_counter() - began
                 record(K_ran, nan, len(trace))
                 history.append({"sample": learner.k, "iteration": info.iteration, "N_j": info.N_j,
                                 "dH": _floats(info.dH),
@@ -207,7 +210,7 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
     recover = relearned[0]["sample"] if relearned and detected else None
     # the one builder's fields, judged on the plant after the step (result.Result reads them), then
     # what is online's own: the events, the phases, the detection and both optima
-    result = result_fields(config, after, truth_after, learner, history, "finished", wall, evaluate=False,
+    result = result_fields(config, after, truth_after, learner, history, "completed", learning, evaluate=False,
                            source="plant")
     result.update({
         "plant_after": oc["plant_after"], "step_at": at, "steps": oc["steps"],

@@ -287,7 +287,10 @@ def _merge_records(histories: list, sizes: list[int], fields: frozenset | None) 
     for j in range(max((len(h) for h in histories), default=0)):
         template = next(h[j] for h in histories if j < len(h))
         per_episode = set(template) if fields is None else fields & set(template)
-        records = [h[j] if j < len(h) else {k: [None] * n if k in per_episode else v for k, v in template.items()}
+        # a stopped piece's episodes: None in the per-episode lists (a field that is None in the
+        # record, e.g. an error without a truth, stays None)
+        records = [h[j] if j < len(h) else {k: [None] * n if k in per_episode and isinstance(v, list) else v
+                                            for k, v in template.items()}
                    for h, n in zip(histories, sizes)]
         merged.append({k: [x for r in records for x in r[k]] if k in per_episode and
                        all(isinstance(r[k], list) for r in records) else _per_piece([r[k] for r in records])
@@ -386,12 +389,15 @@ class Result:
     ----------
     fields : dict
         result.json's fields.
+    run_dir : Path or None
+        The run folder it was loaded from (:meth:`load`, :func:`torch_msql.run_config`; its
+        config.yaml is the resolved config); None for :func:`torch_msql.learn`'s.
     """
 
     def __init__(self, fields: dict, controller: _Controller | None = None):
         self.fields = fields
         self._controller = controller
-        self._run_dir = None              # Result.load: the run folder the controller is read from
+        self.run_dir = None               # Result.load: the run folder the controller is read from
 
     @classmethod
     def load(cls, run_dir: str | Path) -> "Result":
@@ -423,7 +429,7 @@ class Result:
                 " (a run in chunks keeps it in arrays.npz: load the chunk's folder, shards/rank_R/chunk_J)"
                 if chunked else f" (run_state {fields.get('run_state') if isinstance(fields, dict) else None!r})"))
         result = cls(fields)
-        result._run_dir = run_dir
+        result.run_dir = run_dir
         return result
 
     def __repr__(self) -> str:
@@ -547,11 +553,11 @@ class Result:
 
     def _gain(self, episode: int) -> tuple[torch.Tensor, _Controller]:
         if self._controller is None:            # a loaded run: the export's reading of its folder
-            if self._run_dir is None:
+            if self.run_dir is None:
                 raise MsqlInputError("controller: this Result has neither its problem (tm.learn gives it) nor a run "
                                      "folder (tm.Result.load(run_dir)); the window and sizes are unknown")
             from .export import load_run_controller
-            rc = load_run_controller(self._run_dir, episode)
+            rc = load_run_controller(self.run_dir, episode)
             return rc.K, _Controller(rc.window, rc.noutputs, rc.nexo, rc.dt, rc.internal_model)
         K = torch.as_tensor(self.K)
         batch = K.shape[0]

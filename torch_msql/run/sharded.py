@@ -48,7 +48,7 @@ from .checkpoint import CHECKPOINT
 from .episodes import check_cuttable, split_range
 from .exits import INTERRUPTS, Interrupted, signal_name
 from .experiment import RunInterrupted, run_experiment
-from .result import merge_result_fields
+from .result import EPISODE_FIELDS, merge_result_fields
 from .scalars import ScalarLogger
 from .rundir import atomic_write_json, atomic_write_text, claim_run_dir, new_run_dir
 from .summary import format_summary
@@ -372,7 +372,8 @@ def sweep_parameters(config: dict, total: int, prefix: str = "") -> dict[str, li
 
 
 def _scalar_columns(result: dict, size: int, prefix: str = "") -> dict[str, list]:
-    """Every per-episode list of scalars in a piece's result (nested dicts flattened with '.')."""
+    """Every per-episode list of scalars in a piece's result (the fields :data:`.result.EPISODE_FIELDS`
+    declares; nested dicts flattened with '.')."""
     columns = {}
     for key, value in result.items():
         if key in ("history", "shards") or key in ARRAYS:
@@ -380,7 +381,7 @@ def _scalar_columns(result: dict, size: int, prefix: str = "") -> dict[str, list
         name = f"{prefix}{key}"
         if isinstance(value, dict):
             columns.update(_scalar_columns(value, size, name + "."))
-        elif isinstance(value, list) and len(value) == size:
+        elif isinstance(value, list) and name in EPISODE_FIELDS and len(value) == size:
             if all(v is None or isinstance(v, (bool, int, float, str)) for v in value):
                 columns[name] = value
             elif all(isinstance(v, dict) for v in value):       # status_detail: its scalar fields
