@@ -95,3 +95,26 @@ def test_advance_runs_the_behaviour_trajectory_under_the_given_gain(paper_proble
         torch.testing.assert_close(nxt.x, x_next, rtol=1e-12, atol=1e-15)
         assert learner.k == k + 1 and learner.state is nxt and torch.equal(state.x, x)
         assert U.shape == (1,) and bool((U >= 0).all())
+
+
+def test_a_rule_of_ones_own_runs_in_the_driver(paper_problem):
+    """The driver runs any UpdateRule: value iteration's rule with a one-step horizon of its own
+    is one-step value iteration (beta 0), bit for bit, and its name is the learner's."""
+    from torch_msql.learning.rules import ValueIteration
+
+    class OneStep(ValueIteration):
+        name = "one_step"
+
+        def horizon(self, learner):
+            return 1
+
+    settings = tm.LearnerSettings(beta=4.0, samples=30, max_iterations=8)
+    own = tm.MultistepQLearner(paper_problem, settings, tm.Probing("paper", 1e-3, 1, 1, seed=0), rule=OneStep())
+    plain = tm.MultistepQLearner(paper_problem, tm.LearnerSettings(beta=0.0, samples=30, max_iterations=8),
+                                 tm.Probing("paper", 1e-3, 1, 1, seed=0))
+    while not own.done:
+        assert own.step().N_j == 1
+    while not plain.done:
+        plain.step()
+    assert own.name == "one_step" and own.iteration == plain.iteration
+    assert torch.equal(own.H, plain.H) and torch.equal(own.K, plain.K) and own.status() == plain.status()
