@@ -125,9 +125,10 @@ class Hybrid(UpdateRule):
         """Evaluate K^j and take the value-iteration update, both from ``data``; per episode the
         evaluated kernel ``(batch, l, l)`` where it passes the admissibility test, else the update,
         and the chosen solve's diagnostics."""
-        H_eval, res_eval = learner.solve(data, targets=policy_iteration_targets)
+        Phi, Y = policy_iteration_targets(learner, data)   # once: the evaluation and its test's error
+        H_eval, res_eval = learner.solve(data, targets=lambda *_: (Phi, Y))
         null_eval = learner.null
-        se = eigenvalue_error(*policy_iteration_targets(learner, data), H_eval, res_eval.rank)  # the evaluation's rows
+        se = eigenvalue_error(Phi, Y, H_eval, res_eval.rank)
         H_vi, res_vi = learner.solve(data, learner.invariants, targets=value_iteration_targets)  # the same invariants
         null_vi = learner.null
         ok, margin = admissible_kernel(H_eval, res_eval, null_eval, learner.problem.plant.ninputs, se)

@@ -132,8 +132,8 @@ class PolicyIteration(UpdateRule):
     def solve(self, learner, data: Transitions, invariants=None) -> tuple[torch.Tensor, LstsqResult]:
         """The evaluated kernel of the running gain ``(batch, l, l)``, its solve's diagnostics,
         and the admissibility test on it (:attr:`test`)."""
-        H, res = learner.solve(data, invariants, targets=self.targets)
-        Phi, Y = self.targets(learner, data)
+        Phi, Y = self.targets(learner, data)            # once: the solve and the test's error
+        H, res = learner.solve(data, invariants, targets=lambda *_: (Phi, Y))
         self.test = admissible_kernel(H, res, learner.null, learner.problem.plant.ninputs,
                                       eigenvalue_error(Phi, Y, H, res.rank))
         return H, res

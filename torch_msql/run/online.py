@@ -39,7 +39,7 @@ from torch.utils.tensorboard import SummaryWriter
 from .build import build_learner, build_probing, build_problem
 from .plant_kinds import black_box_kinds, config_period
 from .config import resolve_config
-from .result import cost_fields, result_fields, tracking_fields
+from .result import cost_fields, result_fields
 from .exits import INTERRUPTS, Interrupted, command_parser, config_from_args, run_main, signal_name
 from .limits import check_data_size
 from ..errors import ConfigError
@@ -225,10 +225,11 @@ def _run(config, run_dir, before, after, truth_before, truth_after, echo) -> dic
         "K_star_before": _floats(truth_before.K), "K_star_after": _floats(truth_after.K),
         "K_error_after": _floats(_max_abs(learner.K, truth_after.K)),
         "H_error_after": _floats(_max_abs(learner.H, truth_after.H)),
-        # what the final gain costs on the plant after the step (null: infinite), and its stability there
-        **{f"{key}_after": value for key, value in cost_fields(after, learner.K, truth_after, full=False).items()},
+        # what the final gain costs on the plant after the step (null: infinite), its stability and
+        # tracking there: the builder's fields, computed on that plant (which has a model: see above)
+        "excess_cost_after": result["excess_cost"], "closed_loop_stable_after": result["closed_loop_stable"],
         "detector_armed": armed.tolist(),
-        "tracking_after": tracking_fields(after, learner.K, truth_after),
+        "tracking_after": result["tracking"],
         "wall_time_s": wall,
     })
     atomic_write_json(run_dir / "result.json", result)

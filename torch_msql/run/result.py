@@ -273,10 +273,6 @@ ITERATION_RECORDS = {
                           "phase", "admissible", "admissibility_margin"}),
     "critic.losses": None,
 }
-# Fields of the whole run that add up or take the largest over the pieces.
-_SUMMED, _LARGEST = {"episodes", "learn_time_s"}, {"iteration"}
-
-
 def _per_piece(values: list):
     """One value where all pieces agree, else the list of the pieces' values."""
     return values[0] if all(v == values[0] for v in values) else values
@@ -331,9 +327,11 @@ def merge_result_fields(results: list[dict], sizes: list[int]) -> dict:
     merged = {}
     for key in results[0]:
         values = [r.get(key) for r in results]
-        if key in _SUMMED:
-            merged[key] = sum(sizes) if key == "episodes" else sum(values)   # learn_time_s: CPU seconds
-        elif key in _LARGEST:
+        if key == "episodes":
+            merged[key] = sum(sizes)
+        elif key == "learn_time_s":
+            merged[key] = sum(values)         # CPU seconds of learning, all pieces together
+        elif key == "iteration":
             merged[key] = max(values)
         else:
             merged[key] = _merge_at(key, values, sizes)
