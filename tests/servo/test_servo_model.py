@@ -145,7 +145,7 @@ def test_optimal_servo_controller_tracks_and_tracking_ratio_agrees():
 
 @pytest.mark.slow
 def test_lqt_tracking_ratio_matches_a_long_rollout():
-    """The lqt loop's steady-state RMS(e)/RMS(r) (closed form start, sampled average over 100
+    """The lqt loop's steady-state RMS(e)/RMS(r) (steady-state map, the window's Gramian over 100
     periods) against the plain rollout of the paper's K* over 10 periods after 2000 samples of
     transient (radius 0.89: 1e-100 of it is left)."""
     plant = tm.LinearPlant.ups_inverter()

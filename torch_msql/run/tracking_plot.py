@@ -42,7 +42,7 @@ def write_tracking_figure(run_dir: Path, config: dict, model, K: torch.Tensor, K
         curves["K*"] = K_star
     ys, r = {}, None
     for label, gain in curves.items():
-        y, r = tracking_trajectory(model, gain, steps)
+        y, r = tracking_trajectory(model, gain, steps, first=1)
         ys[label] = y[0]
     T = _period(model)
     t = torch.arange(steps, dtype=torch.float64) * (T if T else 1.0)

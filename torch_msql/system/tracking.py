@@ -11,8 +11,10 @@ with ``e = Ee X`` and ``r = Er X``:
 
 The transient decays as ``rho^k`` with rho the spectral radius of the loop without the
 reference's modes; the ratio is taken over ``[a, a + M)`` with ``rho^a <= TRANSIENT`` and M a
-hundred periods of the reference's slowest oscillation (at least ``MIN_AVERAGE`` steps): the start by one matrix power,
-the average from the samples, BLOCK at a time.
+hundred periods of the reference's slowest oscillation (at least ``MIN_AVERAGE`` steps). What is
+left there is the steady state ``e = E w`` (:func:`_steady_error_map`, a Sylvester equation), so
+the sums of |e|^2 and |r|^2 run on the reference's own q states, BLOCK x COLUMNS samples per
+product; an episode whose steady-state map cannot be solved takes the samples of its whole loop.
 A loop that does not settle (rho >= 1) has ratio Inf. Uses the model: measurement only.
 """
 
@@ -36,8 +38,9 @@ MIN_AVERAGE = 4096
 # Steps at most of the transient (the matrix power costs log2 of them) and of the average.
 MAX_STEPS = 2 ** 26
 MAX_AVERAGE = 2 ** 20
-# Samples of the average computed per product.
-BLOCK = 64
+# Samples of the average computed per product: BLOCK steps of COLUMNS stretches side by side.
+BLOCK = 64                  # a power of two: G^BLOCK by squaring
+COLUMNS = 32
 # The steady-state RMS(e)/RMS(r) above which the discounted optimum "does not track" (issue 19).
 LQT_TRACKS = 0.05
 
@@ -115,29 +118,110 @@ def _aligned(G, Ee, Er, X0):
     return F(G, (0, pad, 0, pad)), F(Ee, (0, pad)), F(Er, (0, pad)), F(X0, (0, pad))
 
 
-def _tail_sums(G: torch.Tensor, maps, X: torch.Tensor, counts: torch.Tensor) -> list[torch.Tensor]:
-    """``sum_{k<count} |M G^k X|^2`` ``(batch,)`` for each ``M (batch, p, D)`` of ``maps`` and each
-    episode's ``counts (batch,)``, from the samples themselves, BLOCK steps per product (``[M; M G;
-    ...] X``). Not as a quadratic form of a Gramian: a servo loop's e is the small difference of
-    large terms, and the Gramian's rounding (eps times its size) would swamp it."""
-    stacked, P = [], torch.eye(G.shape[-1], dtype=G.dtype, device=G.device).expand_as(G)
-    for _ in range(BLOCK):
-        stacked.append(P)
-        P = G @ P
-    powers = torch.cat(stacked, -2)                                     # (batch, BLOCK D, D)
-    D = G.shape[-1]
-    blocks = [torch.cat([M @ powers[:, i * D:(i + 1) * D] for i in range(BLOCK)], -2) for M in maps]
-    sums = [torch.zeros(G.shape[0], dtype=G.dtype, device=G.device) for _ in maps]
+def _power(G: torch.Tensor, exponents: torch.Tensor) -> torch.Tensor:
+    """``G^a (batch, D, D)`` for each episode's own ``a`` (``exponents (batch,)``), by binary powering."""
+    out = torch.eye(G.shape[-1], dtype=G.dtype, device=G.device).expand_as(G)
+    return _power_times(G, out, exponents)
+
+
+def _tail_sums(G: torch.Tensor, M: torch.Tensor, X: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """``sum_{k<count} |M G^k X|^2`` ``(batch,)`` for ``M (batch, p, D)``, ``X (batch, D, 1)`` and
+    each episode's ``counts (batch,)``, from the samples themselves. Not as a quadratic form of a
+    Gramian: a servo loop's e is the small difference of large terms, and the Gramian's rounding
+    (eps times its size) would swamp it.
+
+    The count is cut into COLUMNS stretches of ``L = ceil(count / COLUMNS)`` samples that run side
+    by side (stretch j starts at ``G^(j L) X``), and each product covers BLOCK samples of every
+    stretch (``[M; M G; ...] [X_0 ... X_{COLUMNS-1}]``): one batched product per BLOCK x COLUMNS
+    samples rather than per BLOCK (a 4,096-episode sweep's 20,000-sample averages took 5 s a
+    gain that way). Every length is the episode's own, so its sums are the same in any batch."""
+    batch, D = G.shape[0], G.shape[-1]
+    like = dict(dtype=G.dtype, device=G.device)
     counts = counts.to(G.device)
-    done, count = 0, int(counts.max())
-    while done < count:
-        take = (counts - done).clamp(0, BLOCK)                           # (batch,) samples left here
-        for total, block in zip(sums, blocks):
-            p = block.shape[-2] // BLOCK
-            rows = torch.arange(BLOCK * p, device=G.device) < (take * p).unsqueeze(-1)      # (batch, rows)
-            total += torch.where(rows.unsqueeze(-1), block @ X, 0.0).pow(2).sum((-1, -2))
-        X, done = P @ X, done + BLOCK
-    return sums
+    length = -(-counts // COLUMNS)                                       # (batch,) samples per stretch
+    column = torch.arange(COLUMNS, device=G.device)
+    # (batch, COLUMNS): the samples of each stretch (the last may be short, or empty)
+    lengths = (counts.unsqueeze(-1) - column * length.unsqueeze(-1)).clamp(0).minimum(length.unsqueeze(-1))
+    starts, hop = [X], _power_times(G, torch.eye(D, **like).expand_as(G), length)     # G^L
+    for _ in range(COLUMNS - 1):
+        starts.append(hop @ starts[-1])
+    Xs = torch.cat(starts, -1)                                           # (batch, D, COLUMNS)
+    stacked = [M]
+    for _ in range(BLOCK - 1):                 # the rows M G^i, a p x D product each
+        stacked.append(stacked[-1] @ G)
+    block = torch.cat(stacked, -2)                                       # (batch, BLOCK p, D)
+    P = G
+    for _ in range(BLOCK.bit_length() - 1):    # G^BLOCK by squaring
+        P = P @ P
+    p = M.shape[-2]
+    total = torch.zeros(batch, **like)
+    step = torch.arange(BLOCK, device=G.device).reshape(1, BLOCK, 1)
+    done, longest, whole = 0, int(length.max()), int(lengths.min())
+    while done < longest:
+        Y = block @ Xs                                                   # (batch, BLOCK p, COLUMNS)
+        if done + BLOCK <= whole:                                        # every sample counts
+            total += (Y.reshape(batch, 1, -1) @ Y.reshape(batch, -1, 1))[:, 0, 0]
+        else:
+            valid = done + step < lengths.unsqueeze(1)                   # (batch, BLOCK, COLUMNS)
+            samples = Y.reshape(batch, BLOCK, p, COLUMNS).pow(2).sum(2)
+            total += torch.where(valid, samples, 0.0).sum((-1, -2))
+        Xs, done = P @ Xs, done + BLOCK
+    return total
+
+
+def _steady_error_map(G: torch.Tensor, Ee: torch.Tensor, q: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``E (batch, p, q)`` with ``e = E w`` in the loop's steady state, and ``ok (batch,)``.
+
+    With the loop split as ``X = [a; w]``, ``G = [[Gaa, Gaw], [0, F]]`` (w moves alone) and
+    ``Ee = [Ea, Ew]``, the steady state is ``a = V w`` with ``V F = Gaa V + Gaw`` (a Sylvester
+    equation, unique where no eigenvalue of F is one of Gaa's: the loop settles, rho < 1), so
+    ``E = Ea V + Ew``. Solved as its Kronecker system ``(F' kron I - I kron Gaa) vec V = vec Gaw``,
+    padded with an identity to a multiple of 8 unknowns (64-byte blocks: the same numbers at any
+    position in a batch); ``ok`` is False where the solution is not finite or leaves a residual
+    beyond what rounding explains (those episodes take the sampled average)."""
+    batch, D = G.shape[0], G.shape[-1]
+    Da = D - q
+    Gaa, Gaw, F = G[:, :Da, :Da], G[:, :Da, Da:], G[:, Da:, Da:]
+    like = dict(dtype=G.dtype, device=G.device)
+    Ia, Iq = torch.eye(Da, **like), torch.eye(q, **like)
+    S = (F.transpose(-1, -2)[:, :, None, :, None] * Ia[None, None, :, None, :]
+         - Iq[None, :, None, :, None] * Gaa[:, None, :, None, :]).reshape(batch, q * Da, q * Da)
+    size = q * Da
+    pad = -(-size // 8) * 8 - size
+    S = torch.nn.functional.pad(S, (0, pad, 0, pad))
+    S[:, size:, size:] = torch.eye(pad, **like)
+    rhs = torch.nn.functional.pad(Gaw.transpose(-1, -2).reshape(batch, size), (0, pad))
+    vec, info = torch.linalg.solve_ex(S, rhs.unsqueeze(-1))
+    V = vec[:, :size, 0].reshape(batch, q, Da).transpose(-1, -2)                     # (batch, Da, q)
+    residual = (V @ F - Gaa @ V - Gaw).abs().flatten(1).amax(-1)
+    size_of = lambda M: M.abs().flatten(1).amax(-1)                                   # noqa: E731
+    bound = 1e3 * size * torch.finfo(G.dtype).eps * (size_of(V) * (size_of(F) + size_of(Gaa)) + size_of(Gaw))
+    ok = (info == 0) & torch.isfinite(V).flatten(1).all(-1) & (residual <= bound)
+    return Ee[..., :Da] @ V + Ee[..., Da:], ok
+
+
+def _reference_sums(F: torch.Tensor, maps, w: torch.Tensor, counts: torch.Tensor) -> list[torch.Tensor]:
+    """``sum_{k<count} |M F^k w|^2`` ``(batch,)`` for each ``M (batch, p, q)`` of ``maps`` on the
+    reference alone (``F (batch, q, q)``, ``w (batch, q)``), as ``w' W w`` with the window's
+    Gramian ``W = sum F^k' M'M F^k`` by doubling over the bits of each episode's own count
+    (``W_2L = W_L + F^L' W_L F^L``). A quadratic form is safe here: M is already the steady-state
+    map, so no large terms cancel in ``M F^k w``."""
+    counts = counts.to(F.device)
+    grams = [M.transpose(-1, -2) @ M for M in maps]                  # W over 2^i samples, i = 0
+    totals = [torch.zeros_like(g) for g in grams]
+    offset = torch.eye(F.shape[-1], dtype=F.dtype, device=F.device).expand_as(F)      # F^(samples so far)
+    hop, left = F, counts.clone()                                      # F^(2^i)
+    while bool((left > 0).any()):
+        bit = (left & 1).bool().reshape(-1, 1, 1)
+        for total, gram in zip(totals, grams):
+            total.copy_(torch.where(bit, total + offset.transpose(-1, -2) @ gram @ offset, total))
+        offset = torch.where(bit, hop @ offset, offset)
+        left = left >> 1
+        if bool((left > 0).any()):
+            grams = [g + hop.transpose(-1, -2) @ g @ hop for g in grams]
+            hop = hop @ hop
+    v = w.unsqueeze(-1)
+    return [(v.transpose(-1, -2) @ total @ v)[:, 0, 0] for total in totals]
 
 
 def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
@@ -155,19 +239,33 @@ def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
             G, Ee, Er, X0, _ = _lqt_loop(problem, K)
             rho = closed_loop_radius(problem, K)
             F = problem.exo.F
-        ratio = torch.full((problem.batch,), math.inf, dtype=torch.float64, device=G.device)
+        batch, D, q = problem.batch, G.shape[-1], F.shape[-1]
+        ratio = torch.full((batch,), math.inf, dtype=torch.float64, device=G.device)
         settles = torch.isfinite(rho) & (rho < 1)
         if not bool(settles.any()):
             return ratio.cpu()
-        G, Ee, Er, X0 = _aligned(G, Ee, Er, X0)
-        # each episode's own transient and average, so that its ratio is the same in any batch
+        # each episode's own window, so that its ratio is the same in any batch
         safe = torch.where(settles, rho, torch.full_like(rho, 0.5)).clamp(1e-300, 1 - 1e-16).double().cpu()
         start = torch.ceil(math.log(TRANSIENT) / torch.log(safe)).clamp(1, MAX_STEPS).long()
-        counts = _episode_average_steps(F.expand(problem.batch, -1, -1))
-        Xa = _power_times(G, X0.unsqueeze(-1), start)                                 # (batch, D, 1)
-        sums = _tail_sums(G, (Ee, Er), Xa, counts)
-        value = (sums[0] / sums[1].clamp_min(torch.finfo(G.dtype).tiny)).sqrt()
+        counts = _episode_average_steps(F.expand(batch, -1, -1))
+        Fb, Cr = F.expand(batch, -1, -1), Er[..., D - q:]
+        E, closed = _steady_error_map(G, Ee, q)
+        wa = _power_times(Fb, X0[:, D - q:].unsqueeze(-1), start)[..., 0]           # (batch, q)
+        e2, r2 = _reference_sums(Fb, (E, Cr), wa, counts)
+        sampled = torch.nonzero(settles.to(closed.device) & ~closed).flatten()
+        if len(sampled):                    # no steady-state map: the samples of the whole loop
+            e2[sampled] = _sampled_error_sums(G[sampled], Ee[sampled], X0[sampled], start[sampled],
+                                              counts[sampled])
+        value = (e2 / r2.clamp_min(torch.finfo(G.dtype).tiny)).sqrt()
         return torch.where(settles, value, ratio).cpu().double()
+
+
+def _sampled_error_sums(G, Ee, X0, start, counts) -> torch.Tensor:
+    """``sum |e|^2 (batch,)`` over each episode's window from the samples of the whole loop
+    ``G (batch, D, D)`` from ``X0 (batch, D)``: transient included, no steady-state map needed."""
+    G, Ee, _, X0 = _aligned(G, Ee, Ee, X0)
+    Xa = _power_times(G, X0.unsqueeze(-1), start)                                    # (batch, D, 1)
+    return _tail_sums(G, Ee, Xa, counts)
 
 
 # The plotted trajectory: the transient and a few periods of the reference, within these bounds.
@@ -189,19 +287,21 @@ def plot_steps(problem: TrackingProblem, K: torch.Tensor) -> int:
     return int(min(PLOT_MAX, max(PLOT_MIN, transient + 3 * period)))
 
 
-def tracking_trajectory(problem: TrackingProblem, K: torch.Tensor, steps: int):
+def tracking_trajectory(problem: TrackingProblem, K: torch.Tensor, steps: int, first: int | None = None):
     """``y (batch, steps, p)`` and ``r (batch, steps, p)`` of ``K``'s noise-free loop: the lqt
     problem's own from the warm start, a servo problem's around the true plant (plant at x0,
-    controller at rest). Needs a model (a plant seen only through reset/step: lqt only)."""
+    controller at rest). Needs a model (a plant seen only through reset/step: lqt only).
+    ``first``: only the first episodes (batch ``first``), by their loops' matrices where the
+    problem has them (a figure of episode 0 need not step a 4,096-episode sweep)."""
     from .evaluation import rollout
     with torch.no_grad():
-        if problem.servo is None:
+        if problem.servo is None and not fusable(problem):
             out = rollout(problem, K, steps)
-            return out.y, out.r
-        G, Ee, Er, X, _ = servo_loop(problem, K)
-        n = problem.servo.plant.nstates
-        Ey = torch.zeros_like(Ee)
-        Ey[..., :n] = Ee[..., :n]                                         # y = C x
+            return (out.y, out.r) if first is None else (out.y[:first], out.r[:first])
+        G, Ee, Er, X, _ = servo_loop(problem, K) if problem.servo is not None else _lqt_loop(problem, K)
+        if first is not None:
+            G, Ee, Er, X = G[:first], Ee[:first], Er[:first], X[:first]
+        Ey = Ee + Er                                                      # y = e + r
         ys, rs, X = [], [], X.unsqueeze(-1)
         for _ in range(steps):
             ys.append((Ey @ X)[..., 0]), rs.append((Er @ X)[..., 0])
