@@ -47,9 +47,13 @@ def test_cruise_control_in_newtons_learns_k_star_at_default_settings():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["dc_motor_speed", "thermal", "servo_position", "mass_spring_damper"])
+@pytest.mark.parametrize("name", ["dc_motor_speed", "thermal", "servo_position", "mass_spring_damper",
+                                  "two_tanks", "buck_converter"])
 def test_value_iteration_learns_k_star_at_default_settings(name):
-    """Measured before the loop test: held_gain on each of them (K 0.5 to 1.8 off)."""
+    """Measured before the loop test: held_gain on each of the first four (K 0.5 to 1.8 off).
+    The two tanks and the buck converter ended not_converged while the reference's own block of
+    H settled at gamma^N a step (K within 1e-6 long before); the stopping rule leaves it out and
+    closes it (tests/learning/test_reference_block.py): ok in 32 and 8 iterations."""
     learner, error = _learn(name)
     assert learner.status() == ["ok"] and error < 1e-6, (learner.status_details()[0]["message"], error)
 
@@ -65,15 +69,13 @@ def test_identify_then_design_learns_k_star_at_default_settings(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["two_tanks", "buck_converter"])
-def test_not_converged_names_max_iterations_and_more_iterations_reach_k_star(name):
-    """K is within 1e-6 long before H has settled (slow poles against T); the status says
-    not_converged and names learner.max_iterations, and 200 of them end ok within 1e-6
-    (measured at 63 and 69 iterations)."""
-    learner, _ = _learn(name)
+def test_not_converged_names_max_iterations_and_more_iterations_reach_k_star():
+    """The two tanks (slow poles against T) stopped at 15 iterations: not_converged, naming
+    learner.max_iterations; the default 50 end ok within 1e-6 (measured at 32)."""
+    learner, _ = _learn("two_tanks", **{"learner.max_iterations": 15})
     assert learner.status() == ["not_converged"]
     assert "learner.max_iterations" in learner.status_details()[0]["message"]
-    learner, error = _learn(name, **{"learner.max_iterations": 200})
+    learner, error = _learn("two_tanks")
     assert learner.status() == ["ok"] and error < 1e-6, error
 
 

@@ -494,10 +494,14 @@ class MultistepQLearner(IterativeLearner):
         held, grown = adoption.held, adoption.grown
         finite = res.finite & finite_H & finite_K & ~grown & ~unresolved
         undetermined = self.undetermined(res)
-        dH = self.determined(H_new - self.H, undetermined).abs().flatten(1).amax(-1)
+        change = self.determined(H_new - self.H, undetermined).abs()
+        dH = change.flatten(1).amax(-1)
         dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
+        # the stopping rule's dH leaves out the reference's own block (below)
+        dH_gain = torch.where(finite, (change * self.gain_block()).flatten(1).amax(-1), dH)
         dK = (K_new - self.K).abs().flatten(1).amax(-1)
         dH = torch.where(held, torch.full_like(dH, float("nan")), dH)
+        dH_gain = torch.where(held, torch.full_like(dH, float("nan")), dH_gain)
         update = active & finite & ~held
         self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
@@ -513,7 +517,13 @@ class MultistepQLearner(IterativeLearner):
         # can resolve (relative forward error eps cond of a least squares that fits exactly).
         tol = torch.clamp(torch.finfo(H_new.dtype).eps * res.cond.to(H_new.dtype), min=self.tolerance())
         tol = torch.nan_to_num(tol, nan=self.tolerance())
-        self.converged |= update & (dH <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
+        settled = update & (dH_gain <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
+        if self.rule.plain:
+            # the reference's block, left out above, is set to the fixed point of its own recursion
+            closing = settled & ~self.converged & (dH > tol * scale)
+            if bool(closing.any()):
+                self.H = torch.where(closing.reshape(-1, 1, 1), self.closed_reference_block(ran[0], self.H, N_j), self.H)
+        self.converged |= settled
         self.failed |= active & ~finite
         if self.lazy_weak():
             last = self.iteration + 1 >= self.settings.max_iterations
@@ -613,6 +623,72 @@ class MultistepQLearner(IterativeLearner):
         gain = sol[:, gain_features(l, m, sol.device)].amax(-1)
         eps = torch.finfo(sol.dtype).eps
         return eps * res.cond.to(sol.dtype) * sol.amax(-1) / gain.clamp_min(torch.finfo(sol.dtype).tiny)
+
+    def gain_block(self) -> torch.Tensor:
+        """``(l, l)``: 1 on the kernel's entries that reach the gain, 0 on the reference's own
+        block (rows and columns of w[k-N] in zp).
+
+        That block is the value of the reference alone: no input changes it, so its error
+        enters only itself in the next target (scaled by gamma^N F^N) and never K or the cost.
+        It settles at gamma^N per iteration, which with gamma 0.99 takes hundreds of iterations
+        after K is exact (issue 20: the two tanks and the buck converter), so the stopping rule
+        does not wait on it; the history's dH and H's error still include it.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(l, l)``, in H's dtype.
+        """
+        pr = self.problem
+        l = pr.nz
+        start = (pr.plant.ninputs + pr.plant.noutputs) * pr.window
+        q = pr.exo.nstates
+        block = torch.ones(l, l, dtype=self.H.dtype, device=self.H.device)
+        if start + q + pr.plant.ninputs == l:      # zp = [ubar; ybar; w[k-N]]: the layout it reads
+            block[start:start + q, start:start + q] = 0.0
+        return block
+
+    def closed_reference_block(self, H_old: torch.Tensor, H_new: torch.Tensor, N_j: int) -> torch.Tensor:
+        """``H_new (batch, l, l)`` with its reference block (:meth:`gain_block`) at the fixed point
+        of that block's own value-iteration recursion.
+
+        Once the rest of H has settled, one iteration maps the block as ``Hww' = A + d G' Hww G``
+        with ``G = F^N_j`` (w[k-N] of the next row's zp is ``F^N_j`` times this row's), ``d =
+        gamma^N_j`` the rows' discount and A fixed; A is read off the last iteration (``H_old`` to
+        ``H_new``) and the fixed point solves the Stein equation ``X - d G' X G = A`` (its
+        Kronecker system, q^2 unknowns). It is what the iterations would reach, gamma^-N_j times
+        fewer of them later: K does not depend on it.
+
+        Parameters
+        ----------
+        H_old, H_new : torch.Tensor
+            ``(batch, l, l)``: the kernel the iteration's targets came from, and its result.
+        N_j : int
+            The iteration's steps per row.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch, l, l)``.
+        """
+        pr = self.problem
+        q = pr.exo.nstates
+        start = (pr.plant.ninputs + pr.plant.noutputs) * pr.window
+        w = slice(start, start + q)
+        batch = H_new.shape[0]
+        G = torch.linalg.matrix_power(pr.exo.F.to(H_new.dtype).expand(batch, q, q), N_j)
+        d = (pr.gamma.to(H_new.dtype) ** N_j).reshape(-1, 1, 1)
+        A = H_new[:, w, w] - d * G.transpose(-1, -2) @ H_old[:, w, w] @ G
+        Gt = G.transpose(-1, -2)
+        kron = (Gt.unsqueeze(-1).unsqueeze(-3) * Gt.unsqueeze(-2).unsqueeze(-4)).reshape(batch, q * q, q * q)
+        M = torch.eye(q * q, dtype=H_new.dtype, device=H_new.device) - d * kron
+        X, info = torch.linalg.solve_ex(M, A.transpose(-1, -2).reshape(batch, q * q, 1))
+        X = X.reshape(batch, q, q).transpose(-1, -2)
+        X = 0.5 * (X + X.transpose(-1, -2))
+        ok = (info == 0) & torch.isfinite(X).flatten(1).all(-1)
+        out = H_new.clone()
+        out[:, w, w] = torch.where(ok.reshape(-1, 1, 1), X, H_new[:, w, w])
+        return out
 
     def gain_sensitivity(self, H: torch.Tensor, Kmax: torch.Tensor) -> torch.Tensor:
         """Bound on max|dK| per unit max|dH|.
