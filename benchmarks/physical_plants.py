@@ -29,8 +29,13 @@ before the loop test of safe adoption (commit 4ee0a2c) and after it:
 The settings the remaining statuses name: two_tanks and buck_converter (not_converged, K
 already right) end ok at learner.max_iterations 200 (63 and 69 iterations, 42859 and 49068
 transitions); quarter_car (ok, 2e-6, a weakly excited direction) at learner.exploration.scale
-0.5: ok 5e-8. Not fixed: aircraft_pitch and cart_pendulum (their messages name no setting that
-reaches 1e-6; at exploration.scale 0.5 both end ok with K 1e-2 and 9e-4 off).
+0.5: ok 5e-8. aircraft_pitch (rank_deficient) and cart_pendulum (ill_conditioned), sampled 100x
+and 20x faster than their dynamics: the direction the data lose or excite least is a difference
+of consecutive output samples, the message says so and names plant.T; at --set plant.T=0.3 and
+0.05 (30x and 5x) both end ok, K 1.3e-9 and 3.2e-10 (8188 and 4603 transitions | identify 1.8e-13
+and 5.2e-14 in 138 and 126). From the defaults, more probing (aircraft: scale 0.5-20 leaves rank
+35 of 36, K 1e-2 off; cart: 0.5 and 5 leave 1e-3, 50, the probing at u_max, gives 1e-7), 2-4x the
+samples, a longer window, 100 iterations, gamma 0.95 or longer restarted pieces do not reach 1e-6.
 
 With --input-scale (the probing 0.05 of Bryson's u_max per input instead of 0.05 of the
 reference), value iteration: cart_pendulum ok 3e-5 (13070 transitions), quarter_car ok 3e-5

@@ -4,8 +4,14 @@ Truth: the Riccati K* of each sampled model (``problem.ground_truth()``, scipy's
 its closed-loop radius read off the simulator. The gain error is relative, ``max|K - K*| /
 max|K*|``, against the issue's bound 1e-6. Measured with benchmarks/physical_plants.py."""
 
-import pytest
+import math
 
+import pytest
+import torch
+
+from torch_msql.learning.features import kernel_to_theta, num_features
+from torch_msql.learning.identifiability import difference_share, z_labels
+from torch_msql.learning.monitor import EpisodeMonitor
 from torch_msql.run.build import build_learner, build_problem
 from torch_msql.studies import physical_plants
 from torch_msql.system.evaluation import closed_loop_radius
@@ -88,3 +94,50 @@ def test_quarter_car_names_the_probing_scale_and_a_larger_one_reaches_k_star():
     assert "weakly excited" in message and "learner.exploration.scale" in message, message
     learner, error = _learn("quarter_car", **{"learner.exploration.scale": 0.5})
     assert learner.status() == ["ok"] and error < 1e-6, error
+
+
+def _form(labels, weights):
+    """The theta ``(f,)`` of the relation ``(sum_j weights[j] z_j)^2 = 0`` on the z named ``labels``."""
+    n = torch.tensor([float(weights.get(lab, 0.0)) for lab in labels], dtype=torch.float64)
+    return kernel_to_theta(torch.outer(n, n))
+
+
+def test_the_fast_sampling_advice_needs_a_difference_of_output_samples_and_a_probing_that_is_not_negligible():
+    """The signature the advice reads from the data alone: the weakest direction is a difference of
+    consecutive samples of one output (share 1 for (y(k-1) - y(k-2))^2, 0 for a relation of u(k)
+    without outputs, as where the probing is missing), and the probing is at least 1e-4 of u(k)
+    (below it, more probing is the cure: a probing of 1e-8 of the reference on the thermal plant
+    leaves a difference direction just as weak)."""
+    labels = z_labels(1, 2, 1, 2)
+    diff = _form(labels, {"y1(k-1)": 1.0, "y1(k-2)": -1.0})
+    action = _form(labels, {"u(k)": 1.0, "u(k-1)": 0.3})
+    share = difference_share(torch.stack([diff, action, diff + 1e-3 * action]), labels)
+    assert share[0] == pytest.approx(1.0) and share[1] == 0.0 and share[2] > 0.99
+    monitor = EpisodeMonitor(3, num_features(len(labels)), torch.ones(3), 1e6, labels)
+    monitor.weak_vecs[:, :, 0] = torch.stack([diff, diff, action])
+    monitor.weak_sizes[:, 0] = 1e-13
+    monitor.probe_share = torch.tensor([1e-2, 1e-6, 1e-2], dtype=torch.float64)
+    assert monitor.sampling_limited(lost=False).tolist() == [True, False, False]
+    assert not monitor.sampling_limited(lost=True).any()           # nothing lost
+    assert math.isnan(EpisodeMonitor(1, 3, torch.ones(1), 1e6, ["y(k-1)"]).probe_share[0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, status, T", [("aircraft_pitch", "rank_deficient", 0.3),
+                                             ("cart_pendulum", "ill_conditioned", 0.05)])
+def test_fast_sampled_plants_name_the_sampling_period_and_a_longer_one_reaches_k_star(name, status, T):
+    """Sampled at 10 ms, 100x (pitch: poles 0.95 rad/s) and 20x (cart: +5.6 1/s) faster than their
+    dynamics: the direction the data lose (pitch, K 6e-3 off) or excite least (cart, 1e-12 s_max,
+    K 4e-3 off) is a difference of consecutive output samples, with the probing 1e-2 and 9e-4 of
+    u(k). The message says so and names plant.T. Measured, from the defaults: 10-400x more
+    probing left the pitch rank deficient or not converged, K 1e-2 off, and the cart 1e-3 off up
+    to 100x (it took 1000x, the probing at u_max); 2-4x the samples, a longer window, 100
+    iterations, gamma 0.95 and longer restarted pieces did not reach 1e-6 either. A 30x and a 5x
+    longer period (0.3 s, 0.05 s) end ok within 1e-6 (measured 1.3e-9 and 3.2e-10; at 0.2 s and
+    0.02 s, 1e-7 and 2.7e-7; the pitch at 0.05 s does not converge in 50 iterations)."""
+    learner, _ = _learn(name)
+    message = learner.status_details()[0]["message"]
+    assert learner.status() == [status], message
+    assert "difference of consecutive output samples" in message and "plant.T" in message, message
+    learner, error = _learn(name, **{"plant.T": T})
+    assert learner.status() == ["ok"] and error < 1e-6, (learner.status_details()[0]["message"], error)

@@ -25,10 +25,11 @@ from typing import NamedTuple
 
 import torch
 
-from .features import kernel_to_theta
+from .features import kernel_to_theta, theta_to_kernel
 
 __all__ = ["NullSpace", "Invariants", "exosystem_invariants", "exact_invariants", "lost_directions",
-           "nonzero_columns", "project_out", "z_labels", "describe_direction", "gain_features", "GAIN_TOL"]
+           "nonzero_columns", "project_out", "z_labels", "describe_direction", "gain_features", "output_lags",
+           "difference_share", "GAIN_TOL"]
 
 # A null direction whose part on the u[k] features (unit vector in the equilibrated coordinates
 # that the solver sees) is above this reaches K. Structural directions measured here sit at
@@ -233,3 +234,32 @@ def describe_direction(v: torch.Tensor, labels: list[str], max_terms: int = 6) -
         terms.append(f"{sign} {mag}{mono}".strip() if n else f"{sign}{mag}{mono}")
     more = " + ..." if int((v.abs() > 1e-3).sum()) > len(order) else ""
     return " ".join(terms) + more + " = 0"
+
+
+def output_lags(labels: list[str]) -> list[list[int]]:
+    """Per output channel, the indices in z of its window samples ``y(k-1) ... y(k-N)`` (read
+    from :func:`z_labels`' names)."""
+    channels: dict[str, list[int]] = {}
+    for j, label in enumerate(labels):
+        if label.startswith("y") and "(k-" in label:
+            channels.setdefault(label.split("(")[0], []).append(j)
+    return list(channels.values())
+
+
+def difference_share(v: torch.Tensor, labels: list[str]) -> torch.Tensor:
+    """``(batch,)``: how much of the quadratic relation ``v (batch, f)`` (theta coordinates, on
+    the z named ``labels``) lies on differences of consecutive samples of one output.
+
+    The relation is the form ``z' M z`` (``M (l, l)``); the differences of output channel c span
+    its window ``y_c(k-1) ... y_c(k-N)`` less the constant window. The share is ``|P M P|_F /
+    |M|_F`` with ``P`` the projector on those differences: 1 for ``(y(k-1) - y(k-2))^2``, 0 for a
+    relation without outputs. A signal sampled fast against its dynamics nearly repeats from one
+    sample to the next, so its differences are what the data excite least."""
+    l = len(labels)
+    P = torch.zeros(l, l, dtype=torch.float64)
+    for lags in output_lags(labels):
+        idx = torch.tensor(lags)
+        P[idx.unsqueeze(-1), idx] = torch.eye(len(lags), dtype=torch.float64) - 1.0 / len(lags)
+    M = theta_to_kernel(v.detach().cpu().double(), l)
+    size = torch.linalg.matrix_norm(M).clamp_min(torch.finfo(torch.float64).tiny)
+    return torch.linalg.matrix_norm(P @ M @ P) / size

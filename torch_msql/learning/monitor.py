@@ -10,7 +10,7 @@ import torch
 
 from ..formatting import fmt_number
 from .features import kernel_to_theta, theta_to_kernel
-from .identifiability import Invariants, describe_direction, nonzero_columns, project_out
+from .identifiability import Invariants, describe_direction, difference_share, nonzero_columns, project_out
 from .lstsq import MAX_WEAK
 from .status import Status, message
 
@@ -27,6 +27,17 @@ WEAK_K_TOL = 1e-6
 # this, relative (the accuracy an ok episode is expected to have; float64 resolves eps64 / eps
 # times more from the same data).
 RESOLUTION_LIMIT = 1e-4
+# Fast sampling (issue 20): the direction the data lose, or excite least, is a difference of
+# consecutive output samples (:func:`.identifiability.difference_share` at least this; measured
+# 0.97-1.0 on the aircraft pitch at T 10 ms and the cart-pendulum's; a lost direction for want of
+# probing carries u(k) and sits far below) ...
+SAMPLING_SHARE = 0.9
+# ... while the probing is not negligible: at least this share of u(k) (the part the running gain
+# did not choose). Measured (studies/physical_plants.py): 1.2e-2 and 8.9e-4 on those two, where
+# 10-250x more probing left K 1e-3 to 1e-2 off and a 5-30x longer period reached 1e-7 to 1e-10;
+# 1.4e-4 on the cart probed 10x less, where 10x the period reached 3e-10; 1.7e-6 on the thermal
+# plant probed at 1e-8 of its reference, the same signature, but there the probing is missing.
+PROBE_SHARE = 1e-4
 
 
 _g = fmt_number                # ".3g", n/a where not finite
@@ -87,6 +98,7 @@ class EpisodeMonitor:
         self.weak_limit = torch.zeros(batch, dtype=torch.float64)   # K error rounding may leave
         self.tol = nan.clone()                                       # of the stopping rule
         self.gain_res = nan.clone()                                  # K's resolution, relative
+        self.probe_share = nan.clone()                               # the probing's share of u(k)
         # The directions to spell out, kept as vectors and described only when read (the text
         # costs a millisecond a direction; a sweep of high-order plants has hundreds a step):
         # up to MAX_DIRECTIONS undetermined ones and the weak ones with their relative sizes.
@@ -115,7 +127,7 @@ class EpisodeMonitor:
 
     def record(self, iteration: int, active, res, invariants, undetermined, dH, Hmax, dK, Kmax,
                grown, finite_data, finite_H, finite_K, weak_limit=None, tol=None, resolution=None,
-               unresolved=None) -> None:
+               unresolved=None, probe_share=None) -> None:
         """Store the numbers of this iteration for the episodes that were active in it.
 
         ``res``: the :class:`~.lstsq.LstsqResult`; ``invariants``: the
@@ -123,7 +135,8 @@ class EpisodeMonitor:
         rank together; ``dH``, ``dK``: changes on the determined part; ``weak_limit (batch,)``:
         relative K error that rounding along the weak directions may leave; ``tol (batch,)``: the
         tolerance the stopping rule used; ``resolution (batch,)``: relative accuracy to which the
-        working precision resolves K."""
+        working precision resolves K; ``probe_share (batch,)``: the share of the rows' u(k) that the
+        running gain did not choose (the probing; None where unknown, a log)."""
         act = active.cpu()
         cpu = lambda t: t.detach().cpu()  # noqa: E731
         l = len(self.labels)
@@ -173,6 +186,8 @@ class EpisodeMonitor:
             self.gain_res = torch.where(act, cpu(resolution).double(), self.gain_res)
         if tol is not None:
             self.tol = torch.where(act, cpu(tol).double(), self.tol)
+        if probe_share is not None:
+            self.probe_share = torch.where(act, cpu(probe_share).double(), self.probe_share)
         if weak_limit is not None:
             self.weak_limit = torch.where(act, cpu(weak_limit).double(), self.weak_limit)
         self.iteration = torch.where(act, torch.full_like(self.iteration, iteration), self.iteration)
@@ -206,6 +221,20 @@ class EpisodeMonitor:
                  for c in range(self.weak_sizes.shape[-1]) if math.isfinite(float(self.weak_sizes[b, c]))]
                 for b in range(self.dir_count.shape[0])]
 
+    def sampling_limited(self, lost: bool) -> torch.Tensor:
+        """``(batch,)`` bool: the data are limited by fast sampling, not by the probing: the
+        first lost direction (``lost``) or the weakest one is a difference of consecutive
+        output samples (:data:`SAMPLING_SHARE`) and the probing is at least
+        :data:`PROBE_SHARE` of u(k). More probing or rows hardly separate samples that the
+        plant does not move apart; a longer sampling period does."""
+        if lost:
+            vec, seen = self.dir_vecs[..., 0], (self.undetermined > 0) & (self.dir_count > 0)
+        else:
+            vec, seen = self.weak_vecs[..., 0], torch.isfinite(self.weak_sizes[:, 0])
+        share = difference_share(vec, self.labels)
+        probed = torch.nan_to_num(self.probe_share, nan=0.0) >= PROBE_SHARE
+        return seen & probed & (share >= SAMPLING_SHARE)
+
     def resolution(self) -> torch.Tensor:
         """``(batch,)`` the relative accuracy to which the working precision resolves K (eps cond
         where the learner does not say)."""
@@ -234,6 +263,7 @@ class EpisodeMonitor:
         named as a cause). The learner writes the messages of its own statuses."""
         out = []
         directions, weak_texts = self.directions, self.weak
+        fast_lost, fast_weak = self.sampling_limited(lost=True), self.sampling_limited(lost=False)
         for b, status in enumerate(statuses):
             j = int(self.iteration[b])
             rank, f = int(self.rank[b]), self.nfeatures
@@ -263,6 +293,11 @@ class EpisodeMonitor:
                 fields.update(detail="last " + rule,
                               advice="; ".join(causes) + ": raise learner.max_iterations or learner.tol"
                               + und + weak_note)
+            elif status == Status.RANK_DEFICIENT and bool(fast_lost[b]):
+                fields.update(detail=f"the data determine only {rank} of {f} directions of H and the "
+                              f"missing ones reach K; undetermined: {dirs[0]}, a difference of consecutive "
+                              "output samples",
+                              advice="The " + self.sampling_advice(b))
             elif status == Status.RANK_DEFICIENT and bool(self.reference_only[b]):
                 fields.update(detail=f"the data determine only {rank} of {f} directions of H; the "
                               "missing ones reach K only through the reference state w, which stays in a "
@@ -284,6 +319,10 @@ class EpisodeMonitor:
                               f"{_g(res * torch.finfo(torch.float64).eps / self.eps)}",
                               advice=("H and K are " + _kept(j) + ". " if int(self.fault[b]) == UNRESOLVED
                                       else "") + "Use dtype: float64")
+            elif status == Status.ILL_CONDITIONED and bool(fast_weak[b]):
+                fields.update(cond=_g(cond), cond_limit=f"{cond_limit:g}",
+                              advice=f"the weakest direction, {weak[0]}, is a difference of consecutive "
+                              "output samples; the " + self.sampling_advice(b) + und)
             elif status == Status.ILL_CONDITIONED:
                 fields.update(cond=_g(cond), cond_limit=f"{cond_limit:g}",
                               advice="raise the probing scale or learner.samples" + und)
@@ -310,6 +349,12 @@ class EpisodeMonitor:
             })
         return out
 
+    def sampling_advice(self, b: int) -> str:
+        """What episode ``b`` should change where :meth:`sampling_limited`: a coarser sampling."""
+        return (f"plant moves little between samples (sampled fast against its dynamics), and more probing "
+                f"(now {_g(float(self.probe_share[b]))} of u(k)) or more rows separate them only slowly: "
+                "sample coarser, with a longer sampling period plant.T (5 to 30 times)")
+
     def determined_error(self, H: torch.Tensor, H_star: torch.Tensor) -> torch.Tensor:
         """max|H - H*| per episode ``(batch,)`` after removing the undetermined directions of the
         last iteration from the difference (equal to max|H - H*| where all are determined)."""
@@ -322,7 +367,7 @@ class EpisodeMonitor:
     # -- persistence ----------------------------------------------------------------------------
     _TENSORS = ("scale", "fault", "iteration", "rank", "cond", "dH", "Hmax", "dK", "Kmax", "growth",
                 "invariants", "undetermined", "gain_determined", "reference_only", "weak_limit", "tol",
-                "gain_res", "dir_vecs", "dir_count", "weak_vecs", "weak_sizes")
+                "gain_res", "dir_vecs", "dir_count", "weak_vecs", "weak_sizes", "probe_share")
 
     def state_dict(self) -> dict:
         sd = {k: getattr(self, k).clone() for k in self._TENSORS}

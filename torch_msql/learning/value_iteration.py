@@ -523,13 +523,27 @@ class MultistepQLearner(IterativeLearner):
         # the data of a gain shown unsafe are discarded: not recorded either
         self.monitor.record(self.iteration + 1, active & ~adoption.back, res, self.invariants, undetermined, dH, scale,
                             dK, Kmax, grown, res.finite, finite_H, finite_K, weak, tol,
-                            resolution, unresolved)
+                            resolution, unresolved, self.probing_share(z, ran[1]))
         self.iterations += active.cpu().long()
         self.iteration += 1
         if idx is not None:            # no new data for the finished episodes: no dH either
             dH = torch.where(active, dH, torch.full_like(dH, float("nan")))
         self.last = IterationInfo(self.iteration, N_j, dH, res.rank, res.cond, active)
         return self.last
+
+    def probing_share(self, z: torch.Tensor, K: torch.Tensor) -> torch.Tensor | None:
+        """``(batch,)``: ``|u(k) + K zp| / |u(k)|`` over the rows ``z (batch, rows, l)`` collected
+        under the gain ``K (batch, m, nzp)``: the share of the actions that the running gain did
+        not choose, the probing (the status's advice on fast sampling reads it). None for rows
+        from a log (``K`` did not run them)."""
+        if self.probing is None or self.fixed_rows is not None:
+            return None
+        m = self.problem.plant.ninputs
+        z = torch.nan_to_num(z.detach(), nan=0.0, posinf=0.0, neginf=0.0)
+        u = z[..., -m:]
+        e = u + z[..., :-m] @ torch.nan_to_num(K.to(z.dtype)).transpose(-1, -2)
+        size = u.flatten(1).norm(dim=-1)
+        return (e.flatten(1).norm(dim=-1) / size.clamp_min(torch.finfo(z.dtype).tiny)).cpu()
 
     # -- safe adoption (issue 13, .safety) -------------------------------------------------------
     def running_loop(self, z: torch.Tensor, K: torch.Tensor) -> tuple | None:
