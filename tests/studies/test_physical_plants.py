@@ -113,8 +113,13 @@ def test_the_fast_sampling_advice_needs_a_difference_of_output_samples_and_a_pro
     labels = z_labels(1, 2, 1, 2)
     diff = _form(labels, {"y1(k-1)": 1.0, "y1(k-2)": -1.0})
     action = _form(labels, {"u(k)": 1.0, "u(k-1)": 0.3})
-    share = difference_share(torch.stack([diff, action, diff + 1e-3 * action]), labels)
+    n = {lab: float(lab == "y1(k-1)") - float(lab == "y1(k-2)") for lab in labels}
+    times_u = kernel_to_theta(torch.tensor([[n[a] * (b == "u(k)") + n[b] * (a == "u(k)") for b in labels]
+                                            for a in labels], dtype=torch.float64) / 2)   # (y(k-1) - y(k-2)) u(k)
+    single = _form(labels, {"y1(k-1)": 1.0, "u(k)": 1.0})
+    share = difference_share(torch.stack([diff, action, diff + 1e-3 * action, times_u, single]), labels)
     assert share[0] == pytest.approx(1.0) and share[1] == 0.0 and share[2] > 0.99
+    assert share[3] == pytest.approx(1.0) and share[4] < 0.9     # a single y sample is not a difference
     monitor = EpisodeMonitor(3, num_features(len(labels)), torch.ones(3), 1e6, labels)
     monitor.weak_vecs[:, :, 0] = torch.stack([diff, diff, action])
     monitor.weak_sizes[:, 0] = 1e-13
@@ -142,4 +147,36 @@ def test_fast_sampled_plants_name_the_sampling_period_and_a_longer_one_reaches_k
     assert learner.status() == [status], message
     assert "difference of consecutive output samples" in message and "plant.T" in message, message
     learner, error = _learn(name, **{"plant.T": T})
+    assert learner.status() == ["ok"] and error < 1e-6, (learner.status_details()[0]["message"], error)
+
+
+def _learn_servo(name, **overrides):
+    return _learn(name, **{"cost.formulation": "servo", **overrides})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["dc_motor_speed", "cruise_control", "two_tanks", "buck_converter",
+                                  "servo_position"])
+def test_servo_learns_k_star_at_default_settings(name):
+    """The servo formulation (the error system's window and rows, the defaults' null): ok within
+    1e-6 (measured 2e-13 to 9e-11)."""
+    learner, error = _learn_servo(name)
+    assert learner.status() == ["ok"] and error < 1e-6, (learner.status_details()[0]["message"], error)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, named, value", [
+    ("thermal", "learner.exploration.scale", 0.5),             # measured: ok 1.7e-6 -> 1.2e-8
+    ("quarter_car", "learner.exploration.scale", 2.0),         # ok 2.6e-5 -> 6.9e-7 (0.5: 1.4e-6)
+    ("mass_spring_damper", "plant.T", 0.05),                   # ill_conditioned 1.2e-6 -> 6.7e-10
+    ("aircraft_pitch", "plant.T", 0.3),                        # rank_deficient, K 4.5 off -> 6.1e-10
+])
+def test_servo_names_the_setting_that_reaches_k_star(name, named, value):
+    """Under servo the window is the error system's (N 3-5), whose weakest directions are weaker:
+    four plants end short of 1e-6 at default settings, each with a message naming one setting,
+    and that setting applied ends ok within 1e-6. The cart-pendulum (two outputs, one force) is
+    refused by the formulation, with cost.formulation: lqt named (test_servo_model.py)."""
+    learner, _ = _learn_servo(name)
+    assert named in learner.status_details()[0]["message"], learner.status_details()[0]["message"]
+    learner, error = _learn_servo(name, **{named: value})
     assert learner.status() == ["ok"] and error < 1e-6, (learner.status_details()[0]["message"], error)

@@ -248,18 +248,21 @@ def output_lags(labels: list[str]) -> list[list[int]]:
 
 def difference_share(v: torch.Tensor, labels: list[str]) -> torch.Tensor:
     """``(batch,)``: how much of the quadratic relation ``v (batch, f)`` (theta coordinates, on
-    the z named ``labels``) lies on differences of consecutive samples of one output.
+    the z named ``labels``) involves differences of consecutive samples of one output.
 
     The relation is the form ``z' M z`` (``M (l, l)``); the differences of output channel c span
-    its window ``y_c(k-1) ... y_c(k-N)`` less the constant window. The share is ``|P M P|_F /
-    |M|_F`` with ``P`` the projector on those differences: 1 for ``(y(k-1) - y(k-2))^2``, 0 for a
-    relation without outputs. A signal sampled fast against its dynamics nearly repeats from one
-    sample to the next, so its differences are what the data excite least."""
+    its window ``y_c(k-1) ... y_c(k-N)`` less the constant window, ``P`` projects on them and
+    ``Q = I - P``. The share is ``1 - |Q M Q|_F / |M|_F``, the part of M that has a difference
+    on at least one side: 1 for ``(y(k-1) - y(k-2))^2`` and for ``(y(k-2) - y(k-3)) u(k)`` (the
+    servo window's lost directions), 1 - 1/sqrt(N) for ``y(k-1) u(k)``, 0 for a relation without
+    outputs. A signal sampled fast against its dynamics nearly repeats from one sample to the
+    next, so its differences are what the data excite least."""
     l = len(labels)
     P = torch.zeros(l, l, dtype=torch.float64)
     for lags in output_lags(labels):
         idx = torch.tensor(lags)
         P[idx.unsqueeze(-1), idx] = torch.eye(len(lags), dtype=torch.float64) - 1.0 / len(lags)
+    Q = torch.eye(l, dtype=torch.float64) - P
     M = theta_to_kernel(v.detach().cpu().double(), l)
     size = torch.linalg.matrix_norm(M).clamp_min(torch.finfo(torch.float64).tiny)
-    return torch.linalg.matrix_norm(P @ M @ P) / size
+    return 1.0 - torch.linalg.matrix_norm(Q @ M @ Q) / size

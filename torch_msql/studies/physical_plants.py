@@ -198,5 +198,9 @@ def config(name: str, overrides: dict | None = None) -> dict:
         "learner": {"window": plant.window, "samples": max(30, num_features(l) + 10)},
         "logging": {"tensorboard": False, "progress": "never"},
     }
-    return apply_overrides(raw, {**plant.extra, **(overrides or {})})
+    overrides = {**plant.extra, **(overrides or {})}
+    if overrides.get("cost.formulation") == "servo":
+        # the servo formulation's window is its error system's index: the defaults (null) find it
+        raw["learner"] = {key: None for key in raw["learner"]}
+    return apply_overrides(raw, overrides)
 
