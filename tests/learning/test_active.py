@@ -36,14 +36,22 @@ def _learn(problem, enabled: bool, monkeypatch, signal="gaussian", scale=0.01, s
     return learner, subsets
 
 
-def _same(a, b, subsets, cond_rtol=1e-9):
+def _same(a, b, subsets, cond_rtol=1e-9, resolved=False):
+    """``resolved``: H and K to what the episode's solves resolve, eps cond, where that is larger
+    than 1e-12 (noisy episodes that learn on as a subset: one target of the subset's batched
+    products differed in its last bit, 8.7e-19, and the noisy iterations carry that at the
+    solve's resolution, measured 3e-11 of max|H| against eps cond 1.1e-9)."""
     assert any(subsets), "no iteration ran on a subset: the test shows nothing"
     for name in ("converged", "failed", "iterations", "transitions"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
     assert a.iteration == b.iteration
+    cond = b.monitor.cond.double()
+    h_rtol = torch.full_like(cond, 1e-12)
+    if resolved:
+        h_rtol = torch.nan_to_num(torch.finfo(torch.float64).eps * cond, nan=1e-12).clamp_min(1e-12)
     for name in ("H", "K"):        # relative to each episode's largest entry
         x, y = getattr(a, name), getattr(b, name)
-        assert bool(((x - y).abs().flatten(1).amax(-1) <= 1e-12 * y.abs().flatten(1).amax(-1)).all()), name
+        assert bool(((x - y).abs().flatten(1).amax(-1) <= h_rtol * y.abs().flatten(1).amax(-1)).all()), name
     assert a.status() == b.status()
     for da, db in zip(a.status_details(), b.status_details()):
         assert da["status"] == db["status"] and da["rank"] == db["rank"] and da["iteration"] == db["iteration"]
@@ -51,7 +59,7 @@ def _same(a, b, subsets, cond_rtol=1e-9):
         assert torch.allclose(getattr(a.monitor, name).double(), getattr(b.monitor, name).double(),
                               rtol=rtol, atol=0.0, equal_nan=True), name
     gap = (a.monitor.dH - b.monitor.dH).abs()            # dH: a difference of H's
-    assert bool(((gap <= 1e-12 * b.monitor.Hmax) | (a.monitor.dH.isnan() & b.monitor.dH.isnan())).all())
+    assert bool(((gap <= h_rtol * b.monitor.Hmax) | (a.monitor.dH.isnan() & b.monitor.dH.isnan())).all())
 
 
 @pytest.mark.slow
@@ -59,7 +67,7 @@ def _same(a, b, subsets, cond_rtol=1e-9):
 def test_active_only_equals_all_episodes_on_the_sweep(noise, monkeypatch):
     ref, _ = _learn(_sweep(noise), False, monkeypatch)
     got, subsets = _learn(_sweep(noise), True, monkeypatch)
-    _same(got, ref, subsets)
+    _same(got, ref, subsets, resolved=noise)
     assert len(set(got.iterations.tolist())) > 1      # they did finish at different iterations
 
 

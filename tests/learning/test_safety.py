@@ -337,8 +337,14 @@ def test_a_stable_gains_transient_from_rest_is_never_held_and_a_destabilizing_ga
 @pytest.mark.slow
 def test_no_false_hold_along_value_iterations_paths_on_the_physical_plants():
     """The same on all the physical plants, with every gain that value iteration ran from K = 0
-    on each in the stable or destabilizing set (measured: 0 false holds of 294 stable gains, of
-    which the old test would have held 104; 0 false accepts of 67)."""
-    counts = _rates(_measured_configs(), paths=True)
+    on each in the stable or destabilizing set, under lqt and (but the cart-pendulum, two outputs
+    and one force) servo (measured: 0 false holds of 269 stable gains, of which the old test would
+    have held 65, and 0 false accepts of 122; lqt alone gave 294 and 67 before its stopping rule
+    left the reference's block out, which shortened its paths to 186 stable gains)."""
+    from torch_msql.studies import physical_plants
+    configs = _measured_configs()
+    configs.update({f"{name} servo": physical_plants.config(name, {"cost.formulation": "servo"})
+                    for name in physical_plants.names() if name != "cart_pendulum"})
+    counts = _rates(configs, paths=True)
     assert counts["false_holds"] == 0 and counts["false_accepts"] == 0, counts
     assert counts["stable"] >= 250 and counts["destabilizing"] >= 60, counts
