@@ -192,3 +192,34 @@ def test_relearning_drops_the_rows_of_the_old_plant():
     learner.step()
     learner.relearn(torch.tensor([True, False]))
     assert learner.kept_rows.rows.rows.tolist() == [0, 40] and learner.iteration == 0
+
+
+def _noisy_reuse_learner(iterations: int):
+    """benchmarks/noise_reuse.py's default-probing case: the paper's inverter at gamma 0.9,
+    measurement noise 1e-3, 1,000 one-step rows a collection, every row kept, three episodes."""
+    from pathlib import Path
+
+    from torch_msql.run.build import build_learner, build_probing, build_problem
+    from torch_msql.run.config import apply_overrides, load_config
+    config = apply_overrides(load_config(Path(__file__).resolve().parents[2] / "configs/paper_gamma09.yaml"), {
+        "noise.measurement": [1e-3] * 3, "learner.samples": 1000, "learner.max_iterations": iterations,
+        "learner.exploration.signal": "gaussian", "learner.exploration.scale": 0.05, "learner.beta": 0.0,
+        "learner.reuse": "all", "logging.tensorboard": False})
+    problem = build_problem(config)
+    return build_learner(config, problem, build_probing(config, problem))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fallback", [True, False])
+def test_sweeps_that_run_away_fall_back_to_one_sweep_and_the_episode_learns_on(fallback, monkeypatch):
+    """Episode 2 runs an unstable gain in its third collection; the sweeps on its kept rows then
+    carry H to overflow (measured), the target is not finite and the episode was frozen as a
+    failure with that unstable gain. With the fallback it takes the one sweep from the kernel it
+    started from and learns on; without it (switched off) episode 2 fails: the case is there."""
+    from torch_msql.learning import value_iteration as vi
+
+    monkeypatch.setattr(vi, "RUNAWAY_FALLBACK", fallback)
+    learner = _noisy_reuse_learner(3)
+    while not learner.done:
+        learner.step()
+    assert learner.failed.tolist() == [False, False, not fallback], learner.status_details()

@@ -62,6 +62,9 @@ MAX_SWEEPS = 1000
 # ... and they stop where a sweep changes H by at most this fraction of the stopping tolerance
 # (what is left to the fixed point is about gamma / (1 - gamma) times the last change).
 SWEEP_TOL = 1e-2
+# ... and where they ran away (a target that is not finite), the one sweep from the kernel they
+# started from is taken instead (False: the episode fails, as before; for the tests).
+RUNAWAY_FALLBACK = True
 # Below float64, an iteration whose K is resolved only to worse than this (relative) is not used:
 # a gain that far off can destabilize the plant, and float64 resolves the same data.
 UNRESOLVED = 0.1
@@ -372,7 +375,15 @@ class MultistepQLearner(IterativeLearner):
             last = change
             if not bool(sweeping.any()):
                 break
-        return self.solve_kept(kept, H, K)
+        H_new, res = self.solve_kept(kept, H, K)
+        # Sweeps that ran away (noisy rows of an unstable gain can make the fitted operator
+        # expand, measured at noise 1e-3: H to overflow) leave a target that is not finite; those
+        # episodes take the one sweep from the kernel they started from instead.
+        away = ~res.finite & torch.isfinite(X).flatten(1).all(-1)
+        if RUNAWAY_FALLBACK and bool(away.any()):        # the others' kernels as they were: their solve is the same
+            back = away.reshape(-1, 1, 1)
+            H_new, res = self.solve_kept(kept, torch.where(back, self.H, H), torch.where(back, self.K, K))
+        return H_new, res
 
     def undetermined(self, res: LstsqResult) -> torch.Tensor:
         """``(batch, f, e)``, e <= f: the exact invariants and the lost rank of the last solve
