@@ -18,7 +18,8 @@ def _plants(batch: int, n: int, m: int, p: int, seed: int) -> tm.LinearPlant:
     g = torch.Generator().manual_seed(seed)
     A = torch.randn(batch, n, n, generator=g, dtype=DT)
     A = 0.9 * A / torch.linalg.eigvals(A).abs().amax(-1).reshape(-1, 1, 1)
-    return tm.LinearPlant(A, torch.randn(batch, n, m, generator=g, dtype=DT), torch.randn(batch, p, n, generator=g, dtype=DT))
+    B = torch.randn(batch, n, m, generator=g, dtype=DT)
+    return tm.LinearPlant(A, B, torch.randn(batch, p, n, generator=g, dtype=DT))
 
 
 def _reference(p: int) -> tm.Exosystem:

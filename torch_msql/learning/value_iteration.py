@@ -533,7 +533,8 @@ class MultistepQLearner(IterativeLearner):
             # the reference's block, left out above, is set to the fixed point of its own recursion
             closing = settled & ~self.converged & (dH > tol * scale)
             if bool(closing.any()):
-                self.H = torch.where(closing.reshape(-1, 1, 1), self.closed_reference_block(ran[0], self.H, N_j), self.H)
+                closed = self.closed_reference_block(ran[0], self.H, N_j)
+                self.H = torch.where(closing.reshape(-1, 1, 1), closed, self.H)
         self.converged |= settled
         self.failed |= active & ~finite
         if self.lazy_weak():
