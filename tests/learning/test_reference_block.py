@@ -66,8 +66,8 @@ def test_a_changed_reference_block_moves_no_gain_and_maps_by_its_own_recursion(n
 @pytest.mark.parametrize("name", ["buck_converter", "paper_gamma09"])
 def test_the_stop_leaves_the_block_out_and_closes_it_at_h_star(name, monkeypatch):
     """Default settings: ok with K and H within 1e-8 of K*, H* (measured: buck 1.4e-14 and
-    4.3e-11 in 8 iterations, where waiting on the block took 69; paper at gamma 0.9: 7e-11 and
-    6e-11 in 7, against 19). Without the closure the same stop leaves the block off H* by more
+    4.3e-11 in 8 iterations, where waiting on the block took 69; paper at gamma 0.9: 4.5e-11 and
+    1.5e-11 in 9, against 19). Without the closure the same stop leaves the block off H* by more
     than 1e-6 (its recursion had not settled): the closure is what puts it there."""
     def run():
         config = _config(name)

@@ -338,9 +338,9 @@ def test_a_stable_gains_transient_from_rest_is_never_held_and_a_destabilizing_ga
 def test_no_false_hold_along_value_iterations_paths_on_the_physical_plants():
     """The same on all the physical plants, with every gain that value iteration ran from K = 0
     on each in the stable or destabilizing set, under lqt and (but the cart-pendulum, two outputs
-    and one force) servo (measured: 0 false holds of 269 stable gains, of which the old test would
-    have held 65, and 0 false accepts of 122; lqt alone gave 294 and 67 before its stopping rule
-    left the reference's block out, which shortened its paths to 186 stable gains)."""
+    and one force) servo (measured: 0 false holds of 299 stable gains, of which the old test would
+    have held 95, and 0 false accepts of 122; lqt alone gave 294 and 67 before its stopping rule
+    could leave the reference's block out, which shortened its paths to 216 stable gains)."""
     from torch_msql.studies import physical_plants
     configs = _measured_configs()
     configs.update({f"{name} servo": physical_plants.config(name, {"cost.formulation": "servo"})

@@ -528,7 +528,12 @@ class MultistepQLearner(IterativeLearner):
         # can resolve (relative forward error eps cond of a least squares that fits exactly).
         tol = torch.clamp(torch.finfo(H_new.dtype).eps * res.cond.to(H_new.dtype), min=self.tolerance())
         tol = torch.nan_to_num(tol, nan=self.tolerance())
-        settled = update & (dH_gain <= tol * scale) & (dK <= tol * scale * self.gain_sensitivity(H_new, Kmax))
+        sensitivity = self.gain_sensitivity(H_new, Kmax)
+        settled = update & (dH <= tol * scale) & (dK <= tol * scale * sensitivity)
+        # or all of H but its reference block settled to learner.tol itself (not to eps cond: the
+        # block's recursion is exact, the rest must be as settled as where nothing limits it)
+        plain = self.tolerance()
+        settled |= update & (dH_gain <= plain * scale) & (dK <= plain * scale * sensitivity)
         if self.rule.plain:
             # the reference's block, left out above, is set to the fixed point of its own recursion
             closing = settled & ~self.converged & (dH > tol * scale)
@@ -658,7 +663,8 @@ class MultistepQLearner(IterativeLearner):
         enters only itself in the next target (scaled by gamma^N F^N) and never K or the cost.
         It settles at gamma^N per iteration, which with gamma 0.99 takes hundreds of iterations
         after K is exact (issue 20: the two tanks and the buck converter), so the stopping rule
-        does not wait on it; the history's dH and H's error still include it.
+        does not wait on it where the rest of H has settled to learner.tol; the history's dH and
+        H's error still include it.
 
         Returns
         -------
