@@ -11,37 +11,38 @@ Riccati K* (``problem.ground_truth()``), the excess cost J(K)/J(K*) - 1, the tra
 steps) used and the iterations. ``--set`` applies to every plant (for example
 ``learner.exploration.relative=false``).
 
-Measured (float64, 2 shared cores; status, K error, transitions; value iteration | identify),
-before the loop test of safe adoption (commit 4ee0a2c) and after it:
+Measured on 2026-12-22 (float64, 2 shared cores; status, K error, transitions; value iteration
+| identify), lqt and ``--set cost.formulation=servo``:
 
-    plant               before                                          after
-    dc_motor_speed      held_gain 0.59 30393 | held_gain 4e-16 2400     ok 9e-12 5029 | ok 3e-15 96
-    cruise_control      held_gain 0.32 29340 | held_gain 1e-16 2250     ok 1e-11 8610 | ok 2e-15 90
-    aircraft_pitch      rank_deficient 5e-3 31073 | ok 5e-7 414         unchanged
-    cart_pendulum       ill_conditioned 1 44688 | held_gain 2e-11 3150  ill_conditioned 8e-4 6632 | ok 3e-10 441
-    quarter_car         ok 2e-6 6614 | ok 8e-11 198                     unchanged
-    thermal             not_converged 1.8 30393 | held_gain 2e-14 2400  ok 6e-10 13513 | ok 3e-14 96
-    two_tanks           not_converged 7e-13 30393 | ok 3e-13 96         unchanged
-    buck_converter      not_converged 2e-14 30393 | ok 4e-16 96         unchanged
-    servo_position      held_gain 0.5 30393 | held_gain 2e-15 2400      ok 3e-13 1576 | ok 2e-15 96
-    mass_spring_damper  held_gain 0.9 37064 | held_gain 4e-15 2750      ok 6e-10 6732 | ok 1e-15 110
+    plant               lqt                                            servo
+    dc_motor_speed      ok 8e-12 1934 | ok 1e-15 96                     ok 5e-11 1543 | ok 2e-15 98
+    cruise_control      ok 1e-11 6390 | ok 1e-16 90                     ok 2e-11 1529 | ok 9e-16 94
+    aircraft_pitch      rank_deficient 6e-3 18952 | ok 2e-7 828         rank_deficient 4.5 4905 | ill_cond. 2e-5 534
+    cart_pendulum       ill_conditioned 4e-3 6632 | ok 9e-11 315        refused: p = 2 outputs, m = 1 input
+    quarter_car         ok 4e-7 7558 | ok 3e-11 297                     ok 3e-5 4736 | not_converged 9e-9 5850
+    thermal             ok 3e-9 14911 | ok 6e-14 96                     ok 2e-6 1892 | ok 3e-14 147
+    two_tanks           ok 2e-10 15641 | ok 3e-13 96                    ok 3e-11 6991 | ok 2e-12 98
+    buck_converter      ok 1e-14 1934 | ok 1e-15 96                     ok 2e-13 1892 | ok 6e-15 98
+    servo_position      ok 2e-12 1576 | ok 7e-16 96                     ok 9e-11 1543 | ok 5e-15 98
+    mass_spring_damper  ok 5e-10 6732 | ok 2e-14 110                    ill_conditioned 1e-6 4156 | ok 8e-12 178
 
-The settings the remaining statuses name: two_tanks and buck_converter (not_converged, K
-already right) end ok at learner.max_iterations 200 (63 and 69 iterations, 42859 and 49068
-transitions); quarter_car (ok, 2e-6, a weakly excited direction) at learner.exploration.scale
-0.5: ok 5e-8. aircraft_pitch (rank_deficient) and cart_pendulum (ill_conditioned), sampled 100x
-and 20x faster than their dynamics: the direction the data lose or excite least is a difference
-of consecutive output samples, the message says so and names plant.T; at --set plant.T=0.3 and
-0.05 (30x and 5x) both end ok, K 1.3e-9 and 3.2e-10 (8188 and 4603 transitions | identify 1.8e-13
-and 5.2e-14 in 138 and 126). From the defaults, more probing (aircraft: scale 0.5-20 leaves rank
-35 of 36, K 1e-2 off; cart: 0.5 and 5 leave 1e-3, 50, the probing at u_max, gives 1e-7), 2-4x the
-samples, a longer window, 100 iterations, gamma 0.95 or longer restarted pieces do not reach 1e-6.
+Value iteration uses 16x (dc motor, servo position) to 160x (two tanks) identify's transitions
+under lqt. With ``--set learner.beta=0 --set learner.reuse=all`` (one-step rows kept, swept to
+their fixed point) seven plants end ok within 1e-6 in 96-220 transitions, 1-2x identify's.
+
+Where the statuses fall short they name the setting that fixes it (tests/studies/
+test_physical_plants.py applies it): lqt aircraft_pitch and cart_pendulum, sampled 100x and 20x
+faster than their dynamics, name plant.T (0.3 and 0.05 s: ok 1.3e-9 and 3.2e-10); lqt quarter_car
+names learner.exploration.scale (0.5: ok 5e-8); servo thermal and quarter_car name
+learner.exploration.scale (0.5: 1.2e-8; 2: 6.9e-7), servo mass_spring_damper and aircraft_pitch
+name plant.T (0.05: 6.7e-10; 0.3: 6.1e-10). Before the stopping rule left H's reference block
+out (2026-12-22), two_tanks and buck_converter ended not_converged with K already right. Before
+the loop test of safe adoption (commit 4ee0a2c) six of these ended held_gain (K 0.3-0.9 off).
 
 With --input-scale (the probing 0.05 of Bryson's u_max per input instead of 0.05 of the
-reference), value iteration: cart_pendulum ok 3e-5 (13070 transitions), quarter_car ok 3e-5
-(worse than 2e-6), aircraft_pitch rank_deficient 1e-2, two_tanks and buck_converter still
-not_converged (K 4e-9, 3e-13), the other five ok (2e-10 or better); identify: all ten ok, 2e-7
-(aircraft_pitch) or better. The inputs' units are not what limits these five.
+reference), value iteration: cart_pendulum ok 1e-3, quarter_car ok 3e-5 (worse), aircraft_pitch
+rank_deficient 1e-2, two_tanks not_converged (2e-8), the other six ok (4e-10 or better): the
+inputs' units are not what limits these plants.
 """
 
 from __future__ import annotations
