@@ -1,8 +1,10 @@
 """Active-only work (learning/active.py): finished episodes leave the batch, and every result is
 the one of the run where all episodes ride along every iteration (the reference), to 1e-12 of
-each episode's max|H| (on the sweep bit for bit; where the rows have exact linear relations, as
-with pN > n below, the invariants' basis has as many columns as the batch needs, so its products
-round differently: measured 1.4e-13)."""
+each episode's max|H| (on the noise-free sweep bit for bit; where the rows have exact linear
+relations, as with pN > n below, the invariants' basis has as many columns as the batch needs,
+so its products round differently: measured 1.4e-13). Noisy episodes are collected by the
+general step, which is not padded to 64-byte blocks: as a subset one of their rows' costs can
+differ in its last bit, and they are held to their solves' resolution, eps cond."""
 
 from __future__ import annotations
 

@@ -87,3 +87,17 @@ def test_the_stop_leaves_the_block_out_and_closes_it_at_h_star(name, monkeypatch
     learner, K_open, H_open = run()
     assert learner.iteration == iterations and K_open == K_err
     assert H_open > 1e-6, H_open
+
+
+def test_kept_rows_are_not_closed_by_one_steps_recursion():
+    """With learner.reuse the sweeps take each collection to the kept rows' fixed point, block and
+    all, so the block's recursion is not one step and the closure does not apply: H stays within
+    1e-8 of H* (measured 9.5e-11; reading the recursion off the sweeps put it 3.2e-5 off)."""
+    config = physical_plants.config("buck_converter", {"learner.beta": 0.0, "learner.reuse": "all"})
+    problem = build_problem(config)
+    learner = build_learner(config, problem)
+    while not learner.done:
+        learner.step()
+    truth = problem.ground_truth()
+    assert [s.value for s in learner.status()] == ["ok"]
+    assert float((learner.H - truth.H).abs().max() / truth.H.abs().max()) < 1e-8

@@ -127,6 +127,16 @@ def test_the_fast_sampling_advice_needs_a_difference_of_output_samples_and_a_pro
     assert monitor.sampling_limited(lost=False).tolist() == [True, False, False]
     assert not monitor.sampling_limited(lost=True).any()           # nothing lost
     assert math.isnan(EpisodeMonitor(1, 3, torch.ones(1), 1e6, ["y(k-1)"]).probe_share[0])
+    # a long window: relations with no difference in them come near share 1 (1 - 1/N for
+    # y(k-1)^2), so the bound is on what is left off 1, over N; a difference still passes
+    long = z_labels(1, 1, 1, 10)
+    relations = torch.stack([_form(long, {"y(k-1)": 1.0}), _form(long, {"y(k-1)": 1.0, "y(k-2)": 1.0}),
+                             _form(long, {"y(k-3)": 1.0, "y(k-4)": -1.0})])
+    monitor = EpisodeMonitor(3, num_features(len(long)), torch.ones(3), 1e6, long)
+    monitor.weak_vecs[:, :, 0] = relations
+    monitor.weak_sizes[:, 0] = 1e-13
+    monitor.probe_share = torch.full((3,), 1e-2, dtype=torch.float64)
+    assert monitor.sampling_limited(lost=False).tolist() == [False, False, True]
 
 
 @pytest.mark.slow

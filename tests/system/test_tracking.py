@@ -51,10 +51,11 @@ def _sampled(problem, K):
 @pytest.mark.parametrize("case", CASES, ids=[f"{f}-n{n}-m{m}" for f, n, m, _ in CASES])
 def test_closed_form_equals_the_samples_of_the_whole_loop(case):
     """K* and 0.6 K*: the two paths sum the same window. The samples keep what is left of the
-    transient (TRANSIENT = 1e-12 of the start) and both add 1e4-1e5 rounded terms, so they agree
-    to about 1e-12 of the ratio's scale, not to the last bit (measured: 2.5e-14 relative under
-    lqt). Under servo the internal model leaves rounding (1e-15 closed form, 1e-13 sampled): the
-    absolute 1e-12. A loop that does not settle is Inf in both."""
+    transient (TRANSIENT = 1e-12 of the start, in e relative to the ratio's scale about as much)
+    and both add 1e4-1e5 rounded terms (about 1e-16 each), so they agree to 1e-12 of the ratio,
+    not to the last bit (measured: 2.5e-14 relative under lqt). Under servo the internal model
+    leaves rounding (1e-15 closed form, 1e-13 sampled): the absolute 1e-12. A loop that does not
+    settle is Inf in both."""
     problem = _problem(*case)
     K = problem.ground_truth().K
     for gain in (K, 0.6 * K):
@@ -63,7 +64,7 @@ def test_closed_form_equals_the_samples_of_the_whole_loop(case):
         fin = torch.isfinite(closed)
         assert bool(fin.any())
         gap = (closed[fin] - sampled[fin]).abs()
-        assert bool((gap <= 1e-9 * closed[fin] + 1e-12).all()), (case, gap.max())
+        assert bool((gap <= 1e-12 * closed[fin] + 1e-12).all()), (case, gap.max())
 
 
 def test_an_episode_alone_has_the_ratio_it_has_in_a_batch():
@@ -73,3 +74,13 @@ def test_an_episode_alone_has_the_ratio_it_has_in_a_batch():
     alone = tm.TrackingProblem(tm.LinearPlant(plant.A[4:5], plant.B[4:5], plant.C[4:5]), ref, 1.0, 0.1, 0.5, 3)
     K = whole.ground_truth().K
     assert torch.equal(tracking.tracking_ratio(whole, K)[4:5], tracking.tracking_ratio(alone, K[4:5]))
+
+
+def test_a_reference_without_states_has_nothing_to_track():
+    """q = 0: the closed form would solve an empty Sylvester equation; the ratio is 0 (e dies with
+    the transient), Inf where the loop does not settle."""
+    plant = tm.LinearPlant.ups_inverter()
+    none = tm.Exosystem(torch.zeros(0, 0, dtype=DT), torch.zeros(0, dtype=DT), torch.zeros(1, 0, dtype=DT))
+    problem = tm.TrackingProblem(plant, none, 0.1, 0.001, 0.5, 2)
+    K = problem.ground_truth().K
+    assert tracking.tracking_ratio(problem, K).tolist() == [0.0]

@@ -10,7 +10,8 @@ import torch
 
 from ..formatting import fmt_number
 from .features import kernel_to_theta, theta_to_kernel
-from .identifiability import Invariants, describe_direction, difference_share, nonzero_columns, project_out
+from .identifiability import (Invariants, describe_direction, difference_share, nonzero_columns, output_lags,
+                              project_out)
 from .lstsq import MAX_WEAK
 from .status import Status, message
 
@@ -28,10 +29,13 @@ WEAK_K_TOL = 1e-6
 # times more from the same data).
 RESOLUTION_LIMIT = 1e-4
 # Fast sampling (issue 20): the direction the data lose, or excite least, is a difference of
-# consecutive output samples (:func:`.identifiability.difference_share` at least this; measured
-# 0.97-1.0 on the aircraft pitch at T 10 ms and the cart-pendulum's; a lost direction for want of
-# probing carries u(k) and sits far below) ...
-SAMPLING_SHARE = 0.9
+# consecutive output samples: what :func:`.identifiability.difference_share` leaves off 1 is at
+# most this over the window N (measured: 1.5e-9 and 1.8e-5 on the aircraft pitch's lost
+# direction under lqt and servo, 2.2e-2 on the cart-pendulum's weakest at N 2, 1e-6 on the servo
+# mass-spring-damper's). A relation with no difference in it leaves 1/N (y(k-1)^2), 2/N (a sum of
+# samples) or 1/sqrt(N) (y(k-1) u(k)), so the bound scales with N; a lost direction for want of
+# probing carries u(k) and sits far from it ...
+SAMPLING_RESIDUE = 0.1
 # ... while the probing is not negligible: at least this share of u(k) (the part the running gain
 # did not choose). Measured (studies/physical_plants.py): 1.2e-2 and 8.9e-4 on those two, where
 # 10-250x more probing left K 1e-3 to 1e-2 off and a 5-30x longer period reached 1e-7 to 1e-10;
@@ -224,7 +228,7 @@ class EpisodeMonitor:
     def sampling_limited(self, lost: bool) -> torch.Tensor:
         """``(batch,)`` bool: the data are limited by fast sampling, not by the probing: the
         first lost direction (``lost``) or the weakest one is a difference of consecutive
-        output samples (:data:`SAMPLING_SHARE`) and the probing is at least
+        output samples (:data:`SAMPLING_RESIDUE`) and the probing is at least
         :data:`PROBE_SHARE` of u(k). More probing or rows hardly separate samples that the
         plant does not move apart; a longer sampling period does."""
         if lost:
@@ -232,8 +236,10 @@ class EpisodeMonitor:
         else:
             vec, seen = self.weak_vecs[..., 0], torch.isfinite(self.weak_sizes[:, 0])
         share = difference_share(vec, self.labels)
+        lags = output_lags(self.labels)
+        window = max((len(c) for c in lags), default=1)
         probed = torch.nan_to_num(self.probe_share, nan=0.0) >= PROBE_SHARE
-        return seen & probed & (share >= SAMPLING_SHARE)
+        return seen & probed & (1.0 - share <= SAMPLING_RESIDUE / window)
 
     def resolution(self) -> torch.Tensor:
         """``(batch,)`` the relative accuracy to which the working precision resolves K (eps cond
@@ -284,6 +290,11 @@ class EpisodeMonitor:
                     f"(tol {_g(tol_b)}), max|dK| {_g(dK)}")
             fields = dict(iteration=j, detail="", advice="")
             if status == Status.OK:
+                if dH > tol_b * Hmax:   # stopped on the rest of H (the learner's gain_block)
+                    rule = (f"all of H but its reference block settled to learner.tol {tol:g}, max|dK| "
+                            f"{_g(dK)}; the reference block (the value of the reference alone, which no "
+                            f"input moves) still moved by {_g(dH)} and was set to the fixed point of its "
+                            "own recursion")
                 fields["detail"] = rule + und + weak_note
             elif status == Status.NOT_CONVERGED:
                 causes = [f"the iteration limit learner.max_iterations {max_iterations} was reached "

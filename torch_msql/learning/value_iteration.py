@@ -531,10 +531,13 @@ class MultistepQLearner(IterativeLearner):
         sensitivity = self.gain_sensitivity(H_new, Kmax)
         settled = update & (dH <= tol * scale) & (dK <= tol * scale * sensitivity)
         # or all of H but its reference block settled to learner.tol itself (not to eps cond: the
-        # block's recursion is exact, the rest must be as settled as where nothing limits it)
-        plain = self.tolerance()
-        settled |= update & (dH_gain <= plain * scale) & (dK <= plain * scale * sensitivity)
-        if self.rule.plain:
+        # block's recursion is exact, the rest must be as settled as where nothing limits it).
+        # Value iteration's own step only: the closure below reads the block's recursion off one
+        # step, which neither kept rows' sweeps nor the hybrid's or policy iteration's steps are.
+        one_step = self.rule.plain and self.kept_rows is None
+        if one_step:
+            plain = self.tolerance()
+            settled |= update & (dH_gain <= plain * scale) & (dK <= plain * scale * sensitivity)
             # the reference's block, left out above, is set to the fixed point of its own recursion
             closing = settled & ~self.converged & (dH > tol * scale)
             if bool(closing.any()):

@@ -13,8 +13,10 @@ The transient decays as ``rho^k`` with rho the spectral radius of the loop witho
 reference's modes; the ratio is taken over ``[a, a + M)`` with ``rho^a <= TRANSIENT`` and M a
 hundred periods of the reference's slowest oscillation (at least ``MIN_AVERAGE`` steps). What is
 left there is the steady state ``e = E w`` (:func:`_steady_error_map`, a Sylvester equation), so
-the sums of |e|^2 and |r|^2 run on the reference's own q states, BLOCK x COLUMNS samples per
-product; an episode whose steady-state map cannot be solved takes the samples of its whole loop.
+the sums of |e|^2 and |r|^2 over the window are quadratic forms in the reference's own q states,
+with the window's Gramian by doubling (:func:`_reference_sums`); an episode whose steady-state
+map cannot be solved takes the samples of its whole loop (:func:`_tail_sums`, BLOCK x COLUMNS
+samples per product). A reference without states (q = 0) leaves nothing to track: ratio 0.
 A loop that does not settle (rho >= 1) has ratio Inf. Uses the model: measurement only.
 """
 
@@ -118,12 +120,6 @@ def _aligned(G, Ee, Er, X0):
     return F(G, (0, pad, 0, pad)), F(Ee, (0, pad)), F(Er, (0, pad)), F(X0, (0, pad))
 
 
-def _power(G: torch.Tensor, exponents: torch.Tensor) -> torch.Tensor:
-    """``G^a (batch, D, D)`` for each episode's own ``a`` (``exponents (batch,)``), by binary powering."""
-    out = torch.eye(G.shape[-1], dtype=G.dtype, device=G.device).expand_as(G)
-    return _power_times(G, out, exponents)
-
-
 def _tail_sums(G: torch.Tensor, M: torch.Tensor, X: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
     """``sum_{k<count} |M G^k X|^2`` ``(batch,)`` for ``M (batch, p, D)``, ``X (batch, D, 1)`` and
     each episode's ``counts (batch,)``, from the samples themselves. Not as a quadratic form of a
@@ -133,8 +129,8 @@ def _tail_sums(G: torch.Tensor, M: torch.Tensor, X: torch.Tensor, counts: torch.
     The count is cut into COLUMNS stretches of ``L = ceil(count / COLUMNS)`` samples that run side
     by side (stretch j starts at ``G^(j L) X``), and each product covers BLOCK samples of every
     stretch (``[M; M G; ...] [X_0 ... X_{COLUMNS-1}]``): one batched product per BLOCK x COLUMNS
-    samples rather than per BLOCK (a 4,096-episode sweep's 20,000-sample averages took 5 s a
-    gain that way). Every length is the episode's own, so its sums are the same in any batch."""
+    samples rather than per BLOCK. Every length is the episode's own; the products are the
+    batch's (a batch of one rounds differently from larger ones: measured, as before this form)."""
     batch, D = G.shape[0], G.shape[-1]
     like = dict(dtype=G.dtype, device=G.device)
     counts = counts.to(G.device)
@@ -156,15 +152,12 @@ def _tail_sums(G: torch.Tensor, M: torch.Tensor, X: torch.Tensor, counts: torch.
     p = M.shape[-2]
     total = torch.zeros(batch, **like)
     step = torch.arange(BLOCK, device=G.device).reshape(1, BLOCK, 1)
-    done, longest, whole = 0, int(length.max()), int(lengths.min())
+    done, longest = 0, int(length.max())
     while done < longest:
         Y = block @ Xs                                                   # (batch, BLOCK p, COLUMNS)
-        if done + BLOCK <= whole:                                        # every sample counts
-            total += (Y.reshape(batch, 1, -1) @ Y.reshape(batch, -1, 1))[:, 0, 0]
-        else:
-            valid = done + step < lengths.unsqueeze(1)                   # (batch, BLOCK, COLUMNS)
-            samples = Y.reshape(batch, BLOCK, p, COLUMNS).pow(2).sum(2)
-            total += torch.where(valid, samples, 0.0).sum((-1, -2))
+        valid = done + step < lengths.unsqueeze(1)                       # (batch, BLOCK, COLUMNS)
+        samples = Y.reshape(batch, BLOCK, p, COLUMNS).pow(2).sum(2)
+        total += torch.where(valid, samples, 0.0).sum((-1, -2))
         Xs, done = P @ Xs, done + BLOCK
     return total
 
@@ -244,6 +237,8 @@ def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
         settles = torch.isfinite(rho) & (rho < 1)
         if not bool(settles.any()):
             return ratio.cpu()
+        if q == 0:                          # no reference: e = Ee X dies with the transient
+            return torch.where(settles.to(ratio.device), torch.zeros_like(ratio), ratio).cpu()
         # each episode's own window, so that its ratio is the same in any batch
         safe = torch.where(settles, rho, torch.full_like(rho, 0.5)).clamp(1e-300, 1 - 1e-16).double().cpu()
         start = torch.ceil(math.log(TRANSIENT) / torch.log(safe)).clamp(1, MAX_STEPS).long()
