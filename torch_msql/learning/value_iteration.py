@@ -520,7 +520,8 @@ class MultistepQLearner(IterativeLearner):
         if self.kept_rows is not None:
             # The rows of a gain shown unsafe are kept (the gain is not): a one-step row is exact
             # whatever gain ran it, and under measurement noise of a fixed size the grown signals
-            # are the best excited (measured: issue 21's noise study, docs/reuse.md).
+            # are the best excited (measured: issue 21's noise study; discarding them did not help
+            # the episode of benchmarks/noise_reuse.py that ends on an unstable gain).
             self.kept_rows.commit()
         scale = H_new.abs().flatten(1).amax(-1)
         Kmax = K_new.abs().flatten(1).amax(-1)
