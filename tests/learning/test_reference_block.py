@@ -83,7 +83,7 @@ def test_the_stop_leaves_the_block_out_and_closes_it_at_h_star(name, monkeypatch
     assert [s.value for s in learner.status()] == ["ok"], learner.status_details()[0]["message"]
     assert K_err < 1e-8 and H_err < 1e-8, (K_err, H_err)
     iterations = learner.iteration
-    monkeypatch.setattr(MultistepQLearner, "closed_reference_block", lambda self, H_old, H_new, N_j: H_new)
+    monkeypatch.setattr(MultistepQLearner, "closed_reference_block", lambda self, H_old, H_new, N_j, block: H_new)
     learner, K_open, H_open = run()
     assert learner.iteration == iterations and K_open == K_err
     assert H_open > 1e-6, H_open

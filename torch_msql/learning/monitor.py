@@ -290,7 +290,7 @@ class EpisodeMonitor:
                     f"(tol {_g(tol_b)}), max|dK| {_g(dK)}")
             fields = dict(iteration=j, detail="", advice="")
             if status == Status.OK:
-                if dH > tol_b * Hmax:   # stopped on the rest of H (the learner's gain_block)
+                if dH > tol_b * Hmax:   # stopped on the rest of H (the learner's reference_block)
                     rule = (f"all of H but its reference block settled to learner.tol {tol:g}, max|dK| "
                             f"{_g(dK)}; the reference block (the value of the reference alone, which no "
                             f"input moves) still moved by {_g(dH)} and was set to the fixed point of its "

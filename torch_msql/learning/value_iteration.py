@@ -37,6 +37,7 @@ from .active import ActiveSubset, scatter_result
 from .kept_rows import KeptRows, check_reuse, reuse_window, sweep_map, target_kernel
 from .lstsq import MAX_WEAK, LstsqResult, solve_bellman_lstsq, weakest_of
 from ..system.fused import fusable
+from ..system.policy_cost import stein
 from ..system.problem import TrackingProblem
 from .probing import Probing
 from .rollouts import Transitions, _segment_lengths, collect, default_segment, warm_up
@@ -508,11 +509,8 @@ class MultistepQLearner(IterativeLearner):
         change = self.determined(H_new - self.H, undetermined).abs()
         dH = change.flatten(1).amax(-1)
         dH = torch.where(finite, dH, torch.full_like(dH, float("nan")))
-        # the stopping rule's dH leaves out the reference's own block (below)
-        dH_gain = torch.where(finite, (change * self.gain_block()).flatten(1).amax(-1), dH)
         dK = (K_new - self.K).abs().flatten(1).amax(-1)
         dH = torch.where(held, torch.full_like(dH, float("nan")), dH)
-        dH_gain = torch.where(held, torch.full_like(dH, float("nan")), dH_gain)
         update = active & finite & ~held
         self.H = torch.where(update.reshape(-1, 1, 1), H_new, self.H)
         self.K = torch.where(update.reshape(-1, 1, 1), K_new, self.K)
@@ -535,14 +533,17 @@ class MultistepQLearner(IterativeLearner):
         # block's recursion is exact, the rest must be as settled as where nothing limits it).
         # Value iteration's own step only: the closure below reads the block's recursion off one
         # step, which neither kept rows' sweeps nor the hybrid's or policy iteration's steps are.
-        one_step = self.rule.plain and self.kept_rows is None
-        if one_step:
+        ref = self.reference_block() if self.rule.plain and self.kept_rows is None else None
+        if ref is not None:
             plain = self.tolerance()
-            settled |= update & (dH_gain <= plain * scale) & (dK <= plain * scale * sensitivity)
-            # the reference's block, left out above, is set to the fixed point of its own recursion
+            rest = change.clone()
+            rest[:, ref, ref] = 0.0
+            dH_rest = rest.flatten(1).amax(-1)
+            settled |= update & (dH_rest <= plain * scale) & (dK <= plain * scale * sensitivity)
+            # the block, left out above, is set to the fixed point of its own recursion
             closing = settled & ~self.converged & (dH > tol * scale)
             if bool(closing.any()):
-                closed = self.closed_reference_block(ran[0], self.H, N_j)
+                closed = self.closed_reference_block(ran[0], self.H, N_j, ref)
                 self.H = torch.where(closing.reshape(-1, 1, 1), closed, self.H)
         self.converged |= settled
         self.failed |= active & ~finite
@@ -659,9 +660,9 @@ class MultistepQLearner(IterativeLearner):
         eps = torch.finfo(sol.dtype).eps
         return eps * res.cond.to(sol.dtype) * sol.amax(-1) / gain.clamp_min(torch.finfo(sol.dtype).tiny)
 
-    def gain_block(self) -> torch.Tensor:
-        """``(l, l)``: 1 on the kernel's entries that reach the gain, 0 on the reference's own
-        block (rows and columns of w[k-N] in zp).
+    def reference_block(self) -> slice | None:
+        """The rows (and columns) of w[k-N] in zp = [ubar; ybar; w[k-N]], H's reference block;
+        None where there is none (q = 0, the servo error system) or z has another layout.
 
         That block is the value of the reference alone: no input changes it, so its error
         enters only itself in the next target (scaled by gamma^N F^N) and never K or the cost.
@@ -669,31 +670,25 @@ class MultistepQLearner(IterativeLearner):
         after K is exact (issue 20: the two tanks and the buck converter), so the stopping rule
         does not wait on it where the rest of H has settled to learner.tol; the history's dH and
         H's error still include it.
-
-        Returns
-        -------
-        torch.Tensor
-            ``(l, l)``, in H's dtype.
         """
         pr = self.problem
-        l = pr.nz
-        start = (pr.plant.ninputs + pr.plant.noutputs) * pr.window
-        q = pr.exo.nstates
-        block = torch.ones(l, l, dtype=self.H.dtype, device=self.H.device)
-        if start + q + pr.plant.ninputs == l:      # zp = [ubar; ybar; w[k-N]]: the layout it reads
-            block[start:start + q, start:start + q] = 0.0
-        return block
+        start, q = (pr.plant.ninputs + pr.plant.noutputs) * pr.window, pr.exo.nstates
+        if q == 0 or start + q + pr.plant.ninputs != pr.nz:
+            return None
+        return slice(start, start + q)
 
-    def closed_reference_block(self, H_old: torch.Tensor, H_new: torch.Tensor, N_j: int) -> torch.Tensor:
-        """``H_new (batch, l, l)`` with its reference block (:meth:`gain_block`) at the fixed point
-        of that block's own value-iteration recursion.
+    def closed_reference_block(self, H_old: torch.Tensor, H_new: torch.Tensor, N_j: int,
+                               block: slice) -> torch.Tensor:
+        """``H_new (batch, l, l)`` with its reference ``block`` (:meth:`reference_block`) at the
+        fixed point of that block's own value-iteration recursion.
 
         Once the rest of H has settled, one iteration maps the block as ``Hww' = A + d G' Hww G``
         with ``G = F^N_j`` (w[k-N] of the next row's zp is ``F^N_j`` times this row's), ``d =
         gamma^N_j`` the rows' discount and A fixed; A is read off the last iteration (``H_old`` to
-        ``H_new``) and the fixed point solves the Stein equation ``X - d G' X G = A`` (its
-        Kronecker system, q^2 unknowns). It is what the iterations would reach, gamma^-N_j times
-        fewer of them later: K does not depend on it.
+        ``H_new``) and the fixed point ``X = sum_k d^k (G^k)' A G^k`` is the Stein equation's
+        solution (:func:`~torch_msql.system.policy_cost.stein`; finite since sqrt(gamma) F is
+        stable). It is what the iterations would reach, gamma^-N_j times fewer of them later: K
+        does not depend on it.
 
         Parameters
         ----------
@@ -701,27 +696,21 @@ class MultistepQLearner(IterativeLearner):
             ``(batch, l, l)``: the kernel the iteration's targets came from, and its result.
         N_j : int
             The iteration's steps per row.
+        block : slice
+            The reference block's rows and columns.
 
         Returns
         -------
         torch.Tensor
             ``(batch, l, l)``.
         """
-        pr = self.problem
-        q = pr.exo.nstates
-        start = (pr.plant.ninputs + pr.plant.noutputs) * pr.window
-        w = slice(start, start + q)
-        batch = H_new.shape[0]
+        pr, w = self.problem, block
+        q, batch = w.stop - w.start, H_new.shape[0]
         G = torch.linalg.matrix_power(pr.exo.F.to(H_new.dtype).expand(batch, q, q), N_j)
-        d = (pr.gamma.to(H_new.dtype) ** N_j).reshape(-1, 1, 1)
-        A = H_new[:, w, w] - d * G.transpose(-1, -2) @ H_old[:, w, w] @ G
-        Gt = G.transpose(-1, -2)
-        kron = (Gt.unsqueeze(-1).unsqueeze(-3) * Gt.unsqueeze(-2).unsqueeze(-4)).reshape(batch, q * q, q * q)
-        M = torch.eye(q * q, dtype=H_new.dtype, device=H_new.device) - d * kron
-        X, info = torch.linalg.solve_ex(M, A.transpose(-1, -2).reshape(batch, q * q, 1))
-        X = X.reshape(batch, q, q).transpose(-1, -2)
-        X = 0.5 * (X + X.transpose(-1, -2))
-        ok = (info == 0) & torch.isfinite(X).flatten(1).all(-1)
+        d = pr.gamma.to(H_new.dtype) ** N_j
+        A = H_new[:, w, w] - d.reshape(-1, 1, 1) * G.transpose(-1, -2) @ H_old[:, w, w] @ G
+        X, finite = stein(G, A, d)
+        ok = finite & torch.isfinite(X).flatten(1).all(-1)
         out = H_new.clone()
         out[:, w, w] = torch.where(ok.reshape(-1, 1, 1), X, H_new[:, w, w])
         return out

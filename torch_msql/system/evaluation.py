@@ -97,13 +97,25 @@ def _tail_start(steps: int, tail: float) -> int:
     return min(steps - 1, int(round(steps * (1.0 - tail))))
 
 
-def gramian(G: torch.Tensor, W: torch.Tensor, count: int) -> torch.Tensor:
+def gramian(G: torch.Tensor, W: torch.Tensor, count: int | torch.Tensor) -> torch.Tensor:
     """``sum_{j<count} (G^j)' W G^j`` for ``G, W (batch, D, D)`` by doubling: ``O(log count)``
     batched products (``X_2a = X_a + (G^a)' X_a G^a``; the binary digits of ``count`` pick the
-    blocks, each shifted by the powers already summed)."""
+    blocks, each shifted by the powers already summed). ``count``: one for every episode, or
+    ``(batch,)`` each episode's own (its digits then pick per episode)."""
     total = torch.zeros_like(W)
     shift = torch.eye(G.shape[-1], dtype=G.dtype, device=G.device).expand_as(G)     # G^(summed)
     P, X = G, W                                                      # G^(2^b), its block's sum
+    if isinstance(count, torch.Tensor):
+        left = count.to(G.device).clone()
+        while bool((left > 0).any()):
+            bit = (left & 1).bool().reshape(-1, 1, 1)
+            total = torch.where(bit, total + shift.transpose(-1, -2) @ X @ shift, total)
+            shift = torch.where(bit, shift @ P, shift)
+            left = left >> 1
+            if bool((left > 0).any()):
+                X = X + P.transpose(-1, -2) @ X @ P
+                P = P @ P
+        return total
     while count:
         if count & 1:
             total = total + shift.transpose(-1, -2) @ X @ shift

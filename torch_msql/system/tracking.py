@@ -26,7 +26,7 @@ import math
 
 import torch
 
-from .evaluation import closed_loop_radius, warm_start
+from .evaluation import closed_loop_radius, gramian, warm_start
 from .fused import closed_loop, flatten_state, fusable
 from .problem import TrackingProblem
 from .servo import servo_controller
@@ -196,25 +196,11 @@ def _steady_error_map(G: torch.Tensor, Ee: torch.Tensor, q: int) -> tuple[torch.
 def _reference_sums(F: torch.Tensor, maps, w: torch.Tensor, counts: torch.Tensor) -> list[torch.Tensor]:
     """``sum_{k<count} |M F^k w|^2`` ``(batch,)`` for each ``M (batch, p, q)`` of ``maps`` on the
     reference alone (``F (batch, q, q)``, ``w (batch, q)``), as ``w' W w`` with the window's
-    Gramian ``W = sum F^k' M'M F^k`` by doubling over the bits of each episode's own count
-    (``W_2L = W_L + F^L' W_L F^L``). A quadratic form is safe here: M is already the steady-state
-    map, so no large terms cancel in ``M F^k w``."""
-    counts = counts.to(F.device)
-    grams = [M.transpose(-1, -2) @ M for M in maps]                  # W over 2^i samples, i = 0
-    totals = [torch.zeros_like(g) for g in grams]
-    offset = torch.eye(F.shape[-1], dtype=F.dtype, device=F.device).expand_as(F)      # F^(samples so far)
-    hop, left = F, counts.clone()                                      # F^(2^i)
-    while bool((left > 0).any()):
-        bit = (left & 1).bool().reshape(-1, 1, 1)
-        for total, gram in zip(totals, grams):
-            total.copy_(torch.where(bit, total + offset.transpose(-1, -2) @ gram @ offset, total))
-        offset = torch.where(bit, hop @ offset, offset)
-        left = left >> 1
-        if bool((left > 0).any()):
-            grams = [g + hop.transpose(-1, -2) @ g @ hop for g in grams]
-            hop = hop @ hop
+    Gramian ``W = sum F^k' M'M F^k`` over each episode's own count (:func:`.evaluation.gramian`).
+    A quadratic form is safe here: M is already the steady-state map, so no large terms cancel
+    in ``M F^k w``."""
     v = w.unsqueeze(-1)
-    return [(v.transpose(-1, -2) @ total @ v)[:, 0, 0] for total in totals]
+    return [(v.transpose(-1, -2) @ gramian(F, M.transpose(-1, -2) @ M, counts) @ v)[:, 0, 0] for M in maps]
 
 
 def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
