@@ -10,9 +10,10 @@ gamma 0.5. Order: random stable plants (spectral radius 0.9, seed 0) of order n 
 (n 2-8: l = 2n + 3) and MIMO ones with m = p = 2 (window ceil(n / 2)), a 50 Hz reference,
 gamma 0.5, rows = features + 10, Gaussian probing. Per setting: CPU seconds per iteration of
 ``MultistepQLearner.step`` (the first ``--iterations`` iterations, every episode still active:
-data collection, targets, invariants, least squares, rank, status bookkeeping), and of the floor
-``torch.linalg.lstsq(A, b, driver="gels")`` plus ``torch.linalg.svdvals(A)`` on ``A (batch,
-rows, features)``, and their ratio. Larger batches (up to 16,384 and beyond) by ``--batches``.
+data collection, targets, invariants, least squares, rank, status bookkeeping), and of the floor,
+one ``torch.linalg.lstsq(A, b, driver="gels")`` on ``A (batch, rows, features)`` (issue 21's
+floor), and beside it gels plus ``torch.linalg.svdvals(A)`` (the rank check the learner made
+before it bracketed cond from its QR), and the ratios. Larger batches (up to 16,384 and beyond) by ``--batches``.
 ``--fused``: only the window_start data collection, fused simulator against the general step,
 at the batches given (the measurement behind learning.rollouts.FUSED_MAX_BATCH).
 """
@@ -67,16 +68,19 @@ def per_iteration(problem: tm.TrackingProblem, rows: int, iterations: int, signa
     return (time.process_time() - start) / iterations
 
 
-def floor(batch: int, rows: int, f: int) -> float:
-    """The least CPU seconds of the bare batched gels + svdvals on random systems of this size
-    (of 5 calls where one takes under 0.2 s, else of 1: a floor is the best time it can take;
-    random data cost what the learner's own do, measured on order 8 and the inverter)."""
+def floor(batch: int, rows: int, f: int) -> tuple[float, float]:
+    """The least CPU seconds of the bare batched gels, and of gels + svdvals, on random systems
+    of this size (of 5 calls where one takes under 0.2 s, else of 1: a floor is the best time it
+    can take; random data cost what the learner's own do, measured on order 8 and the inverter)."""
     g = torch.Generator().manual_seed(1)
     A = torch.randn(batch, rows, f, generator=g, dtype=torch.float64)
     b = torch.randn(batch, rows, 1, generator=g, dtype=torch.float64)
-    work = lambda: (torch.linalg.lstsq(A, b, driver="gels"), torch.linalg.svdvals(A))  # noqa: E731
-    once = cpu(work)
-    return min(once, cpu(work, 4)) if once < 0.2 else once
+
+    def best(work) -> float:
+        once = cpu(work)
+        return min(once, cpu(work, 4)) if once < 0.2 else once
+    gels = lambda: torch.linalg.lstsq(A, b, driver="gels")  # noqa: E731
+    return best(gels), best(lambda: (gels(), torch.linalg.svdvals(A)))
 
 
 def collect_time(B: int, fused: bool, repeat: int = 3) -> float:
@@ -94,9 +98,10 @@ def collect_time(B: int, fused: bool, repeat: int = 3) -> float:
         rollouts._fusable = real
 
 
-def line(label: str, batch: int, rows: int, f: int, t: float, t_floor: float) -> str:
-    return (f"{label:>18s} {batch:7d} {rows:5d} {f:5d} {1e3 * t:11.2f} {1e3 * t_floor:11.2f} "
-            f"{t / t_floor:7.2f}")
+def line(label: str, batch: int, rows: int, f: int, t: float, floors: tuple[float, float]) -> str:
+    gels, with_svd = floors
+    return (f"{label:>18s} {batch:7d} {rows:5d} {f:5d} {1e3 * t:11.2f} {1e3 * gels:9.2f} {t / gels:7.2f} "
+            f"{1e3 * with_svd:13.2f} {t / with_svd:7.2f}")
 
 
 def main() -> None:
@@ -115,8 +120,8 @@ def main() -> None:
             a, b = collect_time(B, True), collect_time(B, False)
             print(f"{B:7d} {1e3 * a:9.2f} {1e3 * b:11.2f} {b / a:16.2f}")
         return
-    head = (f"{'plant':>18s} {'batch':>7s} {'rows':>5s} {'f':>5s} {'ms/iter':>11s} {'floor ms':>11s} "
-            f"{'ratio':>7s}")
+    head = (f"{'plant':>18s} {'batch':>7s} {'rows':>5s} {'f':>5s} {'ms/iter':>11s} {'gels ms':>9s} {'ratio':>7s} "
+            f"{'gels+svd ms':>13s} {'ratio':>7s}")
     print(head)
     for B in args.batches:
         problem = inverter(B)

@@ -188,4 +188,5 @@ def run_case(case: Case, *, dtype=DT, max_iterations: int = 100, **settings) -> 
     return {"case": case, "status": str(detail["status"]), "message": detail["message"],
             "iterations": int(learner.iterations[0]),
             "K_error": relative_K_error(case.problem, learner.K.to(DT), truth.K),
-            "undetermined": detail.get("undetermined_directions", [])}
+            "undetermined": detail.get("undetermined_directions", []),
+            "K": learner.K.to(DT).flatten().tolist(), "cond": detail.get("cond")}

@@ -23,7 +23,7 @@ from ..system.fused import subproblem
 from ..system.problem import LoopState
 from ..system.reconstruction import Window
 from .identifiability import Invariants, NullSpace
-from .lstsq import LstsqResult
+from .lstsq import CondBracket, LstsqResult
 from .probing import Probing
 
 __all__ = ["ENABLED", "ActiveSubset", "scatter_result"]
@@ -73,11 +73,16 @@ def scatter_result(res: LstsqResult, idx: torch.Tensor, batch: int, rank: torch.
         null = NullSpace(_widen(res.null.basis, idx, batch, 0.0), _widen(res.null.count, idx, batch, 0),
                          _widen(res.null.gain_determined, idx, batch, True))
     optional = lambda t, fill: None if t is None else _widen(t, idx, batch, fill)  # noqa: E731
+    cond = _scatter(cond.to(res.cond.device, res.cond.dtype), idx, res.cond)
+    bracket = None
+    if res.bracket is not None:       # the others' cond is their last, as it stands (exact or not)
+        br = res.bracket
+        bracket = CondBracket(_scatter(cond, idx, br.lo), _scatter(cond, idx, br.hi),
+                              _widen(br.exact, idx, batch, True), _widen(br.R, idx, batch, 0.0))
     return LstsqResult(_widen(res.theta, idx, batch, 0.0),
-                       _scatter(rank.to(res.rank.device, res.rank.dtype), idx, res.rank),
-                       _scatter(cond.to(res.cond.device, res.cond.dtype), idx, res.cond),
+                       _scatter(rank.to(res.rank.device, res.rank.dtype), idx, res.rank), cond,
                        _widen(res.finite, idx, batch, True), null, optional(res.weak, 0.0),
-                       optional(res.weak_size, float("nan")), optional(res.scaled, 0.0))
+                       optional(res.weak_size, float("nan")), optional(res.scaled, 0.0), bracket)
 
 
 class ActiveSubset:

@@ -22,13 +22,32 @@ import torch
 
 from .identifiability import NullSpace, lost_directions, project_out
 
-__all__ = ["LstsqResult", "solve_bellman_lstsq", "weakest_of", "rank_cutoff", "equilibrated_constraints",
-           "WEAK_RTOL", "MAX_WEAK"]
+__all__ = ["LstsqResult", "CondBracket", "solve_bellman_lstsq", "weakest_of", "rank_cutoff",
+           "equilibrated_constraints", "exact_cond", "with_exact_cond", "WEAK_RTOL", "MAX_WEAK"]
 
 # Kept directions whose singular value is below WEAK_RTOL s_max are reported as weak (real but
 # poorly excited); the MAX_WEAK weakest of them per episode are returned.
 WEAK_RTOL = 1e-8
 MAX_WEAK = 3
+# A bound on cond settles a rank decision only this far inside the cut-off: the singular values
+# an SVD computes are off by about eps s_max, the cut-off's own size, so 4 leaves no doubt.
+RANK_MARGIN = 4.0
+# ... and a weak-direction decision this far inside WEAK_RTOL: there the computed values are
+# off by eps cond relative (1e-8 at cond 1e8), far below 1 %.
+WEAK_MARGIN = 1.01
+
+
+class CondBracket(NamedTuple):
+    """Where a solve estimated the condition instead of computing singular values
+    (``estimate_cond``): ``lo (batch,)``, ``hi (batch,)`` certified bounds on the 2-norm cond
+    (equal to it where ``exact (batch,)``), and ``R (batch, f, f)``, the triangular factor in its
+    upper triangle (Householder vectors below it), from which :func:`exact_cond` finds cond
+    where a decision needs it."""
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+    exact: torch.Tensor
+    R: torch.Tensor
 
 
 class LstsqResult(NamedTuple):
@@ -50,6 +69,45 @@ class LstsqResult(NamedTuple):
     weak: torch.Tensor | None = None
     weak_size: torch.Tensor | None = None
     scaled: torch.Tensor | None = None
+    bracket: CondBracket | None = None
+
+
+def exact_cond(bracket: CondBracket, idx: torch.Tensor) -> torch.Tensor:
+    """``(len(idx),)``: the 2-norm cond of the episodes ``idx`` of a solve that estimated it, from
+    the singular values of their triangular factor (full rank: certified by the bracket). It
+    agrees with the singular values of the whole system to rounding, eps cond relative."""
+    s = torch.linalg.svdvals(bracket.R[idx].triu())
+    return s[:, 0] / s[:, -1].clamp_min(torch.finfo(s.dtype).tiny)
+
+
+def with_exact_cond(res: LstsqResult, mask: torch.Tensor) -> LstsqResult:
+    """``res`` with cond found exactly (:func:`exact_cond`) for the episodes ``mask (batch,)``
+    whose solve only bracketed it (unchanged where it has no bracket)."""
+    br = res.bracket
+    if br is None:
+        return res
+    idx = torch.nonzero(mask.to(br.exact.device) & ~br.exact).flatten()
+    if not len(idx):
+        return res
+    exact = exact_cond(br, idx).to(res.cond.dtype)
+    cond, lo, hi, known = res.cond.clone(), br.lo.clone(), br.hi.clone(), br.exact.clone()
+    cond[idx] = lo[idx] = hi[idx] = exact
+    known[idx] = True
+    return res._replace(cond=cond, bracket=CondBracket(lo, hi, known, br.R))
+
+
+def _bracket(A: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bounds ``(batch,)`` on s_max and on 1/s_min of ``A (batch, rows, f) = Q R``, from norms that
+    cost O(f^2) per episode beyond R^-1: s_max lies between max(|A|_F / sqrt(f), max |r_jj|) and
+    the Frobenius norm |A|_F = |R|_F; 1/s_min = |R^-1|_2 between the largest row norm of R^-1 and
+    its Frobenius norm."""
+    f = R.shape[-1]
+    fro = torch.linalg.vector_norm(A.flatten(1), dim=-1)
+    diag = R.diagonal(dim1=-2, dim2=-1).abs().amax(-1)
+    eye = torch.eye(f, dtype=R.dtype, device=R.device).expand_as(R)
+    # R^-T by a triangular solve that reads R's triangle only, transposed in place (no copy)
+    rows = torch.linalg.vector_norm(torch.linalg.solve_triangular(R.mT, eye, upper=False), dim=1)
+    return torch.maximum(fro / f ** 0.5, diag), fro, rows.amax(-1), torch.linalg.vector_norm(rows, dim=-1)
 
 
 def rank_cutoff(s: torch.Tensor, rows: int | torch.Tensor, cols: int, rtol: float | None = None) -> torch.Tensor:
@@ -76,9 +134,17 @@ def equilibrated_constraints(constraints: torch.Tensor, col_scale: torch.Tensor)
 def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float | None = None,
                         constraints: torch.Tensor | None = None,
                         ninputs: int | None = None, weak: bool = False, stash: dict | None = None,
-                        data_rows: torch.Tensor | None = None, col_max: torch.Tensor | None = None) -> LstsqResult:
+                        data_rows: torch.Tensor | None = None, col_max: torch.Tensor | None = None,
+                        estimate_cond: bool = False) -> LstsqResult:
     """Solve every episode's system in one ``torch.linalg.lstsq`` call (gels, QR) on the episodes
     of full rank, and one SVD with vectors on those that lose rank beyond their invariants.
+
+    With ``estimate_cond`` the rank is decided from one QR instead of the singular values of
+    every system: where bounds on cond from norms of R and R^-1 (:class:`CondBracket`) certify
+    full rank and no weak direction, the episode takes its solution from that QR and reports an
+    estimate of cond (the bracket's geometric mean); the others take the singular values as
+    without it, so rank, lost and weak directions are decided as there. ``res.bracket`` then
+    lets the caller find cond exactly (:func:`exact_cond`) where a decision needs it.
 
     Args:
         Phi: ``(batch, rows, f)`` features; row r of episode b uses only episode b's data.
@@ -94,6 +160,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
             column is ``col_max (batch, f)``: ``Phi`` the triangular factor of those rows and ``Y``
             their ``Q'Y`` (:mod:`.kept_rows`). Equilibration and the rank cut-off are then those of
             the rows themselves.
+        estimate_cond: decide rank from a QR and bounds on cond where they suffice (above).
     """
     batch, rows, f = Phi.shape
     tiny = torch.finfo(Phi.dtype).tiny
@@ -132,7 +199,22 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         A[:, used:] = 0.0
         b = torch.zeros(batch, used + pad, dtype=Y.dtype, device=Y.device)
         torch.div(Y, y_scale, out=b[:, :rows])
-    s = torch.linalg.svdvals(A)
+    qr_path = estimate_cond and not grad and used >= f and data_rows is None
+    if qr_path:
+        qr, tau = torch.geqrf(A)
+        R = qr[:, :f]
+        smax_lo, smax_hi, inv_lo, inv_hi = _bracket(A, R)
+        lo, hi = smax_lo * inv_lo, smax_hi * inv_hi
+        rel = float(rank_rtol) if rank_rtol is not None else torch.finfo(A.dtype).eps * max(used, f)
+        sure = finite & torch.isfinite(hi) & (RANK_MARGIN * rel * hi < 1) & (WEAK_MARGIN * WEAK_RTOL * hi < 1)
+        # Singular values only where the bounds leave the rank or a weak direction in doubt; the
+        # others stand in as ones (full rank, none weak) and report the estimate below.
+        s = torch.ones(batch, f, dtype=A.dtype, device=A.device)
+        doubt = torch.nonzero(~sure).flatten()
+        if len(doubt):
+            s[doubt] = torch.linalg.svdvals(A[doubt])
+    else:
+        s = torch.linalg.svdvals(A)
     cut = rank_cutoff(s, used if data_rows is None else data_rows + ncon, f, rank_rtol)
     rank = (s > cut).sum(-1)
     full = rank == f
@@ -147,7 +229,12 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         U_all, sv_all, Vh_all = torch.linalg.svd(A[svd_idx], full_matrices=A.shape[1] < f)
         slot = torch.full((batch,), -1, dtype=torch.long, device=A.device)
         slot[svd_idx] = torch.arange(len(svd_idx), device=A.device)
-    sol = _full_rank_solve(A, b, full, in_place=not grad)
+    if qr_path:       # the QR above solves too (what gels does: Q'b, then the triangular system)
+        qtb = torch.ormqr(qr, tau, b.unsqueeze(-1), left=True, transpose=True)[:, :f]
+        sol = torch.linalg.solve_triangular(R, qtb, upper=True)[..., 0]
+        sol = torch.where(full.unsqueeze(-1), sol, torch.zeros_like(sol))
+    else:
+        sol = _full_rank_solve(A, b, full, in_place=not grad)
     if bool(deficient.any()):
         idx = torch.nonzero(deficient).flatten()
         U, sv, Vh = (t[slot[idx]] for t in (U_all, sv_all, Vh_all))
@@ -176,6 +263,10 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
             cond = torch.full_like(cond, float("inf"))
         elif data_rows is not None:
             cond = torch.where(data_rows.to(cond.device) < f, torch.full_like(cond, float("inf")), cond)
+    bracket = None
+    if qr_path:
+        cond = torch.where(sure, (lo * hi).sqrt(), cond)
+        bracket = CondBracket(torch.where(sure, lo, cond), torch.where(sure, hi, cond), ~sure, R)
     ncons = (constraints.abs().sum(1) > 0).sum(-1) if constraints is not None else torch.zeros_like(rank)
     if not all_finite:
         theta = torch.where(finite.unsqueeze(-1), theta, torch.zeros_like(theta))
@@ -188,7 +279,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         sol = torch.where(finite.unsqueeze(-1), sol, torch.zeros_like(sol))
     if stash is not None:
         stash.update(A=A, s=s, rank=rank, col_scale=col_scale, finite=finite)
-    return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size, sol)
+    return LstsqResult(theta, rank - ncons.to(rank.device), cond, finite, null, weak_dirs, weak_size, sol, bracket)
 
 
 def _full_rank_solve(A: torch.Tensor, b: torch.Tensor, full: torch.Tensor, in_place: bool = True) -> torch.Tensor:

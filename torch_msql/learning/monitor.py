@@ -63,6 +63,11 @@ def _merge_basis(active: torch.Tensor, new: torch.Tensor, old: torch.Tensor | No
     return nonzero_columns(merged)
 
 
+def nan_where(mask: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """``values`` with NaN where ``mask`` (both ``(batch,)``)."""
+    return torch.where(mask, torch.full_like(values, math.nan), values)
+
+
 class EpisodeMonitor:
     """What each episode's last active iteration showed, and why it stopped.
 
@@ -90,6 +95,10 @@ class EpisodeMonitor:
         self.iteration = torch.zeros(batch, dtype=torch.long)       # last active iteration
         self.rank = torch.full((batch,), -1, dtype=torch.long)
         self.cond = nan.clone()                                      # of the determined part
+        # bounds on it where the solve only bracketed it (learning.lstsq.CondBracket; NaN: cond
+        # is exact). Value iteration finds it exactly at every record that ends an episode; an
+        # episode held since an earlier record (its later updates backed off) keeps the bounds.
+        self.cond_lo, self.cond_hi = nan.clone(), nan.clone()
         self.dH = nan.clone()                                        # on the determined part
         self.Hmax = nan.clone()
         self.dK = nan.clone()
@@ -197,6 +206,11 @@ class EpisodeMonitor:
         self.iteration = torch.where(act, torch.full_like(self.iteration, iteration), self.iteration)
         self.rank = torch.where(act, cpu(res.rank).long(), self.rank)
         self.cond = torch.where(act, cpu(res.cond).double(), self.cond)
+        br = getattr(res, "bracket", None)
+        lo, hi = (nan_where(cpu(br.exact), cpu(t).double()) for t in (br.lo, br.hi)) if br is not None \
+            else (torch.full_like(self.cond, math.nan),) * 2
+        self.cond_lo = torch.where(act, lo, self.cond_lo)
+        self.cond_hi = torch.where(act, hi, self.cond_hi)
         for name, value in (("dH", dH), ("Hmax", Hmax), ("dK", dK), ("Kmax", Kmax)):
             setattr(self, name, torch.where(act, cpu(value).double(), getattr(self, name)))
         grown, fd, fH, fK = (cpu(t) for t in (grown, finite_data, finite_H, finite_K))
@@ -358,6 +372,9 @@ class EpisodeMonitor:
                 "invariants": n_inv, "undetermined": n_und, "undetermined_directions": dirs,
                 "weak_directions": weak,
             })
+            lo, hi = float(self.cond_lo[b]), float(self.cond_hi[b])
+            if math.isfinite(lo) and math.isfinite(hi):       # cond is the bracket's estimate
+                out[-1]["cond_bounds"] = [lo, hi]
         return out
 
     def sampling_advice(self, b: int) -> str:
@@ -378,7 +395,7 @@ class EpisodeMonitor:
     # -- persistence ----------------------------------------------------------------------------
     _TENSORS = ("scale", "fault", "iteration", "rank", "cond", "dH", "Hmax", "dK", "Kmax", "growth",
                 "invariants", "undetermined", "gain_determined", "reference_only", "weak_limit", "tol",
-                "gain_res", "dir_vecs", "dir_count", "weak_vecs", "weak_sizes", "probe_share")
+                "gain_res", "dir_vecs", "dir_count", "weak_vecs", "weak_sizes", "probe_share", "cond_lo", "cond_hi")
 
     def state_dict(self) -> dict:
         sd = {k: getattr(self, k).clone() for k in self._TENSORS}

@@ -46,6 +46,7 @@ import math
 
 import torch
 
+from ..system.eigen import spectral_radius
 from .features import greedy_gain, kernel_to_theta, quadratic_features
 
 __all__ = ["ADMISSIBLE_RTOL", "ADMISSIBLE_SIGMAS", "ADMISSIBLE_MAX_SLACK", "MAX_BACKTRACKS", "eigenvalue_error",
@@ -292,7 +293,7 @@ def _fitted_radius(X: torch.Tensor, Y: torch.Tensor, K: torch.Tensor, window: in
     G = _window_loop(c_s / col.unsqueeze(1), torch.nan_to_num(K), window, ninputs)
     Gs = G * col.unsqueeze(1) / col.unsqueeze(-1)                   # in the coordinates x / col
     V = Vh.mT * keep.unsqueeze(1)                                   # the visited directions
-    radius = torch.linalg.eigvals(V.mT @ Gs @ V).abs().amax(-1)     # zero columns add zeros
+    radius = spectral_radius(V.mT @ Gs @ V)     # zero columns add zeros
     low = torch.where(keep, S, torch.full_like(S, math.inf)).amin(-1)
     return radius, keep.sum(-1), S[:, 0] / low.clamp_min(tiny), resid
 

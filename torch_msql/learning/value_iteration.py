@@ -35,7 +35,7 @@ from .instruments import instrumental_system, instruments
 from . import active as active_mod
 from .active import ActiveSubset, scatter_result
 from .kept_rows import KeptRows, check_reuse, reuse_window, sweep_map, target_kernel
-from .lstsq import MAX_WEAK, LstsqResult, solve_bellman_lstsq, weakest_of
+from .lstsq import MAX_WEAK, WEAK_RTOL, LstsqResult, solve_bellman_lstsq, weakest_of, with_exact_cond
 from ..system.fused import fusable
 from ..system.policy_cost import stein
 from ..system.problem import TrackingProblem
@@ -299,9 +299,19 @@ class MultistepQLearner(IterativeLearner):
         lazy = self.lazy_weak()
         self._kept = {} if lazy else None
         res = solve_bellman_lstsq(Phi, Y, rank_rtol=self.settings.rank_rtol,
-                                  constraints=self.invariants.basis, ninputs=m, weak=not lazy, stash=self._kept)
+                                  constraints=self.invariants.basis, ninputs=m, weak=not lazy, stash=self._kept,
+                                  estimate_cond=self.estimates_cond())
         self.null = res.null
         return theta_to_kernel(res.theta, self.problem.nz), res
+
+    def estimates_cond(self) -> bool:
+        """Whether the solve may bound cond from its QR instead of computing singular values
+        (:func:`.lstsq.solve_bellman_lstsq`): plain value iteration in float64, whose
+        :meth:`learn` finds cond exactly wherever the stopping rule or an episode's last record
+        reads it, and a cond_limit no bound below 1/WEAK_RTOL can straddle (ill_conditioned is
+        then never in doubt: a bracketed cond is below 1/WEAK_RTOL). Below float64 every
+        iteration's cond sets whether K is resolved, so it is computed."""
+        return self.plain and self.H.dtype == torch.float64 and self.settings.cond_limit >= 1.0 / WEAK_RTOL
 
     def fix_rows(self, data: Transitions) -> None:
         """Factor once the one-step rows that every :meth:`learn` call will be given.
@@ -523,23 +533,36 @@ class MultistepQLearner(IterativeLearner):
             self.kept_rows.commit()
         scale = H_new.abs().flatten(1).amax(-1)
         Kmax = K_new.abs().flatten(1).amax(-1)
-        # Settled: the determined part of H and K changed by at most tol, or by what the solve
-        # can resolve (relative forward error eps cond of a least squares that fits exactly).
-        tol = torch.clamp(torch.finfo(H_new.dtype).eps * res.cond.to(H_new.dtype), min=self.tolerance())
-        tol = torch.nan_to_num(tol, nan=self.tolerance())
         sensitivity = self.gain_sensitivity(H_new, Kmax)
-        settled = update & (dH <= tol * scale) & (dK <= tol * scale * sensitivity)
-        # or all of H but its reference block settled to learner.tol itself (not to eps cond: the
+        plain = self.tolerance()
+        # All of H but its reference block settled to learner.tol itself (not to eps cond: the
         # block's recursion is exact, the rest must be as settled as where nothing limits it).
         # Value iteration's own step only: the closure below reads the block's recursion off one
         # step, which neither kept rows' sweeps nor the hybrid's or policy iteration's steps are.
         ref = self.reference_block() if self.rule.plain and self.kept_rows is None else None
+        rest_settled = torch.zeros_like(update)
         if ref is not None:
-            plain = self.tolerance()
             rest = change.clone()
             rest[:, ref, ref] = 0.0
             dH_rest = rest.flatten(1).amax(-1)
-            settled |= update & (dH_rest <= plain * scale) & (dK <= plain * scale * sensitivity)
+            rest_settled = update & (dH_rest <= plain * scale) & (dK <= plain * scale * sensitivity)
+
+        def settled_at(cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            # Settled: the determined part of H and K changed by at most tol, or by what the solve
+            # can resolve (relative forward error eps cond of a least squares that fits exactly).
+            tol = torch.clamp(torch.finfo(H_new.dtype).eps * cond.to(H_new.dtype), min=plain)
+            tol = torch.nan_to_num(tol, nan=plain)
+            return update & (dH <= tol * scale) & (dK <= tol * scale * sensitivity) | rest_settled, tol
+
+        if res.bracket is not None:
+            # cond only bracketed: found exactly where the upper bound could settle the episode,
+            # and where this is its last record (it fails, or the iteration limit is reached)
+            could, _ = settled_at(res.bracket.hi)
+            last = self.iteration + 1 >= self.settings.max_iterations
+            res = with_exact_cond(res, active & (could | ~finite | last))
+            resolution = self.gain_resolution(res)      # what the record keeps (float64: no decision)
+        settled, tol = settled_at(res.cond)
+        if ref is not None:
             # the block, left out above, is set to the fixed point of its own recursion
             closing = settled & ~self.converged & (dH > tol * scale)
             if bool(closing.any()):

@@ -11,14 +11,10 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, PlantError
+from .eigen import spectral_radius
 from .reconstruction import observability_index
 
-__all__ = ["check_assumptions", "check_stabilizable", "spectral_radius"]
-
-
-def spectral_radius(M: torch.Tensor) -> torch.Tensor:
-    """``(batch, n, n)`` -> ``(batch,)``."""
-    return torch.linalg.eigvals(M).abs().amax(-1)
+__all__ = ["check_assumptions", "check_stabilizable"]
 
 
 def check_stabilizable(A: torch.Tensor, B: torch.Tensor, gamma: torch.Tensor) -> None:

@@ -11,6 +11,7 @@ from typing import NamedTuple
 import torch
 
 from .draws import STREAMS, keyed_normal
+from .eigen import spectral_radius
 from .fused import closed_loop, flatten_state, fusable, subproblem
 from .problem import LoopState, TrackingProblem, applied_input
 from .reconstruction import Window
@@ -219,7 +220,7 @@ def closed_loop_matrix(problem: TrackingProblem, K: torch.Tensor) -> torch.Tenso
 
 def closed_loop_radius(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
     """Spectral radius of :func:`closed_loop_matrix` ``(batch,)``; below 1: ``K`` stabilizes."""
-    return torch.linalg.eigvals(closed_loop_matrix(problem, K)).abs().amax(-1)
+    return spectral_radius(closed_loop_matrix(problem, K))
 
 
 # -- closed-loop cost of a gain from excited, consistent initial windows (policy cost) --

@@ -37,6 +37,7 @@ from typing import NamedTuple
 
 import torch
 
+from .eigen import spectral_radius
 from .evaluation import closed_loop_radius
 from .problem import LoopState, TrackingProblem
 from .reconstruction import Window
@@ -122,7 +123,7 @@ def stein(A: torch.Tensor, W: torch.Tensor, gamma: torch.Tensor,
     series diverges). ``rho (batch,)``: the spectral radius of A where already known."""
     G = gamma.to(A.dtype).sqrt().reshape(-1, 1, 1) * A
     if rho is None:
-        rho = torch.linalg.eigvals(A).abs().amax(-1)
+        rho = spectral_radius(A)
     finite = gamma.to(A.dtype).sqrt() * rho.to(A.dtype) < 1.0
     G = torch.where(finite.reshape(-1, 1, 1), G, torch.zeros_like(G))   # keep the loop finite
     P = W.clone()
@@ -150,7 +151,7 @@ def _loop_rho(problem: TrackingProblem, radius: torch.Tensor) -> torch.Tensor:
     that of the loop without the reference and that of F (one eigvals of size D less)."""
     if problem.exo.nstates == 0:              # no reference state (the servo error system)
         return radius
-    return torch.maximum(radius, torch.linalg.eigvals(problem.exo.F).abs().amax(-1).to(radius))
+    return torch.maximum(radius, spectral_radius(problem.exo.F).to(radius))
 
 
 def policy_cost(problem: TrackingProblem, K: torch.Tensor, Sigma0: torch.Tensor | None = None,

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from ..errors import RiccatiError
+from .eigen import spectral_radius
 from .reconstruction import reconstruction_matrices
 
 __all__ = ["GroundTruth", "augmented_system", "solve_discounted_are", "sda_dare", "dare_check", "ground_truth"]
@@ -107,7 +108,7 @@ def dare_check(a, b, pi, r, P):
     gain = torch.linalg.solve(G, bT @ P @ a)
     residual = pi + aT @ P @ a - aT @ P @ b @ gain - P
     rel = residual.abs().flatten(1).amax(-1) / P.abs().flatten(1).amax(-1).clamp_min(torch.finfo(P.dtype).tiny)
-    radius = torch.linalg.eigvals(a - b @ gain).abs().amax(-1)
+    radius = spectral_radius(a - b @ gain)
     return rel, radius
 
 

@@ -26,6 +26,7 @@ import math
 
 import torch
 
+from .eigen import eigvals, spectral_radius
 from .evaluation import closed_loop_radius, gramian, warm_start
 from .fused import closed_loop, flatten_state, fusable
 from .problem import TrackingProblem
@@ -58,7 +59,7 @@ def _episode_average_steps(F: torch.Tensor) -> torch.Tensor:
     ``eigvals`` (LAPACK's geev on each matrix, as alone), then the slowest angle per episode."""
     batch = F.shape[0]
     if F.shape[-1]:
-        angles = torch.linalg.eigvals(F).angle().abs().double().cpu()                # (batch, q)
+        angles = eigvals(F).angle().abs().double().cpu()                # (batch, q)
         slowest = torch.where(angles > 1e-12, angles, math.inf).amin(-1)
         period = torch.where(torch.isfinite(slowest), 2 * math.pi / slowest, 1.0)
     else:                                         # no reference state: one sample's "period"
@@ -212,7 +213,7 @@ def tracking_ratio(problem: TrackingProblem, K: torch.Tensor) -> torch.Tensor:
             return torch.full((problem.batch,), math.nan, dtype=torch.float64)
         if problem.servo is not None:
             G, Ee, Er, X0, inner = servo_loop(problem, K)
-            rho = torch.linalg.eigvals(inner).abs().amax(-1)
+            rho = spectral_radius(inner)
             F = problem.servo.exo.F
         else:
             G, Ee, Er, X0, _ = _lqt_loop(problem, K)
@@ -258,7 +259,7 @@ def plot_steps(problem: TrackingProblem, K: torch.Tensor) -> int:
     reference's slowest oscillation, between PLOT_MIN and PLOT_MAX samples."""
     with torch.no_grad():
         if problem.servo is not None:
-            rho = torch.linalg.eigvals(servo_loop(problem, K[:1].expand_as(K))[4][:1]).abs().amax(-1)
+            rho = spectral_radius(servo_loop(problem, K[:1].expand_as(K))[4][:1])
             F = problem.servo.exo.F[:1]
         else:
             rho, F = closed_loop_radius(problem, K)[:1], problem.exo.F[:1]
