@@ -16,6 +16,10 @@ floor), and beside it gels plus ``torch.linalg.svdvals(A)`` (the rank check the 
 before it bracketed cond from its QR), and the ratios. Larger batches (up to 16,384 and beyond) by ``--batches``.
 ``--fused``: only the window_start data collection, fused simulator against the general step,
 at the batches given (the measurement behind learning.rollouts.FUSED_MAX_BATCH).
+``--bracket``: instead, per setting, the step with rank and cond bracketed from a QR
+(``learning.lstsq``, ``estimate_cond``, the default) against the same step computing every
+singular value, alternated twice in one process. ``--profile``: a cProfile of the inverter's
+step at the first of ``--batches`` (the package's functions, by cumulative time).
 """
 
 from __future__ import annotations
@@ -104,12 +108,45 @@ def line(label: str, batch: int, rows: int, f: int, t: float, floors: tuple[floa
             f"{1e3 * with_svd:13.2f} {t / with_svd:7.2f}")
 
 
+def settings(args):
+    """(label, problem factory, rows, probing signal, scale) of every setting asked for."""
+    out = [(f"inverter n 2 {B}", lambda B=B: inverter(B), 30, "paper", 0.001) for B in args.batches]
+    for B in args.order_batches:
+        for n in args.orders:
+            for m in (1, 2):
+                f = num_features(random_problem(1, n, m, m).nz)
+                out.append((f"n {n} m {m} p {m} {B}", lambda B=B, n=n, m=m: random_problem(B, n, m, m), f + 10,
+                            "gaussian", 0.5))
+    return out
+
+
+def bracket_table(args) -> None:
+    from torch_msql.learning.value_iteration import MultistepQLearner
+    bracketed = MultistepQLearner.estimates_cond
+    print(f"{'plant, batch':>22s} {'every SVD ms':>13s} {'bracket ms':>11s} {'every SVD ms':>13s} "
+          f"{'bracket ms':>11s} {'speed-up':>9s}")
+    try:
+        for label, make, rows, signal, scale in settings(args):
+            times = []
+            for _ in range(2):
+                for on in (False, True):
+                    MultistepQLearner.estimates_cond = bracketed if on else (lambda self: False)
+                    times.append(per_iteration(make(), rows, args.iterations, signal, scale))
+            svd, est = times[0] + times[2], times[1] + times[3]
+            print(f"{label:>22s} " + " ".join(f"{1e3 * t:{w}.1f}" for t, w in zip(times, (13, 11, 13, 11)))
+                  + f" {svd / est:9.2f}", flush=True)
+    finally:
+        MultistepQLearner.estimates_cond = bracketed
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096])
     ap.add_argument("--orders", type=int, nargs="+", default=[2, 4, 6, 8])
     ap.add_argument("--order-batches", type=int, nargs="+", default=[256])
     ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--bracket", action="store_true", help="the step with cond bracketed against every SVD")
+    ap.add_argument("--profile", action="store_true", help="where the inverter's step spends its time")
     ap.add_argument("--fused", type=int, nargs="*", default=None,
                     help="batches at which to time data collection fused against step by step, and stop")
     args = ap.parse_args()
@@ -119,6 +156,18 @@ def main() -> None:
         for B in args.fused or [64, 256, 512, 1024, 4096]:
             a, b = collect_time(B, True), collect_time(B, False)
             print(f"{B:7d} {1e3 * a:9.2f} {1e3 * b:11.2f} {b / a:16.2f}")
+        return
+    if args.bracket:
+        bracket_table(args)
+        return
+    if args.profile:
+        import cProfile
+        import pstats
+        B = args.batches[0]
+        profiler = cProfile.Profile()
+        profiler.runcall(per_iteration, inverter(B), 30, args.iterations, "paper", 0.001)
+        print(f"inverter, {B} episodes, {args.iterations} steps (the first one's set-up included)")
+        pstats.Stats(profiler).sort_stats("cumulative").print_stats(r"torch_msql|linalg|geqrf", 30)
         return
     head = (f"{'plant':>18s} {'batch':>7s} {'rows':>5s} {'f':>5s} {'ms/iter':>11s} {'gels ms':>9s} {'ratio':>7s} "
             f"{'gels+svd ms':>13s} {'ratio':>7s}")

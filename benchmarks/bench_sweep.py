@@ -85,12 +85,14 @@ def main() -> None:
         ensure_base(args.base)
         ours = run_sweep_subprocess(args.base_episodes, gamma=args.gamma)
         base = run_sweep_subprocess(args.base_episodes, gamma=args.gamma, pythonpath=str(args.base))
+        head = subprocess.run(["git", "-C", str(args.base), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True).stdout.strip() or str(args.base)     # the revision checked out there
         print(f"\n{args.base_episodes} episodes, {ours['iteration']} iterations at most, {ours['statuses']}")
         print(f"  this revision         cpu {ours['cpu_s']:8.2f} s  wall {ours['wall_s']:8.2f} s  "
               f"run {ours['run_s']:.2f} s")
-        print(f"  base {BASE_COMMIT}          cpu {base['cpu_s']:8.2f} s  wall {base['wall_s']:8.2f} s  "
+        print(f"  base {head:13s} cpu {base['cpu_s']:8.2f} s  wall {base['wall_s']:8.2f} s  "
               f"run {base['run_s']:.2f} s  {base['statuses']}")
-        for who, m in (("this revision", ours), (f"base {BASE_COMMIT}", base)):
+        for who, m in (("this revision", ours), (f"base {head}", base)):
             print(f"    {who}: package import {m['import_package_s']:.2f} s above import torch; of the run: "
                   f"evaluation {100 * m['evaluation_s'] / m['run_s']:.1f}%, "
                   f"ground truth {100 * m['ground_truth_s'] / m['run_s']:.1f}%")

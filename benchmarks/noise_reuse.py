@@ -2,13 +2,17 @@
 cost under measurement noise, against identify-then-design on the same total rows.
 
     OMP_NUM_THREADS=1 PYTHONPATH=. python benchmarks/noise_reuse.py [--probing config default] [--methods ...]
+        [--noise 1e-3] [--scale S]
 
 Base: configs/paper_gamma09.yaml (the paper's inverter at gamma 0.9), measurement noise 1e-3 of
 the 1 V reference, ``learner.samples: 1000``, ``learner.max_iterations: 10`` (10,000 rows in all),
 three episodes with their own draws. Probing: ``config`` (the file's: eq. 47, scale 0.001) or
-``default`` (the schema's: gaussian, 0.05 of the reference). Methods: value iteration with
-one-step targets (beta 0) keeping every row (reuse all) or none, and identify (which re-fits on
-every row so far). Printed per case: the three excess costs J(K)/J(K*) - 1 (exact from the
+``default`` (the schema's: gaussian, 0.05 of the reference); ``--scale S`` replaces the probing's
+scale, ``--noise`` the noise's std. Methods: value iteration with one-step targets (beta 0) keeping
+every row (reuse all) or none, the same without reuse on 10,000 rows per iteration (100,000 in
+all) by least squares and by instrumental variables (whether more rows, or an estimator
+consistent under noise, would close the gap), and identify (which re-fits on every row so
+far). Printed per case: the three excess costs J(K)/J(K*) - 1 (exact from the
 noise-free model, system/policy_cost), their median, the statuses and the time.
 """
 
@@ -28,14 +32,20 @@ PROBING = {"config": {}, "default": {"learner.exploration.signal": "gaussian", "
 METHODS = {
     "VI beta 0, reuse all": {"learner.beta": 0.0, "learner.reuse": "all"},
     "VI beta 0, reuse none": {"learner.beta": 0.0, "learner.reuse": "none"},
+    "VI beta 0, none, 10000 rows": {"learner.beta": 0.0, "learner.reuse": "none", "learner.samples": 10000},
+    "VI beta 0, iv, 10000 rows": {"learner.beta": 0.0, "learner.reuse": "none", "learner.samples": 10000,
+                                  "learner.estimator": "iv"},
     "identify": {"learner.method": "identify"},
 }
+DEFAULT_METHODS = ["VI beta 0, reuse all", "VI beta 0, reuse none", "identify"]
 
 
-def run(probing: str, method: str) -> tuple[list[float], list[str], float]:
+def run(probing: str, method: str, noise: float = 1e-3, scale: float | None = None
+        ) -> tuple[list[float], list[str], float]:
     config = apply_overrides(load_config(ROOT / "configs/paper_gamma09.yaml"), {
-        "noise.measurement": [1e-3] * 3, "learner.samples": 1000, "learner.max_iterations": 10,
-        **PROBING[probing], **METHODS[method]})
+        "noise.measurement": [noise] * 3, "learner.samples": 1000, "learner.max_iterations": 10,
+        **PROBING[probing], **({"learner.exploration.scale": scale} if scale is not None else {}),
+        **METHODS[method]})
     problem = build_problem(config)
     learner = build_learner(config, problem, build_probing(config, problem))
     start = time.perf_counter()
@@ -47,12 +57,14 @@ def run(probing: str, method: str) -> tuple[list[float], list[str], float]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--probing", nargs="+", default=list(PROBING), choices=list(PROBING))
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--methods", nargs="+", default=DEFAULT_METHODS, choices=list(METHODS))
+    p.add_argument("--noise", type=float, default=1e-3)
+    p.add_argument("--scale", type=float, default=None)
     args = p.parse_args()
     print(f"{'probing':8} {'method':24} {'median':>9}  excess cost of the 3 episodes, statuses, time")
     for probing in args.probing:
         for method in args.methods:
-            excess, status, seconds = run(probing, method)
+            excess, status, seconds = run(probing, method, args.noise, args.scale)
             print(f"{probing:8} {method:24} {statistics.median(excess):9.3g}  "
                   f"{' '.join(f'{e:.3g}' for e in excess)}  {' '.join(status)}  {seconds:.0f} s", flush=True)
 

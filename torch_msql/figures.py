@@ -13,22 +13,23 @@ from __future__ import annotations
 
 import functools
 import io
+import sys
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
+import matplotlib.image  # noqa: E402
 import matplotlib.patches  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 import matplotlib.ticker  # noqa: E402
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
-from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 __all__ = ["tracking_figure", "run_tracking_figure", "error_figure", "dH_figure", "gain_figure", "input_figure",
            "probing_figure", "ro_sweep_figure", "step_size_figure", "error_per_iteration_figure",
-           "load_step_figure", "save", "to_tensorboard"]
+           "load_step_figure", "save", "to_tensorboard", "subplots"]
 
 SIZE = (7.0, 3.4)
 TALL = (7.0, 4.6)         # room for a legend below the axes
@@ -38,16 +39,24 @@ STYLE = {"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "legend.font
 SAVE_STYLE = {"pdf.fonttype": 42}      # TrueType in the PDF: text stays text (journals ask for it)
 # the units of the plant keys a load step may change (config schema, ups_inverter)
 PLANT_UNITS = {"Lf": "H", "Cf": "F", "r": "ohm", "Ro": "ohm", "T": "s"}
-COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+COLORS = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
 STYLES = ("-", "--", "-.", ":")          # curves that coincide stay distinguishable
 MARKERS = ("o", "s", "^", "D", "v")
+
+
+def subplots(*args, figsize=None, dpi=None, layout=None, **kwargs):
+    """``pyplot.subplots`` without pyplot, whose import cost 0.2 s of every run (nothing here is
+    shown on a screen): a ``Figure`` (Agg for PNG, the PDF backend for PDF when saved) and its
+    axes, as ``Figure.subplots`` gives them."""
+    fig = Figure(figsize=figsize, dpi=dpi, layout=layout)
+    return fig, fig.subplots(*args, **kwargs)
 
 
 def _styled(draw):
     """Draw under :data:`STYLE` without changing the caller's matplotlib settings."""
     @functools.wraps(draw)
     def wrapper(*args, **kwargs):
-        with plt.rc_context(STYLE):
+        with matplotlib.rc_context(STYLE):
             return draw(*args, **kwargs)
     return wrapper
 
@@ -59,7 +68,7 @@ def _np(a) -> np.ndarray:
 
 
 def _figure(title: str, size=SIZE):
-    fig, ax = plt.subplots(figsize=size, dpi=DPI, layout="constrained")
+    fig, ax = subplots(figsize=size, dpi=DPI, layout="constrained")
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     return fig, ax
@@ -103,7 +112,7 @@ def run_tracking_figure(t, r, curves: dict, unit="", time_unit="s", title="track
     """What a run's controller does: ``r (T, p)`` and for each label of ``curves`` (e.g. learned K,
     K*) its ``y (T, p)`` above, its ``e = y - r`` below, against ``t (T,)``."""
     t, r = _np(t), _np(r).reshape(len(t), -1)
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=TALL, dpi=DPI, layout="constrained", sharex=True)
+    fig, (top, bottom) = subplots(2, 1, figsize=TALL, dpi=DPI, layout="constrained", sharex=True)
     top.set_title(title)
     for ax in (top, bottom):
         ax.grid(True, alpha=0.3)
@@ -200,10 +209,10 @@ def ro_sweep_figure(t, e, Ro, unit="V", title=None):
     other at this scale, so the lower panel shows each one's difference from the middle Ro's."""
     E, R = _np(e), _np(Ro).reshape(-1)
     title = title or f"Fig. 9: tracking error for load resistance Ro from {R.min():g} to {R.max():g} ohm"
-    fig, axes = plt.subplots(2, 1, figsize=(7.0, 5.0), dpi=DPI, sharex=True, layout="constrained",
+    fig, axes = subplots(2, 1, figsize=(7.0, 5.0), dpi=DPI, sharex=True, layout="constrained",
                              height_ratios=(3, 2))
     axes[0].set_title(title)
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     norm = matplotlib.colors.Normalize(vmin=R.min(), vmax=max(R.max(), R.min() + 1e-9))
     mid = int(np.argmin(np.abs(R - np.median(R))))
     for b in range(E.shape[0]):
@@ -262,7 +271,7 @@ def load_step_figure(result: dict, unit="V"):
     tu = "s" if result["sampling_period_s"] else "samples"
     e, probe = _np(s["e"][0, :, 0]), _np(s["probe"][0, :, 0])
     t = np.arange(len(e)) * T
-    fig, axes = plt.subplots(4, 1, figsize=(7.0, 7.6), dpi=DPI, sharex=True, layout="constrained")
+    fig, axes = subplots(4, 1, figsize=(7.0, 7.6), dpi=DPI, sharex=True, layout="constrained")
     change = ", ".join(f"{k} -> {v:g} {PLANT_UNITS.get(k, '')}".rstrip() if isinstance(v, (int, float))
                        else f"{k} -> {v}" for k, v in result["plant_after"].items())
     axes[0].set_title(f"Load step ({change}) at {result['step_at'] * T:.4g} {tu}: detect, re-learn, settle")
@@ -311,26 +320,27 @@ def save(fig, path: str | Path, close: bool = True, dpi: int = DPI) -> Path:
     (vector, for print); returns the PNG's path."""
     path = Path(path).with_suffix(".png")
     path.parent.mkdir(parents=True, exist_ok=True)
-    with plt.rc_context(SAVE_STYLE):
+    with matplotlib.rc_context(SAVE_STYLE):
         fig.savefig(path.with_suffix(".pdf"), format="pdf")
     buffer = io.BytesIO()
     fig.savefig(buffer, dpi=dpi, format="png")
     image = Image.open(buffer).convert("RGB")
     image.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(
         path, optimize=True, dpi=(dpi, dpi))
-    if close:
-        plt.close(fig)
+    if close and "matplotlib.pyplot" in sys.modules:     # a figure a caller made with pyplot
+        sys.modules["matplotlib.pyplot"].close(fig)
     return path
 
 
 def to_tensorboard(log_dir: str | Path, figures: dict, step: int = 0) -> None:
     """Add ``figures`` (tag -> Figure, or the path of a PNG already saved, which is not drawn
     again) to TensorBoard events in ``log_dir`` as images."""
+    from torch.utils.tensorboard import SummaryWriter    # only where TensorBoard is on (0.1 s)
     writer = SummaryWriter(log_dir=str(log_dir))
     try:
         for tag, fig in figures.items():
             if isinstance(fig, (str, Path)):
-                image = plt.imread(str(fig))[..., :3]                  # (H, W, 3) floats in [0, 1]
+                image = matplotlib.image.imread(str(fig))[..., :3]      # (H, W, 3) floats in [0, 1]
                 writer.add_image(tag, image, global_step=step, dataformats="HWC")
             else:
                 writer.add_figure(tag, fig, global_step=step, close=False)

@@ -5,9 +5,8 @@ NumPy's SVD of the same systems and the solve that computes every singular value
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
+import pytest
 import torch
 
 import torch_msql as tm
@@ -68,42 +67,63 @@ def test_bracket_decides_as_singular_values_and_holds_the_true_cond():
     assert torch.equal(est.cond[br.exact], full.cond[br.exact])
 
 
-def _learner(estimate: bool, monkeypatch, max_iterations=40):
+def _learner(estimate: bool, monkeypatch, *, scale: float, tol: float, max_iterations: int, seed: int):
     monkeypatch.setattr(MultistepQLearner, "estimates_cond", lambda self: estimate and self.plain)
-    problem = tm.TrackingProblem(random_plants(8, 3, 1, 1, 0.9, seed=3), sinusoid_reference(1), 1.0, 0.1,
-                                 torch.linspace(0.3, 0.9, 8), 3)
+    batch = 12
+    problem = tm.TrackingProblem(random_plants(batch, 3, 1, 1, 0.9, seed=seed), sinusoid_reference(1), 1.0, 0.1,
+                                 torch.linspace(0.3, 0.95, batch), 3)
     f = problem.nz * (problem.nz + 1) // 2
-    learner = MultistepQLearner(problem, tm.LearnerSettings(samples=f + 10, max_iterations=max_iterations,
-                                                            beta=2.0), tm.Probing("gaussian", 0.5, 8, 1, seed=2))
+    settings = tm.LearnerSettings(samples=f + 10, max_iterations=max_iterations, beta=2.0, tol=tol)
+    learner = MultistepQLearner(problem, settings, tm.Probing("gaussian", scale, batch, 1, seed=seed + 1))
     conds = []
     while not learner.done:
         conds.append(learner.step().cond.clone())
     return learner, conds
 
 
-def test_value_iteration_stops_and_reports_as_with_every_singular_value(monkeypatch):
-    ref, ref_conds = _learner(False, monkeypatch)
-    got, got_conds = _learner(True, monkeypatch)
-    assert bool(ref.converged.all())
+# Weak probing (cond up to 1e7-1e10, where the stopping rule's learner.tol lies below the solve's
+# resolution eps cond and rounding decides the iteration), and a tol of 1e-13 (a review's cases:
+# a solve from the bracket's own QR moved episodes from 8 to 30 and from 16 to 27 iterations).
+@pytest.mark.parametrize("scale, tol, max_iterations, seed", [(1e-3, 1e-10, 40, 4), (1e-2, 1e-13, 30, 6)])
+def test_value_iteration_gives_the_numbers_of_every_singular_value(monkeypatch, scale, tol, max_iterations, seed):
+    kw = dict(scale=scale, tol=tol, max_iterations=max_iterations, seed=seed)
+    ref, ref_conds = _learner(False, monkeypatch, **kw)
+    got, got_conds = _learner(True, monkeypatch, **kw)
+    assert bool(ref.converged.any())
+    # the same solves (gels) and the same stopping decisions: the same bits
     assert torch.equal(got.iterations, ref.iterations)
-    # K and H within rounding: the QR solve is gels' own (Householder, Q'b, back substitution) in
-    # another blocking, each solve within about eps cond of the other, compounded at most once an
-    # iteration (measured: at most 9 eps cond)
-    cond = torch.tensor([float(d["cond"]) for d in ref.status_details()], dtype=torch.float64)
-    bound = 4 * ref.iterations.double() * EPS * cond
-    for name in ("K", "H"):
-        a, b = getattr(got, name), getattr(ref, name)
-        err = (a - b).abs().flatten(1).amax(-1) / b.abs().flatten(1).amax(-1)
-        assert bool((err <= bound).all()), (name, err / (EPS * cond))
-    assert [d["status"] for d in got.status_details()] == [d["status"] for d in ref.status_details()]
-    # the same messages, but for numbers that are rounding themselves (a last max|dK| of 1e-13)
-    words = lambda learner: [re.sub(r"[-+]?\d[\d.e+-]*", "#", d["message"]) for d in learner.status_details()]  # noqa: E731
-    assert words(got) == words(ref)
-    # an episode's last cond is found exactly (from R: rounding, eps cond relative) ...
-    last = torch.tensor([float(d["cond"]) for d in ref.status_details()], dtype=torch.float64)
-    mine = torch.tensor([float(d["cond"]) for d in got.status_details()], dtype=torch.float64)
-    assert bool(((mine - last).abs() <= 1e3 * EPS * last * last).all())
-    # ... while the iterations before it report the bracket's estimate, within a factor f
+    assert torch.equal(got.K, ref.K) and torch.equal(got.H, ref.H)
+    mine, theirs = got.status_details(), ref.status_details()
+    assert [d["message"] for d in mine] == [d["message"] for d in theirs]
+    # an episode's last cond is found exactly: the singular values of the same system
+    assert [d["cond"] for d in mine] == [d["cond"] for d in theirs]
+    assert not any("cond_bounds" in d for d in mine)
+    # the iterations before it report the bracket's estimate, within a factor f
     f = got.problem.nz * (got.problem.nz + 1) // 2
     early = torch.stack(got_conds[:2]) / torch.stack(ref_conds[:2])
     assert bool(((early >= 1 / f) & (early <= f)).all()) and not bool((early == 1).all())
+
+
+def test_an_episode_held_since_an_earlier_record_reports_its_bounds(monkeypatch):
+    """Its last record came from an iteration that did not end it (the updates after it backed
+    off), so only the bracket is known: status_detail gives the estimate with ``cond_bounds``,
+    which hold the exact cond of the same record."""
+    def run(estimate: bool):
+        monkeypatch.setattr(MultistepQLearner, "estimates_cond", lambda self: estimate and self.plain)
+        batch = 8
+        problem = tm.TrackingProblem(random_plants(batch, 3, 1, 1, 1.3, seed=3), sinusoid_reference(1), 1.0, 0.1,
+                                     torch.linspace(0.5, 0.99, batch), 3)
+        f = problem.nz * (problem.nz + 1) // 2
+        learner = MultistepQLearner(problem, tm.LearnerSettings(samples=f + 10, max_iterations=25, beta=0.0),
+                                    tm.Probing("gaussian", 0.5, batch, 1, seed=2))
+        while not learner.done:
+            learner.step()
+        return learner
+    ref, got = run(False), run(True)
+    theirs, mine = ref.status_details(), got.status_details()
+    assert [d["status"] for d in mine] == [d["status"] for d in theirs]
+    bounded = [b for b, d in enumerate(mine) if "cond_bounds" in d]
+    assert bounded and all(str(mine[b]["status"]) == "held_gain" for b in bounded)
+    for b in bounded:
+        lo, hi = mine[b]["cond_bounds"]
+        assert lo <= theirs[b]["cond"] <= hi and lo <= mine[b]["cond"] <= hi

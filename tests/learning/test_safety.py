@@ -282,6 +282,19 @@ def test_the_loop_radius_from_behaviour_data_is_the_closed_loop_radius():
             assert torch.allclose(radius, expected.cpu(), rtol=1e-6, atol=0), (name, radius, expected)
 
 
+def test_a_loop_radius_no_eigenvalue_routine_resolves_is_not_resolved(monkeypatch):
+    """Where system/eigen.py returns NaN (neither torch nor NumPy converged), the loop radius is
+    not trusted as resolved, so the signals' size decides (a NaN radius would otherwise pass
+    every growth test)."""
+    import torch_msql.learning.safety as safety
+    problem, learner, truth = _built(_gamma09("value_iteration", 0.0, episodes=1, samples=30))
+    (radius, determined, resolved, _), _ = _behaviour(learner, truth.K)
+    assert bool(resolved.all())                            # the premise: resolved when found
+    monkeypatch.setattr(safety, "spectral_radius", lambda M: torch.full(M.shape[:1], float("nan"), dtype=M.dtype))
+    (radius, determined, resolved, _), _ = _behaviour(learner, truth.K)
+    assert not bool(resolved.any()) and bool(torch.isnan(radius).all())
+
+
 def _destabilizing(problem, truth, g, target):
     """K* plus a random direction, scaled until the closed loop's radius passes ``target``."""
     D = torch.randn(truth.K.shape, generator=g, dtype=DT) * truth.K.abs().amax()

@@ -37,12 +37,26 @@ def _stuck() -> torch.Tensor:
     return torch.tensor([[float.fromhex(x) for x in row] for row in STUCK], dtype=torch.float64)
 
 
-def test_a_matrix_torch_cannot_resolve_gets_numpys_eigenvalues():
-    M = torch.stack([_stuck(), torch.eye(8, dtype=torch.float64)])
-    truth = np.abs(np.linalg.eigvals(M.numpy())).max(-1)
+def test_a_matrix_torch_cannot_resolve_gets_an_answer_and_leaves_the_others_alone():
+    g = torch.Generator().manual_seed(0)
+    others = torch.randn(5, 8, 8, generator=g, dtype=torch.float64)
+    M = torch.cat([others[:2], _stuck().unsqueeze(0), others[2:]])
+    try:
+        torch.linalg.eigvals(M)
+        torch_fails = False
+    except torch.linalg.LinAlgError:
+        torch_fails = True
     radius = eigen.spectral_radius(M)
-    assert np.allclose(radius.numpy(), truth, rtol=1e-12, atol=0.0)
-    assert float(radius[0]) == pytest.approx(0.9, abs=0.01)   # its complex pair near 0.90
+    # the truth for the stuck one: its characteristic polynomial's roots (NumPy, another route
+    # than geev), a complex pair near 0.90 and four at 0
+    roots = np.roots(np.poly(_stuck().numpy()))
+    assert float(radius[2]) == pytest.approx(np.abs(roots).max(), rel=1e-9)
+    assert float(radius[2]) == pytest.approx(0.9, abs=0.01)
+    # the others: the numbers torch gives each alone, bit for bit (not those of another routine)
+    alone = torch.stack([torch.linalg.eigvals(A).abs().amax() for A in others])
+    assert torch.equal(torch.cat([radius[:2], radius[3:]]), alone)
+    if not torch_fails:
+        pytest.skip("this build's geev converges on the stuck matrix: the fallback was not exercised")
 
 
 def test_fallbacks_when_torch_fails_and_when_numpy_fails_too(monkeypatch):

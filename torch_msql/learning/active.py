@@ -78,7 +78,7 @@ def scatter_result(res: LstsqResult, idx: torch.Tensor, batch: int, rank: torch.
     if res.bracket is not None:       # the others' cond is their last, as it stands (exact or not)
         br = res.bracket
         bracket = CondBracket(_scatter(cond, idx, br.lo), _scatter(cond, idx, br.hi),
-                              _widen(br.exact, idx, batch, True), _widen(br.R, idx, batch, 0.0))
+                              _widen(br.exact, idx, batch, True), br.A, _widen(br.rows, idx, batch, -1))
     return LstsqResult(_widen(res.theta, idx, batch, 0.0),
                        _scatter(rank.to(res.rank.device, res.rank.dtype), idx, res.rank), cond,
                        _widen(res.finite, idx, batch, True), null, optional(res.weak, 0.0),

@@ -38,16 +38,18 @@ WEAK_MARGIN = 1.01
 
 
 class CondBracket(NamedTuple):
-    """Where a solve estimated the condition instead of computing singular values
+    """Where a solve bounded the condition from a QR instead of computing singular values
     (``estimate_cond``): ``lo (batch,)``, ``hi (batch,)`` certified bounds on the 2-norm cond
-    (equal to it where ``exact (batch,)``), and ``R (batch, f, f)``, the triangular factor in its
-    upper triangle (Householder vectors below it), from which :func:`exact_cond` finds cond
-    where a decision needs it."""
+    (equal to it where ``exact (batch,)``), and the equilibrated systems ``A (k, rows, f)`` the
+    solve saw, row ``rows[b]`` for episode b (``rows (batch,)``, -1 where exact), from which
+    :func:`exact_cond` finds cond where a decision needs it: the same singular values, so the
+    same numbers, as a solve that computed them all."""
 
     lo: torch.Tensor
     hi: torch.Tensor
     exact: torch.Tensor
-    R: torch.Tensor
+    A: torch.Tensor
+    rows: torch.Tensor
 
 
 class LstsqResult(NamedTuple):
@@ -73,10 +75,10 @@ class LstsqResult(NamedTuple):
 
 
 def exact_cond(bracket: CondBracket, idx: torch.Tensor) -> torch.Tensor:
-    """``(len(idx),)``: the 2-norm cond of the episodes ``idx`` of a solve that estimated it, from
-    the singular values of their triangular factor (full rank: certified by the bracket). It
-    agrees with the singular values of the whole system to rounding, eps cond relative."""
-    s = torch.linalg.svdvals(bracket.R[idx].triu())
+    """``(len(idx),)``: the 2-norm cond of the episodes ``idx`` of a solve that bracketed it, from
+    the singular values of their systems (full rank: certified by the bracket), as the solve
+    computes cond for every episode without ``estimate_cond``."""
+    s = torch.linalg.svdvals(bracket.A[bracket.rows[idx]])
     return s[:, 0] / s[:, -1].clamp_min(torch.finfo(s.dtype).tiny)
 
 
@@ -93,7 +95,7 @@ def with_exact_cond(res: LstsqResult, mask: torch.Tensor) -> LstsqResult:
     cond, lo, hi, known = res.cond.clone(), br.lo.clone(), br.hi.clone(), br.exact.clone()
     cond[idx] = lo[idx] = hi[idx] = exact
     known[idx] = True
-    return res._replace(cond=cond, bracket=CondBracket(lo, hi, known, br.R))
+    return res._replace(cond=cond, bracket=br._replace(lo=lo, hi=hi, exact=known))
 
 
 def _bracket(A: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -139,12 +141,15 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     """Solve every episode's system in one ``torch.linalg.lstsq`` call (gels, QR) on the episodes
     of full rank, and one SVD with vectors on those that lose rank beyond their invariants.
 
-    With ``estimate_cond`` the rank is decided from one QR instead of the singular values of
+    With ``estimate_cond`` the rank is decided from a QR instead of the singular values of
     every system: where bounds on cond from norms of R and R^-1 (:class:`CondBracket`) certify
-    full rank and no weak direction, the episode takes its solution from that QR and reports an
-    estimate of cond (the bracket's geometric mean); the others take the singular values as
-    without it, so rank, lost and weak directions are decided as there. ``res.bracket`` then
-    lets the caller find cond exactly (:func:`exact_cond`) where a decision needs it.
+    full rank and no weak direction, the episode reports an estimate of cond (the bracket's
+    geometric mean); the others take the singular values as without it, so rank, lost and weak
+    directions are decided as there, and the solution is gels' in both. ``res.bracket`` then
+    lets the caller find cond exactly (:func:`exact_cond`) where a decision needs it. (Solving
+    from that QR as well, Q'b and a back substitution, rounds otherwise than gels at some sizes,
+    within eps cond: enough to move the iteration at which a stopping rule set below the
+    resolution fires, 8 against 30 iterations in a review's reproducer; so gels solves.)
 
     Args:
         Phi: ``(batch, rows, f)`` features; row r of episode b uses only episode b's data.
@@ -201,9 +206,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         torch.div(Y, y_scale, out=b[:, :rows])
     qr_path = estimate_cond and not grad and used >= f and data_rows is None
     if qr_path:
-        qr, tau = torch.geqrf(A)
-        R = qr[:, :f]
-        smax_lo, smax_hi, inv_lo, inv_hi = _bracket(A, R)
+        smax_lo, smax_hi, inv_lo, inv_hi = _bracket(A, torch.geqrf(A)[0][:, :f])
         lo, hi = smax_lo * inv_lo, smax_hi * inv_hi
         rel = float(rank_rtol) if rank_rtol is not None else torch.finfo(A.dtype).eps * max(used, f)
         sure = finite & torch.isfinite(hi) & (RANK_MARGIN * rel * hi < 1) & (WEAK_MARGIN * WEAK_RTOL * hi < 1)
@@ -229,12 +232,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
         U_all, sv_all, Vh_all = torch.linalg.svd(A[svd_idx], full_matrices=A.shape[1] < f)
         slot = torch.full((batch,), -1, dtype=torch.long, device=A.device)
         slot[svd_idx] = torch.arange(len(svd_idx), device=A.device)
-    if qr_path:       # the QR above solves too (what gels does: Q'b, then the triangular system)
-        qtb = torch.ormqr(qr, tau, b.unsqueeze(-1), left=True, transpose=True)[:, :f]
-        sol = torch.linalg.solve_triangular(R, qtb, upper=True)[..., 0]
-        sol = torch.where(full.unsqueeze(-1), sol, torch.zeros_like(sol))
-    else:
-        sol = _full_rank_solve(A, b, full, in_place=not grad)
+    sol = _full_rank_solve(A, b, full, in_place=not grad)
     if bool(deficient.any()):
         idx = torch.nonzero(deficient).flatten()
         U, sv, Vh = (t[slot[idx]] for t in (U_all, sv_all, Vh_all))
@@ -266,7 +264,8 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     bracket = None
     if qr_path:
         cond = torch.where(sure, (lo * hi).sqrt(), cond)
-        bracket = CondBracket(torch.where(sure, lo, cond), torch.where(sure, hi, cond), ~sure, R)
+        rows_of = torch.where(sure, torch.arange(batch, device=A.device), torch.full_like(rank, -1))
+        bracket = CondBracket(torch.where(sure, lo, cond), torch.where(sure, hi, cond), ~sure, A, rows_of)
     ncons = (constraints.abs().sum(1) > 0).sum(-1) if constraints is not None else torch.zeros_like(rank)
     if not all_finite:
         theta = torch.where(finite.unsqueeze(-1), theta, torch.zeros_like(theta))

@@ -327,7 +327,8 @@ def loop_radius(z: torch.Tensor, K: torch.Tensor, window: int, ninputs: int, nou
     Y = torch.where(finite.reshape(-1, 1, 1), Y, torch.zeros_like(Y))
     radius, rank, cond, resid = _fitted_radius(X, Y, K, N, m)
     determined = finite & (rank > 0) & (len(pairs) >= rank)
-    resolved = determined & (cond <= LOOP_COND) & (resid <= LOOP_RESIDUAL)
+    # a radius no eigenvalue routine resolved (NaN, system/eigen.py) shows nothing: not resolved
+    resolved = determined & (cond <= LOOP_COND) & (resid <= LOOP_RESIDUAL) & torch.isfinite(radius)
     nan = torch.full_like(radius, float("nan"))
     return torch.where(determined, radius, nan), determined, resolved
 

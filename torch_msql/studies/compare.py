@@ -131,10 +131,8 @@ def table(results: list[dict]) -> str:
 @F._styled
 def figure(results: list[dict]):
     """max|K - K*| against transitions, one panel per gamma, one legend below them."""
-    import matplotlib.pyplot as plt
-
     gammas = sorted({r["gamma"] for r in results})
-    fig, axes = plt.subplots(1, len(gammas), figsize=(7.0, 4.2), sharey=True, layout="constrained",
+    fig, axes = F.subplots(1, len(gammas), figsize=(7.0, 4.2), sharey=True, layout="constrained",
                              squeeze=False, dpi=F.DPI)
     for ax, g in zip(axes[0], gammas):
         for i, r in enumerate(x for x in results if x["gamma"] == g):

@@ -166,8 +166,8 @@ def _figures(out: Path, by_level: list[dict], by_rows: list[dict], errors: list[
             ("rows", by_rows, "rows per iteration", "noise_rows",
              f"Excess cost against the rows per iteration (noise {ROWS_LEVEL:g})")):
         plants = list(dict.fromkeys(r["plant"] for r in rows))
-        with fg.plt.rc_context(fg.STYLE):
-            fig, axes = fg.plt.subplots(1, len(plants), figsize=fg.TALL, layout="constrained", squeeze=False)
+        with fg.matplotlib.rc_context(fg.STYLE):
+            fig, axes = fg.subplots(1, len(plants), figsize=fg.TALL, layout="constrained", squeeze=False)
             fig.suptitle(title)
             for ax, plant in zip(axes[0], plants):
                 for i, method in enumerate(METHODS):        # one colour per method in every panel
@@ -192,8 +192,8 @@ def _figures(out: Path, by_level: list[dict], by_rows: list[dict], errors: list[
             fg.save(fig, out / "figures" / name)
         names.append(name)
     plants = list(dict.fromkeys(r["plant"] for r in errors))
-    with fg.plt.rc_context(fg.STYLE):
-        fig, axes = fg.plt.subplots(1, len(plants), figsize=fg.TALL, layout="constrained", squeeze=False)
+    with fg.matplotlib.rc_context(fg.STYLE):
+        fig, axes = fg.subplots(1, len(plants), figsize=fg.TALL, layout="constrained", squeeze=False)
         fig.suptitle(f"One Bellman solve from H*, K*: K error against rows (noise {ERROR_LEVEL:g})")
         for ax, plant in zip(axes[0], plants):
             for i, est in enumerate(("lstsq", "iv")):
