@@ -361,3 +361,27 @@ def test_no_false_hold_along_value_iterations_paths_on_the_physical_plants():
     counts = _rates(configs, paths=True)
     assert counts["false_holds"] == 0 and counts["false_accepts"] == 0, counts
     assert counts["stable"] >= 250 and counts["destabilizing"] >= 60, counts
+
+
+def test_backing_off_towards_a_safe_kernel_without_a_gain_moves_the_gain():
+    """The zero H^0 whose K^0 ran is the safe kernel of an episode whose first update was
+    refused: halfway to it in H is H scaled, with the running gain as its greedy one, so the
+    back-off would run the unsafe gain again. There K goes halfway to the safe gain; towards a
+    safe kernel with a gain of its own, K stays the greedy gain of the halfway kernel."""
+    from torch_msql.learning.safety import SafeGain
+    g = torch.Generator().manual_seed(0)
+    l, m = 4, 1
+    M = torch.randn(2, l, l, generator=g, dtype=DT)
+    H = M @ M.mT + l * torch.eye(l, dtype=DT)                   # the running kernel, H_uu > 0
+    K = greedy_gain(H, m)
+    H_safe = torch.stack([torch.zeros(l, l, dtype=DT), torch.eye(l, dtype=DT)])
+    K_safe = torch.zeros(2, m, l - m, dtype=DT)                 # K^0 = 0 (episode 0), greedy of I (episode 1)
+    safety = SafeGain(H_safe, K_safe)
+    mask = torch.tensor([True, True])
+    Hb, Kb = safety.kernel_back_off(mask, H, K, torch.tensor([0.5, 0.5], dtype=torch.float64), m)
+    assert torch.allclose(Kb[0], 0.5 * K[0], rtol=1e-15, atol=0)            # halfway in K
+    # the premise: halfway in H alone (H scaled) would have left the running gain
+    assert torch.allclose(greedy_gain(0.5 * H[:1], m), K[:1], rtol=1e-13, atol=0)
+    assert not torch.allclose(Kb[0], K[0], rtol=1e-3, atol=0)
+    assert torch.allclose(Kb[1], greedy_gain(0.5 * (H[1:] + H_safe[1:]), m)[0], rtol=1e-14, atol=0)
+    assert torch.allclose(Hb, 0.5 * (H + H_safe), rtol=1e-15, atol=0)

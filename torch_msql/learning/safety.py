@@ -18,7 +18,8 @@ What the data can show, per episode and iteration (no model involved):
 Where that happens and a safe kernel is known (one whose gain ran a whole iteration within the
 bound; for policy iteration: whose evaluation passed the test), the update is not adopted: the
 learner backs off halfway towards the last safe kernel (value iteration, hybrid: in H, the gain
-its greedy one; policy iteration: in K, its H the safe gain's evaluation), at most
+its greedy one, or halfway in K where the safe kernel has no gain of its own, the zero H^0;
+policy iteration: in K, its H the safe gain's evaluation), at most
 :data:`MAX_BACKTRACKS` times in a row, after which it holds the safe one. The next iteration
 collects fresh data under the backed-off gain. Relaxed value iteration ``H <- H + a (T H - H)``
 still converges for any ``a`` in (0, 1] (T is a gamma-contraction), so backing off costs
@@ -221,10 +222,17 @@ class SafeGain:
         """Value iteration's back-off of the learner's ``H``, ``K`` where ``mask``: H halfway
         (``fraction``) to the safe kernel and its greedy gain; the safe kernel and gain
         themselves at fraction 0, or where the halfway kernel's H_uu is not positive definite
-        (its greedy gain would be no minimizer, or none). Elsewhere ``H``, ``K`` unchanged."""
+        (its greedy gain would be no minimizer, or none). Where the safe kernel has no gain of
+        its own (its H_uu not positive definite: the zero H^0 whose K^0 ran), halfway in H is
+        only H scaled, whose greedy gain is the running one: there K goes halfway to the safe
+        gain instead (measured: benchmarks/noise_reuse.py's unstable episode ran the same gain
+        for the 6 back-offs in a row before reaching the safe one). Elsewhere ``H``, ``K``
+        unchanged."""
         current = K
         Hb = self.back_off(mask, H, self.H, fraction)
         K = greedy_gain(Hb, ninputs)
+        gainless = ~positive_definite(self.H[:, -ninputs:, -ninputs:])
+        K = torch.where(gainless.reshape(-1, 1, 1), self.back_off(mask, current, self.K, fraction), K)
         usable = positive_definite(Hb[:, -ninputs:, -ninputs:]) & torch.isfinite(K).flatten(1).all(-1)
         at_safe = ((fraction == 0).to(mask.device) | ~usable) & mask
         Hb = torch.where(at_safe.reshape(-1, 1, 1), self.H, Hb)
