@@ -37,7 +37,7 @@ import torch
 from ..system.plant import batched_matvec
 from .features import quadratic_features
 
-__all__ = ["ESTIMATORS", "chained_rows", "instruments", "instrumental_system", "IV_RANK_RTOL"]
+__all__ = ["ESTIMATORS", "chained_rows", "applied_probing", "instruments", "instrumental_system", "IV_RANK_RTOL"]
 
 ESTIMATORS = ("lstsq", "iv")
 # Instrument directions below this times the largest singular value (equilibrated) are dropped
@@ -60,11 +60,18 @@ def chained_rows(z: torch.Tensor, window: int, ninputs: int, noutputs: int) -> t
     return torch.cat([first, same], 1)
 
 
+def applied_probing(z: torch.Tensor, K: torch.Tensor, ninputs: int) -> torch.Tensor:
+    """``p[k] = u[k] + K zp[k]`` ``(batch, rows, m)``: the part of each row's action ``u[k]`` that the
+    behaviour's gain ``K (batch, m, l - m)`` did not choose, read off ``z (batch, rows, l)``."""
+    m = ninputs
+    return z[..., -m:] + batched_matvec(K, z[..., :-m])
+
+
 def instruments(z: torch.Tensor, K: torch.Tensor, window: int, ninputs: int, noutputs: int) -> torch.Tensor:
     """``(batch, rows, r)``: the quadratic features of ``zeta[k]`` and a constant, zero on rows
     without N chained rows before them. ``K (batch, m, l - m)``: the behaviour's gain."""
     N, m = window, ninputs
-    probe = z[..., -m:] + batched_matvec(K, z[..., :-m])              # p[k] (batch, rows, m)
+    probe = applied_probing(z, K, m)                                  # p[k] (batch, rows, m)
     chain = chained_rows(z, window, ninputs, noutputs)
     valid = torch.ones_like(chain)
     for lag in range(N):                                              # rows r-N+1 .. r chained

@@ -206,7 +206,7 @@ class EpisodeMonitor:
         self.iteration = torch.where(act, torch.full_like(self.iteration, iteration), self.iteration)
         self.rank = torch.where(act, cpu(res.rank).long(), self.rank)
         self.cond = torch.where(act, cpu(res.cond).double(), self.cond)
-        br = getattr(res, "bracket", None)
+        br = res.bracket
         lo, hi = (nan_where(cpu(br.exact), cpu(t).double()) for t in (br.lo, br.hi)) if br is not None \
             else (torch.full_like(self.cond, math.nan),) * 2
         self.cond_lo = torch.where(act, lo, self.cond_lo)

@@ -31,7 +31,7 @@ from ..threads import default_threads
 from .features import check_samples, default_samples, greedy_gain, kernel_to_theta, num_features, theta_to_kernel
 from .identifiability import (Invariants, exact_invariants, exosystem_invariants, gain_features, nonzero_columns,
                              project_out, z_labels)
-from .instruments import instrumental_system, instruments
+from .instruments import applied_probing, instrumental_system, instruments
 from . import active as active_mod
 from .active import ActiveSubset, scatter_result
 from .kept_rows import KeptRows, check_reuse, reuse_window, sweep_map, target_kernel
@@ -554,11 +554,11 @@ class MultistepQLearner(IterativeLearner):
             tol = torch.nan_to_num(tol, nan=plain)
             return update & (dH <= tol * scale) & (dK <= tol * scale * sensitivity) | rest_settled, tol
 
+        last = self.iteration + 1 >= self.settings.max_iterations
         if res.bracket is not None:
             # cond only bracketed: found exactly where the upper bound could settle the episode,
             # and where this is its last record (it fails, or the iteration limit is reached)
             could, _ = settled_at(res.bracket.hi)
-            last = self.iteration + 1 >= self.settings.max_iterations
             res = with_exact_cond(res, active & (could | ~finite | last))
             resolution = self.gain_resolution(res)      # what the record keeps (float64: no decision)
         settled, tol = settled_at(res.cond)
@@ -571,7 +571,6 @@ class MultistepQLearner(IterativeLearner):
         self.converged |= settled
         self.failed |= active & ~finite
         if self.lazy_weak():
-            last = self.iteration + 1 >= self.settings.max_iterations
             res = self.weak_for(res, active & (self.converged | self.failed | last), idx)
             self._kept = None
         weak = self.weak_limit(res, H_new, K_new)
@@ -595,9 +594,8 @@ class MultistepQLearner(IterativeLearner):
             return None
         m = self.problem.plant.ninputs
         z = torch.nan_to_num(z.detach(), nan=0.0, posinf=0.0, neginf=0.0)
-        u = z[..., -m:]
-        e = u + z[..., :-m] @ torch.nan_to_num(K.to(z.dtype)).transpose(-1, -2)
-        size = u.flatten(1).norm(dim=-1)
+        e = applied_probing(z, torch.nan_to_num(K.to(z.dtype)), m)
+        size = z[..., -m:].flatten(1).norm(dim=-1)
         return (e.flatten(1).norm(dim=-1) / size.clamp_min(torch.finfo(z.dtype).tiny)).cpu()
 
     # -- safe adoption (issue 13, .safety) -------------------------------------------------------

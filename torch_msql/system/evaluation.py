@@ -108,21 +108,14 @@ def gramian(G: torch.Tensor, W: torch.Tensor, count: int | torch.Tensor) -> torc
     P, X = G, W                                                      # G^(2^b), its block's sum
     if isinstance(count, torch.Tensor):
         left = count.to(G.device).clone()
-        while bool((left > 0).any()):
-            bit = (left & 1).bool().reshape(-1, 1, 1)
-            total = torch.where(bit, total + shift.transpose(-1, -2) @ X @ shift, total)
-            shift = torch.where(bit, shift @ P, shift)
-            left = left >> 1
-            if bool((left > 0).any()):
-                X = X + P.transpose(-1, -2) @ X @ P
-                P = P @ P
-        return total
-    while count:
-        if count & 1:
-            total = total + shift.transpose(-1, -2) @ X @ shift
-            shift = shift @ P
-        count >>= 1
-        if count:
+    else:                               # one count for all: every episode takes every digit alike
+        left = torch.full((W.shape[0],), int(count), dtype=torch.long, device=G.device)
+    while bool((left > 0).any()):
+        bit = (left & 1).bool().reshape(-1, 1, 1)
+        total = torch.where(bit, total + shift.transpose(-1, -2) @ X @ shift, total)
+        shift = torch.where(bit, shift @ P, shift)
+        left = left >> 1
+        if bool((left > 0).any()):
             X = X + P.transpose(-1, -2) @ X @ P
             P = P @ P
     return total
