@@ -55,7 +55,13 @@ def test_compressed_rows_solve_the_least_squares_on_every_row(sizes):
     R, QtY = kept.system(H, K)
     got = solve_bellman_lstsq(R, QtY, data_rows=kept.rows.rows, col_max=kept.rows.col_max)
     Phi, Y = _targets(_cat(parts), H, K)
-    want = solve_bellman_lstsq(Phi, Y)
+    # collected rows beyond 10 times the first collection's median size count as rows of that
+    # size (the third part's, 100 times the first's, all): the weighted least squares, written out
+    size = _cat(parts).z.norm(dim=-1)
+    bound = 10.0 * parts[0].z.norm(dim=-1).median(-1).values.unsqueeze(-1)
+    w = torch.where(size > bound, (bound / size) ** 2, torch.ones_like(size))
+    assert bool((w[:, :sizes[0]] == 1).all()) and bool((w[:, sizes[0] + sizes[1]:] < 1).all())
+    want = solve_bellman_lstsq(Phi * w.unsqueeze(-1), Y * w)
     assert torch.equal(got.rank, want.rank) and int(kept.rows.rows[0]) == sum(sizes)
     # both backward stable on the same equilibrated system: theta agrees to eps cond (relative)
     bound = 1e3 * torch.finfo(DT).eps * want.cond
@@ -206,7 +212,7 @@ def _noisy_reuse_learner(iterations: int):
         "learner.exploration.signal": "gaussian", "learner.exploration.scale": 0.05, "learner.beta": 0.0,
         "learner.reuse": "all", "logging.tensorboard": False})
     problem = build_problem(config)
-    return build_learner(config, problem, build_probing(config, problem))
+    return config, build_learner(config, problem, build_probing(config, problem))
 
 
 @pytest.mark.slow
@@ -216,10 +222,45 @@ def test_sweeps_that_run_away_fall_back_to_one_sweep_and_the_episode_learns_on(f
     carry H to overflow (measured), the target is not finite and the episode was frozen as a
     failure with that unstable gain. With the fallback it takes the one sweep from the kernel it
     started from and learns on; without it (switched off) episode 2 fails: the case is there."""
+    from torch_msql.learning import kept_rows
     from torch_msql.learning import value_iteration as vi
 
     monkeypatch.setattr(vi, "RUNAWAY_FALLBACK", fallback)
-    learner = _noisy_reuse_learner(3)
+    # the rows as they were kept then, unweighted (the weights now keep this episode from running away)
+    monkeypatch.setattr(kept_rows, "row_weights", lambda z, ref: torch.ones(z.shape[:-1], dtype=z.dtype))
+    _, learner = _noisy_reuse_learner(3)
     while not learner.done:
         learner.step()
     assert learner.failed.tolist() == [False, False, not fallback], learner.status_details()
+
+
+@pytest.mark.slow
+def test_weighted_rows_keep_an_episode_that_ran_an_unstable_gain_learning():
+    """The same case over 7 collections with the rows far beyond the first collection's size
+    weighted down (kept_rows.row_weights). Unweighted, the rows of the collection whose
+    signals grew 10^4 times outweighed the rest 10^8 to 1: the kept system stayed near the
+    rank cut-off (cond 2e7) and episode 2 held a destabilizing gain to the end (excess cost
+    inf, measured); weighted, its cond stays near 1e3 and it is back at a stabilizing gain
+    from the sixth collection: every episode ends with a stabilizing gain within the issue's
+    1e-2 of the optimal cost, by the exact cost on the noise-free model."""
+    from torch_msql.studies.noise_study import excess_cost
+
+    config, learner = _noisy_reuse_learner(7)
+    while not learner.done:
+        learner.step()
+    excess = excess_cost(config, learner.K)
+    assert not bool(learner.failed.any()), learner.status_details()
+    assert bool((excess < 1e-2).all()), excess
+
+
+
+def test_row_weights_count_a_runaway_row_as_one_of_the_bound():
+    """Rows up to 10 times the reference size keep weight 1; a larger row, weighted (z times the
+    square root of its weight), has the bound's size exactly; without a reference all weigh 1."""
+    from torch_msql.learning.kept_rows import OUTLIER_ROWS, row_weights
+
+    z = torch.tensor([[[3.0, 4.0], [30.0, 40.0], [300.0, 400.0], [0.0, 0.0]]], dtype=DT)   # sizes 5, 50, 500, 0
+    w = row_weights(z, torch.tensor([5.0], dtype=DT))
+    assert w[0, :2].tolist() == [1.0, 1.0] and w[0, 3].item() == 1.0
+    assert torch.isclose((z[0, 2] * w[0, 2].sqrt()).norm(), torch.tensor(OUTLIER_ROWS * 5.0, dtype=DT), rtol=1e-15)
+    assert bool((row_weights(z, torch.zeros(1, dtype=DT)) == 1).all())

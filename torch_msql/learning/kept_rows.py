@@ -20,6 +20,15 @@ the exact invariants (:func:`.identifiability.exact_invariants`), and the column
 and z for the equilibration, so that every rank and conditioning decision is that of a solve
 on all the kept rows at once.
 
+Collected rows far larger than the first collection's are weighted down (:func:`row_weights`;
+a recorded log's rows are not): a row is a Bellman equation at any positive weight, so
+noise-free the solution is the same. Unweighted, the rows of a collection under a gain that let
+the signals grow 10^4 times outweighed all others 10^8 to 1, the kept system stayed near the
+rank cut-off (cond 2e7) and every later update was rejected (benchmarks/noise_reuse.py's
+diverging episode). Rows of ordinary size keep weight 1: under measurement noise a larger row
+carries less errors-in-variables bias, and weighting every row by 1/|z| cost 3 to 6 times the
+excess cost where the data are good (the same benchmark at probing 0.2 or noise 1e-4).
+
 Multistep rows (N_j > 1) are not kept: their cost and ``z[k+N_j]`` come from N_j - 1 actions of
 the policy of their own iteration, which a later iteration's target would have to replace.
 """
@@ -37,7 +46,8 @@ from .identifiability import Invariants, exact_invariants
 from .lstsq import equilibrated_constraints, rank_cutoff
 from .rollouts import Transitions
 
-__all__ = ["RowBlock", "KeptRows", "parse_reuse", "reuse_window", "check_reuse", "sweep_map", "REUSE_CHOICES"]
+__all__ = ["RowBlock", "KeptRows", "OUTLIER_ROWS", "row_weights", "typical_row", "parse_reuse", "reuse_window",
+           "check_reuse", "sweep_map", "REUSE_CHOICES"]
 
 REUSE_CHOICES = "all, none, auto or window N (a positive integer N: the last N collections)"
 
@@ -102,6 +112,28 @@ def _qr_r(A: torch.Tensor, keep: int) -> torch.Tensor:
     return torch.linalg.qr(A, mode="r")[1][:, :keep]
 
 
+# Rows up to this many times the first collection's median size |z| keep weight 1; beyond, a row
+# counts as one of that size (weight (OUTLIER_ROWS ref / |z|)^2): a loop that ran away, not data.
+OUTLIER_ROWS = 10.0
+
+
+def row_weights(z: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """The weight of each Bellman row ``(batch, rows)`` for ``z (batch, rows, l)``: 1 up to
+    :data:`OUTLIER_ROWS` times ``ref (batch,)`` (the typical size of a row; 0: none yet), and
+    ``(OUTLIER_ROWS ref / |z|)^2`` beyond."""
+    size = z.norm(dim=-1)
+    bound = OUTLIER_ROWS * ref.to(size).unsqueeze(-1)
+    weight = (bound / size.clamp_min(torch.finfo(z.dtype).tiny)).square()
+    return torch.where((ref.to(size.device) > 0).unsqueeze(-1) & (size > bound), weight, torch.ones_like(size))
+
+
+def typical_row(z: torch.Tensor) -> torch.Tensor:
+    """``(batch,)``: the median size |z| of the rows ``z (batch, rows, l)`` (0 where they are
+    zero or not finite)."""
+    ref = z.norm(dim=-1).median(-1).values
+    return torch.where(torch.isfinite(ref), ref, torch.zeros_like(ref))
+
+
 class RowBlock(NamedTuple):
     """The rows of some collections, compressed, per episode: ``R (batch, f, f + f_p + 1)`` the
     first f rows of the triangular factor of ``[Phi | Psi | U]``; ``Rz (batch, l, l)`` that of z;
@@ -115,12 +147,16 @@ class RowBlock(NamedTuple):
     rows: torch.Tensor
 
     @staticmethod
-    def of(data: Transitions, mask: torch.Tensor | None = None) -> "RowBlock":
+    def of(data: Transitions, mask: torch.Tensor | None = None, weights: torch.Tensor | None = None) -> "RowBlock":
         """One-step rows ``data`` (``mask (batch,)``: the episodes whose rows count; the others
-        get an empty block)."""
-        z, l = data.z, data.z.shape[-1]
+        get an empty block); ``weights (batch, rows)``: each row times its weight (z and zp[k+1]
+        times its square root: the features are quadratic)."""
+        z, zp_end, cost, l = data.z, data.zp_end, data.cost, data.z.shape[-1]
+        if weights is not None:
+            root = weights.sqrt().unsqueeze(-1)
+            z, zp_end, cost = z * root, zp_end * root, cost * weights
         f = num_features(l)
-        A = torch.cat([quadratic_features(z), quadratic_features(data.zp_end), data.cost.unsqueeze(-1)], -1)
+        A = torch.cat([quadratic_features(z), quadratic_features(zp_end), cost.unsqueeze(-1)], -1)
         rows = torch.full((z.shape[0],), z.shape[1], dtype=torch.long, device=z.device)
         if mask is not None:
             keep = mask.to(z.device)
@@ -153,8 +189,9 @@ class KeptRows:
     ``window`` collections. :meth:`add` the newest collection, solve on :attr:`rows`, then
     :meth:`commit`."""
 
-    def __init__(self, window: int | None, discount: torch.Tensor, ninputs: int):
-        self.window, self.discount, self.ninputs = window, discount, ninputs
+    def __init__(self, window: int | None, discount: torch.Tensor, ninputs: int, weighted: bool = True):
+        self.window, self.discount, self.ninputs, self.weighted = window, discount, ninputs, weighted
+        self.row_ref = torch.zeros_like(discount)  # the first collection's typical row size (.row_weights)
         self.blocks: list[RowBlock] = []
         self.rows: RowBlock | None = None       # all kept rows as one block
         self._invariants = None
@@ -162,14 +199,20 @@ class KeptRows:
     @classmethod
     def fixed(cls, data: Transitions, ninputs: int) -> "KeptRows":
         """The rows of a recorded log, factored once (every iteration sees the same rows)."""
-        kept = cls(None, data.discount, ninputs)
+        kept = cls(None, data.discount, ninputs, weighted=False)
         kept.add(data)
         kept.commit()
         return kept
 
     def add(self, data: Transitions, mask: torch.Tensor | None = None) -> None:
         """The newest collection's one-step rows (of the episodes ``mask (batch,)``)."""
-        self.blocks.append(RowBlock.of(data, mask))
+        weights = None
+        if self.weighted:
+            have = torch.ones_like(self.row_ref, dtype=torch.bool) if mask is None else mask.to(self.row_ref.device)
+            first = have & (self.row_ref == 0)
+            self.row_ref = torch.where(first, typical_row(data.z).to(self.row_ref), self.row_ref)
+            weights = row_weights(data.z, self.row_ref)
+        self.blocks.append(RowBlock.of(data, mask, weights))
         if self.window is not None:
             self.blocks = self.blocks[-self.window:]
         self.rows = RowBlock.merge(self.blocks)
@@ -183,6 +226,7 @@ class KeptRows:
     def clear(self, mask: torch.Tensor) -> None:
         """Drop every kept row of the episodes ``mask (batch,)`` (a new plant: online relearning)."""
         self.blocks = [b.empty_where(mask) for b in self.blocks]
+        self.row_ref = torch.where(mask.to(self.row_ref.device), torch.zeros_like(self.row_ref), self.row_ref)
         self.rows = RowBlock.merge(self.blocks) if self.blocks else None
         self._invariants = None
 
@@ -203,10 +247,11 @@ class KeptRows:
 
     def state_dict(self) -> dict:
         return {"window": -1 if self.window is None else self.window,
-                "blocks": [tuple(b) for b in self.blocks]}
+                "blocks": [tuple(b) for b in self.blocks], "row_ref": self.row_ref.clone()}
 
     def load_state_dict(self, sd: dict) -> None:
         self.window = None if int(sd["window"]) < 0 else int(sd["window"])
+        self.row_ref = sd.get("row_ref", torch.zeros_like(self.row_ref)).clone()   # older checkpoints: none
         self.blocks = [RowBlock(*b) for b in sd["blocks"]]
         self.rows = RowBlock.merge(self.blocks) if self.blocks else None
         self._invariants = None
