@@ -14,7 +14,7 @@ the same without reuse on 10,000 rows per iteration (100,000 in all) by least sq
 instrumental variables (whether more rows, or an estimator consistent under noise, would close
 the gap), identify (which re-fits on every row so far), and value iteration at the defaults
 (multistep, beta 4, no reuse). ``--unweighted``: also each reuse
-case with the kept rows unweighted, as before ``kept_rows.row_weights`` (side by side in this
+case with the kept rows unweighted, as before ``kept_rows.row_scales`` (side by side in this
 run). Printed per case: the three excess costs J(K)/J(K*) - 1 (exact from the noise-free model,
 system/policy_cost), their median, the statuses and the time.
 """
@@ -26,8 +26,6 @@ import contextlib
 import statistics
 import time
 from pathlib import Path
-
-import torch
 
 from torch_msql.learning import kept_rows
 from torch_msql.run.build import build_learner, build_probing, build_problem
@@ -87,14 +85,13 @@ def main() -> None:
 
 @contextlib.contextmanager
 def unweighted_rows(on: bool):
-    """The kept rows without weights (every row weight 1), as before ``kept_rows.row_weights``."""
-    saved = kept_rows.row_weights
-    if on:
-        kept_rows.row_weights = lambda z, ref: torch.ones(z.shape[:-1], dtype=z.dtype, device=z.device)
+    """The kept rows without weights (every row weight 1: ``kept_rows.WEIGHTED`` off)."""
+    saved = kept_rows.WEIGHTED
+    kept_rows.WEIGHTED = saved and not on
     try:
         yield
     finally:
-        kept_rows.row_weights = saved
+        kept_rows.WEIGHTED = saved
 
 
 if __name__ == "__main__":

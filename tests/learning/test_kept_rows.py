@@ -56,11 +56,11 @@ def test_compressed_rows_solve_the_least_squares_on_every_row(sizes):
     got = solve_bellman_lstsq(R, QtY, data_rows=kept.rows.rows, col_max=kept.rows.col_max)
     Phi, Y = _targets(_cat(parts), H, K)
     # collected rows beyond 10 times the first collection's median size count as rows of that
-    # size (the third part's, 100 times the first's, all): the weighted least squares, written out
+    # size (some of the last part's, 10 or 100 times the first's): the weighted least squares, written out
     size = _cat(parts).z.norm(dim=-1)
-    bound = 10.0 * parts[0].z.norm(dim=-1).median(-1).values.unsqueeze(-1)
-    w = torch.where(size > bound, (bound / size) ** 2, torch.ones_like(size))
-    assert bool((w[:, :sizes[0]] == 1).all()) and bool((w[:, sizes[0] + sizes[1]:] < 1).all())
+    limit = 10.0 * parts[0].z.norm(dim=-1).median(-1).values.unsqueeze(-1)
+    w = torch.where(size > limit, (limit / size) ** 2, torch.ones_like(size))
+    assert bool((w[:, :sizes[0]] == 1).all()) and bool((w[:, -sizes[-1]:] < 1).any())
     want = solve_bellman_lstsq(Phi * w.unsqueeze(-1), Y * w)
     assert torch.equal(got.rank, want.rank) and int(kept.rows.rows[0]) == sum(sizes)
     # both backward stable on the same equilibrated system: theta agrees to eps cond (relative)
@@ -227,7 +227,7 @@ def test_sweeps_that_run_away_fall_back_to_one_sweep_and_the_episode_learns_on(f
 
     monkeypatch.setattr(vi, "RUNAWAY_FALLBACK", fallback)
     # the rows as they were kept then, unweighted (the weights now keep this episode from running away)
-    monkeypatch.setattr(kept_rows, "row_weights", lambda z, ref: torch.ones(z.shape[:-1], dtype=z.dtype))
+    monkeypatch.setattr(kept_rows, "WEIGHTED", False)
     _, learner = _noisy_reuse_learner(3)
     while not learner.done:
         learner.step()
@@ -237,7 +237,7 @@ def test_sweeps_that_run_away_fall_back_to_one_sweep_and_the_episode_learns_on(f
 @pytest.mark.slow
 def test_weighted_rows_keep_an_episode_that_ran_an_unstable_gain_learning():
     """The same case over 7 collections with the rows far beyond the first collection's size
-    weighted down (kept_rows.row_weights). Unweighted, the rows of the collection whose
+    weighted down (kept_rows.row_scales). Unweighted, the rows of the collection whose
     signals grew 10^4 times outweighed the rest 10^8 to 1: the kept system stayed near the
     rank cut-off (cond 2e7) and episode 2 held a destabilizing gain to the end (excess cost
     inf, measured); weighted, its cond stays near 1e3 and it is back at a stabilizing gain
@@ -254,13 +254,58 @@ def test_weighted_rows_keep_an_episode_that_ran_an_unstable_gain_learning():
 
 
 
-def test_row_weights_count_a_runaway_row_as_one_of_the_bound():
-    """Rows up to 10 times the reference size keep weight 1; a larger row, weighted (z times the
-    square root of its weight), has the bound's size exactly; without a reference all weigh 1."""
-    from torch_msql.learning.kept_rows import OUTLIER_ROWS, row_weights
+def test_row_scales_make_a_runaway_row_one_of_the_bound():
+    """Rows up to 10 times the reference size keep scale 1; a larger row, scaled, has the
+    bound's size exactly, also 1e200 times beyond it (no underflow); without a reference all
+    keep 1. The reference is the median size of the finite rows, per episode."""
+    from torch_msql.learning.kept_rows import OUTLIER_FACTOR, row_scales, typical_row
 
-    z = torch.tensor([[[3.0, 4.0], [30.0, 40.0], [300.0, 400.0], [0.0, 0.0]]], dtype=DT)   # sizes 5, 50, 500, 0
-    w = row_weights(z, torch.tensor([5.0], dtype=DT))
-    assert w[0, :2].tolist() == [1.0, 1.0] and w[0, 3].item() == 1.0
-    assert torch.isclose((z[0, 2] * w[0, 2].sqrt()).norm(), torch.tensor(OUTLIER_ROWS * 5.0, dtype=DT), rtol=1e-15)
-    assert bool((row_weights(z, torch.zeros(1, dtype=DT)) == 1).all())
+    z = torch.tensor([[[3.0, 4.0], [30.0, 40.0], [300.0, 400.0], [0.0, 0.0], [3e200, 4e200]],
+                      [[6.0, 8.0], [0.6, 0.8], [60.0, 80.0], [6.0, 8.0], [60.0, 80.0]]], dtype=DT)
+    ref = torch.tensor([5.0, 1.0], dtype=DT)            # episode 1: sizes 10, 1, 100, 10, 100
+    s = row_scales(z, ref)
+    assert s[0, :2].tolist() == [1.0, 1.0] and s[0, 3].item() == 1.0 and s[1, :2].tolist() == [1.0, 1.0]
+    bound = torch.tensor([OUTLIER_FACTOR * 5.0] * 2 + [OUTLIER_FACTOR * 1.0] * 2, dtype=DT)
+    scaled = torch.stack([z[0, 2] * s[0, 2], z[0, 4] * s[0, 4], z[1, 2] * s[1, 2], z[1, 4] * s[1, 4]])
+    assert torch.allclose(scaled.norm(dim=-1), bound, rtol=1e-15)
+    assert bool((row_scales(z, torch.zeros(2, dtype=DT)) == 1).all())
+    # the lower of the two middle sizes: 0 5 50 500 and 1 10 10 100
+    assert typical_row(z[:, :4]).tolist() == [5.0, 10.0]
+    nan_row = z.clone()
+    nan_row[1, 1, 0] = float("nan")                      # episode 1: 10, NaN, 100, 10, 100
+    assert typical_row(nan_row).tolist()[1] == 10.0 and typical_row(nan_row[:, 1:2]).tolist() == [50.0, 0.0]
+
+
+def test_row_reference_is_set_by_an_episodes_first_rows_and_cleared_with_them():
+    """``row_ref``: the median row size of each episode's first collection (an episode masked
+    out has none yet and takes its first own rows'), unchanged by later, larger collections,
+    reset by ``clear`` (a new plant)."""
+    from torch_msql.learning.kept_rows import typical_row
+
+    first, later = _rows(2, 30, 7, 1), _rows(2, 30, 7, 2, scale=1e3)
+    kept = KeptRows(None, first.discount, 1)
+    kept.add(first, torch.tensor([True, False]))
+    assert kept.row_ref[0] == typical_row(first.z)[0] and kept.row_ref[1] == 0
+    kept.commit()
+    kept.add(later)
+    assert kept.row_ref.tolist() == [typical_row(first.z)[0].item(), typical_row(later.z)[1].item()]
+    kept.commit()
+    kept.clear(torch.tensor([True, False]))
+    assert kept.row_ref[0] == 0 and kept.row_ref[1] == typical_row(later.z)[1]
+
+
+@pytest.mark.slow
+def test_resumed_noisy_learner_with_weighted_rows_continues_bit_for_bit():
+    """The noisy case, resumed after its second collection: the third is the one whose rows are
+    weighted down, against the reference the checkpoint carries (without it the third
+    collection would set its own)."""
+    _, a = _noisy_reuse_learner(4)
+    a.step()
+    a.step()
+    _, b = _noisy_reuse_learner(4)
+    b.load_state_dict(a.state_dict())
+    b.problem.noise.load_state_dict(a.problem.noise.state_dict())     # as a run's checkpoint does
+    a.step()
+    b.step()
+    assert torch.equal(a.kept_rows.row_ref, b.kept_rows.row_ref) and bool((a.kept_rows.row_ref > 0).all())
+    assert torch.equal(a.H, b.H) and torch.equal(a.K, b.K)

@@ -20,7 +20,7 @@ the exact invariants (:func:`.identifiability.exact_invariants`), and the column
 and z for the equilibration, so that every rank and conditioning decision is that of a solve
 on all the kept rows at once.
 
-Collected rows far larger than the first collection's are weighted down (:func:`row_weights`;
+Collected rows far larger than the first collection's are weighted down (:func:`row_scales`;
 a recorded log's rows are not): a row is a Bellman equation at any positive weight, so
 noise-free the solution is the same. Unweighted, the rows of a collection under a gain that let
 the signals grow 10^4 times outweighed all others 10^8 to 1, the kept system stayed near the
@@ -46,8 +46,8 @@ from .identifiability import Invariants, exact_invariants
 from .lstsq import equilibrated_constraints, rank_cutoff
 from .rollouts import Transitions
 
-__all__ = ["RowBlock", "KeptRows", "OUTLIER_ROWS", "row_weights", "typical_row", "parse_reuse", "reuse_window",
-           "check_reuse", "sweep_map", "REUSE_CHOICES"]
+__all__ = ["RowBlock", "KeptRows", "OUTLIER_FACTOR", "WEIGHTED", "row_scales", "typical_row", "parse_reuse",
+           "reuse_window", "check_reuse", "sweep_map", "REUSE_CHOICES"]
 
 REUSE_CHOICES = "all, none, auto or window N (a positive integer N: the last N collections)"
 
@@ -113,24 +113,37 @@ def _qr_r(A: torch.Tensor, keep: int) -> torch.Tensor:
 
 
 # Rows up to this many times the first collection's median size |z| keep weight 1; beyond, a row
-# counts as one of that size (weight (OUTLIER_ROWS ref / |z|)^2): a loop that ran away, not data.
-OUTLIER_ROWS = 10.0
+# counts as one of that size (weight (OUTLIER_FACTOR ref / |z|)^2): a loop that ran away, not data.
+OUTLIER_FACTOR = 10.0
+# Off: every row weight 1, as before the weights (benchmarks/noise_reuse.py --unweighted, and the
+# tests of the case the weights mend).
+WEIGHTED = True
 
 
-def row_weights(z: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """The weight of each Bellman row ``(batch, rows)`` for ``z (batch, rows, l)``: 1 up to
-    :data:`OUTLIER_ROWS` times ``ref (batch,)`` (the typical size of a row; 0: none yet), and
-    ``(OUTLIER_ROWS ref / |z|)^2`` beyond."""
-    size = z.norm(dim=-1)
-    bound = OUTLIER_ROWS * ref.to(size).unsqueeze(-1)
-    weight = (bound / size.clamp_min(torch.finfo(z.dtype).tiny)).square()
-    return torch.where((ref.to(size.device) > 0).unsqueeze(-1) & (size > bound), weight, torch.ones_like(size))
+def row_scales(z: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """The square root of each Bellman row's weight ``(batch, rows)`` for ``z (batch, rows, l)``:
+    1 up to :data:`OUTLIER_FACTOR` times ``ref (batch,)`` (the typical size of a row; 0: none yet)
+    and ``OUTLIER_FACTOR ref / |z|`` beyond, so that a scaled row has that size. Formed without
+    squaring, which would underflow to 0 for a row 1e154 times the bound."""
+    size = _row_sizes(z)
+    bound = OUTLIER_FACTOR * ref.to(size).unsqueeze(-1)
+    scale = bound / size.clamp_min(torch.finfo(z.dtype).tiny)
+    return torch.where((ref.to(size.device) > 0).unsqueeze(-1) & (size > bound), scale, torch.ones_like(size))
+
+
+def _row_sizes(z: torch.Tensor) -> torch.Tensor:
+    """|z| of each row ``(batch, rows)``, scaled by the row's largest entry first (a plain
+    norm overflows beyond 1e154, where the scaled row is still representable)."""
+    top = z.abs().amax(-1, keepdim=True)
+    top = torch.where(top > 0, top, torch.ones_like(top))
+    return top.squeeze(-1) * (z / top).norm(dim=-1)
 
 
 def typical_row(z: torch.Tensor) -> torch.Tensor:
-    """``(batch,)``: the median size |z| of the rows ``z (batch, rows, l)`` (0 where they are
-    zero or not finite)."""
-    ref = z.norm(dim=-1).median(-1).values
+    """``(batch,)``: the median size |z| of the finite rows of ``z (batch, rows, l)`` (0 where
+    none is finite)."""
+    size = _row_sizes(z)
+    ref = torch.where(torch.isfinite(size), size, torch.full_like(size, float("nan"))).nanmedian(-1).values
     return torch.where(torch.isfinite(ref), ref, torch.zeros_like(ref))
 
 
@@ -147,14 +160,13 @@ class RowBlock(NamedTuple):
     rows: torch.Tensor
 
     @staticmethod
-    def of(data: Transitions, mask: torch.Tensor | None = None, weights: torch.Tensor | None = None) -> "RowBlock":
+    def of(data: Transitions, mask: torch.Tensor | None = None, scales: torch.Tensor | None = None) -> "RowBlock":
         """One-step rows ``data`` (``mask (batch,)``: the episodes whose rows count; the others
-        get an empty block); ``weights (batch, rows)``: each row times its weight (z and zp[k+1]
-        times its square root: the features are quadratic)."""
+        get an empty block); ``scales (batch, rows)``: each row weighted by its scale squared (z
+        and zp[k+1] times the scale, the cost times it twice: the features are quadratic)."""
         z, zp_end, cost, l = data.z, data.zp_end, data.cost, data.z.shape[-1]
-        if weights is not None:
-            root = weights.sqrt().unsqueeze(-1)
-            z, zp_end, cost = z * root, zp_end * root, cost * weights
+        if scales is not None:
+            z, zp_end, cost = z * scales.unsqueeze(-1), zp_end * scales.unsqueeze(-1), cost * scales * scales
         f = num_features(l)
         A = torch.cat([quadratic_features(z), quadratic_features(zp_end), cost.unsqueeze(-1)], -1)
         rows = torch.full((z.shape[0],), z.shape[1], dtype=torch.long, device=z.device)
@@ -187,11 +199,14 @@ class RowBlock(NamedTuple):
 class KeptRows:
     """The rows kept so far, per episode: all of them (``window`` None), or those of the last
     ``window`` collections. :meth:`add` the newest collection, solve on :attr:`rows`, then
-    :meth:`commit`."""
+    :meth:`commit`. ``weighted``: rows far beyond the typical size are weighted down
+    (:func:`row_scales`), the typical size ``row_ref (batch,)`` being the median of an episode's
+    first collection (kept while that collection leaves a window, so that a window of runaway
+    collections cannot raise it; reset by :meth:`clear`)."""
 
     def __init__(self, window: int | None, discount: torch.Tensor, ninputs: int, weighted: bool = True):
         self.window, self.discount, self.ninputs, self.weighted = window, discount, ninputs, weighted
-        self.row_ref = torch.zeros_like(discount)  # the first collection's typical row size (.row_weights)
+        self.row_ref = torch.zeros_like(discount)  # the first collection's typical row size (row_scales)
         self.blocks: list[RowBlock] = []
         self.rows: RowBlock | None = None       # all kept rows as one block
         self._invariants = None
@@ -206,13 +221,13 @@ class KeptRows:
 
     def add(self, data: Transitions, mask: torch.Tensor | None = None) -> None:
         """The newest collection's one-step rows (of the episodes ``mask (batch,)``)."""
-        weights = None
-        if self.weighted:
+        scales = None
+        if self.weighted and WEIGHTED:
             have = torch.ones_like(self.row_ref, dtype=torch.bool) if mask is None else mask.to(self.row_ref.device)
             first = have & (self.row_ref == 0)
             self.row_ref = torch.where(first, typical_row(data.z).to(self.row_ref), self.row_ref)
-            weights = row_weights(data.z, self.row_ref)
-        self.blocks.append(RowBlock.of(data, mask, weights))
+            scales = row_scales(data.z, self.row_ref)
+        self.blocks.append(RowBlock.of(data, mask, scales))
         if self.window is not None:
             self.blocks = self.blocks[-self.window:]
         self.rows = RowBlock.merge(self.blocks)
@@ -251,7 +266,8 @@ class KeptRows:
 
     def load_state_dict(self, sd: dict) -> None:
         self.window = None if int(sd["window"]) < 0 else int(sd["window"])
-        self.row_ref = sd.get("row_ref", torch.zeros_like(self.row_ref)).clone()   # older checkpoints: none
+        # a checkpoint from before the weights has no reference: the next collection sets it
+        self.row_ref = sd.get("row_ref", torch.zeros_like(self.row_ref)).clone()
         self.blocks = [RowBlock(*b) for b in sd["blocks"]]
         self.rows = RowBlock.merge(self.blocks) if self.blocks else None
         self._invariants = None
