@@ -116,13 +116,18 @@ def rank_cutoff(s: torch.Tensor, rows: int | torch.Tensor, cols: int, rtol: floa
     """Absolute cut-off ``(batch, 1)`` for singular values ``s (batch, k)`` (descending) of a
     ``rows x cols`` matrix (``rows``: an int, or ``(batch,)`` per episode): ``rtol s_max``, or
     by default ``eps max(rows, cols) s_max``."""
+    return _relative_cutoff(s, rows, cols, rtol) * s[..., :1]
+
+
+def _relative_cutoff(s: torch.Tensor, rows: int | torch.Tensor, cols: int,
+                    rtol: float | None = None) -> float | torch.Tensor:
+    """:func:`rank_cutoff` relative to s_max: ``rtol``, or ``eps max(rows, cols)`` in ``s``'s
+    dtype (a float, or ``(batch, 1)`` where ``rows`` is per episode)."""
     if rtol is not None:
-        rel = float(rtol)
-    elif isinstance(rows, torch.Tensor):
-        rel = torch.finfo(s.dtype).eps * rows.to(s.device).clamp_min(cols).to(s.dtype).unsqueeze(-1)
-    else:
-        rel = torch.finfo(s.dtype).eps * max(rows, cols)
-    return rel * s[..., :1]
+        return float(rtol)
+    if isinstance(rows, torch.Tensor):
+        return torch.finfo(s.dtype).eps * rows.to(s.device).clamp_min(cols).to(s.dtype).unsqueeze(-1)
+    return torch.finfo(s.dtype).eps * max(rows, cols)
 
 
 def equilibrated_constraints(constraints: torch.Tensor, col_scale: torch.Tensor) -> torch.Tensor:
@@ -208,7 +213,7 @@ def solve_bellman_lstsq(Phi: torch.Tensor, Y: torch.Tensor, *, rank_rtol: float 
     if qr_path:
         smax_lo, smax_hi, inv_lo, inv_hi = _bracket(A, torch.geqrf(A)[0][:, :f])
         lo, hi = smax_lo * inv_lo, smax_hi * inv_hi
-        rel = float(rank_rtol) if rank_rtol is not None else torch.finfo(A.dtype).eps * max(used, f)
+        rel = _relative_cutoff(A, used, f, rank_rtol)         # the cut-off rank_cutoff applies below
         sure = finite & torch.isfinite(hi) & (RANK_MARGIN * rel * hi < 1) & (WEAK_MARGIN * WEAK_RTOL * hi < 1)
         # Singular values only where the bounds leave the rank or a weak direction in doubt; the
         # others stand in as ones (full rank, none weak) and report the estimate below.
